@@ -1,0 +1,1 @@
+"""Pure-JAX HiP-MDP environment families: HIV treatment, Acrobot, 2D navigation."""

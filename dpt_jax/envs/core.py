@@ -1,0 +1,168 @@
+"""The environment protocol shared by the HiP-MDP families, and scanned, vmapped rollouts.
+
+An environment is a stateless object whose methods are pure functions of explicit pytrees:
+
+    obs, state = env.reset(key, params)
+    obs, state, reward, terminated, truncated, info = env.step(key, state, action, params)
+
+``params`` holds one instance's hidden parameters (a ``flax.struct`` dataclass whose fields are
+leaves), so ``jax.vmap(env.step, in_axes=(0, 0, 0, 0))`` steps a whole family of instances in one
+call. ``info`` is always a dict with at least ``"fault"``: a boolean that is true when the
+transition produced a non-finite (or, for HIV, non-positive) state. Faults are never folded silently
+into returns: rollout helpers carry them so callers can report them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+PyTree = Any
+Policy = Callable[[jax.Array, jax.Array], jax.Array]
+"""A policy maps ``(key, obs)`` to an integer action."""
+
+
+class Environment:
+    """Base class of the HiP-MDP families. Subclasses implement the pure methods below."""
+
+    name: str = "environment"
+    num_actions: int
+    obs_dim: int
+    max_steps: int
+
+    @property
+    def default_params(self) -> PyTree:
+        """The nominal instance (no perturbation)."""
+        raise NotImplementedError
+
+    def presets(self) -> PyTree:
+        """The reference instances, stacked along a leading axis."""
+        raise NotImplementedError
+
+    def sample_params(self, key: jax.Array, n: int) -> PyTree:
+        """``n`` instances drawn from the family's prior (leading axis ``n``)."""
+        raise NotImplementedError
+
+    def reset(self, key: jax.Array, params: PyTree) -> tuple[jax.Array, PyTree]:
+        """Start an episode: ``(obs, state)``."""
+        raise NotImplementedError
+
+    def step(
+        self, key: jax.Array, state: PyTree, action: jax.Array, params: PyTree
+    ) -> tuple[jax.Array, PyTree, jax.Array, jax.Array, jax.Array, dict[str, jax.Array]]:
+        """One decision: ``(obs, state, reward, terminated, truncated, info)``."""
+        raise NotImplementedError
+
+    @property
+    def num_presets(self) -> int:
+        """Number of reference instances."""
+        return int(jax.tree_util.tree_leaves(self.presets())[0].shape[0])
+
+    def preset(self, index: int) -> PyTree:
+        """The reference instance ``index`` (no leading axis)."""
+        n = self.num_presets
+        if not 0 <= index < n:
+            raise ValueError(f"instance must be in [0, {n - 1}], got {index}")
+        return index_tree(self.presets(), index)
+
+
+def index_tree(tree: PyTree, index: int | jax.Array) -> PyTree:
+    """Select entry ``index`` of the leading axis of every leaf."""
+    return jax.tree_util.tree_map(lambda x: x[index], tree)
+
+
+def stack_trees(trees: list[PyTree]) -> PyTree:
+    """Stack a list of pytrees with equal structure along a new leading axis."""
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
+
+
+@struct.dataclass
+class Trajectory:
+    """A fixed-length, time-major rollout. Steps after the episode ended have ``valid=False``."""
+
+    obs: jax.Array
+    action: jax.Array
+    reward: jax.Array
+    next_obs: jax.Array
+    terminated: jax.Array
+    truncated: jax.Array
+    valid: jax.Array
+    fault: jax.Array
+
+    @property
+    def episode_return(self) -> jax.Array:
+        """Sum of rewards over valid steps (the time axis is the last axis of ``reward``)."""
+        return jnp.sum(jnp.where(self.valid, self.reward, 0.0), axis=-1)
+
+    @property
+    def any_fault(self) -> jax.Array:
+        """True if any valid step produced a fault."""
+        return jnp.any(self.fault & self.valid, axis=-1)
+
+
+def rollout(
+    env: Environment,
+    policy: Policy,
+    key: jax.Array,
+    params: PyTree,
+    num_steps: int | None = None,
+) -> Trajectory:
+    """Run one episode of ``policy`` for ``num_steps`` (default ``env.max_steps``) in a scan.
+
+    Once the episode ends (terminated or truncated) the state is frozen and later steps are marked
+    invalid, so the output has a fixed shape. Jit- and vmap-friendly: vmap over ``key`` and/or
+    ``params`` with :func:`batch_rollout`.
+    """
+    steps = env.max_steps if num_steps is None else num_steps
+    reset_key, scan_key = jax.random.split(key)
+    obs0, state0 = env.reset(reset_key, params)
+
+    def body(carry, step_key):
+        obs, state, done = carry
+        policy_key, env_key = jax.random.split(step_key)
+        action = policy(policy_key, obs)
+        next_obs, next_state, reward, terminated, truncated, info = env.step(
+            env_key, state, action, params
+        )
+        valid = ~done
+        new_done = done | terminated | truncated
+        keep = lambda new, old: jnp.where(done, old, new)  # noqa: E731
+        carry = (
+            keep(next_obs, obs),
+            jax.tree_util.tree_map(keep, next_state, state),
+            new_done,
+        )
+        out = Trajectory(
+            obs=obs,
+            action=action,
+            reward=reward,
+            next_obs=next_obs,
+            terminated=terminated,
+            truncated=truncated,
+            valid=valid,
+            fault=info["fault"],
+        )
+        return carry, out
+
+    _, traj = jax.lax.scan(
+        body, (obs0, state0, jnp.asarray(False)), jax.random.split(scan_key, steps)
+    )
+    return traj
+
+
+def batch_rollout(
+    env: Environment,
+    policy: Policy,
+    keys: jax.Array,
+    params: PyTree,
+    num_steps: int | None = None,
+) -> Trajectory:
+    """:func:`rollout` vmapped over a leading axis shared by ``keys`` and ``params``.
+
+    Leaves of the result have shape ``(n, num_steps, ...)``.
+    """
+    return jax.vmap(lambda k, p: rollout(env, policy, k, p, num_steps))(keys, params)

@@ -1,0 +1,1 @@
+"""Domain-agnostic learners: replay buffer, Double DQN, BB-alpha BNN, distilled policy, PCA."""

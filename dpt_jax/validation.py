@@ -1,0 +1,66 @@
+"""Validation helpers shared by configs and parameter pytrees.
+
+Every check raises ``ValueError`` naming the offending field and the allowed range. Checks are
+skipped for JAX tracers, so validated constructors stay usable inside ``jit`` and ``vmap``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import jax
+import numpy as np
+
+
+def is_concrete(value: Any) -> bool:
+    """True when ``value`` holds concrete numbers (not a JAX tracer)."""
+    return not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(value))
+
+
+def check_finite(name: str, value: Any) -> None:
+    """Raise if any element of ``value`` is NaN or infinite."""
+    if not is_concrete(value):
+        return
+    arr = np.asarray(value, dtype=np.float64)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+
+
+def check_range(
+    name: str,
+    value: Any,
+    low: float = -math.inf,
+    high: float = math.inf,
+    *,
+    low_inclusive: bool = True,
+    high_inclusive: bool = True,
+) -> None:
+    """Raise if any element of ``value`` lies outside the interval ``[low, high]``.
+
+    Open ends are chosen with ``low_inclusive`` / ``high_inclusive``.
+    """
+    if not is_concrete(value):
+        return
+    check_finite(name, value)
+    arr = np.asarray(value, dtype=np.float64)
+    bad_low = arr < low if low_inclusive else arr <= low
+    bad_high = arr > high if high_inclusive else arr >= high
+    if np.any(bad_low) or np.any(bad_high):
+        lo = "[" if low_inclusive else "("
+        hi = "]" if high_inclusive else ")"
+        raise ValueError(f"{name} must be in {lo}{low}, {high}{hi}, got {value!r}")
+
+
+def check_int(name: str, value: Any, low: int = 0, high: float = math.inf) -> None:
+    """Raise unless ``value`` is an integer in ``[low, high]``."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"{name} must be an integer in [{low}, {high}], got {value!r}")
+    if value < low or value > high:
+        raise ValueError(f"{name} must be an integer in [{low}, {high}], got {value!r}")
+
+
+def check_choice(name: str, value: Any, choices: tuple) -> None:
+    """Raise unless ``value`` is one of ``choices``."""
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {choices}, got {value!r}")
