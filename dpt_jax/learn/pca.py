@@ -1,0 +1,99 @@
+"""The PCA embedding baseline of DPT: w_PCA from the mean state change after each action.
+
+For instance ``b``, ``psi_b`` concatenates over actions the mean of ``next_obs - obs`` of the
+transitions that took that action (:func:`transition_features`). :func:`fit_pca` takes the SVD of
+the matrix of ``psi_n`` across training instances, and :func:`project` maps a new ``psi_b`` to its
+embedding ``w = (psi_b - mean) @ V``.
+
+Centering: the facts sheet writes ``w_PCA = psi_b V``. We centre by default (``mean`` is the
+average ``psi_n`` of the training instances), so ``V`` holds the directions along which instances
+differ rather than the direction of the average instance; the uncentred product differs from ours
+only by the constant shift ``mean @ V`` shared by every instance. ``fit_pca(..., center=False)``
+gives the literal ``psi_b V`` (then ``mean`` is zeros).
+
+Sign convention (SVD signs are arbitrary): each component is flipped so that its entry of largest
+absolute value is positive (the first such entry on ties).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from dpt_jax.validation import check_int
+
+
+@functools.partial(jax.jit, static_argnames=("num_actions",))
+def transition_features(
+    obs: jax.Array,
+    action: jax.Array,
+    next_obs: jax.Array,
+    valid: jax.Array,
+    num_actions: int,
+) -> jax.Array:
+    """psi: the mean state change after each action, concatenated over actions.
+
+    ``obs`` and ``next_obs`` (..., d), ``action`` and ``valid`` (...): any leading shape (e.g.
+    (T,) or (E, T)), flattened. Returns ``(num_actions * d,)`` float32 with block
+    ``psi[a*d:(a+1)*d]`` the mean of ``next_obs - obs`` over valid rows with action ``a``.
+
+    Fill: an action with no valid row gets the mean change over all valid rows; with no valid row at
+    all every block is zeros. Fixed shapes and a mask, so it jits once and vmaps over instances.
+    """
+    obs = jnp.asarray(obs, jnp.float32)
+    d = obs.shape[-1]
+    delta = (jnp.asarray(next_obs, jnp.float32) - obs).reshape(-1, d)
+    mask = jnp.asarray(valid, bool).reshape(-1).astype(jnp.float32)
+    onehot = jax.nn.one_hot(jnp.asarray(action).reshape(-1), num_actions, dtype=jnp.float32)
+    weights = onehot * mask[:, None]  # (N, A)
+    counts = weights.sum(0)  # (A,)
+    sums = weights.T @ delta  # (A, d)
+    total = mask.sum()
+    overall = jnp.where(total > 0, (mask @ delta) / jnp.maximum(total, 1.0), 0.0)  # (d,)
+    per_action = sums / jnp.maximum(counts, 1.0)[:, None]
+    psi = jnp.where((counts > 0)[:, None], per_action, overall[None, :])
+    return psi.reshape(num_actions * d)
+
+
+@struct.dataclass
+class PCAEmbedding:
+    """A fitted PCA basis: ``w = (psi - mean) @ components``."""
+
+    mean: jax.Array
+    """(D,) mean of the training psi (zeros when fitted uncentred)."""
+    components: jax.Array
+    """(D, k) orthonormal principal directions V, signs as in the module docstring."""
+    singular_values: jax.Array
+    """(k,) singular values of the (centred) training matrix, descending."""
+
+
+def fit_pca(psi_matrix: jax.Array, k: int, *, center: bool = True) -> PCAEmbedding:
+    """Top-``k`` principal directions of ``psi_matrix`` (n instances, D features).
+
+    ``k`` must be an integer in ``[1, min(n, D)]``. Centred across instances unless ``center`` is
+    False.
+    """
+    psi_matrix = jnp.asarray(psi_matrix, jnp.float32)
+    if psi_matrix.ndim != 2:
+        raise ValueError(f"psi_matrix must have shape (n, D), got {psi_matrix.shape}")
+    n, dim = psi_matrix.shape
+    check_int("k", k, 1, min(n, dim))
+    return _fit_pca(psi_matrix, k, center)
+
+
+@functools.partial(jax.jit, static_argnames=("k", "center"))
+def _fit_pca(psi_matrix: jax.Array, k: int, center: bool) -> PCAEmbedding:
+    mean = psi_matrix.mean(0) if center else jnp.zeros(psi_matrix.shape[1], jnp.float32)
+    _, s, vt = jnp.linalg.svd(psi_matrix - mean, full_matrices=False)
+    v = vt[:k].T  # (D, k)
+    pivot = jnp.argmax(jnp.abs(v), axis=0)
+    sign = jnp.where(v[pivot, jnp.arange(k)] < 0, -1.0, 1.0)
+    return PCAEmbedding(mean=mean, components=v * sign, singular_values=s[:k])
+
+
+def project(emb: PCAEmbedding, psi: jax.Array) -> jax.Array:
+    """The embedding ``(psi - mean) @ V``: (..., D) -> (..., k)."""
+    return (jnp.asarray(psi, jnp.float32) - emb.mean) @ emb.components
