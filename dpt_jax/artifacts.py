@@ -1,0 +1,174 @@
+"""Saving and loading trained state: atomic msgpack checkpoints keyed by their configuration.
+
+A checkpoint is two files written atomically (temporary file, ``fsync``, ``os.replace``):
+
+- ``NAME.msgpack``: the pytree serialized by ``flax.serialization.to_bytes`` (no pickle);
+- ``NAME.json``: metadata — the stage's configuration, its key (a SHA-256 of the configuration in
+  canonical JSON), the SHA-256 of the msgpack bytes, and the package version.
+
+``load`` re-hashes the msgpack bytes and refuses (``ArtifactError``) a file whose checksum, key or
+structure does not match, so a half-written or corrupted file is never loaded silently.
+:class:`StageCache` builds on it: a pipeline stage runs once per configuration and is skipped on a
+later run whose configuration (including upstream stages' keys) is unchanged.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+from flax import serialization
+
+PyTree = Any
+
+
+class ArtifactError(RuntimeError):
+    """A checkpoint is missing, corrupted, or does not match what the caller expected."""
+
+
+def _jsonable(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: _jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (np.ndarray, jax.Array)):
+        return np.asarray(obj).tolist()
+    if isinstance(obj, (np.floating, np.integer, np.bool_)):
+        return obj.item()
+    return obj
+
+
+def config_key(config: Any) -> str:
+    """SHA-256 of ``config`` (dataclasses, dicts, lists, numbers, arrays) in canonical JSON."""
+    text = json.dumps(_jsonable(config), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that readers see either the old file or the whole new one."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_json(path: Path, obj: Any) -> None:
+    """Atomically write ``obj`` as indented JSON."""
+    atomic_write_bytes(Path(path), (json.dumps(_jsonable(obj), indent=1) + "\n").encode())
+
+
+def save(path: Path, tree: PyTree, config: Any) -> None:
+    """Checkpoint ``tree`` at ``path`` (``.msgpack`` + ``.json``) keyed by ``config``."""
+    from dpt_jax import __version__
+
+    path = Path(path)
+    data = serialization.to_bytes(jax.device_get(tree))
+    meta = {
+        "key": config_key(config),
+        "sha256": hashlib.sha256(data).hexdigest(),
+        "config": _jsonable(config),
+        "dpt_jax_version": __version__,
+    }
+    # Data first, metadata last: metadata present means the data it describes is complete.
+    atomic_write_bytes(path.with_suffix(".msgpack"), data)
+    atomic_write_json(path.with_suffix(".json"), meta)
+
+
+def _shape(x: Any) -> tuple[int, ...]:
+    return tuple(x.shape) if hasattr(x, "shape") else np.shape(x)
+
+
+def load(path: Path, template: PyTree, config: Any) -> PyTree:
+    """Load the checkpoint at ``path`` into the structure of ``template``.
+
+    Raises ``ArtifactError`` if either file is missing, the checksum or configuration key differs,
+    or the stored tree does not fit ``template``.
+    """
+    path = Path(path)
+    meta_path, data_path = path.with_suffix(".json"), path.with_suffix(".msgpack")
+    if not meta_path.exists() or not data_path.exists():
+        raise ArtifactError(f"checkpoint {path} is incomplete or missing")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ArtifactError(f"checkpoint metadata {meta_path} is corrupted: {err}") from err
+    data = data_path.read_bytes()
+    if hashlib.sha256(data).hexdigest() != meta.get("sha256"):
+        raise ArtifactError(f"checkpoint {data_path} is corrupted (checksum mismatch)")
+    if meta.get("key") != config_key(config):
+        raise ArtifactError(f"checkpoint {path} was written for another configuration")
+    try:
+        restored = serialization.from_bytes(template, data)
+    except Exception as err:  # msgpack and flax raise assorted types on malformed input
+        raise ArtifactError(
+            f"checkpoint {data_path} does not match the expected state: {err}"
+        ) from err
+    want = jax.tree_util.tree_map(_shape, template)
+    got = jax.tree_util.tree_map(_shape, restored)
+    if want != got:
+        raise ArtifactError(f"checkpoint {data_path} has shapes {got}, expected {want}")
+    return restored
+
+
+class StageCache:
+    """Run pipeline stages once per configuration, checkpointed under ``directory``.
+
+    ``cache.run(name, config, compute, template)`` returns the stage's pytree: loaded from
+    ``directory/NAME-KEY.msgpack`` when a valid checkpoint for ``config`` exists, otherwise computed
+    by ``compute()`` and saved. A corrupted checkpoint is reported through ``on_event`` and
+    recomputed, never loaded. ``template()`` gives the output's structure for deserializing
+    (arrays or ``jax.ShapeDtypeStruct`` leaves, e.g. from ``jax.eval_shape`` of an init function);
+    a stored tree whose shapes differ from it is refused and recomputed.
+    """
+
+    def __init__(self, directory: Path, on_event: Callable[[str], None] | None = None):
+        self.directory = Path(directory)
+        self.on_event = on_event or (lambda msg: None)
+
+    def path(self, name: str, config: Any) -> Path:
+        """Checkpoint path (without suffix) of stage ``name`` under ``config``."""
+        return self.directory / f"{name}-{config_key(config)[:16]}"
+
+    def has(self, name: str, config: Any) -> bool:
+        """True when a complete checkpoint for ``(name, config)`` exists (not yet verified)."""
+        p = self.path(name, config)
+        return p.with_suffix(".json").exists() and p.with_suffix(".msgpack").exists()
+
+    def run(
+        self,
+        name: str,
+        config: Any,
+        compute: Callable[[], PyTree],
+        template: Callable[[], PyTree],
+    ) -> PyTree:
+        """Load stage ``name`` for ``config`` if checkpointed and valid, else compute and save."""
+        p = self.path(name, config)
+        if self.has(name, config):
+            try:
+                out = load(p, template(), config)
+                self.on_event(f"{name}: loaded checkpoint {p.name}")
+                return out
+            except ArtifactError as err:
+                self.on_event(f"{name}: {err}; retraining")
+        out = compute()
+        save(p, out, config)
+        return out

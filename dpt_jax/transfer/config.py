@@ -1,0 +1,57 @@
+"""Configuration of Algorithm 1: the batch training phase and the test-phase schedule."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from dpt_jax.learn.bnn import BNNConfig
+from dpt_jax.learn.ddqn import DDQNConfig
+from dpt_jax.learn.policy import PolicyConfig
+from dpt_jax.validation import check_int, check_range
+
+
+@dataclasses.dataclass(frozen=True)
+class TransferConfig:
+    """Everything Algorithm 1 needs besides the domain: learners, budgets and schedules."""
+
+    ddqn: DDQNConfig = DDQNConfig()
+    """Per-instance expert DDQNs of the batch phase (and the oracle, with the same budget)."""
+    bnn: BNNConfig = BNNConfig()
+    """The BB-alpha BNN transition model with latent embeddings."""
+    policy: PolicyConfig = PolicyConfig()
+    """The distilled policies pi(s, w) and pi_PCA(s, w_PCA)."""
+    expert_rollout_episodes: int = 50
+    """Greedy expert episodes per training instance used for distillation."""
+    bnn_max_transitions: int = 20_000
+    """Cap on the transitions of D used to fit the BNN (a seeded uniform subsample)."""
+    pca_components: int = 3
+    """Dimension of the PCA embedding."""
+    update_every: int = 5
+    """Test phase: transitions between two re-fits of w_b."""
+    max_updates: int = 10
+    """Test phase: number of w_b re-fits in the first episode (then w_b stays fixed)."""
+    test_epsilon: float = 0.0
+    """Test phase: exploration rate of DPT, HiP-MDP and PCA while acting."""
+    infer_steps: int = 100
+    """Gradient steps of each w_b re-fit (posterior fixed)."""
+    hipmdp_ddqn: DDQNConfig = DDQNConfig(num_episodes=50)
+    """HiP-MDP baseline: its DDQN; ``num_episodes`` simulated BNN episodes after each w_b update."""
+    hipmdp_model_samples: int = 10
+    """HiP-MDP baseline: sampled networks averaged per simulated transition."""
+    num_runs: int = 5
+    """Test phase: independent runs (keys) per test instance."""
+
+    def __post_init__(self) -> None:
+        check_int("expert_rollout_episodes", self.expert_rollout_episodes, 1)
+        check_int("bnn_max_transitions", self.bnn_max_transitions, 1)
+        check_int("pca_components", self.pca_components, 1)
+        check_int("update_every", self.update_every, 1)
+        check_int("max_updates", self.max_updates, 0)
+        check_range("test_epsilon", self.test_epsilon, 0.0, 1.0)
+        check_int("infer_steps", self.infer_steps, 1)
+        check_int("hipmdp_model_samples", self.hipmdp_model_samples, 1)
+        check_int("num_runs", self.num_runs, 1)
+
+    def replace(self, **changes) -> TransferConfig:
+        """A copy with ``changes`` applied (validated again)."""
+        return dataclasses.replace(self, **changes)

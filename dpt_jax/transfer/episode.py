@@ -1,0 +1,152 @@
+"""One first episode on a new instance, with periodic adaptation, as a single scanned function.
+
+Every test-phase method (DPT, HiP-MDP, PCA) acts, stores its transitions, and every
+``update_every`` transitions adapts (re-fits ``w_b``; for HiP-MDP also re-trains its DDQN on the
+model) for at most ``max_updates`` updates, then acts on with what it has. The episode is a
+``lax.scan`` over blocks of ``update_every`` steps, each followed by one adaptation, then a scan
+over the remaining steps without adaptation. No ``lax.cond`` is needed, so the function stays
+cheap under
+``vmap`` over runs and instances.
+
+The transitions seen so far live in fixed-size arrays of length ``env.max_steps`` with a ``valid``
+mask (:class:`SeenTransitions`), so adaptation compiles once whatever their number.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from dpt_jax.envs.core import Environment
+
+PyTree = Any
+ActFn = Callable[[PyTree, jax.Array, jax.Array], jax.Array]
+"""``(adapt_state, key, obs) -> action``."""
+AdaptFn = Callable[[PyTree, jax.Array, "SeenTransitions"], PyTree]
+"""``(adapt_state, key, seen) -> adapt_state``."""
+
+
+@struct.dataclass
+class SeenTransitions:
+    """The transitions of the current episode so far, padded to ``max_steps`` rows."""
+
+    obs: jax.Array
+    action: jax.Array
+    next_obs: jax.Array
+    valid: jax.Array
+
+    @classmethod
+    def empty(cls, max_steps: int, obs_dim: int) -> SeenTransitions:
+        """No transitions yet."""
+        return cls(
+            obs=jnp.zeros((max_steps, obs_dim), jnp.float32),
+            action=jnp.zeros((max_steps,), jnp.int32),
+            next_obs=jnp.zeros((max_steps, obs_dim), jnp.float32),
+            valid=jnp.zeros((max_steps,), bool),
+        )
+
+
+@struct.dataclass
+class EpisodeResult:
+    """Per-step record of one episode (time axis last-but-feature; invalid after it ended)."""
+
+    reward: jax.Array
+    action: jax.Array
+    obs: jax.Array
+    valid: jax.Array
+    fault: jax.Array
+
+    @property
+    def episode_return(self) -> jax.Array:
+        """Raw return: the sum of rewards over valid steps."""
+        return jnp.sum(jnp.where(self.valid, self.reward, 0.0), axis=-1)
+
+
+def schedule_blocks(max_steps: int, update_every: int, max_updates: int) -> tuple[int, int]:
+    """``(adaptive_blocks, remaining_steps)`` for an episode of ``max_steps`` steps."""
+    blocks = min(max_updates, max_steps // update_every)
+    return blocks, max_steps - blocks * update_every
+
+
+def adaptive_episode(
+    env: Environment,
+    key: jax.Array,
+    params: PyTree,
+    adapt_state: PyTree,
+    act: ActFn,
+    adapt: AdaptFn,
+    update_every: int,
+    max_updates: int,
+) -> tuple[EpisodeResult, PyTree]:
+    """Run the first episode on instance ``params``; return its record and the final adapt state."""
+    T = env.max_steps
+    blocks, remaining = schedule_blocks(T, update_every, max_updates)
+    reset_key, block_key, tail_key = jax.random.split(key, 3)
+    obs0, env_state0 = env.reset(reset_key, params)
+
+    def env_step(carry, step_key):
+        obs, env_state, done, t, seen, astate = carry
+        act_key, env_key = jax.random.split(step_key)
+        action = act(astate, act_key, obs)
+        next_obs, next_env_state, reward, terminated, truncated, info = env.step(
+            env_key, env_state, action, params
+        )
+        valid = ~done
+        seen = SeenTransitions(
+            obs=seen.obs.at[t].set(jnp.where(valid, obs, seen.obs[t])),
+            action=seen.action.at[t].set(jnp.where(valid, action, seen.action[t])),
+            next_obs=seen.next_obs.at[t].set(jnp.where(valid, next_obs, seen.next_obs[t])),
+            valid=seen.valid.at[t].set(valid & ~info["fault"]),
+        )
+        keep = lambda new, old: jnp.where(done, old, new)  # noqa: E731
+        new_carry = (
+            keep(next_obs, obs),
+            jax.tree_util.tree_map(keep, next_env_state, env_state),
+            done | terminated | truncated,
+            t + 1,
+            seen,
+            astate,
+        )
+        record = EpisodeResult(
+            reward=reward, action=action, obs=obs, valid=valid, fault=info["fault"] & valid
+        )
+        return new_carry, record
+
+    def block(carry, bkey):
+        steps_key, adapt_key = jax.random.split(bkey)
+        carry, records = jax.lax.scan(env_step, carry, jax.random.split(steps_key, update_every))
+        obs, env_state, done, t, seen, astate = carry
+        astate = adapt(astate, adapt_key, seen)
+        return (obs, env_state, done, t, seen, astate), records
+
+    carry = (
+        obs0,
+        env_state0,
+        jnp.asarray(False),
+        jnp.asarray(0, jnp.int32),
+        SeenTransitions.empty(T, env.obs_dim),
+        adapt_state,
+    )
+    records = []
+    if blocks > 0:
+        carry, block_records = jax.lax.scan(block, carry, jax.random.split(block_key, blocks))
+        records.append(
+            jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), block_records)
+        )
+    if remaining > 0:
+        carry, tail_records = jax.lax.scan(env_step, carry, jax.random.split(tail_key, remaining))
+        records.append(tail_records)
+    result = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=0), *records)
+    return result, carry[-1]
+
+
+def epsilon_greedy(key: jax.Array, greedy_action: jax.Array, epsilon: float, num_actions: int):
+    """With probability ``epsilon`` a uniform action, else ``greedy_action``."""
+    explore_key, action_key = jax.random.split(key)
+    random_action = jax.random.randint(action_key, (), 0, num_actions)
+    explore = jax.random.uniform(explore_key) < epsilon
+    return jnp.where(explore, random_action, greedy_action).astype(jnp.int32)

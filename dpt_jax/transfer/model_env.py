@@ -1,0 +1,90 @@
+"""A learned-model environment: the BNN transition model as an :class:`Environment`.
+
+The HiP-MDP baseline trains a Double DQN on simulated episodes of the BNN with the current latent
+estimate ``w_b``. :class:`ModelEnv` wraps the BNN so the ordinary DDQN trainer runs on it unchanged:
+its ``params`` pytree is :class:`ModelParams` (the BNN state and ``w``), its state is the predicted
+observation, and rewards and terminations come from a domain's ``model_reward`` function of
+``(obs, action, next_obs)`` (the reward function is known; only the dynamics are learned).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from dpt_jax.envs.core import Environment
+from dpt_jax.learn import bnn
+
+ModelReward = Callable[[jax.Array, jax.Array, jax.Array], tuple[jax.Array, jax.Array]]
+"""``(obs, action, next_obs) -> (reward, terminated)`` computed from observations alone."""
+
+
+@struct.dataclass
+class ModelParams:
+    """One simulated instance: the BNN and the latent embedding it is conditioned on."""
+
+    bnn_state: bnn.BNNState
+    w: jax.Array
+
+
+@struct.dataclass
+class ModelState:
+    """The predicted observation and the step counter."""
+
+    obs: jax.Array
+    time: jax.Array
+
+
+class ModelEnv(Environment):
+    """Episodes simulated by a BNN, started from ``real_env``'s nominal start distribution."""
+
+    def __init__(
+        self,
+        real_env: Environment,
+        bnn_config: bnn.BNNConfig,
+        model_reward: ModelReward,
+        num_samples: int | None = None,
+    ):
+        self.real_env = real_env
+        self.bnn_config = bnn_config
+        self.model_reward = model_reward
+        self.num_samples = num_samples
+        self.name = f"Model[{real_env.name}]"
+        self.num_actions = real_env.num_actions
+        self.obs_dim = real_env.obs_dim
+        self.max_steps = real_env.max_steps
+
+    def reset(self, key: jax.Array, params: ModelParams) -> tuple[jax.Array, ModelState]:
+        """Start where the real environment starts (its nominal instance's start distribution)."""
+        obs, _ = self.real_env.reset(key, self.real_env.default_params)
+        return obs, ModelState(obs=obs, time=jnp.asarray(0, jnp.int32))
+
+    def step(
+        self, key: jax.Array, state: ModelState, action: jax.Array, params: ModelParams
+    ) -> tuple[jax.Array, ModelState, jax.Array, jax.Array, jax.Array, dict[str, Any]]:
+        """Predict the next observation (mean over sampled networks) and score it."""
+        next_obs = bnn.predict(
+            key,
+            self.bnn_config,
+            params.bnn_state,
+            state.obs,
+            action,
+            params.w,
+            num_samples=self.num_samples,
+        )
+        reward, terminated = self.model_reward(state.obs, action, next_obs)
+        time = state.time + 1
+        truncated = (time >= self.max_steps) & ~terminated
+        fault = ~jnp.all(jnp.isfinite(next_obs))
+        return (
+            next_obs,
+            ModelState(obs=next_obs, time=time),
+            reward,
+            terminated,
+            truncated,
+            {"fault": fault},
+        )

@@ -1,0 +1,432 @@
+"""The batch training phase of Algorithm 1, stage by stage, each stage checkpointed.
+
+1. ``experts``: one Double DQN per training instance, all trained at once (``vmap``), epsilon-greedy
+   down to ``eps_min``. Their transitions are the batch D; their greedy networks are the experts.
+2. ``bnn``: the BB-alpha BNN and the latents ``w_n`` fitted on (a capped subsample of) D.
+3. ``distill``: each greedy expert rolled for ``expert_rollout_episodes`` episodes in its instance;
+   one policy ``pi(s, w)`` distilled from all of them with ``w = w_n``.
+4. ``pca``: ``psi_n`` from all of D, the PCA basis, and ``pi_PCA(s, w_PCA)`` from the same rollouts.
+
+Each stage's checkpoint key covers its own configuration and its upstream stages' keys, so a
+changed setting retrains exactly what it invalidates; a killed run resumes after its last finished
+stage (see :mod:`dpt_jax.artifacts`).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from dpt_jax.artifacts import StageCache, config_key
+from dpt_jax.envs.core import Trajectory, batch_rollout
+from dpt_jax.learn import bnn, ddqn, pca, policy
+from dpt_jax.learn.reward_stats import random_policy_reward_stats
+from dpt_jax.transfer.config import TransferConfig
+from dpt_jax.transfer.domain import Domain
+
+PyTree = Any
+Progress = Callable[[int, str], Any]
+"""``(total, description) -> bar`` with ``update(n)`` and ``close()`` (tqdm's interface)."""
+
+EXPERT_CHUNK_EPISODES = 25
+BNN_CHUNK_ALTERNATIONS = 5
+
+
+class NumericalFault(RuntimeError):
+    """A simulation produced a non-finite or non-physical state where none may be ignored."""
+
+
+@struct.dataclass
+class ExpertStage:
+    """Stage 1's output: the experts and what the later stages need of the batch D."""
+
+    q_params: PyTree
+    episode_returns: jax.Array
+    reward_norm: jax.Array
+    bnn_data: bnn.TransitionData
+    psi: jax.Array
+    faults: jax.Array
+    train_seconds: jax.Array
+
+
+@struct.dataclass
+class DistillStage:
+    """Stage 3's output."""
+
+    policy_state: policy.PolicyState
+    greedy_returns: jax.Array
+    accuracy: jax.Array
+
+
+@struct.dataclass
+class PCAStage:
+    """Stage 4's output."""
+
+    embedding: pca.PCAEmbedding
+    latents: jax.Array
+    policy_state: policy.PolicyState
+    accuracy: jax.Array
+
+
+@struct.dataclass
+class BatchArtifacts:
+    """Everything the test phase needs from the batch phase."""
+
+    experts: ExpertStage
+    bnn_state: bnn.BNNState
+    distill: DistillStage
+    pca: PCAStage
+
+
+def _null_progress(total: int, desc: str):
+    class _Bar:
+        def update(self, n: int = 1) -> None:
+            pass
+
+        def close(self) -> None:
+            pass
+
+    return _Bar()
+
+
+def reward_normalization(domain: Domain, key: jax.Array, params: PyTree) -> jax.Array:
+    """Per-instance (mu, sigma) of the random policy's step reward, or (0, 1) when unused."""
+    n = jax.tree_util.tree_leaves(params)[0].shape[0]
+    if not domain.normalize_rewards:
+        return jnp.tile(jnp.asarray([0.0, 1.0], jnp.float32), (n, 1))
+    keys = jax.random.split(key, n)
+    stats = jax.jit(jax.vmap(lambda k, p: random_policy_reward_stats(domain.env, k, p)))
+    return stats(keys, params)
+
+
+def train_experts(
+    domain: Domain,
+    key: jax.Array,
+    params: PyTree,
+    config: ddqn.DDQNConfig,
+    bnn_max_transitions: int,
+    progress: Progress = _null_progress,
+    desc: str = "experts",
+) -> ExpertStage:
+    """Train one DDQN per instance in ``params`` (vmapped), in chunks of episodes for progress."""
+    env = domain.env
+    n = jax.tree_util.tree_leaves(params)[0].shape[0]
+    norm_key, init_key, train_key, sub_key = jax.random.split(key, 4)
+    reward_norm = reward_normalization(domain, norm_key, params)
+    trainer = ddqn.make_train(config, env)
+    state = jax.jit(jax.vmap(trainer.init))(jax.random.split(init_key, n), params)
+    chunk = min(EXPERT_CHUNK_EPISODES, config.num_episodes)
+    run_chunk = jax.jit(
+        jax.vmap(lambda s, k, p, r: trainer.train_episodes(s, k, p, r, chunk)),
+    )
+    tail = config.num_episodes % chunk
+    run_tail = jax.jit(jax.vmap(lambda s, k, p, r: trainer.train_episodes(s, k, p, r, tail)))
+    bar = progress(config.num_episodes, f"{desc}: DDQN x{n}")
+    returns, trajs = [], []
+    start = time.perf_counter()
+    done = 0
+    for chunk_key in jax.random.split(train_key, -(-config.num_episodes // chunk)):
+        size = min(chunk, config.num_episodes - done)
+        fn = run_chunk if size == chunk else run_tail
+        state, chunk_returns, chunk_traj = fn(
+            state, jax.random.split(chunk_key, n), params, reward_norm
+        )
+        returns.append(np.asarray(chunk_returns))
+        trajs.append(jax.device_get(chunk_traj))
+        done += size
+        bar.update(size)
+    bar.close()
+    seconds = time.perf_counter() - start
+    traj = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=1), *trajs)
+    faults = np.sum(traj.fault & traj.valid, axis=(1, 2))
+    psi = jax.vmap(lambda o, a, no, v: pca.transition_features(o, a, no, v, env.num_actions))(
+        traj.obs, traj.action, traj.next_obs, traj.valid & ~traj.fault
+    )
+    data = subsample_transitions(sub_key, traj, bnn_max_transitions)
+    return ExpertStage(
+        q_params=state.online_params,
+        episode_returns=jnp.asarray(np.concatenate(returns, axis=1)),
+        reward_norm=reward_norm,
+        bnn_data=data,
+        psi=psi,
+        faults=jnp.asarray(faults),
+        train_seconds=jnp.asarray(seconds, jnp.float32),
+    )
+
+
+def subsample_transitions(key: jax.Array, traj: Trajectory, cap: int) -> bnn.TransitionData:
+    """Flatten per-instance trajectories (n, E, T, ...) into at most ``cap`` transitions.
+
+    Each instance contributes an equal share (``cap // n``), drawn uniformly without replacement
+    from its valid, fault-free transitions; instances with fewer keep all of theirs. Rows are
+    padded to a fixed size with ``valid=False``.
+    """
+    n = np.asarray(traj.obs).shape[0]
+    per = max(1, cap // n)
+    keys = jax.random.split(key, n)
+    flat = {
+        name: np.asarray(getattr(traj, name)).reshape(
+            (n, -1) + np.asarray(getattr(traj, name)).shape[3:]
+        )
+        for name in ("obs", "action", "next_obs")
+    }
+    ok = np.asarray(traj.valid & ~traj.fault).reshape(n, -1)
+    chosen = np.zeros((n, per), np.int64)
+    valid = np.zeros((n, per), bool)
+    for i in range(n):
+        idx = np.flatnonzero(ok[i])
+        if idx.size > per:
+            idx = np.sort(idx[np.asarray(jax.random.permutation(keys[i], idx.size))[:per]])
+        chosen[i, : idx.size] = idx
+        valid[i, : idx.size] = True
+    rows = np.arange(n)[:, None]
+    take = lambda x: x[rows, chosen].reshape((n * per,) + x.shape[2:])  # noqa: E731
+    return bnn.TransitionData(
+        obs=jnp.asarray(take(flat["obs"]), jnp.float32),
+        action=jnp.asarray(take(flat["action"]), jnp.int32),
+        next_obs=jnp.asarray(take(flat["next_obs"]), jnp.float32),
+        instance=jnp.asarray(np.repeat(np.arange(n), per), jnp.int32),
+        valid=jnp.asarray(valid.reshape(-1)),
+    )
+
+
+def fit_model(
+    key: jax.Array,
+    config: bnn.BNNConfig,
+    data: bnn.TransitionData,
+    num_actions: int,
+    num_instances: int,
+    progress: Progress = _null_progress,
+) -> bnn.BNNState:
+    """Fit the BNN and the latents on ``data`` for ``config.num_alternations`` (chunked)."""
+    init_key, fit_key = jax.random.split(key)
+    state = bnn.init(init_key, config, data, num_actions, num_instances)
+    total = config.num_alternations
+    chunk = min(BNN_CHUNK_ALTERNATIONS, total)
+    bar = progress(total, "BNN + latents: alternations")
+    done = 0
+    for chunk_key in jax.random.split(fit_key, -(-total // chunk)):
+        size = min(chunk, total - done)
+        state, _ = bnn.fit(chunk_key, config, state, data, size)
+        done += size
+        bar.update(size)
+    bar.close()
+    return state
+
+
+def expert_rollouts(
+    domain: Domain, key: jax.Array, q_params: PyTree, config: ddqn.DDQNConfig, episodes: int
+) -> Trajectory:
+    """Greedy (epsilon 0) episodes of each expert in its own instance: leaves (n, E, T, ...)."""
+    env = domain.env
+    trainer = ddqn.make_train(config, env)
+    n = domain.num_train
+
+    def per_instance(k, qp, p):
+        pol = lambda pk, obs: trainer.act(qp, pk, obs, jnp.asarray(0.0))  # noqa: E731
+        keys = jax.random.split(k, episodes)
+        return batch_rollout(
+            env,
+            pol,
+            keys,
+            jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (episodes,) + jnp.shape(x)), p),
+        )
+
+    return jax.jit(jax.vmap(per_instance))(jax.random.split(key, n), q_params, domain.train_params)
+
+
+def distill(
+    key: jax.Array,
+    config: policy.PolicyConfig,
+    rollouts: Trajectory,
+    latents: jax.Array,
+    num_actions: int,
+    progress: Progress = _null_progress,
+    desc: str = "distill pi(s, w)",
+) -> tuple[policy.PolicyState, jax.Array]:
+    """Fit ``pi(s, w)`` to the experts' actions with ``w = latents[n]``: (state, accuracy)."""
+    n = latents.shape[0]
+    instance = jnp.broadcast_to(jnp.arange(n)[:, None, None], rollouts.action.shape)
+    inputs, actions, valid = policy.distillation_data(
+        rollouts.obs, rollouts.action, rollouts.valid & ~rollouts.fault, latents, instance
+    )
+    init_key, fit_key = jax.random.split(key)
+    state = policy.init(init_key, config, inputs, num_actions, valid)
+    chunks = 10
+    per = max(1, config.num_steps // chunks)
+    bar = progress(per * chunks, desc)
+    for chunk_key in jax.random.split(fit_key, chunks):
+        state, _ = policy.fit(chunk_key, config, state, inputs, actions, valid, per)
+        bar.update(per)
+    bar.close()
+    return state, policy.accuracy(state, inputs, actions, valid)
+
+
+def train_batch(
+    domain: Domain,
+    key: jax.Array,
+    config: TransferConfig,
+    cache: StageCache,
+    progress: Progress = _null_progress,
+) -> BatchArtifacts:
+    """Run (or resume) the four batch-phase stages for ``domain``."""
+    k_experts, k_bnn, k_roll, k_distill, k_pca = jax.random.split(key, 5)
+    env = domain.env
+    n = domain.num_train
+    base = {
+        "domain": domain.name,
+        "train_params": domain.train_params,
+        "key": np.asarray(jax.random.key_data(key)) if _is_typed(key) else np.asarray(key),
+    }
+    experts_cfg = {**base, "ddqn": config.ddqn, "bnn_max_transitions": config.bnn_max_transitions}
+    experts = cache.run(
+        "experts",
+        experts_cfg,
+        lambda: train_experts(
+            domain,
+            k_experts,
+            domain.train_params,
+            config.ddqn,
+            config.bnn_max_transitions,
+            progress,
+        ),
+        lambda: expert_stage_template(
+            domain, domain.train_params, config.ddqn, config.bnn_max_transitions
+        ),
+    )
+    _check_faults("batch training", experts.faults, domain.train_names)
+    bnn_cfg = {"experts": config_key(experts_cfg), "bnn": config.bnn}
+    bnn_state = cache.run(
+        "bnn",
+        bnn_cfg,
+        lambda: fit_model(k_bnn, config.bnn, experts.bnn_data, env.num_actions, n, progress),
+        lambda: jax.eval_shape(
+            lambda: bnn.init(k_bnn, config.bnn, experts.bnn_data, env.num_actions, n)
+        ),
+    )
+    rollouts_cfg = {"experts": config_key(experts_cfg), "episodes": config.expert_rollout_episodes}
+    rollouts_cache: dict[str, Trajectory] = {}
+
+    def rollouts() -> Trajectory:
+        if "r" not in rollouts_cache:
+            rollouts_cache["r"] = expert_rollouts(
+                domain, k_roll, experts.q_params, config.ddqn, config.expert_rollout_episodes
+            )
+        return rollouts_cache["r"]
+
+    def run_distill() -> DistillStage:
+        r = rollouts()
+        state, acc = distill(
+            k_distill, config.policy, r, bnn_state.latents, env.num_actions, progress
+        )
+        return DistillStage(
+            policy_state=state, greedy_returns=jnp.mean(r.episode_return, axis=1), accuracy=acc
+        )
+
+    distill_stage = cache.run(
+        "distill",
+        {**rollouts_cfg, "bnn": config_key(bnn_cfg), "policy": config.policy},
+        run_distill,
+        lambda: DistillStage(
+            policy_state=policy_template(config.policy, env, bnn_state.latents.shape[1]),
+            greedy_returns=_sds((n,)),
+            accuracy=_sds(()),
+        ),
+    )
+
+    def run_pca() -> PCAStage:
+        k = pca_template(config, env, experts.psi).latents.shape[1]
+        emb = pca.fit_pca(experts.psi, k)
+        latents = pca.project(emb, experts.psi)
+        state, acc = distill(
+            k_pca,
+            config.policy,
+            rollouts(),
+            latents,
+            env.num_actions,
+            progress,
+            "distill pi_PCA(s, w_PCA)",
+        )
+        return PCAStage(embedding=emb, latents=latents, policy_state=state, accuracy=acc)
+
+    pca_stage = cache.run(
+        "pca",
+        {**rollouts_cfg, "k": config.pca_components, "policy": config.policy},
+        run_pca,
+        lambda: pca_template(config, env, experts.psi),
+    )
+    return BatchArtifacts(
+        experts=experts, bnn_state=bnn_state, distill=distill_stage, pca=pca_stage
+    )
+
+
+def _sds(shape: tuple[int, ...], dtype: Any = jnp.float32) -> jax.ShapeDtypeStruct:
+    return jax.ShapeDtypeStruct(shape, dtype)
+
+
+def expert_stage_template(
+    domain: Domain, params: PyTree, config: ddqn.DDQNConfig, cap: int
+) -> ExpertStage:
+    """The structure and shapes of :func:`train_experts`' output, computed without training."""
+    env = domain.env
+    n = jax.tree_util.tree_leaves(params)[0].shape[0]
+    trainer = ddqn.make_train(config, env)
+    keys = jax.random.split(jax.random.key(0), n)
+    q_params = jax.eval_shape(jax.vmap(trainer.init), keys, params).online_params
+    rows = n * max(1, cap // n)
+    d = env.obs_dim
+    return ExpertStage(
+        q_params=q_params,
+        episode_returns=_sds((n, config.num_episodes)),
+        reward_norm=_sds((n, 2)),
+        bnn_data=bnn.TransitionData(
+            obs=_sds((rows, d)),
+            action=_sds((rows,), jnp.int32),
+            next_obs=_sds((rows, d)),
+            instance=_sds((rows,), jnp.int32),
+            valid=_sds((rows,), jnp.bool_),
+        ),
+        psi=_sds((n, env.num_actions * d)),
+        faults=_sds((n,), jnp.int32),
+        train_seconds=_sds(()),
+    )
+
+
+def policy_template(config: policy.PolicyConfig, env: Any, latent_dim: int) -> policy.PolicyState:
+    """The structure of a distilled policy's state on ``[obs, w]`` inputs."""
+    inputs = jnp.zeros((2, env.obs_dim + latent_dim), jnp.float32)
+    return jax.eval_shape(lambda: policy.init(jax.random.key(0), config, inputs, env.num_actions))
+
+
+def pca_template(config: TransferConfig, env: Any, psi: jax.Array) -> PCAStage:
+    """The structure of :func:`train_batch`'s PCA stage."""
+    n, dim = psi.shape
+    k = min(config.pca_components, max(1, n - 1), dim)
+    return PCAStage(
+        embedding=pca.PCAEmbedding(
+            mean=_sds((dim,)), components=_sds((dim, k)), singular_values=_sds((k,))
+        ),
+        latents=_sds((n, k)),
+        policy_state=policy_template(config.policy, env, k),
+        accuracy=_sds(()),
+    )
+
+
+def _is_typed(key: jax.Array) -> bool:
+    return jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
+
+
+def _check_faults(stage: str, faults: jax.Array, names: tuple[str, ...]) -> None:
+    bad = [f"{name} ({int(c)})" for name, c in zip(names, np.asarray(faults), strict=True) if c > 0]
+    if bad:
+        raise NumericalFault(
+            f"{stage}: the simulator produced non-finite or non-physical states on "
+            + ", ".join(bad)
+            + "; these transitions were excluded from learning but the run is not trustworthy"
+        )

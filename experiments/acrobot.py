@@ -1,0 +1,55 @@
+"""Acrobot with varied link masses and lengths: DPT vs HiP-MDP vs PCA (Table 1, Figure 2).
+
+python -m experiments.acrobot [--quick] [--out DIR] [--seed N] [--runs N]
+                              [--num-test N | --test-instances FILE]
+"""
+
+from __future__ import annotations
+
+import sys
+
+from dpt_jax.learn.bnn import BNNConfig
+from dpt_jax.learn.ddqn import DDQNConfig
+from dpt_jax.learn.policy import PolicyConfig
+from dpt_jax.transfer.config import TransferConfig
+from dpt_jax.transfer.families import acrobot_domain, parse_instances
+from experiments.runner import ExperimentSpec, main
+
+PAPER = {"returns": {"PCA": "-42.7", "HiP-MDP": "-30.8", "DPT": "-27.7"}}
+
+
+def config(quick: bool) -> TransferConfig:
+    """Default (or ``--quick``) budgets for Acrobot."""
+    if quick:
+        return TransferConfig(
+            ddqn=DDQNConfig(hidden=(64, 64), num_episodes=4, buffer_capacity=5_000),
+            bnn=BNNConfig(num_samples=10, num_alternations=2, posterior_steps=50, latent_steps=20),
+            policy=PolicyConfig(num_steps=200),
+            expert_rollout_episodes=2,
+            bnn_max_transitions=4_000,
+            update_every=20,
+            max_updates=20,
+            infer_steps=20,
+            hipmdp_ddqn=DDQNConfig(hidden=(64, 64), num_episodes=1, buffer_capacity=2_000),
+            hipmdp_model_samples=5,
+        )
+    return TransferConfig(
+        ddqn=DDQNConfig(num_episodes=300),
+        bnn=BNNConfig(num_alternations=60),
+        policy=PolicyConfig(num_steps=5000),
+        update_every=20,
+        max_updates=20,
+        hipmdp_ddqn=DDQNConfig(num_episodes=20),
+    )
+
+
+SPEC = ExperimentSpec(
+    name="acrobot",
+    build_domain=acrobot_domain,
+    config=config,
+    paper=PAPER,
+    parse_instances=lambda doc: parse_instances(doc, "acrobot"),
+)
+
+if __name__ == "__main__":
+    sys.exit(main(SPEC))

@@ -1,0 +1,65 @@
+"""2D navigation: DPT vs HiP-MDP vs PCA in both classes (Table 1, Figures 1 and 2).
+
+python -m experiments.navigation [--quick] [--out DIR] [--seed N] [--runs N]
+                                 [--num-test N | --test-instances FILE]
+"""
+
+from __future__ import annotations
+
+import sys
+
+from dpt_jax.learn.bnn import BNNConfig
+from dpt_jax.learn.ddqn import DDQNConfig
+from dpt_jax.learn.policy import PolicyConfig
+from dpt_jax.transfer.config import TransferConfig
+from dpt_jax.transfer.families import navigation_domain, parse_instances
+from experiments.runner import ExperimentSpec, main
+
+PAPER = {"returns": {"PCA": "317.9", "HiP-MDP": "809.9", "DPT": "891.9"}}
+
+
+def config(quick: bool) -> TransferConfig:
+    """Default (or ``--quick``) budgets for 2D navigation."""
+    if quick:
+        return TransferConfig(
+            ddqn=DDQNConfig(hidden=(64, 64), num_episodes=10, buffer_capacity=5_000),
+            bnn=BNNConfig(
+                hidden=(25, 25, 25),
+                learning_rate=5e-5,
+                latent_dim=3,
+                num_samples=10,
+                num_alternations=2,
+                posterior_steps=50,
+                latent_steps=20,
+            ),
+            policy=PolicyConfig(num_steps=200),
+            expert_rollout_episodes=2,
+            bnn_max_transitions=2_000,
+            update_every=5,
+            max_updates=20,
+            test_epsilon=0.15,
+            infer_steps=20,
+            hipmdp_ddqn=DDQNConfig(hidden=(64, 64), num_episodes=2, buffer_capacity=2_000),
+            hipmdp_model_samples=5,
+        )
+    return TransferConfig(
+        ddqn=DDQNConfig(num_episodes=500),
+        bnn=BNNConfig(hidden=(25, 25, 25), learning_rate=5e-5, latent_dim=3, num_alternations=60),
+        policy=PolicyConfig(num_steps=5000),
+        update_every=5,
+        max_updates=20,
+        test_epsilon=0.15,
+        hipmdp_ddqn=DDQNConfig(num_episodes=50),
+    )
+
+
+SPEC = ExperimentSpec(
+    name="navigation",
+    build_domain=navigation_domain,
+    config=config,
+    paper=PAPER,
+    parse_instances=lambda doc: parse_instances(doc, "navigation"),
+)
+
+if __name__ == "__main__":
+    sys.exit(main(SPEC))

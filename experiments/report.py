@@ -1,0 +1,131 @@
+"""Reports of an experiment: Table 1 in markdown, Figure 2 as PNG, and a console summary."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dpt_jax.artifacts import atomic_write_bytes
+
+ROWS = ("PCA", "HiP-MDP", "DPT", "oracle", "random")
+
+# The paper's Table 1 (5 runs, first episode of a new instance; their hardware, their units).
+PAPER_TIME_S = {"PCA": "17-181", "HiP-MDP": "1.0e4-1.9e4", "DPT": "1.1e3-1.2e3"}
+
+
+def _mean_std(values: Any) -> tuple[float, float]:
+    arr = np.asarray(values, dtype=float)
+    return float(arr.mean()), float(arr.std())
+
+
+def _fmt(x: float) -> str:
+    if not np.isfinite(x):
+        return "nan"
+    if x != 0 and (abs(x) >= 1e5 or abs(x) < 1e-2):
+        return f"{x:.3e}"
+    return f"{x:.1f}"
+
+
+def write_table(path: Path, doc: dict[str, Any], paper: dict[str, Any]) -> None:
+    """Table 1's layout: time and return per method (mean ± std over runs), per test instance."""
+    names = [t["name"] for t in doc["test_instances"]]
+    lines = [
+        f"# {doc['domain']}: first episode on a new instance"
+        + (" (--quick budgets)" if doc.get("quick") else ""),
+        "",
+        f"Seed {doc['seed']}, {len(doc['methods']['DPT']['returns'][0])} run(s) per instance. "
+        "Returns are raw environment returns (sum of the per-step rewards of the first episode). "
+        "Computation time is wall-clock seconds of the test phase per episode after compilation "
+        "(compile time listed apart); for the oracle it is its DDQN training time on the instance.",
+        "",
+    ]
+    if paper.get("unit_note"):
+        lines += [paper["unit_note"], ""]
+    header = (
+        "| method | compile s | time s (ours) | time s (paper) | "
+        + " | ".join(f"return: {n} (ours)" for n in names)
+        + " | return (paper) | score |"
+    )
+    lines += [header, "|" + "---|" * (header.count("|") - 1)]
+    for m in ROWS:
+        e = doc["methods"][m]
+        t_mean, t_std = _mean_std(e["compute_s"])
+        cells = []
+        for i in range(len(names)):
+            mu, sd = _mean_std(e["returns"][i])
+            cells.append(f"{_fmt(mu)} ± {_fmt(sd)}")
+        score = doc["scores"].get(m, {}).get("mean")
+        lines.append(
+            f"| {m} | {e['compile_s']:.1f} | {t_mean:.3g} ± {t_std:.2g} | "
+            f"{PAPER_TIME_S.get(m, '-')} | "
+            + " | ".join(cells)
+            + f" | {paper.get('returns', {}).get(m, '-')} | "
+            + (f"{score:.2f}" if score is not None else "-")
+            + " |"
+        )
+    lines += [
+        "",
+        "Score = (R - R_random) / (R_oracle - R_random), averaged over test instances.",
+        "The paper's times come from its own hardware and budgets; ours from this run.",
+        "",
+        "## Experts (batch phase)",
+        "",
+        "| training instance | greedy return | best constant-action return |",
+        "|---|---|---|",
+    ]
+    for e in doc["experts"]:
+        lines.append(
+            f"| {e['name']} | {_fmt(e['greedy_return'])} | {_fmt(e['best_constant_return'])} "
+            f"(action {e['best_constant_action']}) |"
+        )
+    atomic_write_bytes(Path(path), ("\n".join(lines) + "\n").encode())
+
+
+def write_curves(out: Path, doc: dict[str, Any]) -> list[str]:
+    """Figure 2: cumulative reward through the first episode, mean and ±1 std band over runs."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [t["name"] for t in doc["test_instances"]]
+    fig, axes = plt.subplots(1, len(names), figsize=(5 * len(names), 4), squeeze=False)
+    for i, (ax, name) in enumerate(zip(axes[0], names, strict=True)):
+        for m in ROWS:
+            e = doc["methods"][m]
+            mean = np.asarray(e["curves"][i])
+            std = np.asarray(e["curves_std"][i])
+            x = np.arange(1, mean.size + 1)
+            ax.plot(x, mean, label=m)
+            ax.fill_between(x, mean - std, mean + std, alpha=0.2)
+        ax.set_title(f"{doc['domain']}: {name}")
+        ax.set_xlabel("step of the first episode")
+        ax.set_ylabel("cumulative raw reward")
+        if doc["domain"] == "hiv":
+            ax.set_yscale("symlog")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend()
+    fig.tight_layout()
+    name = "figure2_cumulative_reward.png"
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    atomic_write_bytes(Path(out) / name, buf.getvalue())
+    return [name]
+
+
+def summary(doc: dict[str, Any]) -> str:
+    """A plain-text table for the console."""
+    names = [t["name"] for t in doc["test_instances"]]
+    rows = [f"{'method':<8} {'time s':>9} " + " ".join(f"{n[:14]:>16}" for n in names) + "  score"]
+    for m in ROWS:
+        e = doc["methods"][m]
+        t = np.mean(e["compute_s"])
+        rets = " ".join(f"{_fmt(np.mean(e['returns'][i])):>16}" for i in range(len(names)))
+        s = doc["scores"].get(m, {}).get("mean")
+        rows.append(f"{m:<8} {t:>9.3g} {rets}  " + (f"{s:.2f}" if s is not None else "-"))
+    return "\n".join(rows)

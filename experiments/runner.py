@@ -1,0 +1,383 @@
+"""The shared experiment runner: CLI, batch phase, test phase, results, table and figures.
+
+Each domain module (``experiments.hiv``, ``.acrobot``, ``.navigation``) supplies an
+:class:`ExperimentSpec`; :func:`main` does the rest:
+
+    python -m experiments.hiv [--quick] [--out DIR] [--seed N] [--runs N]
+                              [--num-test N | --test-instances FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import sys
+import time
+from collections.abc import Callable
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from dpt_jax.artifacts import ArtifactError, StageCache, atomic_write_json
+from dpt_jax.envs.core import index_tree
+from dpt_jax.transfer import methods
+from dpt_jax.transfer.config import TransferConfig
+from dpt_jax.transfer.domain import Domain
+from dpt_jax.transfer.training import (
+    NumericalFault,
+    expert_stage_template,
+    train_batch,
+    train_experts,
+)
+
+PyTree = Any
+METHODS = ("DPT", "HiP-MDP", "PCA", "oracle", "random")
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentSpec:
+    """What a domain module supplies to the runner."""
+
+    name: str
+    """Domain name (``hiv``, ``acrobot``, ``navigation``)."""
+    build_domain: Callable[[int | None, list[dict] | None], Domain]
+    """``(num_test, test_instances) -> Domain``; ``test_instances`` parsed from --test-instances."""
+    config: Callable[[bool], TransferConfig]
+    """``quick -> TransferConfig``."""
+    paper: dict[str, Any]
+    """The paper's Table 1 figures for this domain, for the report."""
+    parse_instances: Callable[[Any], list[dict]]
+    """Validate a --test-instances JSON document; raises ValueError naming the bad entry."""
+    extra_figures: Callable[..., list[str]] | None = None
+    """Optional ``(out_dir, domain, artifacts, results) -> [png names]`` for domain figures."""
+
+
+class CLIError(Exception):
+    """A user error reported as one line and exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, no usage dump
+        raise CLIError(message)
+
+
+def build_parser(spec: ExperimentSpec) -> argparse.ArgumentParser:
+    """The command-line interface of ``python -m experiments.<domain>``."""
+    p = _Parser(
+        prog=f"python -m experiments.{spec.name}",
+        description=f"DPT vs HiP-MDP vs PCA on the {spec.name} HiP-MDP (Table 1 and Figure 2).",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=Path("runs") / spec.name,
+        help="output directory: results.json, table.md, figures, artifacts/",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of all learning randomness")
+    p.add_argument(
+        "--runs",
+        type=int,
+        default=None,
+        help="test-phase runs per test instance (default 5; 2 with --quick)",
+    )
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="tiny budgets: the whole pipeline in about two minutes (smoke test)",
+    )
+    g = p.add_mutually_exclusive_group()
+    g.add_argument(
+        "--num-test",
+        type=int,
+        default=None,
+        help="draw this many new test instances from the prior instead of the defaults",
+    )
+    g.add_argument(
+        "--test-instances",
+        type=Path,
+        default=None,
+        help="JSON file of test instances; reuses trained artifacts in --out",
+    )
+    p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    return p
+
+
+def parse_args(spec: ExperimentSpec, argv: list[str] | None) -> tuple[argparse.Namespace, Any]:
+    """Parse and validate the CLI; returns (args, parsed test instances or None)."""
+    args = build_parser(spec).parse_args(argv)
+    if args.runs is not None and args.runs < 1:
+        raise CLIError(f"--runs must be >= 1, got {args.runs}")
+    if args.num_test is not None and args.num_test < 1:
+        raise CLIError(f"--num-test must be >= 1, got {args.num_test}")
+    if args.seed < 0:
+        raise CLIError(f"--seed must be >= 0, got {args.seed}")
+    instances = None
+    if args.test_instances is not None:
+        path = args.test_instances
+        try:
+            doc = json.loads(path.read_text())
+        except FileNotFoundError as err:
+            raise CLIError(f"--test-instances: {path} does not exist") from err
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise CLIError(f"--test-instances: {path} is not valid JSON ({err})") from err
+        try:
+            instances = spec.parse_instances(doc)
+        except ValueError as err:
+            raise CLIError(f"--test-instances: {path}: {err}") from err
+    return args, instances
+
+
+def _progress_factory(enabled: bool):
+    from tqdm.auto import tqdm
+
+    def make(total: int, desc: str):
+        return tqdm(total=total, desc=desc, disable=not enabled, leave=False, dynamic_ncols=True)
+
+    return make
+
+
+def versions() -> dict[str, str]:
+    """Versions of Python and the numerical stack."""
+    out = {"python": platform.python_version()}
+    for pkg in ("jax", "jaxlib", "flax", "optax", "gymnasium", "numpy", "chex", "dpt_jax"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = "not installed"
+    return out
+
+
+def _time_episodes(
+    fn: methods.EpisodeFn, keys: jax.Array, domain: Domain, runs: int
+) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Compile once, then time each (instance, run) episode; returns compile s, returns, seconds,
+    per-step rewards and validity masks, and fault flags."""
+    jitted = jax.jit(fn)
+    p0 = domain.test_instance(0)
+    t0 = time.perf_counter()
+    compiled = jitted.lower(keys[0, 0], p0).compile()
+    compile_s = time.perf_counter() - t0
+    n = domain.num_test
+    T = domain.env.max_steps
+    returns = np.zeros((n, runs))
+    seconds = np.zeros((n, runs))
+    rewards = np.zeros((n, runs, T))
+    faults = np.zeros((n, runs), bool)
+    for i in range(n):
+        params = domain.test_instance(i)
+        for r in range(runs):
+            t = time.perf_counter()
+            res = jax.block_until_ready(compiled(keys[i, r], params))
+            seconds[i, r] = time.perf_counter() - t
+            valid = np.asarray(res.valid)
+            step_rewards = np.where(valid, np.asarray(res.reward), 0.0)
+            rewards[i, r] = step_rewards
+            returns[i, r] = float(step_rewards.sum())
+            faults[i, r] = bool(np.any(np.asarray(res.fault)))
+    return compile_s, returns, seconds, rewards, faults
+
+
+def run_experiment(spec: ExperimentSpec, argv: list[str] | None = None) -> dict[str, Any]:
+    """Parse ``argv``, run the whole pipeline, write the outputs, and return results.json's dict."""
+    args, instances = parse_args(spec, argv)
+    config = spec.config(args.quick)
+    if args.runs is not None:
+        config = config.replace(num_runs=args.runs)
+    elif args.quick:
+        config = config.replace(num_runs=2)
+    domain = spec.build_domain(args.num_test, instances)
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    progress = _progress_factory(not args.no_progress)
+    log = lambda msg: print(f"[{spec.name}] {msg}", flush=True)  # noqa: E731
+    cache = StageCache(out / "artifacts", on_event=log)
+    key = jax.random.key(args.seed)
+    batch_key, oracle_key, test_key = jax.random.split(key, 3)
+    started = time.perf_counter()
+
+    log(f"batch phase: {domain.num_train} training instances ({', '.join(domain.train_names)})")
+    art = train_batch(domain, batch_key, config, cache, progress)
+    batch_s = time.perf_counter() - started
+
+    log(f"oracle: DDQN on each of {domain.num_test} test instances with the batch budget")
+    oracle_cfg = {
+        "domain": domain.name,
+        "test_params": domain.test_params,
+        "ddqn": config.ddqn,
+        "seed": args.seed,
+    }
+    oracle = cache.run(
+        "oracle",
+        oracle_cfg,
+        lambda: train_experts(
+            domain, oracle_key, domain.test_params, config.ddqn, 1, progress, "oracle"
+        ),
+        lambda: expert_stage_template(domain, domain.test_params, config.ddqn, 1),
+    )
+
+    runs = config.num_runs
+    keys = jax.random.split(test_key, domain.num_test * runs).reshape(domain.num_test, runs)
+    env = domain.env
+    results: dict[str, Any] = {}
+    oracle_fns = [
+        methods.make_greedy(env, config.ddqn, index_tree(oracle.q_params, i))
+        for i in range(domain.num_test)
+    ]
+    method_fns = {
+        "DPT": methods.make_dpt(env, art, config),
+        "HiP-MDP": methods.make_hipmdp(env, art, config, domain.model_reward),
+        "PCA": methods.make_pca(env, art, config),
+        "random": methods.make_random(env),
+    }
+    for name in ("DPT", "PCA", "random", "HiP-MDP"):
+        log(f"test phase: {name}, {domain.num_test} instance(s) x {runs} run(s)")
+        results[name] = _method_entry(*_time_episodes(method_fns[name], keys, domain, runs))
+    log("test phase: oracle")
+    entry = _oracle_entry(oracle_fns, keys, domain, runs, oracle)
+    results["oracle"] = entry
+
+    experts = _expert_entries(domain, art, test_key)
+    doc = {
+        "domain": spec.name,
+        "seed": args.seed,
+        "quick": bool(args.quick),
+        "config": dataclasses.asdict(config),
+        "versions": versions(),
+        "devices": [str(d) for d in jax.devices()],
+        "test_instances": _instance_docs(domain),
+        "train_instances": list(domain.train_names),
+        "methods": {m: results[m] for m in METHODS},
+        "scores": _scores(results),
+        "experts": experts,
+        "batch_phase_s": batch_s,
+        "total_s": time.perf_counter() - started,
+        "units": "raw environment returns (sum of per-step rewards of the first episode)",
+    }
+    atomic_write_json(out / "results.json", doc)
+    from experiments import report
+
+    report.write_table(out / "table.md", doc, spec.paper)
+    figures = report.write_curves(out, doc)
+    if spec.extra_figures is not None:
+        figures += spec.extra_figures(out, domain, art, doc)
+    log(f"wrote {out / 'results.json'}, {out / 'table.md'}, " + ", ".join(figures))
+    print(report.summary(doc), flush=True)
+    for m in METHODS:
+        if any(results[m]["faults"]):
+            log(f"WARNING: {m} hit numerical faults in some runs (see results.json 'faults')")
+    return doc
+
+
+def _method_entry(compile_s, returns, seconds, rewards, faults) -> dict[str, Any]:
+    return {
+        "returns": returns.tolist(),
+        "compute_s": seconds.tolist(),
+        "curves": np.cumsum(rewards, axis=-1).mean(axis=1).tolist(),
+        "curves_std": np.cumsum(rewards, axis=-1).std(axis=1).tolist(),
+        "compile_s": compile_s,
+        "faults": faults.any(axis=1).tolist(),
+    }
+
+
+def _oracle_entry(fns, keys, domain, runs, oracle) -> dict[str, Any]:
+    n = domain.num_test
+    T = domain.env.max_steps
+    returns, seconds = np.zeros((n, runs)), np.zeros((n, runs))
+    rewards, faults = np.zeros((n, runs, T)), np.zeros((n, runs), bool)
+    compile_s = 0.0
+    train_s = float(oracle.train_seconds) / n
+    for i, fn in enumerate(fns):
+        c, ret, _, rew, flt = _single(fn, keys[i], domain.test_instance(i), runs, T)
+        compile_s = max(compile_s, c)
+        returns[i], rewards[i], faults[i] = ret, rew, flt
+        seconds[i] = train_s
+    entry = _method_entry(compile_s, returns, seconds, rewards, faults)
+    entry["note"] = "compute_s is the DDQN training time on the test instance (amortized)"
+    return entry
+
+
+def _single(fn, keys, params, runs, T):
+    jitted = jax.jit(fn)
+    t0 = time.perf_counter()
+    compiled = jitted.lower(keys[0], params).compile()
+    compile_s = time.perf_counter() - t0
+    returns, seconds = np.zeros(runs), np.zeros(runs)
+    rewards, faults = np.zeros((runs, T)), np.zeros(runs, bool)
+    for r in range(runs):
+        t = time.perf_counter()
+        res = jax.block_until_ready(compiled(keys[r], params))
+        seconds[r] = time.perf_counter() - t
+        step = np.where(np.asarray(res.valid), np.asarray(res.reward), 0.0)
+        rewards[r], returns[r] = step, step.sum()
+        faults[r] = bool(np.any(np.asarray(res.fault)))
+    return compile_s, returns, seconds, rewards, faults
+
+
+def _scores(results: dict[str, Any]) -> dict[str, Any]:
+    """(R - R_random) / (R_oracle - R_random) per method, per test instance (means over runs)."""
+    rand = np.mean(results["random"]["returns"], axis=1)
+    orc = np.mean(results["oracle"]["returns"], axis=1)
+    span = orc - rand
+    out = {}
+    for m in ("DPT", "HiP-MDP", "PCA"):
+        r = np.mean(results[m]["returns"], axis=1)
+        per = np.where(np.abs(span) > 0, (r - rand) / np.where(span == 0, 1, span), np.nan)
+        out[m] = {"per_instance": per.tolist(), "mean": float(np.nanmean(per))}
+    return out
+
+
+def _expert_entries(domain: Domain, art, key) -> list[dict[str, Any]]:
+    env = domain.env
+    episodes = 5
+    consts = []
+    for a in range(env.num_actions):
+        fn = jax.jit(
+            jax.vmap(jax.vmap(methods.make_constant(env, a), in_axes=(0, None)), in_axes=(0, 0))
+        )
+        keys = jax.random.split(jax.random.fold_in(key, a), domain.num_train * episodes)
+        keys = keys.reshape(domain.num_train, episodes)
+        res = fn(keys, domain.train_params)
+        consts.append(np.asarray(res.episode_return).mean(axis=1))
+    consts = np.stack(consts, axis=1)  # (n_train, A)
+    return [
+        {
+            "name": name,
+            "greedy_return": float(art.distill.greedy_returns[i]),
+            "best_constant_return": float(consts[i].max()),
+            "best_constant_action": int(consts[i].argmax()),
+        }
+        for i, name in enumerate(domain.train_names)
+    ]
+
+
+def _instance_docs(domain: Domain) -> list[dict[str, Any]]:
+    docs = []
+    for i, name in enumerate(domain.test_names):
+        p = domain.test_instance(i)
+        fields = {f.name: float(np.asarray(getattr(p, f.name))) for f in dataclasses.fields(p)}
+        docs.append({"name": name, "params": fields})
+    return docs
+
+
+def main(spec: ExperimentSpec, argv: list[str] | None = None) -> int:
+    """CLI entry point: returns the exit status (user errors: one line on stderr, status 2)."""
+    try:
+        run_experiment(spec, argv)
+    except CLIError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except NumericalFault as err:
+        print(f"numerical fault: {err}", file=sys.stderr)
+        return 3
+    except ArtifactError as err:
+        print(f"artifact error: {err}", file=sys.stderr)
+        return 4
+    except KeyboardInterrupt:
+        print("interrupted; finished stages are checkpointed and will be reused", file=sys.stderr)
+        return 130
+    return 0
