@@ -1,0 +1,299 @@
+"""Gymnasium adapters for the JAX HiP-MDP families, forwarding one instance's hidden parameters.
+
+* :class:`JaxGymEnv` wraps any :class:`~dpt_jax.envs.core.Environment` plus one instance's params
+  as a ``gymnasium.Env`` (float32 ``Box`` observations, ``Discrete`` actions, jitted reset/step).
+* :class:`HIVGymEnv`, :class:`AcrobotGymEnv`, :class:`NavigationGymEnv` pick a preset
+  (``instance=i``) or explicit ``params``; they are the entry points of ``dpt_jax/HIV-v0``,
+  ``dpt_jax/Acrobot-v0`` and ``dpt_jax/Navigation-v0``, so
+  ``gymnasium.make("dpt_jax/HIV-v0", instance=3)`` simulates preset patient 3.
+* :class:`JaxVectorEnv` steps N different instances in one jitted ``vmap`` call.
+
+Keys: ``reset(seed=s)`` starts the key chain at a key derived from ``s``; ``reset()`` without a seed
+derives it from ``self.np_random`` (so it is reproducible after one seeded reset). Every reset and
+step splits the chain, never reusing a key. The JAX environments truncate at ``max_steps``
+themselves, so the registered ids need no ``TimeLimit`` wrapper.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+from typing import Any
+
+import gymnasium
+import jax
+import jax.numpy as jnp
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from dpt_jax.envs.core import Environment, PyTree
+from dpt_jax.validation import check_int
+
+
+def key_from_seed(seed: int) -> jax.Array:
+    """A JAX key from a non-negative integer seed of any size (low 32 bits, then the rest)."""
+    seed = int(seed)
+    if seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed}")
+    key = jax.random.key(seed & 0xFFFFFFFF)
+    high = seed >> 32
+    while high:
+        key = jax.random.fold_in(key, high & 0xFFFFFFFF)
+        high >>= 32
+    return key
+
+
+@functools.cache
+def _compiled(env: Environment) -> tuple[Any, Any]:
+    """Jitted ``(reset, step)`` for ``env`` (shared by every adapter over the same object)."""
+
+    def reset(key, params):
+        key, sub = jax.random.split(key)
+        obs, state = env.reset(sub, params)
+        return key, obs, state
+
+    def step(key, state, action, params):
+        key, sub = jax.random.split(key)
+        obs, state, reward, terminated, truncated, info = env.step(sub, state, action, params)
+        return key, obs, state, reward, terminated, truncated, info["fault"]
+
+    return jax.jit(reset), jax.jit(step)
+
+
+def _observation_space(env: Environment) -> spaces.Box:
+    """Box of shape ``(obs_dim,)``; bounds from ``env.obs_high`` when the family defines them."""
+    high = getattr(env, "obs_high", None)
+    if high is None:
+        high = np.full((env.obs_dim,), np.inf, dtype=np.float32)
+    high = np.asarray(high, dtype=np.float32)
+    return spaces.Box(low=-high, high=high, shape=(env.obs_dim,), dtype=np.float32)
+
+
+class JaxGymEnv(gymnasium.Env):
+    """One instance (``params``) of a JAX HiP-MDP family as a ``gymnasium.Env``.
+
+    ``info`` carries ``"fault"`` (a non-finite state was produced) from the JAX environment.
+    """
+
+    metadata: dict[str, Any] = {"render_modes": []}
+
+    def __init__(self, env: Environment, params: PyTree, render_mode: str | None = None):
+        if render_mode is not None:
+            raise ValueError(f"render_mode must be None (no rendering), got {render_mode!r}")
+        self.render_mode = render_mode
+        self.jax_env = env
+        self.params = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)), params)
+        self.observation_space = _observation_space(env)
+        self.action_space = spaces.Discrete(env.num_actions)
+        self._reset_fn, self._step_fn = _compiled(env)
+        self._key: jax.Array | None = None
+        self._state: PyTree = None
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        if seed is None:
+            seed = int(self.np_random.integers(0, 2**32))
+        self._key, obs, self._state = self._reset_fn(key_from_seed(seed), self.params)
+        return np.asarray(obs, dtype=np.float32), {}
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        if self._state is None:
+            raise RuntimeError("call reset() before step()")
+        if not self.action_space.contains(action):
+            raise ValueError(f"action must be an integer in [0, {self.action_space.n - 1}]")
+        action = jnp.asarray(action, dtype=jnp.int32)
+        self._key, obs, self._state, reward, term, trunc, fault = self._step_fn(
+            self._key, self._state, action, self.params
+        )
+        info = {"fault": bool(fault)}
+        return np.asarray(obs, dtype=np.float32), float(reward), bool(term), bool(trunc), info
+
+    @property
+    def state(self) -> PyTree:
+        """The JAX environment state of the current episode."""
+        return self._state
+
+
+def _choose_params(env: Environment, instance: int | None, params: PyTree | None) -> PyTree:
+    """Explicit ``params``, else preset ``instance``, else the family's defaults."""
+    if instance is not None and params is not None:
+        raise ValueError("give either instance or params, not both")
+    if params is not None:
+        return params
+    if instance is not None:
+        check_int("instance", instance, 0, env.num_presets - 1)
+        return env.preset(int(instance))
+    return env.default_params
+
+
+@functools.cache
+def _family(name: str) -> Environment:
+    """One shared environment object per family, so adapters share compiled functions."""
+    if name == "hiv":
+        from dpt_jax.envs import hiv
+
+        return hiv.HIV()
+    if name == "acrobot":
+        from dpt_jax.envs import acrobot
+
+        return acrobot.Acrobot()
+    if name == "navigation":
+        from dpt_jax.envs import navigation
+
+        return navigation.Navigation()
+    raise ValueError(f"unknown family {name!r}")
+
+
+class HIVGymEnv(JaxGymEnv):
+    """HIV treatment: preset patient ``instance`` (0-5), explicit ``params``, or the baseline."""
+
+    def __init__(
+        self, instance: int | None = None, params: PyTree | None = None,
+        render_mode: str | None = None,
+    ):
+        env = _family("hiv")
+        super().__init__(env, _choose_params(env, instance, params), render_mode)
+
+
+class AcrobotGymEnv(JaxGymEnv):
+    """Acrobot: preset ``instance`` (0-99), explicit ``params``, or the defaults."""
+
+    def __init__(
+        self, instance: int | None = None, params: PyTree | None = None,
+        render_mode: str | None = None,
+    ):
+        env = _family("acrobot")
+        super().__init__(env, _choose_params(env, instance, params), render_mode)
+
+
+class NavigationGymEnv(JaxGymEnv):
+    """2D navigation: preset ``instance`` (0: theta=0, 1: theta=1), ``params``, or theta=0."""
+
+    def __init__(
+        self, instance: int | None = None, params: PyTree | None = None,
+        render_mode: str | None = None,
+    ):
+        env = _family("navigation")
+        super().__init__(env, _choose_params(env, instance, params), render_mode)
+
+
+@functools.cache
+def _compiled_vector(env: Environment) -> tuple[Any, Any]:
+    """Jitted, vmapped ``(reset, step)`` over a batch of instances, with next-step autoreset."""
+    def reset_one(key, params):
+        key, sub = jax.random.split(key)
+        obs, state = env.reset(sub, params)
+        return key, obs, state
+
+    def step_one(key, state, action, params, needs_reset):
+        def do_reset(_):
+            k, obs, st = reset_one(key, params)
+            zero = jnp.zeros((), jnp.bool_)
+            return k, obs, st, jnp.zeros((), jnp.float32), zero, zero, zero
+
+        def do_step(_):
+            k, sub = jax.random.split(key)
+            obs, st, reward, term, trunc, info = env.step(sub, state, action, params)
+            return (
+                k, obs, st, jnp.asarray(reward, jnp.float32), jnp.asarray(term, jnp.bool_),
+                jnp.asarray(trunc, jnp.bool_), jnp.asarray(info["fault"], jnp.bool_),
+            )
+
+        return jax.lax.cond(needs_reset, do_reset, do_step, None)
+
+    return jax.jit(jax.vmap(reset_one)), jax.jit(jax.vmap(step_one))
+
+
+class JaxVectorEnv(VectorEnv):
+    """N instances (``params_batch``, leading axis N) of one family, stepped in one jitted vmap.
+
+    Autoreset follows Gymnasium 1.x's *next-step* mode: the step on which a sub-environment
+    terminates or truncates returns its final observation; the following ``step`` ignores that
+    sub-environment's action, resets it and returns the new first observation with reward 0 and
+    ``terminated = truncated = False`` (and ``fault = False``). ``reset(seed=s)`` seeds
+    sub-environment ``i`` with ``s + i`` (as ``SyncVectorEnv``), so until an episode ends each
+    sub-environment matches ``JaxGymEnv(env, params_i).reset(seed=s + i)`` step for step.
+    """
+
+    metadata: dict[str, Any] = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(self, env: Environment, params_batch: PyTree, render_mode: str | None = None):
+        if render_mode is not None:
+            raise ValueError(f"render_mode must be None (no rendering), got {render_mode!r}")
+        leaves = jax.tree_util.tree_leaves(params_batch)
+        sizes = {int(np.shape(leaf)[0]) if np.ndim(leaf) else -1 for leaf in leaves}
+        if len(sizes) != 1 or -1 in sizes or 0 in sizes:
+            raise ValueError(
+                "params_batch must have one leading instance axis of equal size on every leaf"
+            )
+        self.render_mode = render_mode
+        self.jax_env = env
+        self.params = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)), params_batch)
+        self.num_envs = sizes.pop()
+        self.single_observation_space = _observation_space(env)
+        self.single_action_space = spaces.Discrete(env.num_actions)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self._reset_fn, self._step_fn = _compiled_vector(env)
+        self._keys: jax.Array | None = None
+        self._state: PyTree = None
+        self._autoreset = np.zeros((self.num_envs,), dtype=np.bool_)
+
+    def reset(
+        self,
+        *,
+        seed: int | Sequence[int | None] | None = None,
+        options: dict[str, Any] | None = None,
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        if seed is None:
+            seeds: list[int | None] = [None] * self.num_envs
+        elif isinstance(seed, (int, np.integer)):
+            super().reset(seed=int(seed))
+            seeds = [int(seed) + i for i in range(self.num_envs)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"seed list must have length num_envs={self.num_envs}")
+        seeds = [
+            int(self.np_random.integers(0, 2**32)) if s is None else int(s) for s in seeds
+        ]
+        keys = jnp.stack([key_from_seed(s) for s in seeds])
+        self._keys, obs, self._state = self._reset_fn(keys, self.params)
+        self._autoreset = np.zeros((self.num_envs,), dtype=np.bool_)
+        return np.asarray(obs, dtype=np.float32), {}
+
+    def step(
+        self, actions: Any
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        if self._state is None:
+            raise RuntimeError("call reset() before step()")
+        actions = np.asarray(actions)
+        if actions.shape != (self.num_envs,) or not self.action_space.contains(
+            actions.astype(self.action_space.dtype)
+        ):
+            raise ValueError(
+                f"actions must be {self.num_envs} integers in [0, {self.single_action_space.n - 1}]"
+            )
+        self._keys, obs, self._state, reward, term, trunc, fault = self._step_fn(
+            self._keys, self._state, jnp.asarray(actions, jnp.int32), self.params,
+            jnp.asarray(self._autoreset),
+        )
+        term, trunc = np.asarray(term), np.asarray(trunc)
+        self._autoreset = term | trunc
+        info = {"fault": np.asarray(fault), "_fault": np.ones((self.num_envs,), dtype=np.bool_)}
+        return (
+            np.asarray(obs, dtype=np.float32),
+            np.asarray(reward, dtype=np.float64),
+            term,
+            trunc,
+            info,
+        )
+
+    @property
+    def state(self) -> PyTree:
+        """The batched JAX environment state."""
+        return self._state

@@ -1,0 +1,301 @@
+"""Acrobot family: parity with Gymnasium's Acrobot-v1, physical parameters, reward, protocol."""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from gymnasium.envs.classic_control.acrobot import AcrobotEnv
+
+from dpt_jax.envs import acrobot
+from dpt_jax.envs.core import index_tree, rollout
+from dpt_jax.envs.presets import load_presets
+
+ENV = acrobot.Acrobot()
+CLIP = np.array([4 * np.pi, 9 * np.pi])
+batched_dynamics = jax.jit(jax.vmap(acrobot.dynamics, in_axes=(None, 0, 0)))
+STEP = jax.jit(ENV.step)
+
+
+def random_states(rng: np.random.Generator, n: int, near_clip: bool = False) -> np.ndarray:
+    """Float32-representable states; ``near_clip`` puts both velocities at 90-100% of the clip."""
+    angles = rng.uniform(-np.pi, np.pi, (n, 2))
+    if near_clip:
+        frac = rng.choice([-1.0, 1.0], (n, 2)) * rng.uniform(0.9, 1.0, (n, 2))
+    else:
+        frac = rng.uniform(-1.0, 1.0, (n, 2))
+    return np.concatenate([angles, frac * CLIP], axis=1).astype(np.float32)
+
+
+def gym_step(states: np.ndarray, actions: np.ndarray, gym_env: AcrobotEnv | None = None):
+    """Gymnasium's numpy Acrobot step from each state (float64)."""
+    env = gym_env if gym_env is not None else AcrobotEnv()
+    env.reset(seed=0)
+    out = []
+    for s, a in zip(states, actions, strict=True):
+        env.state = np.asarray(s, dtype=np.float64).copy()
+        env.step(int(a))
+        out.append(np.asarray(env.state, dtype=np.float64))
+    return np.stack(out)
+
+
+def state_error(ours: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """Per-state max abs error; angles compared modulo 2 pi."""
+    d = np.asarray(ours, np.float64) - ref
+    d[:, :2] = (d[:, :2] + np.pi) % (2 * np.pi) - np.pi
+    return np.abs(d).max(axis=1)
+
+
+def test_float64_path_equals_gymnasium_everywhere():
+    """Same equations: in (scoped) float64 the step equals Gymnasium's, near the clips included."""
+    rng = np.random.default_rng(0)
+    states = np.concatenate([random_states(rng, 300), random_states(rng, 300, near_clip=True)])
+    actions = rng.integers(0, 3, len(states))
+    ref = gym_step(states, actions)
+    with jax.enable_x64(True):
+        ours = jax.jit(jax.vmap(acrobot.dynamics, in_axes=(None, 0, 0)))(
+            acrobot.AcrobotParams(), jnp.asarray(states, jnp.float64), jnp.asarray(actions)
+        )
+        assert ours.dtype == jnp.float64
+        err = state_error(np.asarray(ours), ref)
+    assert err.max() < 1e-8
+    # The clip is active for many of these states.
+    assert np.mean(np.abs(ref[:, 3]) >= 9 * np.pi - 1e-9) > 0.05
+
+
+def test_float32_path_matches_gymnasium():
+    """float32 agrees to 1e-4 except where the 0.2 s RK4 map amplifies float32 rounding."""
+    rng = np.random.default_rng(1)
+    params = acrobot.AcrobotParams()
+    full = random_states(rng, 2000)
+    near = random_states(rng, 1000, near_clip=True)
+    slow = random_states(rng, 500)
+    slow[:, 2:] *= 3.0 / CLIP
+    for states, p99_tol, p50_tol, max_tol in (
+        (slow, 1e-4, 1e-6, 1e-4),
+        (full, 1e-4, 1e-5, 1e-2),
+        (near, 5e-4, 1e-5, 5e-2),
+    ):
+        actions = rng.integers(0, 3, len(states))
+        ours = np.asarray(batched_dynamics(params, states, actions))
+        err = state_error(ours, gym_step(states, actions))
+        assert np.percentile(err, 50) < p50_tol
+        assert np.percentile(err, 99) < p99_tol
+        assert np.percentile(err, 95) < 1e-4
+        assert err.max() < max_tol
+
+
+def test_one_step_parity_along_a_trajectory():
+    """Along a random-action episode from reset, every one-step error is below 1e-4."""
+    params = jax.tree_util.tree_map(jnp.float32, ENV.default_params)
+    step = STEP
+    _, state = ENV.reset(jax.random.key(0), params)
+    rng = np.random.default_rng(2)
+    gym_env = AcrobotEnv()
+    states, actions, nexts = [], [], []
+    for _ in range(200):
+        a = int(rng.integers(3))
+        states.append(np.asarray(state.s))
+        actions.append(a)
+        _, state, *_ = step(jax.random.key(1), state, jnp.int32(a), params)
+        nexts.append(np.asarray(state.s))
+    err = state_error(np.stack(nexts), gym_step(np.stack(states), np.array(actions), gym_env))
+    assert err.max() < 1e-4
+
+
+def test_perturbed_dynamics_equal_gymnasium_with_matching_constants():
+    """lc_i = l_i/2 and I_1 = I_2 = m_i l_i^2: equals Gymnasium given those constants."""
+    params = acrobot.AcrobotParams(
+        link_mass_1=2.0, link_mass_2=0.5, link_length_1=0.8, link_length_2=1.6
+    )  # I_1 = 2 * 0.64 = 1.28 = 0.5 * 2.56 = I_2
+    gym_env = AcrobotEnv()
+    gym_env.LINK_MASS_1, gym_env.LINK_MASS_2 = 2.0, 0.5
+    gym_env.LINK_LENGTH_1, gym_env.LINK_LENGTH_2 = 0.8, 1.6
+    gym_env.LINK_COM_POS_1, gym_env.LINK_COM_POS_2 = 0.4, 0.8
+    gym_env.LINK_MOI = 1.28
+    rng = np.random.default_rng(3)
+    states = random_states(rng, 200)
+    actions = rng.integers(0, 3, 200)
+    ref = gym_step(states, actions, gym_env)
+    with jax.enable_x64(True):
+        ours = jax.jit(jax.vmap(acrobot.dynamics, in_axes=(None, 0, 0)))(
+            params, jnp.asarray(states, jnp.float64), jnp.asarray(actions)
+        )
+        err = state_error(np.asarray(ours), ref)
+    assert err.max() < 1e-8
+
+
+@pytest.mark.parametrize("name", acrobot.PARAM_NAMES)
+def test_each_parameter_changes_the_dynamics(name):
+    base = acrobot.AcrobotParams()
+    pert = base.perturb({name: 0.2})
+    s = jnp.array([0.4, -0.7, 1.0, -2.0], jnp.float32)
+    for action in (0, 2):
+        diff = acrobot.dynamics(pert, s, action) - acrobot.dynamics(base, s, action)
+        assert float(jnp.abs(diff[2:]).max()) > 1e-2
+
+
+def test_second_length_changes_dynamics_not_only_reward():
+    base = acrobot.AcrobotParams()
+    longer = acrobot.AcrobotParams(link_length_2=1.3)
+    s = jnp.array([0.1, 0.3, 0.0, 0.0], jnp.float32)
+    nxt_base = acrobot.dynamics(base, s, 1)
+    nxt_long = acrobot.dynamics(longer, s, 1)
+    assert float(jnp.abs(nxt_long - nxt_base).max()) > 1e-3
+
+
+def test_reward_and_termination_by_hand():
+    params = acrobot.AcrobotParams()
+    s = jnp.array([0.3, 0.2, 0.0, 0.0])
+    h = -np.cos(0.3) - np.cos(0.5)
+    r, done = acrobot.reward_and_done(params, s)
+    np.testing.assert_allclose(float(r), -0.05 * (h - 1.0) ** 2, rtol=1e-6)
+    assert not bool(done)
+    # Hanging at rest: foot height -(l1 + l2), reward -0.05 (l1 + l2 + l1)^2.
+    p2 = acrobot.AcrobotParams(link_length_1=1.2, link_length_2=0.7)
+    r, done = acrobot.reward_and_done(p2, jnp.zeros(4))
+    np.testing.assert_allclose(float(r), -0.05 * (1.9 + 1.2) ** 2, rtol=1e-6)
+    # Threshold: theta1 = pi puts the elbow at height l1, so h - l1 = l2 cos(theta2).
+    for eps, expect in ((1e-3, True), (-1e-3, False)):
+        p = acrobot.AcrobotParams(link_length_1=1.1, link_length_2=0.8)
+        t2 = np.arccos(eps / 0.8)
+        r, done = acrobot.reward_and_done(p, jnp.array([np.pi, t2, 0.0, 0.0]))
+        assert bool(done) == expect
+        if expect:
+            assert float(r) == 10.0
+        else:
+            np.testing.assert_allclose(float(r), -0.05 * eps**2, atol=1e-7)
+    # Horizontal upper link, lower link straight up: h = l2, so l2 decides termination.
+    pose = jnp.array([np.pi / 2, np.pi / 2, 0.0, 0.0])
+    assert bool(acrobot.reward_and_done(acrobot.AcrobotParams(link_length_2=1.1), pose)[1])
+    assert not bool(acrobot.reward_and_done(acrobot.AcrobotParams(link_length_2=0.9), pose)[1])
+
+
+def test_step_from_inverted_pose_terminates_with_goal_reward():
+    params = ENV.default_params
+    s = jnp.array([np.pi, 0.0, 0.0, 0.0], jnp.float32)
+    state = acrobot.AcrobotState(s=s, time=jnp.int32(5))
+    obs, new, reward, terminated, truncated, info = ENV.step(jax.random.key(0), state, 1, params)
+    assert bool(terminated) and float(reward) == 10.0 and not bool(truncated)
+    assert int(new.time) == 6 and not bool(info["fault"])
+    expected_obs = [np.cos(new.s[0]), np.sin(new.s[0]), np.cos(new.s[1]), np.sin(new.s[1])]
+    np.testing.assert_allclose(np.asarray(obs[:4]), np.asarray(expected_obs), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(obs[4:]), np.asarray(new.s[2:]), atol=0)
+
+
+def test_truncation_and_fault():
+    params = ENV.default_params
+    state = acrobot.AcrobotState(s=jnp.zeros(4), time=jnp.int32(399))
+    *_, terminated, truncated, info = ENV.step(jax.random.key(0), state, 0, params)
+    assert bool(truncated) and not bool(terminated) and not bool(info["fault"])
+    state = acrobot.AcrobotState(s=jnp.array([np.nan, 0, 0, 0], jnp.float32), time=jnp.int32(0))
+    *_, info = ENV.step(jax.random.key(0), state, 0, params)
+    assert bool(info["fault"])
+
+
+def test_reset_distribution_and_determinism():
+    params = ENV.default_params
+    keys = jax.random.split(jax.random.key(7), 256)
+    obs, state = jax.vmap(ENV.reset, in_axes=(0, None))(keys, params)
+    s = np.asarray(state.s)
+    assert s.shape == (256, 4) and s.dtype == np.float32
+    assert s.min() >= -0.1 and s.max() <= 0.1 and s.std() > 0.04
+    assert np.all(np.asarray(state.time) == 0)
+    o1, s1 = ENV.reset(jax.random.key(3), params)
+    o2, s2 = ENV.reset(jax.random.key(3), params)
+    chex.assert_trees_all_equal((o1, s1), (o2, s2))
+    assert obs.shape == (256, 6) and obs.dtype == jnp.float32
+
+
+def test_presets_and_sampler():
+    presets = ENV.presets()
+    deltas = load_presets()["acrobot_instances"]
+    assert ENV.num_presets == 100 and len(ENV.preset_names()) == 100
+    for i in (0, 57, 99):
+        inst = ENV.preset(i)
+        for name in acrobot.PARAM_NAMES:
+            np.testing.assert_allclose(float(getattr(inst, name)), 1.0 + deltas[i][name], rtol=1e-6)
+    chex.assert_shape(presets.link_mass_1, (100,))
+    sample = ENV.sample_params(jax.random.key(0), 4000)
+    again = ENV.sample_params(jax.random.key(0), 4000)
+    chex.assert_trees_all_equal(sample, again)
+    for name in acrobot.PARAM_NAMES:
+        d = np.asarray(getattr(sample, name)) - 1.0
+        assert abs(d.mean()) < 0.01 and abs(d.std() - 0.1) < 0.01 and d.min() >= -0.5
+    # Fields are drawn independently.
+    corr = np.corrcoef(np.asarray(sample.link_mass_1), np.asarray(sample.link_length_2))[0, 1]
+    assert abs(corr) < 0.1
+
+
+def test_validation_names_the_field():
+    with pytest.raises(ValueError, match="link_mass_2"):
+        acrobot.AcrobotParams(link_mass_2=0.0)
+    with pytest.raises(ValueError, match="link_length_1"):
+        acrobot.AcrobotParams(link_length_1=float("nan"))
+    with pytest.raises(ValueError, match="link_length_2"):
+        acrobot.AcrobotParams(link_length_2=jnp.array([1.0, -1.0]))
+    with pytest.raises(ValueError, match="link_mass"):
+        acrobot.AcrobotParams().perturb({"link_mass": 0.1})
+    with pytest.raises(ValueError, match="link_mass_1"):
+        acrobot.AcrobotParams().perturb({"link_mass_1": -1.0})
+    with pytest.raises(ValueError, match="link_length_2"):
+        acrobot.AcrobotParams().perturb({"link_length_2": float("inf")})
+    np.testing.assert_allclose(
+        acrobot.AcrobotParams(link_mass_1=2.0).perturb({"link_mass_1": 0.25}).link_mass_1, 2.5
+    )
+    # Skipped for tracers and placeholders, so tree ops, jit and vmap work.
+    jax.tree_util.tree_map(lambda _: None, acrobot.AcrobotParams())
+    out = jax.jit(lambda m: acrobot.AcrobotParams(link_mass_1=m).link_mass_1 * 2)(-1.0)
+    assert float(out) == -2.0
+
+
+def test_jit_equals_eager_and_no_retrace():
+    params = ENV.preset(4)
+    _, state = ENV.reset(jax.random.key(0), params)
+    action = jnp.int32(2)
+    eager = ENV.step(jax.random.key(1), state, action, params)
+
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def step(key, state, action, params):
+        return ENV.step(key, state, action, params)
+
+    jitted = step(jax.random.key(1), state, action, params)
+    chex.assert_trees_all_close(eager, jitted, atol=1e-5, rtol=1e-5)
+    for i in range(3):  # new states, actions and instances reuse the compiled step
+        _, state, *_ = step(jax.random.key(i), state, jnp.int32(i % 3), ENV.preset(i))
+
+
+def test_vmap_over_instances_equals_loop():
+    presets = ENV.presets()
+    params = index_tree(presets, jnp.arange(8))
+    keys = jax.random.split(jax.random.key(0), 8)
+    _, states = jax.vmap(ENV.reset)(keys, params)
+    actions = jnp.array([0, 1, 2, 0, 1, 2, 0, 1])
+    batched = jax.jit(jax.vmap(ENV.step))(keys, states, actions, params)
+    for i in range(8):
+        single = STEP(keys[i], index_tree(states, i), actions[i], index_tree(params, i))
+        chex.assert_trees_all_close(index_tree(batched, i), single, atol=1e-5, rtol=1e-5)
+
+
+def random_policy(key, obs):
+    return jax.random.randint(key, (), 0, 3)
+
+
+def test_rollout_matches_python_loop_and_is_reproducible():
+    params = ENV.preset(1)
+    run = jax.jit(lambda k: rollout(ENV, random_policy, k, params, num_steps=40))
+    traj = run(jax.random.key(5))
+    chex.assert_trees_all_equal(traj, run(jax.random.key(5)))
+    assert not np.array_equal(np.asarray(traj.obs), np.asarray(run(jax.random.key(6)).obs))
+    # Replay the logged actions through a plain Python loop of single steps.
+    reset_key, _ = jax.random.split(jax.random.key(5))
+    _, state = ENV.reset(reset_key, params)
+    total = 0.0
+    for t in range(40):
+        _, state, r, *_ = STEP(jax.random.key(0), state, traj.action[t], params)
+        total += float(r)
+    np.testing.assert_allclose(float(traj.episode_return), total, rtol=1e-4)
+    assert traj.reward.shape == (40,) and bool(traj.valid.all())

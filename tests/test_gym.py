@@ -1,0 +1,193 @@
+"""Gymnasium adapters: env checker, instance forwarding, make_vec, the batched JaxVectorEnv."""
+
+from __future__ import annotations
+
+import chex
+import gymnasium
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import dpt_jax  # noqa: F401  (registers the ids)
+from dpt_jax.envs import acrobot, navigation
+from dpt_jax.envs.core import index_tree
+from dpt_jax.envs.gym import (
+    AcrobotGymEnv,
+    HIVGymEnv,
+    JaxGymEnv,
+    JaxVectorEnv,
+    NavigationGymEnv,
+    _family,
+)
+
+ACRO = _family("acrobot")
+NAV = _family("navigation")
+
+
+def hiv_module():
+    """The HIV family module, or skip when it is not in this checkout."""
+    return pytest.importorskip(
+        "dpt_jax.envs.hiv", reason="dpt_jax/envs/hiv.py (class HIV) is not in this checkout"
+    )
+
+
+@pytest.mark.parametrize("env_id", ["dpt_jax/Acrobot-v0", "dpt_jax/Navigation-v0"])
+def test_check_env_passes(env_id):
+    env = gymnasium.make(env_id, instance=1)
+    check_env(env.unwrapped, skip_render_check=True)
+    obs, info = env.reset(seed=0)
+    assert obs.dtype == np.float32 and env.observation_space.contains(obs) and info == {}
+    obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    assert isinstance(reward, float) and isinstance(terminated, bool)
+    assert isinstance(truncated, bool) and info == {"fault": False}
+
+
+def test_hiv_check_env_and_instance_forwarding():
+    hiv = hiv_module()
+    env = gymnasium.make("dpt_jax/HIV-v0", instance=3)
+    chex.assert_trees_all_close(env.unwrapped.params, hiv.HIV().preset(3))
+    check_env(env.unwrapped, skip_render_check=True)
+    base = gymnasium.make("dpt_jax/HIV-v0")
+    env.reset(seed=0)
+    base.reset(seed=0)
+    obs3, r3, *_ = env.step(0)
+    obs0, r0, *_ = base.step(0)
+    assert np.abs(obs3 - obs0).max() > 1e-3 and r3 != r0
+    with pytest.raises(ValueError, match="instance"):
+        HIVGymEnv(instance=hiv.HIV().num_presets)
+
+
+def test_instance_forwarding_changes_the_dynamics():
+    env3 = gymnasium.make("dpt_jax/Acrobot-v0", instance=3)
+    env0 = gymnasium.make("dpt_jax/Acrobot-v0", instance=0)
+    chex.assert_trees_all_close(env3.unwrapped.params, ACRO.preset(3))
+    obs3, _ = env3.reset(seed=11)
+    obs0, _ = env0.reset(seed=11)
+    np.testing.assert_array_equal(obs3, obs0)  # same seed, same start
+    s = np.asarray(env3.unwrapped.state.s)
+    for _ in range(5):
+        obs3, *_ = env3.step(2)
+        obs0, *_ = env0.step(2)
+        s = acrobot.dynamics(ACRO.preset(3), s, 2)
+    np.testing.assert_allclose(obs3, np.asarray(acrobot.observe(s)), atol=1e-6)
+    assert np.abs(obs3 - obs0).max() > 1e-3
+    # Explicit params are forwarded too: theta=1 maps action 0 to East.
+    nav_env = NavigationGymEnv(params=navigation.NavParams(theta=1, beta=0.0))
+    start, _ = nav_env.reset(seed=0)
+    after, reward, *_ = nav_env.step(0)
+    np.testing.assert_allclose(after - start, [0.3, 0.0], atol=1e-6)
+    assert reward == pytest.approx(-0.1)
+
+
+def test_adapter_validation():
+    with pytest.raises(ValueError, match="instance"):
+        gymnasium.make("dpt_jax/Acrobot-v0", instance=100)
+    with pytest.raises(ValueError, match="instance"):
+        AcrobotGymEnv(instance=-1)
+    with pytest.raises(ValueError, match="instance"):
+        NavigationGymEnv(instance=2)
+    with pytest.raises(ValueError, match="instance"):
+        NavigationGymEnv(instance=1.0)
+    with pytest.raises(ValueError, match="instance or params"):
+        AcrobotGymEnv(instance=0, params=acrobot.AcrobotParams())
+    with pytest.raises(ValueError, match="render_mode"):
+        AcrobotGymEnv(render_mode="human")
+    env = NavigationGymEnv()
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(0)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="action"):
+        env.step(4)
+
+
+def test_seeding_is_reproducible_and_compiles_once():
+    a, b = AcrobotGymEnv(instance=2), AcrobotGymEnv(instance=2)
+    np.testing.assert_array_equal(a.reset(seed=5)[0], b.reset(seed=5)[0])
+    assert not np.array_equal(a.reset(seed=5)[0], a.reset(seed=6)[0])
+    a.reset(seed=9)
+    b.reset(seed=9)
+    np.testing.assert_array_equal(a.reset()[0], b.reset()[0])  # unseeded: from np_random
+    for action in (0, np.int64(1), 2, np.int32(0)):
+        np.testing.assert_array_equal(a.step(action)[0], b.step(action)[0])
+    assert a._step_fn._cache_size() == 1  # one compiled step for ints, numpy ints, instances
+    AcrobotGymEnv(instance=7).reset(seed=1)
+    assert a._reset_fn._cache_size() == 1
+
+
+def test_make_vec_sync():
+    envs = gymnasium.make_vec("dpt_jax/Acrobot-v0", num_envs=2, vectorization_mode="sync")
+    obs, _ = envs.reset(seed=0)
+    assert obs.shape == (2, 6) and obs.dtype == np.float32
+    singles = [AcrobotGymEnv() for _ in range(2)]
+    for i, env in enumerate(singles):
+        np.testing.assert_array_equal(env.reset(seed=i)[0], obs[i])
+    for _ in range(3):
+        obs, reward, terminated, truncated, info = envs.step(np.array([0, 2]))
+    assert obs.shape == (2, 6) and reward.shape == (2,) and not terminated.any()
+    assert info["fault"].shape == (2,) and not info["fault"].any()
+    envs.close()
+    nav_envs = gymnasium.make_vec(
+        "dpt_jax/Navigation-v0", num_envs=2, vectorization_mode="sync", instance=1
+    )
+    obs, _ = nav_envs.reset(seed=3)
+    assert obs.shape == (2, 2)
+    nav_envs.close()
+
+
+def test_vector_env_matches_single_envs():
+    params = index_tree(ACRO.presets(), jnp.arange(4))
+    venv = JaxVectorEnv(ACRO, params)
+    assert venv.num_envs == 4
+    assert venv.observation_space.shape == (4, 6) and venv.action_space.shape == (4,)
+    assert venv.metadata["autoreset_mode"] == gymnasium.vector.AutoresetMode.NEXT_STEP
+    singles = [JaxGymEnv(ACRO, ACRO.preset(i)) for i in range(4)]
+    obs, _ = venv.reset(seed=10)
+    for i, env in enumerate(singles):
+        np.testing.assert_allclose(obs[i], env.reset(seed=10 + i)[0], atol=1e-6)
+    rng = np.random.default_rng(0)
+    for _ in range(15):
+        actions = rng.integers(0, 3, 4)
+        obs, reward, terminated, truncated, info = venv.step(actions)
+        for i, env in enumerate(singles):
+            o, r, te, tr, inf = env.step(int(actions[i]))
+            np.testing.assert_allclose(obs[i], o, atol=1e-5)
+            assert reward[i] == pytest.approx(r, abs=1e-5)
+            assert (terminated[i], truncated[i], info["fault"][i]) == (te, tr, inf["fault"])
+    # The four instances differ, and one compiled call stepped them all.
+    assert len({tuple(np.round(o, 4)) for o in obs}) == 4
+    assert venv._step_fn._cache_size() == 1
+    with pytest.raises(ValueError, match="actions"):
+        venv.step(np.array([0, 1, 2]))
+    with pytest.raises(ValueError, match="leading instance axis"):
+        JaxVectorEnv(ACRO, acrobot.AcrobotParams())
+
+
+def test_vector_env_next_step_autoreset():
+    venv = JaxVectorEnv(NAV, NAV.presets())
+    obs, _ = venv.reset(seed=0)
+
+    def to_goal_theta0(o):  # up the left side, then East past the open left edge
+        return 1 if (o[1] < 0.15 and o[0] > -1.7) else 2
+
+    t = 0
+    terminated = np.zeros(2, bool)
+    while t < 100 and not terminated[0]:
+        t += 1
+        obs, reward, terminated, truncated, _ = venv.step(np.array([to_goal_theta0(obs[0]), 0]))
+    assert terminated[0] and reward[0] == 1000.0 and t < 40
+    assert not terminated[1] and not truncated[1]
+    final_other = obs[1].copy()
+    # Next step: env 0 is reset (its action ignored), env 1 steps on.
+    obs, reward, terminated, truncated, info = venv.step(np.array([3, 0]))
+    assert reward[0] == 0.0 and not terminated[0] and not truncated[0] and not info["fault"][0]
+    assert np.all(obs[0] >= -1.75) and np.all(obs[0] <= -1.25)
+    assert int(venv.state.time[0]) == 0 and int(venv.state.time[1]) == t + 1
+    assert np.isclose(reward[1], -0.1) or reward[1] == -5.0
+    assert np.isclose(reward[1], -5.0) == np.array_equal(obs[1], final_other)
+    # Truncation of env 1 at step 100, then its reset on the following step.
+    for _ in range(100 - (t + 1)):
+        obs, reward, terminated, truncated, _ = venv.step(np.array([0, 0]))
+    assert truncated[1] and int(venv.state.time[1]) == 100
+    obs, reward, terminated, truncated, _ = venv.step(np.array([0, 0]))
+    assert reward[1] == 0.0 and not truncated[1] and int(venv.state.time[1]) == 0
