@@ -16,7 +16,23 @@ from dpt_jax.envs.presets import load_presets
 ENV = acrobot.Acrobot()
 CLIP = np.array([4 * np.pi, 9 * np.pi])
 batched_dynamics = jax.jit(jax.vmap(acrobot.dynamics, in_axes=(None, 0, 0)))
+DYN = jax.jit(acrobot.dynamics)
+REWARD = jax.jit(acrobot.reward_and_done)
 STEP = jax.jit(ENV.step)
+
+
+def f32(params: acrobot.AcrobotParams) -> acrobot.AcrobotParams:
+    """Strongly typed float32 leaves, so every jitted call below shares one compilation."""
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), params)
+
+
+def dynamics64(params: acrobot.AcrobotParams, states: np.ndarray, actions: np.ndarray):
+    """The JAX step evaluated in float64 (x64 enabled only inside this call)."""
+    with jax.enable_x64(True):
+        p64 = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), params)
+        out = batched_dynamics(p64, jnp.asarray(states, jnp.float64), jnp.asarray(actions))
+        assert out.dtype == jnp.float64
+        return np.asarray(out)
 
 
 def random_states(rng: np.random.Generator, n: int, near_clip: bool = False) -> np.ndarray:
@@ -54,12 +70,7 @@ def test_float64_path_equals_gymnasium_everywhere():
     states = np.concatenate([random_states(rng, 300), random_states(rng, 300, near_clip=True)])
     actions = rng.integers(0, 3, len(states))
     ref = gym_step(states, actions)
-    with jax.enable_x64(True):
-        ours = jax.jit(jax.vmap(acrobot.dynamics, in_axes=(None, 0, 0)))(
-            acrobot.AcrobotParams(), jnp.asarray(states, jnp.float64), jnp.asarray(actions)
-        )
-        assert ours.dtype == jnp.float64
-        err = state_error(np.asarray(ours), ref)
+    err = state_error(dynamics64(acrobot.AcrobotParams(), states, actions), ref)
     assert err.max() < 1e-8
     # The clip is active for many of these states.
     assert np.mean(np.abs(ref[:, 3]) >= 9 * np.pi - 1e-9) > 0.05
@@ -73,14 +84,16 @@ def test_float32_path_matches_gymnasium():
     near = random_states(rng, 1000, near_clip=True)
     slow = random_states(rng, 500)
     slow[:, 2:] *= 3.0 / CLIP
-    for states, p99_tol, p50_tol, max_tol in (
-        (slow, 1e-4, 1e-6, 1e-4),
-        (full, 1e-4, 1e-5, 1e-2),
-        (near, 5e-4, 1e-5, 5e-2),
+    states = np.concatenate([slow, full, near])
+    actions = rng.integers(0, 3, len(states))
+    err_all = state_error(np.asarray(batched_dynamics(f32(params), states, actions)),
+                          gym_step(states, actions))
+    err_slow, err_full, err_near = np.split(err_all, [len(slow), len(slow) + len(full)])
+    for err, p99_tol, p50_tol, max_tol in (
+        (err_slow, 1e-4, 1e-6, 1e-4),
+        (err_full, 1e-4, 1e-5, 1e-2),
+        (err_near, 5e-4, 1e-5, 5e-2),
     ):
-        actions = rng.integers(0, 3, len(states))
-        ours = np.asarray(batched_dynamics(params, states, actions))
-        err = state_error(ours, gym_step(states, actions))
         assert np.percentile(err, 50) < p50_tol
         assert np.percentile(err, 99) < p99_tol
         assert np.percentile(err, 95) < 1e-4
@@ -116,24 +129,21 @@ def test_perturbed_dynamics_equal_gymnasium_with_matching_constants():
     gym_env.LINK_COM_POS_1, gym_env.LINK_COM_POS_2 = 0.4, 0.8
     gym_env.LINK_MOI = 1.28
     rng = np.random.default_rng(3)
-    states = random_states(rng, 200)
-    actions = rng.integers(0, 3, 200)
+    states = np.concatenate([random_states(rng, 300), random_states(rng, 300, near_clip=True)])
+    actions = rng.integers(0, 3, 600)
     ref = gym_step(states, actions, gym_env)
-    with jax.enable_x64(True):
-        ours = jax.jit(jax.vmap(acrobot.dynamics, in_axes=(None, 0, 0)))(
-            params, jnp.asarray(states, jnp.float64), jnp.asarray(actions)
-        )
-        err = state_error(np.asarray(ours), ref)
+    err = state_error(dynamics64(params, states, actions), ref)
     assert err.max() < 1e-8
 
 
 @pytest.mark.parametrize("name", acrobot.PARAM_NAMES)
 def test_each_parameter_changes_the_dynamics(name):
     base = acrobot.AcrobotParams()
-    pert = base.perturb({name: 0.2})
+    pert = f32(base.perturb({name: 0.2}))
     s = jnp.array([0.4, -0.7, 1.0, -2.0], jnp.float32)
     for action in (0, 2):
-        diff = acrobot.dynamics(pert, s, action) - acrobot.dynamics(base, s, action)
+        action = jnp.int32(action)
+        diff = DYN(pert, s, action) - DYN(f32(base), s, action)
         assert float(jnp.abs(diff[2:]).max()) > 1e-2
 
 
@@ -141,43 +151,44 @@ def test_second_length_changes_dynamics_not_only_reward():
     base = acrobot.AcrobotParams()
     longer = acrobot.AcrobotParams(link_length_2=1.3)
     s = jnp.array([0.1, 0.3, 0.0, 0.0], jnp.float32)
-    nxt_base = acrobot.dynamics(base, s, 1)
-    nxt_long = acrobot.dynamics(longer, s, 1)
+    nxt_base = DYN(f32(base), s, jnp.int32(1))
+    nxt_long = DYN(f32(longer), s, jnp.int32(1))
     assert float(jnp.abs(nxt_long - nxt_base).max()) > 1e-3
 
 
 def test_reward_and_termination_by_hand():
     params = acrobot.AcrobotParams()
-    s = jnp.array([0.3, 0.2, 0.0, 0.0])
+    s = jnp.array([0.3, 0.2, 0.0, 0.0], jnp.float32)
     h = -np.cos(0.3) - np.cos(0.5)
-    r, done = acrobot.reward_and_done(params, s)
+    r, done = REWARD(f32(params), s)
     np.testing.assert_allclose(float(r), -0.05 * (h - 1.0) ** 2, rtol=1e-6)
     assert not bool(done)
     # Hanging at rest: foot height -(l1 + l2), reward -0.05 (l1 + l2 + l1)^2.
     p2 = acrobot.AcrobotParams(link_length_1=1.2, link_length_2=0.7)
-    r, done = acrobot.reward_and_done(p2, jnp.zeros(4))
+    r, done = REWARD(f32(p2), jnp.zeros(4))
     np.testing.assert_allclose(float(r), -0.05 * (1.9 + 1.2) ** 2, rtol=1e-6)
     # Threshold: theta1 = pi puts the elbow at height l1, so h - l1 = l2 cos(theta2).
     for eps, expect in ((1e-3, True), (-1e-3, False)):
         p = acrobot.AcrobotParams(link_length_1=1.1, link_length_2=0.8)
         t2 = np.arccos(eps / 0.8)
-        r, done = acrobot.reward_and_done(p, jnp.array([np.pi, t2, 0.0, 0.0]))
+        r, done = REWARD(f32(p), jnp.array([np.pi, t2, 0.0, 0.0], jnp.float32))
         assert bool(done) == expect
         if expect:
             assert float(r) == 10.0
         else:
             np.testing.assert_allclose(float(r), -0.05 * eps**2, atol=1e-7)
     # Horizontal upper link, lower link straight up: h = l2, so l2 decides termination.
-    pose = jnp.array([np.pi / 2, np.pi / 2, 0.0, 0.0])
-    assert bool(acrobot.reward_and_done(acrobot.AcrobotParams(link_length_2=1.1), pose)[1])
-    assert not bool(acrobot.reward_and_done(acrobot.AcrobotParams(link_length_2=0.9), pose)[1])
+    pose = jnp.array([np.pi / 2, np.pi / 2, 0.0, 0.0], jnp.float32)
+    assert bool(REWARD(f32(acrobot.AcrobotParams(link_length_2=1.1)), pose)[1])
+    assert not bool(REWARD(f32(acrobot.AcrobotParams(link_length_2=0.9)), pose)[1])
 
 
 def test_step_from_inverted_pose_terminates_with_goal_reward():
     params = ENV.default_params
     s = jnp.array([np.pi, 0.0, 0.0, 0.0], jnp.float32)
     state = acrobot.AcrobotState(s=s, time=jnp.int32(5))
-    obs, new, reward, terminated, truncated, info = ENV.step(jax.random.key(0), state, 1, params)
+    key, action = jax.random.key(0), jnp.int32(1)
+    obs, new, reward, terminated, truncated, info = STEP(key, state, action, f32(params))
     assert bool(terminated) and float(reward) == 10.0 and not bool(truncated)
     assert int(new.time) == 6 and not bool(info["fault"])
     expected_obs = [np.cos(new.s[0]), np.sin(new.s[0]), np.cos(new.s[1]), np.sin(new.s[1])]
@@ -187,18 +198,19 @@ def test_step_from_inverted_pose_terminates_with_goal_reward():
 
 def test_truncation_and_fault():
     params = ENV.default_params
-    state = acrobot.AcrobotState(s=jnp.zeros(4), time=jnp.int32(399))
-    *_, terminated, truncated, info = ENV.step(jax.random.key(0), state, 0, params)
+    params = f32(params)
+    state = acrobot.AcrobotState(s=jnp.zeros(4, jnp.float32), time=jnp.int32(399))
+    *_, terminated, truncated, info = STEP(jax.random.key(0), state, jnp.int32(0), params)
     assert bool(truncated) and not bool(terminated) and not bool(info["fault"])
     state = acrobot.AcrobotState(s=jnp.array([np.nan, 0, 0, 0], jnp.float32), time=jnp.int32(0))
-    *_, info = ENV.step(jax.random.key(0), state, 0, params)
+    *_, info = STEP(jax.random.key(0), state, jnp.int32(0), params)
     assert bool(info["fault"])
 
 
 def test_reset_distribution_and_determinism():
     params = ENV.default_params
     keys = jax.random.split(jax.random.key(7), 256)
-    obs, state = jax.vmap(ENV.reset, in_axes=(0, None))(keys, params)
+    obs, state = jax.jit(jax.vmap(ENV.reset, in_axes=(0, None)))(keys, params)
     s = np.asarray(state.s)
     assert s.shape == (256, 4) and s.dtype == np.float32
     assert s.min() >= -0.1 and s.max() <= 0.1 and s.std() > 0.04
@@ -272,7 +284,7 @@ def test_vmap_over_instances_equals_loop():
     presets = ENV.presets()
     params = index_tree(presets, jnp.arange(8))
     keys = jax.random.split(jax.random.key(0), 8)
-    _, states = jax.vmap(ENV.reset)(keys, params)
+    _, states = jax.jit(jax.vmap(ENV.reset))(keys, params)
     actions = jnp.array([0, 1, 2, 0, 1, 2, 0, 1])
     batched = jax.jit(jax.vmap(ENV.step))(keys, states, actions, params)
     for i in range(8):

@@ -12,8 +12,14 @@ from dpt_jax.envs import navigation as nav
 from dpt_jax.envs.core import index_tree, rollout
 
 ENV = nav.Navigation()
-P0 = nav.NavParams(theta=jnp.int32(0), beta=jnp.float32(0.23))
-P1 = nav.NavParams(theta=jnp.int32(1), beta=jnp.float32(0.23))
+
+
+def make(theta: int, beta: float = 0.23) -> nav.NavParams:
+    """Strongly typed leaves, so every jitted call below shares one compilation."""
+    return nav.NavParams(theta=jnp.int32(theta), beta=jnp.float32(beta))
+
+
+P0, P1 = make(0), make(1)
 TRANSITION = jax.jit(nav.transition)
 STEP = jax.jit(ENV.step)
 
@@ -68,14 +74,14 @@ def test_drift_magnitude_and_direction():
         pos, _, _ = move(params, s, action)
         np.testing.assert_allclose(pos, expected, atol=1e-6)
     # beta scales the drift linearly; beta = 0 removes it.
-    pos, _, _ = move(nav.NavParams(theta=0, beta=0.0), s, 0)
+    pos, _, _ = move(make(0, 0.0), s, 0)
     np.testing.assert_allclose(pos, [0.2, -0.5], atol=1e-6)
-    pos, _, _ = move(nav.NavParams(theta=0, beta=0.46), s, 0)
+    pos, _, _ = move(make(0, 0.46), s, 0)
     np.testing.assert_allclose(pos, [0.2 - 2 * drift(s), -0.5], atol=1e-6)
 
 
 def test_box_edges_are_invalid_to_cross():
-    no_drift = nav.NavParams(theta=0, beta=0.0)
+    no_drift = make(0, 0.0)
     cases = [
         (no_drift, [-1.75, 0.5], 0),  # W to x = -2.05
         (no_drift, [-1.0, 1.85], 1),  # N to y = 2.15
