@@ -1,0 +1,396 @@
+"""Double DQN (van Hasselt et al. 2016) as pure functions, trained per instance under ``vmap``.
+
+Shape of a run (HIPMDP_FACTS §5)::
+
+    trainer = make_train(DDQNConfig(), env)
+    state, returns, traj = jax.jit(jax.vmap(trainer.train))(keys, params, reward_norms)
+
+Choices, documented here once:
+
+- Target ``r + γ·(1 − terminated)·Q_target(s′, argmax_a Q_online(s′, a))``: terminals are masked
+  (the original code does not), truncations bootstrap.
+- Loss: Huber (δ = 1) on the TD error by default, robust to heavy-tailed rewards (HIV) and to
+  large early TD errors; ``loss="mse"`` gives the plain ½·td². Adam with global-norm clipping,
+  soft target update with τ after every minibatch update.
+- Schedule: an episode is a ``lax.scan`` over blocks of ``train_every`` env steps (the last
+  block is padded with masked steps when ``max_steps`` is not a multiple). After a block,
+  ``updates_per_block`` minibatch updates run if the global count of valid env steps crossed a
+  multiple of ``train_every`` during the block (so "5 updates every 10 steps" holds across early
+  episode ends) and at least ``learning_starts`` steps were taken and the buffer is not empty.
+  The decision is a mask, not a ``lax.cond``: under ``vmap`` a cond computes both branches
+  anyway, so the update is always computed and its result selected (``jnp.where``); the cost per
+  block is constant (also without ``vmap``, where inactive updates are wasted work). Acting
+  within a block uses the params from before the block.
+- Rewards: returns and trajectories hold RAW env rewards. The buffer stores raw rewards too; with
+  ``normalize_rewards`` the learner sees ``(r − mu)/sigma`` with the per-instance ``reward_norm =
+  (mu, sigma)`` (see :mod:`dpt_jax.learn.reward_stats`).
+- Faults: a transition whose ``info["fault"]`` fired or whose obs, next obs or reward is not finite
+  stays in the returned trajectory (with its fault flag) but is not written to the buffer; their
+  number is counted in ``DDQNState.masked_transitions``.
+- ε-greedy: ε starts at ``eps_start`` and is multiplied by ``eps_decay`` after every episode,
+  floored at ``eps_min``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import chex
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from dpt_jax.envs.core import Environment, Trajectory
+from dpt_jax.learn.replay import ReplayBuffer, replay_add, replay_init, replay_sample
+from dpt_jax.validation import check_choice, check_int, check_range
+
+PyTree = Any
+
+
+@dataclasses.dataclass(frozen=True)
+class DDQNConfig:
+    """Hyperparameters of Double DQN (defaults: the DPT paper / HiP-MDP code)."""
+
+    hidden: tuple[int, ...] = (256, 512)
+    """Hidden layer widths of the ReLU Q-network (each >= 1)."""
+    gamma: float = 0.99
+    """Discount factor in [0, 1]."""
+    learning_rate: float = 5e-4
+    """Adam learning rate (> 0)."""
+    max_grad_norm: float = 2.5
+    """Global gradient-norm clip (> 0)."""
+    tau: float = 0.005
+    """Soft target update rate in (0, 1] (1 copies the online network)."""
+    batch_size: int = 50
+    """Minibatch size of one update (>= 1)."""
+    updates_per_block: int = 5
+    """Minibatch updates after every block of ``train_every`` env steps (>= 1)."""
+    train_every: int = 10
+    """Env steps per block (>= 1)."""
+    learning_starts: int = 50
+    """Valid env steps collected before updates start (>= 0; default one minibatch's worth)."""
+    eps_start: float = 1.0
+    """Initial exploration rate in [0, 1]."""
+    eps_decay: float = 0.995
+    """Multiplicative ε decay per episode in (0, 1]."""
+    eps_min: float = 0.15
+    """Floor of ε in [0, eps_start]."""
+    num_episodes: int = 500
+    """Episodes per instance run by ``train`` (>= 1)."""
+    buffer_capacity: int = 100_000
+    """Replay capacity in transitions (>= 1; 500 HIV episodes of 200 steps fit exactly)."""
+    normalize_rewards: bool = False
+    """Learn from ``(r - mu)/sigma`` with the per-instance ``reward_norm``; raw rewards if False."""
+    loss: str = "huber"
+    """TD loss: "huber" (delta 1) or "mse" (half squared error)."""
+
+    def __post_init__(self) -> None:
+        hidden = tuple(self.hidden) if isinstance(self.hidden, (list, tuple)) else self.hidden
+        if not isinstance(hidden, tuple) or not hidden:
+            raise ValueError(f"hidden must be a non-empty tuple of integers >= 1, got {hidden!r}")
+        for width in hidden:
+            check_int("hidden", width, low=1)
+        object.__setattr__(self, "hidden", hidden)
+        check_range("gamma", self.gamma, 0.0, 1.0)
+        check_range("learning_rate", self.learning_rate, 0.0, low_inclusive=False)
+        check_range("max_grad_norm", self.max_grad_norm, 0.0, low_inclusive=False)
+        check_range("tau", self.tau, 0.0, 1.0, low_inclusive=False)
+        check_int("batch_size", self.batch_size, low=1)
+        check_int("updates_per_block", self.updates_per_block, low=1)
+        check_int("train_every", self.train_every, low=1)
+        check_int("learning_starts", self.learning_starts, low=0)
+        check_range("eps_start", self.eps_start, 0.0, 1.0)
+        check_range("eps_decay", self.eps_decay, 0.0, 1.0, low_inclusive=False)
+        check_range("eps_min", self.eps_min, 0.0, self.eps_start)
+        check_int("num_episodes", self.num_episodes, low=1)
+        check_int("buffer_capacity", self.buffer_capacity, low=1)
+        if not isinstance(self.normalize_rewards, bool):
+            raise ValueError(f"normalize_rewards must be a bool, got {self.normalize_rewards!r}")
+        check_choice("loss", self.loss, ("huber", "mse"))
+
+
+class QNetwork(nn.Module):
+    """ReLU MLP from the observation to one Q-value per action."""
+
+    hidden: tuple[int, ...]
+    num_actions: int
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        x = obs.astype(jnp.float32)
+        for i, width in enumerate(self.hidden):
+            x = nn.relu(nn.Dense(width, name=f"hidden_{i}")(x))
+        return nn.Dense(self.num_actions, name="q_head")(x)
+
+
+def q_values(config: DDQNConfig, net_params: PyTree, obs: jax.Array) -> jax.Array:
+    """Q-values ``(..., num_actions)`` for observations ``(..., obs_dim)``."""
+    num_actions = net_params["params"]["q_head"]["bias"].shape[-1]
+    return QNetwork(config.hidden, num_actions).apply(net_params, obs)
+
+
+def double_q_target(
+    reward: jax.Array, discount: jax.Array, q_next_online: jax.Array, q_next_target: jax.Array
+) -> jax.Array:
+    """``r + discount·Q_target(s′, argmax_a Q_online(s′, a))`` for one transition."""
+    chex.assert_rank([reward, discount, q_next_online, q_next_target], [0, 0, 1, 1])
+    best = jnp.argmax(q_next_online)
+    return reward + discount * q_next_target[best]
+
+
+def td_loss(td: jax.Array, kind: str = "huber") -> jax.Array:
+    """Huber (delta 1) or half squared error of a TD error."""
+    if kind == "mse":
+        return 0.5 * td**2
+    abs_td = jnp.abs(td)
+    quad = jnp.minimum(abs_td, 1.0)
+    return 0.5 * quad**2 + (abs_td - quad)
+
+
+def double_q_loss(
+    q: jax.Array,
+    action: jax.Array,
+    reward: jax.Array,
+    discount: jax.Array,
+    q_next_online: jax.Array,
+    q_next_target: jax.Array,
+    kind: str = "huber",
+) -> jax.Array:
+    """Double-DQN loss of one transition; ``discount = γ·(1 − terminated)``. No gradient into the
+    target."""
+    chex.assert_rank([q, action], [1, 0])
+    target = jax.lax.stop_gradient(double_q_target(reward, discount, q_next_online, q_next_target))
+    return td_loss(target - q[action], kind)
+
+
+@struct.dataclass
+class DDQNState:
+    """Everything a Double-DQN learner carries between episodes."""
+
+    online_params: PyTree
+    target_params: PyTree
+    opt_state: PyTree
+    buffer: ReplayBuffer
+    epsilon: jax.Array  # () float32, ε of the next episode
+    total_steps: jax.Array  # () int32, valid env steps so far
+    episodes: jax.Array  # () int32, episodes done
+    num_updates: jax.Array  # () int32, minibatch updates applied
+    masked_transitions: jax.Array  # () int32, valid transitions kept out of the buffer (faults)
+
+
+class DDQNTrainer(NamedTuple):
+    """The pure functions returned by :func:`make_train` (jit/vmap them as needed)."""
+
+    init: Callable[[jax.Array, PyTree], DDQNState]
+    train_episodes: Callable[..., tuple[DDQNState, jax.Array, Trajectory]]
+    train: Callable[[jax.Array, PyTree, jax.Array], tuple[DDQNState, jax.Array, Trajectory]]
+    update: Callable[[DDQNState, jax.Array, jax.Array], tuple[DDQNState, jax.Array]]
+    act: Callable[[PyTree, jax.Array, jax.Array, jax.Array], jax.Array]
+    greedy_policy: Callable[[DDQNState], Callable[[jax.Array, jax.Array], jax.Array]]
+    epsilon_policy: Callable[[DDQNState, Any], Callable[[jax.Array, jax.Array], jax.Array]]
+    q_values: Callable[[PyTree, jax.Array], jax.Array]
+
+
+def _select(flag: jax.Array, new: PyTree, old: PyTree) -> PyTree:
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(flag, a, b), new, old)
+
+
+def make_train(config: DDQNConfig, env: Environment) -> DDQNTrainer:
+    """Build the Double-DQN functions for ``env`` (any :class:`Environment`)."""
+    num_actions = int(env.num_actions)
+    obs_dim = int(env.obs_dim)
+    max_steps = int(env.max_steps)
+    block = config.train_every
+    num_blocks = -(-max_steps // block)
+    network = QNetwork(config.hidden, num_actions)
+    tx = optax.chain(
+        optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.learning_rate)
+    )
+
+    def qv(net_params: PyTree, obs: jax.Array) -> jax.Array:
+        return network.apply(net_params, obs)
+
+    def act(net_params: PyTree, key: jax.Array, obs: jax.Array, eps: jax.Array) -> jax.Array:
+        explore_key, action_key = jax.random.split(key)
+        greedy = jnp.argmax(qv(net_params, obs), axis=-1)
+        random = jax.random.randint(action_key, greedy.shape, 0, num_actions)
+        explore = jax.random.uniform(explore_key, greedy.shape) < eps
+        return jnp.where(explore, random, greedy).astype(jnp.int32)
+
+    def greedy_policy(state: DDQNState) -> Callable[[jax.Array, jax.Array], jax.Array]:
+        return lambda key, obs: act(state.online_params, key, obs, jnp.float32(0.0))
+
+    def epsilon_policy(state: DDQNState, eps: Any) -> Callable[[jax.Array, jax.Array], jax.Array]:
+        return lambda key, obs: act(state.online_params, key, obs, jnp.asarray(eps, jnp.float32))
+
+    def init(key: jax.Array, env_params: PyTree) -> DDQNState:
+        del env_params  # the network depends on the env's shapes only
+        params = network.init(key, jnp.zeros((obs_dim,), jnp.float32))
+        return DDQNState(
+            online_params=params,
+            target_params=params,
+            opt_state=tx.init(params),
+            buffer=replay_init(config.buffer_capacity, obs_dim),
+            epsilon=jnp.asarray(config.eps_start, jnp.float32),
+            total_steps=jnp.asarray(0, jnp.int32),
+            episodes=jnp.asarray(0, jnp.int32),
+            num_updates=jnp.asarray(0, jnp.int32),
+            masked_transitions=jnp.asarray(0, jnp.int32),
+        )
+
+    def update(
+        state: DDQNState, key: jax.Array, reward_norm: jax.Array
+    ) -> tuple[DDQNState, jax.Array]:
+        """One minibatch Double-DQN update and soft target update (unconditional)."""
+        batch = replay_sample(state.buffer, key, config.batch_size)
+        reward = batch.reward
+        if config.normalize_rewards:
+            reward = (reward - reward_norm[0]) / reward_norm[1]
+        discount = config.gamma * (1.0 - batch.terminated.astype(jnp.float32))
+        q_next_online = qv(state.online_params, batch.next_obs)
+        q_next_target = qv(state.target_params, batch.next_obs)
+
+        def loss_fn(params: PyTree) -> jax.Array:
+            q = qv(params, batch.obs)
+            losses = jax.vmap(double_q_loss, in_axes=(0, 0, 0, 0, 0, 0, None))(
+                q, batch.action, reward, discount, q_next_online, q_next_target, config.loss
+            )
+            return jnp.mean(losses)
+
+        loss, grads = jax.value_and_grad(loss_fn)(state.online_params)
+        updates, opt_state = tx.update(grads, state.opt_state, state.online_params)
+        online = optax.apply_updates(state.online_params, updates)
+        target = optax.incremental_update(online, state.target_params, config.tau)
+        new_state = state.replace(
+            online_params=online,
+            target_params=target,
+            opt_state=opt_state,
+            num_updates=state.num_updates + 1,
+        )
+        return new_state, loss
+
+    def run_episode(
+        state: DDQNState, key: jax.Array, env_params: PyTree, reward_norm: jax.Array
+    ) -> tuple[DDQNState, jax.Array, Trajectory]:
+        reset_key, blocks_key = jax.random.split(key)
+        obs0, env_state0 = env.reset(reset_key, env_params)
+        eps = state.epsilon
+
+        def env_step(carry, inp):
+            obs, env_state, done, ls = carry
+            t, step_key = inp
+            act_key, env_key = jax.random.split(step_key)
+            action = act(ls.online_params, act_key, obs, eps)
+            next_obs, next_env_state, reward, terminated, truncated, info = env.step(
+                env_key, env_state, action, env_params
+            )
+            valid = (~done) & (t < max_steps)
+            fault = jnp.asarray(info["fault"], jnp.bool_)
+            finite = (
+                jnp.all(jnp.isfinite(obs)) & jnp.all(jnp.isfinite(next_obs)) & jnp.isfinite(reward)
+            )
+            store = valid & (~fault) & finite
+            buffer = replay_add(ls.buffer, obs, action, reward, next_obs, terminated, store)
+            ls = ls.replace(
+                buffer=buffer,
+                total_steps=ls.total_steps + valid.astype(jnp.int32),
+                masked_transitions=ls.masked_transitions + (valid & ~store).astype(jnp.int32),
+            )
+            new_done = done | terminated | truncated | (t + 1 >= max_steps)
+            keep = lambda new, old: jnp.where(done, old, new)  # noqa: E731
+            carry = (
+                keep(next_obs, obs),
+                jax.tree_util.tree_map(keep, next_env_state, env_state),
+                new_done,
+                ls,
+            )
+            out = Trajectory(
+                obs=obs,
+                action=action,
+                reward=reward,
+                next_obs=next_obs,
+                terminated=terminated,
+                truncated=truncated,
+                valid=valid,
+                fault=fault,
+            )
+            return carry, out
+
+        def run_block(carry, inp):
+            b, block_key = inp
+            steps_key, update_key = jax.random.split(block_key)
+            before = carry[3].total_steps
+            ts = b * block + jnp.arange(block)
+            carry, traj = jax.lax.scan(env_step, carry, (ts, jax.random.split(steps_key, block)))
+            obs, env_state, done, ls = carry
+            after = ls.total_steps
+            active = (
+                (after // block > before // block)
+                & (after >= config.learning_starts)
+                & (ls.buffer.size > 0)
+            )
+
+            def learn(ls_, k):
+                new, _ = update(ls_, k, reward_norm)
+                return _select(active, new, ls_), None
+
+            ls, _ = jax.lax.scan(learn, ls, jax.random.split(update_key, config.updates_per_block))
+            return (obs, env_state, done, ls), traj
+
+        carry0 = (obs0, env_state0, jnp.asarray(False), state)
+        (_, _, _, state), traj = jax.lax.scan(
+            run_block, carry0, (jnp.arange(num_blocks), jax.random.split(blocks_key, num_blocks))
+        )
+        traj = jax.tree_util.tree_map(
+            lambda x: x.reshape((num_blocks * block,) + x.shape[2:])[:max_steps], traj
+        )
+        state = state.replace(
+            epsilon=jnp.maximum(state.epsilon * config.eps_decay, config.eps_min).astype(
+                jnp.float32
+            ),
+            episodes=state.episodes + 1,
+        )
+        episode_return = jnp.sum(jnp.where(traj.valid, traj.reward, 0.0))
+        return state, episode_return, traj
+
+    def train_episodes(
+        state: DDQNState,
+        key: jax.Array,
+        env_params: PyTree,
+        reward_norm: jax.Array,
+        num_episodes: int,
+    ) -> tuple[DDQNState, jax.Array, Trajectory]:
+        """Run ``num_episodes`` (static) ε-greedy training episodes; raw returns and all
+        transitions (leaves ``(num_episodes, max_steps, ...)``)."""
+        reward_norm = jnp.asarray(reward_norm, jnp.float32)
+        chex.assert_shape(reward_norm, (2,))
+
+        def body(s, k):
+            s, ret, traj = run_episode(s, k, env_params, reward_norm)
+            return s, (ret, traj)
+
+        state, (returns, traj) = jax.lax.scan(body, state, jax.random.split(key, num_episodes))
+        return state, returns, traj
+
+    def train(
+        key: jax.Array, env_params: PyTree, reward_norm: jax.Array
+    ) -> tuple[DDQNState, jax.Array, Trajectory]:
+        """``init`` then ``config.num_episodes`` training episodes."""
+        init_key, run_key = jax.random.split(key)
+        state = init(init_key, env_params)
+        return train_episodes(state, run_key, env_params, reward_norm, config.num_episodes)
+
+    return DDQNTrainer(
+        init=init,
+        train_episodes=train_episodes,
+        train=train,
+        update=update,
+        act=act,
+        greedy_policy=greedy_policy,
+        epsilon_policy=epsilon_policy,
+        q_values=qv,
+    )
