@@ -374,5 +374,5 @@ def test_reward_stats_reproduce_hiv_preset_rows():
     )
     stats = np.asarray(stats)
     # Random-policy estimates: agree with the shipped rows to a fraction of the reward spread.
-    np.testing.assert_allclose(stats[:, 0], rows[:, 0], atol=0.2 * rows[:, 1].min())
-    np.testing.assert_allclose(stats[:, 1], rows[:, 1], rtol=0.2)
+    np.testing.assert_allclose(stats[:, 0], rows[:, 0], atol=0.1 * rows[:, 1].min())
+    np.testing.assert_allclose(stats[:, 1], rows[:, 1], rtol=0.05)
