@@ -34,11 +34,13 @@ Integration (stiffness)
     gave errors up to 0.7 in log10.
 
     Measured error against scipy LSODA (rtol 1e-10, float64), 200-decision trajectories from
-    :data:`UNHEALTHY` (see ``tests/test_hiv.py``): on the baseline and the 6 presets under
-    constant, random and treat-then-stop policies, worst |log10 error| <= ~2e-4 and relative
-    return error (of the summed |reward|) <= ~1e-5. Trajectories in which the infection is
-    driven to ~1e-8 cells and then rebounds are ill-conditioned (their rebound time depends on the
-    last digits of tiny counts); in float32 a few such sampled patients reach 1e-2 in log10.
+    :data:`UNHEALTHY` (``tests/test_hiv.py -m slow``): the baseline, the 6 presets and 6 sampled
+    patients under 12 policies (constant 0-3, random, treat-then-stop after 20-80 decisions):
+    worst |log10 error| 1.5e-5, worst relative return error (of the summed |reward|) 2.2e-6.
+    Caveat: trajectories whose infection is driven to ~1e-8 cells and then rebounds (seen under
+    random policies) are ill-conditioned, their rebound time depending on the last digits of tiny
+    counts; in the 2600-trajectory sweep, 4 such runs differed by more than 2e-3 (at most 0.16)
+    in log10 between 1000 and 2000 float32 steps.
 
 Faults
     ``info["fault"]`` is true when the new raw state (or the state it started from) has any
