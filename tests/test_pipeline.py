@@ -1,0 +1,222 @@
+"""Algorithm 1 end to end: quick pipelines, resume after a crash, corrupted checkpoints, CLI errors,
+test-instance validation, and DPT's latent inference on a family whose right w_b is known."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dpt_jax.envs.core import batch_rollout
+from dpt_jax.learn import bnn
+from dpt_jax.transfer import training
+from dpt_jax.transfer.families import navigation_domain, parse_instances
+from experiments import acrobot as acrobot_exp
+from experiments import hiv as hiv_exp
+from experiments import navigation as nav_exp
+from experiments.runner import METHODS, run_experiment
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _check_results(doc: dict, domain: str, num_test: int, runs: int) -> None:
+    assert doc["domain"] == domain
+    assert set(doc["methods"]) == set(METHODS)
+    for key in ("python", "jax", "flax", "optax", "gymnasium", "numpy", "chex"):
+        assert key in doc["versions"]
+    assert len(doc["test_instances"]) == num_test
+    for m in METHODS:
+        e = doc["methods"][m]
+        assert np.asarray(e["returns"]).shape == (num_test, runs), m
+        assert np.asarray(e["compute_s"]).shape == (num_test, runs), m
+        assert np.all(np.isfinite(e["returns"])), m
+        assert np.all(np.asarray(e["compute_s"]) >= 0), m
+        assert len(e["curves"]) == num_test
+        assert e["compile_s"] >= 0
+        # The last point of the mean cumulative curve is the mean return.
+        np.testing.assert_allclose(
+            np.asarray(e["curves"])[:, -1], np.mean(e["returns"], axis=1), rtol=1e-5, atol=1e-3
+        )
+    assert len(doc["experts"]) == len(doc["train_instances"])
+    for e in doc["experts"]:
+        assert {"name", "greedy_return", "best_constant_return"} <= set(e)
+
+
+def _stage_files(out: Path) -> set[str]:
+    return {p.name for p in (out / "artifacts").glob("*.json")}
+
+
+def test_navigation_quick_end_to_end_and_resume(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "nav"
+    argv = ["--quick", "--out", str(out), "--runs", "1", "--no-progress"]
+    # Crash in the BNN stage: the experts stage must already be checkpointed.
+    real_fit = training.fit_model
+
+    def crash(*args, **kwargs):
+        raise RuntimeError("simulated crash")
+
+    monkeypatch.setattr(training, "fit_model", crash)
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        run_experiment(nav_exp.SPEC, argv)
+    assert any(name.startswith("experts-") for name in _stage_files(out))
+    assert not any(name.startswith("bnn-") for name in _stage_files(out))
+    monkeypatch.setattr(training, "fit_model", real_fit)
+    capsys.readouterr()
+
+    doc = run_experiment(nav_exp.SPEC, argv)
+    log = capsys.readouterr().out
+    assert "experts: loaded checkpoint" in log
+    _check_results(doc, "navigation", 2, 1)
+    for name in ("results.json", "table.md", "figure2_cumulative_reward.png"):
+        assert (out / name).stat().st_size > 0
+    on_disk = json.loads((out / "results.json").read_text())
+    assert on_disk["methods"]["DPT"]["returns"] == doc["methods"]["DPT"]["returns"]
+
+    # Same seed, same returns (all stages reloaded); a corrupted checkpoint is retrained.
+    bnn_meta = next((out / "artifacts").glob("bnn-*.msgpack"))
+    raw = bytearray(bnn_meta.read_bytes())
+    raw[-1] ^= 0xFF
+    bnn_meta.write_bytes(bytes(raw))
+    again = run_experiment(nav_exp.SPEC, argv)
+    log = capsys.readouterr().out
+    assert "bnn: checkpoint" in log and "retraining" in log
+    assert again["methods"]["DPT"]["returns"] == doc["methods"]["DPT"]["returns"]
+    assert again["methods"]["oracle"]["returns"] == doc["methods"]["oracle"]["returns"]
+
+
+@pytest.mark.parametrize("spec,domain", [(hiv_exp.SPEC, "hiv"), (acrobot_exp.SPEC, "acrobot")])
+def test_quick_end_to_end(tmp_path, spec, domain):
+    out = tmp_path / domain
+    doc = run_experiment(
+        spec, ["--quick", "--out", str(out), "--runs", "1", "--num-test", "1", "--no-progress"]
+    )
+    _check_results(doc, domain, 1, 1)
+    assert (out / "table.md").read_text().count("|") > 20
+
+
+def _cli(module: str, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", module, *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+
+
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["--runs", "0"], "--runs must be >= 1"),
+        (["--bogus"], "unrecognized arguments: --bogus"),
+        (["--seed", "x"], "invalid int value"),
+        (["--num-test", "2", "--test-instances", "f.json"], "not allowed with"),
+    ],
+)
+def test_cli_bad_flags_one_line(args, needle):
+    proc = _cli("experiments.navigation", *args)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], proc.stderr
+
+
+def test_cli_bad_instance_file_fails_before_training(tmp_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps([{"name": "p", "perturbation": {"k2": 0.1, "zz": 0.3}}]))
+    proc = _cli("experiments.hiv", "--test-instances", str(bad), "--out", str(tmp_path / "o"))
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "zz" in lines[0] and "bad.json" in lines[0], proc.stderr
+    assert not (tmp_path / "o").exists()
+    proc = _cli("experiments.hiv", "--test-instances", str(tmp_path / "missing.json"))
+    assert proc.returncode == 2 and "does not exist" in proc.stderr
+
+
+def test_parse_instances_validation():
+    ok = parse_instances([{"name": "a", "perturbation": {"k1": 0.1}}], "hiv")
+    assert ok == [{"name": "a", "perturbation": {"k1": 0.1}}]
+    assert parse_instances([{"name": "n", "theta": 1}], "navigation")[0]["theta"] == 1
+    bad_docs = [
+        ({"name": "a"}, "hiv", "non-empty JSON list"),
+        ([], "hiv", "non-empty JSON list"),
+        ([{"name": "a", "perturbation": {"k1": -1.0}}], "hiv", "k1"),
+        ([{"name": "a", "perturbation": {"k1": "big"}}], "hiv", "k1"),
+        ([{"name": "a", "perturbation": {"link_mass_3": 0.1}}], "acrobot", "link_mass_3"),
+        ([{"name": "a", "theta": 2}], "navigation", "theta"),
+        ([{"name": "a"}], "navigation", "missing field 'theta'"),
+        ([{"name": "a", "theta": 0}, {"name": "a", "theta": 1}], "navigation", "unique"),
+        ([{"name": "a", "perturbation": {}, "extra": 1}], "hiv", "extra"),
+    ]
+    for doc, kind, needle in bad_docs:
+        with pytest.raises(ValueError, match=needle):
+            parse_instances(doc, kind)
+
+
+def test_dpt_latent_inference_finds_the_right_class():
+    """On navigation, w_b inferred from a new episode lands nearer its own class's w_n."""
+    domain = navigation_domain()
+    env = domain.env
+    key = jax.random.key(0)
+    episodes = 20
+
+    def random_policy(k, obs):
+        return jax.random.randint(k, (), 0, env.num_actions)
+
+    params = jax.tree_util.tree_map(lambda x: jnp.repeat(x, episodes, axis=0), domain.train_params)
+    traj = batch_rollout(env, random_policy, jax.random.split(key, 2 * episodes), params)
+    traj = jax.tree_util.tree_map(lambda x: x.reshape((2, episodes) + x.shape[1:]), traj)
+    data = training.subsample_transitions(jax.random.key(1), traj, 3000)
+    cfg = bnn.BNNConfig(
+        hidden=(32, 32),
+        latent_dim=2,
+        num_samples=10,
+        learning_rate=3e-3,
+        batch_size=64,
+        latent_learning_rate=1e-2,
+        posterior_steps=200,
+        latent_steps=100,
+        num_alternations=6,
+    )
+    state = training.fit_model(jax.random.key(2), cfg, data, env.num_actions, 2)
+    w = np.asarray(state.latents)
+    assert np.linalg.norm(w[0] - w[1]) > 1e-2
+
+    for cls in (0, 1):
+        test = jax.tree_util.tree_map(lambda x, c=cls: x[c], domain.train_params)
+        roll = batch_rollout(
+            env,
+            random_policy,
+            jax.random.split(jax.random.key(10 + cls), 1),
+            jax.tree_util.tree_map(lambda x: x[None], test),
+        )
+        wb = bnn.infer_latent(
+            jax.random.key(3),
+            cfg,
+            state,
+            roll.obs[0],
+            roll.action[0],
+            roll.next_obs[0],
+            roll.valid[0],
+            bnn.latent_mean(state),
+            200,
+        )
+        dists = np.linalg.norm(w - np.asarray(wb)[None], axis=1)
+        assert dists[cls] < dists[1 - cls], (cls, dists)
+
+
+def test_transfer_config_validation():
+    from dpt_jax.transfer.config import TransferConfig
+
+    with pytest.raises(ValueError, match="update_every"):
+        TransferConfig(update_every=0)
+    with pytest.raises(ValueError, match="test_epsilon"):
+        TransferConfig(test_epsilon=1.5)
+    cfg = TransferConfig().replace(num_runs=3)
+    assert dataclasses.asdict(cfg)["num_runs"] == 3
