@@ -6,6 +6,7 @@ python -m experiments.acrobot [--quick] [--out DIR] [--seed N] [--runs N]
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 
 from dpt_jax.learn.bnn import BNNConfig
@@ -16,6 +17,13 @@ from dpt_jax.transfer.families import acrobot_domain, parse_instances
 from experiments.runner import ExperimentSpec, main
 
 PAPER = {"returns": {"PCA": "-42.7", "HiP-MDP": "-30.8", "DPT": "-27.7"}}
+
+
+# A 2-core CPU budget: (128, 128) instead of the paper's (256, 512) and 150 episodes per
+# instance.
+EXPERT_DDQN = DDQNConfig(
+    hidden=(128, 128), num_episodes=150, eps_decay=0.98, buffer_capacity=60_000
+)
 
 
 def config(quick: bool) -> TransferConfig:
@@ -34,12 +42,13 @@ def config(quick: bool) -> TransferConfig:
             hipmdp_model_samples=5,
         )
     return TransferConfig(
-        ddqn=DDQNConfig(num_episodes=300),
-        bnn=BNNConfig(num_alternations=60),
+        ddqn=EXPERT_DDQN,
+        bnn=BNNConfig(num_alternations=40, infer_num_samples=10),
         policy=PolicyConfig(num_steps=5000),
+        expert_rollout_episodes=20,
         update_every=20,
         max_updates=20,
-        hipmdp_ddqn=DDQNConfig(num_episodes=20),
+        hipmdp_ddqn=dataclasses.replace(EXPERT_DDQN, num_episodes=3, buffer_capacity=30_000),
     )
 
 

@@ -6,6 +6,7 @@ python -m experiments.hiv [--quick] [--out DIR] [--seed N] [--runs N]
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 
 from dpt_jax.learn.bnn import BNNConfig
@@ -25,12 +26,29 @@ PAPER = {
 }
 
 
+# A 2-core CPU budget: (128, 128) instead of the paper's (256, 512) (about 8x fewer FLOPs per
+# update) and 200 episodes per patient; the standardized rewards are compressed with symlog so
+# Q-learning can fit them (see dpt_jax.learn.ddqn).
+EXPERT_DDQN = DDQNConfig(
+    hidden=(128, 128),
+    num_episodes=200,
+    eps_decay=0.99,
+    normalize_rewards=True,
+    reward_transform="symlog",
+    buffer_capacity=40_000,
+)
+
+
 def config(quick: bool) -> TransferConfig:
     """Default (or ``--quick``) budgets for HIV."""
     if quick:
         return TransferConfig(
             ddqn=DDQNConfig(
-                hidden=(64, 64), num_episodes=6, normalize_rewards=True, buffer_capacity=5_000
+                hidden=(64, 64),
+                num_episodes=6,
+                normalize_rewards=True,
+                reward_transform="symlog",
+                buffer_capacity=5_000,
             ),
             bnn=BNNConfig(
                 alpha=0.45,
@@ -47,18 +65,25 @@ def config(quick: bool) -> TransferConfig:
             max_updates=10,
             infer_steps=20,
             hipmdp_ddqn=DDQNConfig(
-                hidden=(64, 64), num_episodes=1, normalize_rewards=True, buffer_capacity=2_000
+                hidden=(64, 64),
+                num_episodes=1,
+                normalize_rewards=True,
+                reward_transform="symlog",
+                buffer_capacity=2_000,
             ),
             hipmdp_model_samples=5,
         )
     return TransferConfig(
-        ddqn=DDQNConfig(num_episodes=500, normalize_rewards=True),
-        bnn=BNNConfig(alpha=0.45, batch_size=100, num_alternations=60),
+        ddqn=EXPERT_DDQN,
+        bnn=BNNConfig(alpha=0.45, batch_size=100, num_alternations=40, infer_num_samples=10),
         policy=PolicyConfig(num_steps=5000),
-        expert_rollout_episodes=50,
+        expert_rollout_episodes=20,
+        expert_rollout_epsilon=0.1,
+        bnn_max_transitions=20_000,
         update_every=5,
         max_updates=10,
-        hipmdp_ddqn=DDQNConfig(num_episodes=50, normalize_rewards=True),
+        infer_steps=100,
+        hipmdp_ddqn=dataclasses.replace(EXPERT_DDQN, num_episodes=10, buffer_capacity=20_000),
     )
 
 

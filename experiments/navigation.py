@@ -6,6 +6,7 @@ python -m experiments.navigation [--quick] [--out DIR] [--seed N] [--runs N]
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 
 from dpt_jax.learn.bnn import BNNConfig
@@ -16,6 +17,12 @@ from dpt_jax.transfer.families import navigation_domain, parse_instances
 from experiments.runner import ExperimentSpec, main
 
 PAPER = {"returns": {"PCA": "317.9", "HiP-MDP": "809.9", "DPT": "891.9"}}
+
+
+# A 2-core CPU budget: (128, 128) instead of the paper's (256, 512).
+EXPERT_DDQN = DDQNConfig(
+    hidden=(128, 128), num_episodes=300, eps_decay=0.99, buffer_capacity=30_000
+)
 
 
 def config(quick: bool) -> TransferConfig:
@@ -43,13 +50,19 @@ def config(quick: bool) -> TransferConfig:
             hipmdp_model_samples=5,
         )
     return TransferConfig(
-        ddqn=DDQNConfig(num_episodes=500),
-        bnn=BNNConfig(hidden=(25, 25, 25), learning_rate=5e-5, latent_dim=3, num_alternations=60),
+        ddqn=EXPERT_DDQN,
+        bnn=BNNConfig(
+            hidden=(25, 25, 25),
+            learning_rate=5e-5,
+            latent_dim=3,
+            num_alternations=40,
+            infer_num_samples=10,
+        ),
         policy=PolicyConfig(num_steps=5000),
         update_every=5,
         max_updates=20,
         test_epsilon=0.15,
-        hipmdp_ddqn=DDQNConfig(num_episodes=50),
+        hipmdp_ddqn=dataclasses.replace(EXPERT_DDQN, num_episodes=10, buffer_capacity=20_000),
     )
 
 

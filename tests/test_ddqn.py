@@ -158,8 +158,12 @@ def test_loss_asserts_ranks():
         )
 
 
-def test_one_update_matches_numpy_forward_pass():
-    cfg = dataclasses.replace(CONFIG, hidden=(8, 5), batch_size=16, tau=0.25, buffer_capacity=64)
+@pytest.mark.parametrize("transform", ["none", "symlog"])
+def test_one_update_matches_numpy_forward_pass(transform):
+    cfg = dataclasses.replace(
+        CONFIG, hidden=(8, 5), batch_size=16, tau=0.25, buffer_capacity=64,
+        reward_transform=transform,
+    )
     trainer = make_train(cfg, ENV)
     n = 40
 
@@ -198,7 +202,10 @@ def test_one_update_matches_numpy_forward_pass():
     qo = _np_mlp(state.online_params, batch.next_obs)
     qt = _np_mlp(target, batch.next_obs)
     idx = np.arange(cfg.batch_size)
-    y = (batch.reward - 1.0) / 4.0 + GAMMA * (1.0 - batch.terminated) * qt[idx, qo.argmax(1)]
+    r = (batch.reward - 1.0) / 4.0
+    if transform == "symlog":
+        r = np.sign(r) * np.log1p(np.abs(r))
+    y = r + GAMMA * (1.0 - batch.terminated) * qt[idx, qo.argmax(1)]
     ref = _np_huber(y - q[idx, batch.action]).mean()
     np.testing.assert_allclose(float(loss), ref, rtol=1e-4)
     np.testing.assert_allclose(q_jax, q, rtol=1e-4, atol=1e-5)

@@ -23,7 +23,10 @@ Choices, documented here once:
   within a block uses the params from before the block.
 - Rewards: returns and trajectories hold RAW env rewards. The buffer stores raw rewards too; with
   ``normalize_rewards`` the learner sees ``(r − mu)/sigma`` with the per-instance ``reward_norm =
-  (mu, sigma)`` (see :mod:`dpt_jax.learn.reward_stats`).
+  (mu, sigma)`` (see :mod:`dpt_jax.learn.reward_stats`). ``reward_transform="symlog"`` then
+  compresses it to ``sign(r)·log(1 + |r|)``: HIV's standardized rewards still span five orders of
+  magnitude (a healthy patient earns ~2e4 sigma per step), which Huber-loss Q-learning cannot fit
+  in a few hundred episodes; the transform keeps their order and the healthy state's pull.
 - Faults: a transition whose ``info["fault"]`` fired or whose obs, next obs or reward is not finite
   stays in the returned trajectory (with its fault flag) but is not written to the buffer; their
   number is counted in ``DDQNState.masked_transitions``.
@@ -87,6 +90,8 @@ class DDQNConfig:
     """Learn from ``(r - mu)/sigma`` with the per-instance ``reward_norm``; raw rewards if False."""
     loss: str = "huber"
     """TD loss: "huber" (delta 1) or "mse" (half squared error)."""
+    reward_transform: str = "none"
+    """Applied to the (normalized) learning reward: "none", or "symlog" = sign(r)·log(1 + |r|)."""
 
     def __post_init__(self) -> None:
         hidden = tuple(self.hidden) if isinstance(self.hidden, (list, tuple)) else self.hidden
@@ -110,6 +115,7 @@ class DDQNConfig:
         check_int("buffer_capacity", self.buffer_capacity, low=1)
         if not isinstance(self.normalize_rewards, bool):
             raise ValueError(f"normalize_rewards must be a bool, got {self.normalize_rewards!r}")
+        check_choice("reward_transform", self.reward_transform, ("none", "symlog"))
         check_choice("loss", self.loss, ("huber", "mse"))
 
 
@@ -250,6 +256,8 @@ def make_train(config: DDQNConfig, env: Environment) -> DDQNTrainer:
         reward = batch.reward
         if config.normalize_rewards:
             reward = (reward - reward_norm[0]) / reward_norm[1]
+        if config.reward_transform == "symlog":
+            reward = jnp.sign(reward) * jnp.log1p(jnp.abs(reward))
         discount = config.gamma * (1.0 - batch.terminated.astype(jnp.float32))
         q_next_online = qv(state.online_params, batch.next_obs)
         q_next_target = qv(state.target_params, batch.next_obs)

@@ -22,6 +22,8 @@ class TransferConfig:
     """The distilled policies pi(s, w) and pi_PCA(s, w_PCA)."""
     expert_rollout_episodes: int = 50
     """Greedy expert episodes per training instance used for distillation."""
+    expert_rollout_epsilon: float = 0.0
+    """Exploration of the distillation rollouts; labels stay the expert's greedy action."""
     bnn_max_transitions: int = 20_000
     """Cap on the transitions of D used to fit the BNN (a seeded uniform subsample)."""
     pca_components: int = 3
@@ -43,6 +45,7 @@ class TransferConfig:
 
     def __post_init__(self) -> None:
         check_int("expert_rollout_episodes", self.expert_rollout_episodes, 1)
+        check_range("expert_rollout_epsilon", self.expert_rollout_epsilon, 0.0, 1.0)
         check_int("bnn_max_transitions", self.bnn_max_transitions, 1)
         check_int("pca_components", self.pca_components, 1)
         check_int("update_every", self.update_every, 1)

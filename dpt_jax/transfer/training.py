@@ -3,8 +3,9 @@
 1. ``experts``: one Double DQN per training instance, all trained at once (``vmap``), epsilon-greedy
    down to ``eps_min``. Their transitions are the batch D; their greedy networks are the experts.
 2. ``bnn``: the BB-alpha BNN and the latents ``w_n`` fitted on (a capped subsample of) D.
-3. ``distill``: each greedy expert rolled for ``expert_rollout_episodes`` episodes in its instance;
-   one policy ``pi(s, w)`` distilled from all of them with ``w = w_n``.
+3. ``distill``: each expert rolled for ``expert_rollout_episodes`` episodes in its instance
+   (greedy, or epsilon-greedy with greedy labels when ``expert_rollout_epsilon > 0``); one policy
+   ``pi(s, w)`` distilled from all of them with ``w = w_n``.
 4. ``pca``: ``psi_n`` from all of D, the PCA basis, and ``pi_PCA(s, w_PCA)`` from the same rollouts.
 
 Each stage's checkpoint key covers its own configuration and its upstream stages' keys, so a
@@ -36,6 +37,8 @@ Progress = Callable[[int, str], Any]
 
 EXPERT_CHUNK_EPISODES = 25
 BNN_CHUNK_ALTERNATIONS = 5
+GREEDY_EVAL_EPISODES = 10
+"""Episodes of each expert's greedy return when the distillation rollouts explore."""
 
 
 class NumericalFault(RuntimeError):
@@ -221,22 +224,35 @@ def fit_model(
 
 
 def expert_rollouts(
-    domain: Domain, key: jax.Array, q_params: PyTree, config: ddqn.DDQNConfig, episodes: int
+    domain: Domain,
+    key: jax.Array,
+    q_params: PyTree,
+    config: ddqn.DDQNConfig,
+    episodes: int,
+    epsilon: float = 0.0,
 ) -> Trajectory:
-    """Greedy (epsilon 0) episodes of each expert in its own instance: leaves (n, E, T, ...)."""
+    """Episodes of each expert in its own instance: leaves (n, E, T, ...).
+
+    Actions are epsilon-greedy (greedy at the default ``epsilon=0``), but the returned
+    ``action`` field always holds the expert's greedy action in the visited state: with
+    ``epsilon > 0`` the rollouts visit more states while the labels stay the expert's choice.
+    """
     env = domain.env
     trainer = ddqn.make_train(config, env)
     n = domain.num_train
+    eps = jnp.asarray(epsilon, jnp.float32)
 
     def per_instance(k, qp, p):
-        pol = lambda pk, obs: trainer.act(qp, pk, obs, jnp.asarray(0.0))  # noqa: E731
+        pol = lambda pk, obs: trainer.act(qp, pk, obs, eps)  # noqa: E731
         keys = jax.random.split(k, episodes)
-        return batch_rollout(
+        traj = batch_rollout(
             env,
             pol,
             keys,
             jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (episodes,) + jnp.shape(x)), p),
         )
+        greedy = jnp.argmax(trainer.q_values(qp, traj.obs), axis=-1).astype(jnp.int32)
+        return traj.replace(action=greedy)
 
     return jax.jit(jax.vmap(per_instance))(jax.random.split(key, n), q_params, domain.train_params)
 
@@ -310,13 +326,18 @@ def train_batch(
             lambda: bnn.init(k_bnn, config.bnn, experts.bnn_data, env.num_actions, n)
         ),
     )
-    rollouts_cfg = {"experts": config_key(experts_cfg), "episodes": config.expert_rollout_episodes}
+    rollouts_cfg = {
+        "experts": config_key(experts_cfg),
+        "episodes": config.expert_rollout_episodes,
+        "epsilon": config.expert_rollout_epsilon,
+    }
     rollouts_cache: dict[str, Trajectory] = {}
 
     def rollouts() -> Trajectory:
         if "r" not in rollouts_cache:
             rollouts_cache["r"] = expert_rollouts(
-                domain, k_roll, experts.q_params, config.ddqn, config.expert_rollout_episodes
+                domain, k_roll, experts.q_params, config.ddqn, config.expert_rollout_episodes,
+                config.expert_rollout_epsilon,
             )
         return rollouts_cache["r"]
 
@@ -325,8 +346,16 @@ def train_batch(
         state, acc = distill(
             k_distill, config.policy, r, bnn_state.latents, env.num_actions, progress
         )
+        greedy = r
+        if config.expert_rollout_epsilon > 0:
+            greedy = expert_rollouts(
+                domain, k_roll, experts.q_params, config.ddqn,
+                min(config.expert_rollout_episodes, GREEDY_EVAL_EPISODES),
+            )
         return DistillStage(
-            policy_state=state, greedy_returns=jnp.mean(r.episode_return, axis=1), accuracy=acc
+            policy_state=state,
+            greedy_returns=jnp.mean(greedy.episode_return, axis=1),
+            accuracy=acc,
         )
 
     distill_stage = cache.run(
