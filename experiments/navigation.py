@@ -14,6 +14,7 @@ from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.learn.policy import PolicyConfig
 from dpt_jax.transfer.config import TransferConfig
 from dpt_jax.transfer.families import navigation_domain, parse_instances
+from experiments import report
 from experiments.runner import ExperimentSpec, main
 
 PAPER = {"returns": {"PCA": "317.9", "HiP-MDP": "809.9", "DPT": "891.9"}}
@@ -72,6 +73,7 @@ SPEC = ExperimentSpec(
     config=config,
     paper=PAPER,
     parse_instances=lambda doc: parse_instances(doc, "navigation"),
+    extra_figures=lambda out, domain, art, doc: report.write_paths(out, doc),
 )
 
 if __name__ == "__main__":

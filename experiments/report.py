@@ -129,3 +129,42 @@ def summary(doc: dict[str, Any]) -> str:
         s = doc["scores"].get(m, {}).get("mean")
         rows.append(f"{m:<8} {t:>9.3g} {rets}  " + (f"{s:.2f}" if s is not None else "-"))
     return "\n".join(rows)
+
+
+def write_paths(out: Path, doc: dict[str, Any]) -> list[str]:
+    """Figure 1 (navigation): the first-run paths of DPT, HiP-MDP and the model-free DDQN."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [t["name"] for t in doc["test_instances"]]
+    fig, axes = plt.subplots(1, len(names), figsize=(4.5 * len(names), 4.5), squeeze=False)
+    labels = {"DPT": "DPT", "HiP-MDP": "HiP-MDP", "oracle": "model-free DDQN"}
+    for i, (ax, name) in enumerate(zip(axes[0], names, strict=True)):
+        ax.add_patch(plt.Rectangle((0, 0), 2, 2, color="tab:green", alpha=0.15, label="goal"))
+        theta = doc["test_instances"][i]["params"].get("theta", 0)
+        if int(theta) == 0:
+            ax.plot([0, 2], [0, 0], color="k", lw=3, label="wall")
+        else:
+            ax.plot([0, 0], [0, 2], color="k", lw=3, label="wall")
+        for m, label in labels.items():
+            path = doc["methods"][m].get("paths", [None] * len(names))[i]
+            if path:
+                xy = np.asarray(path)
+                ret = doc["methods"][m]["returns"][i][0]
+                ax.plot(xy[:, 0], xy[:, 1], marker=".", ms=3, label=f"{label} ({ret:.0f})")
+        ax.set_xlim(-2, 2)
+        ax.set_ylim(-2, 2)
+        ax.set_aspect("equal")
+        ax.set_title(f"{name}")
+        ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    fname = "figure1_paths.png"
+    atomic_write_bytes(Path(out) / fname, buf.getvalue())
+    return [fname]

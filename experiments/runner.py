@@ -168,6 +168,7 @@ def _time_episodes(
     seconds = np.zeros((n, runs))
     rewards = np.zeros((n, runs, T))
     faults = np.zeros((n, runs), bool)
+    paths = []
     for i in range(n):
         params = domain.test_instance(i)
         for r in range(runs):
@@ -179,7 +180,17 @@ def _time_episodes(
             rewards[i, r] = step_rewards
             returns[i, r] = float(step_rewards.sum())
             faults[i, r] = bool(np.any(np.asarray(res.fault)))
-    return compile_s, returns, seconds, rewards, faults
+            if r == 0:
+                paths.append(_path(res))
+    return compile_s, returns, seconds, rewards, faults, paths
+
+
+def _path(res) -> list[list[float]] | None:
+    """The visited observations of one episode, kept only for 2-D observations (navigation)."""
+    obs = np.asarray(res.obs)
+    if obs.shape[-1] > 2:
+        return None
+    return obs[np.asarray(res.valid)].tolist()
 
 
 def run_experiment(spec: ExperimentSpec, argv: list[str] | None = None) -> dict[str, Any]:
@@ -273,8 +284,8 @@ def run_experiment(spec: ExperimentSpec, argv: list[str] | None = None) -> dict[
     return doc
 
 
-def _method_entry(compile_s, returns, seconds, rewards, faults) -> dict[str, Any]:
-    return {
+def _method_entry(compile_s, returns, seconds, rewards, faults, paths) -> dict[str, Any]:
+    entry = {
         "returns": returns.tolist(),
         "compute_s": seconds.tolist(),
         "curves": np.cumsum(rewards, axis=-1).mean(axis=1).tolist(),
@@ -282,6 +293,9 @@ def _method_entry(compile_s, returns, seconds, rewards, faults) -> dict[str, Any
         "compile_s": compile_s,
         "faults": faults.any(axis=1).tolist(),
     }
+    if any(p is not None for p in paths):
+        entry["paths"] = paths
+    return entry
 
 
 def _oracle_entry(fns, keys, domain, runs, oracle) -> dict[str, Any]:
@@ -291,12 +305,14 @@ def _oracle_entry(fns, keys, domain, runs, oracle) -> dict[str, Any]:
     rewards, faults = np.zeros((n, runs, T)), np.zeros((n, runs), bool)
     compile_s = 0.0
     train_s = float(oracle.train_seconds) / n
+    paths = []
     for i, fn in enumerate(fns):
-        c, ret, _, rew, flt = _single(fn, keys[i], domain.test_instance(i), runs, T)
+        c, ret, _, rew, flt, path = _single(fn, keys[i], domain.test_instance(i), runs, T)
         compile_s = max(compile_s, c)
         returns[i], rewards[i], faults[i] = ret, rew, flt
         seconds[i] = train_s
-    entry = _method_entry(compile_s, returns, seconds, rewards, faults)
+        paths.append(path)
+    entry = _method_entry(compile_s, returns, seconds, rewards, faults, paths)
     entry["note"] = "compute_s is the DDQN training time on the test instance (amortized)"
     return entry
 
@@ -308,6 +324,7 @@ def _single(fn, keys, params, runs, T):
     compile_s = time.perf_counter() - t0
     returns, seconds = np.zeros(runs), np.zeros(runs)
     rewards, faults = np.zeros((runs, T)), np.zeros(runs, bool)
+    path = None
     for r in range(runs):
         t = time.perf_counter()
         res = jax.block_until_ready(compiled(keys[r], params))
@@ -315,7 +332,9 @@ def _single(fn, keys, params, runs, T):
         step = np.where(np.asarray(res.valid), np.asarray(res.reward), 0.0)
         rewards[r], returns[r] = step, step.sum()
         faults[r] = bool(np.any(np.asarray(res.fault)))
-    return compile_s, returns, seconds, rewards, faults
+        if r == 0:
+            path = _path(res)
+    return compile_s, returns, seconds, rewards, faults, path
 
 
 def _scores(results: dict[str, Any]) -> dict[str, Any]:

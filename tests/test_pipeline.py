@@ -74,7 +74,7 @@ def test_navigation_quick_end_to_end_and_resume(tmp_path, monkeypatch, capsys):
     log = capsys.readouterr().out
     assert "experts: loaded checkpoint" in log
     _check_results(doc, "navigation", 2, 1)
-    for name in ("results.json", "table.md", "figure2_cumulative_reward.png"):
+    for name in ("results.json", "table.md", "figure2_cumulative_reward.png", "figure1_paths.png"):
         assert (out / name).stat().st_size > 0
     on_disk = json.loads((out / "results.json").read_text())
     assert on_disk["methods"]["DPT"]["returns"] == doc["methods"]["DPT"]["returns"]
