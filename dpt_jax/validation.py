@@ -14,8 +14,13 @@ import numpy as np
 
 
 def is_concrete(value: Any) -> bool:
-    """True when ``value`` holds concrete numbers (not a JAX tracer)."""
-    return not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(value))
+    """True when ``value`` holds concrete numbers this process can read (not a JAX tracer, not
+    a multi-host array with shards on other processes)."""
+    return not any(
+        isinstance(leaf, jax.core.Tracer)
+        or (isinstance(leaf, jax.Array) and not leaf.is_fully_addressable)
+        for leaf in jax.tree_util.tree_leaves(value)
+    )
 
 
 def check_finite(name: str, value: Any) -> None:

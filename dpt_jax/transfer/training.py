@@ -23,7 +23,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+from jax.sharding import Mesh
 
+from dpt_jax import distributed
 from dpt_jax.artifacts import StageCache, config_key
 from dpt_jax.envs.core import Trajectory, batch_rollout
 from dpt_jax.learn import bnn, ddqn, pca, policy
@@ -98,14 +100,22 @@ def _null_progress(total: int, desc: str):
     return _Bar()
 
 
-def reward_normalization(domain: Domain, key: jax.Array, params: PyTree) -> jax.Array:
-    """Per-instance (mu, sigma) of the random policy's step reward, or (0, 1) when unused."""
+def reward_normalization(
+    domain: Domain, key: jax.Array, params: PyTree, mesh: Mesh | None = None
+) -> jax.Array:
+    """Per-instance (mu, sigma) of the random policy's step reward, or (0, 1) when unused.
+
+    With ``mesh`` the instances are sharded over its devices (:mod:`dpt_jax.distributed`).
+    """
     n = jax.tree_util.tree_leaves(params)[0].shape[0]
     if not domain.normalize_rewards:
         return jnp.tile(jnp.asarray([0.0, 1.0], jnp.float32), (n, 1))
     keys = jax.random.split(key, n)
     stats = jax.jit(jax.vmap(lambda k, p: random_policy_reward_stats(domain.env, k, p)))
-    return stats(keys, params)
+    if mesh is None:
+        return stats(keys, params)
+    placed, _ = distributed.pad_and_shard((keys, params), mesh)
+    return jnp.asarray(distributed.to_host(stats(*placed), n))
 
 
 def train_experts(
@@ -116,14 +126,25 @@ def train_experts(
     bnn_max_transitions: int,
     progress: Progress = _null_progress,
     desc: str = "experts",
+    mesh: Mesh | None = None,
 ) -> ExpertStage:
-    """Train one DDQN per instance in ``params`` (vmapped), in chunks of episodes for progress."""
+    """Train one DDQN per instance in ``params`` (vmapped), in chunks of episodes for progress.
+
+    With ``mesh`` the instance axis of keys, params and learner states is padded and sharded over
+    its devices (:mod:`dpt_jax.distributed`); the results are the unsharded ones, padding dropped.
+    """
     env = domain.env
     n = jax.tree_util.tree_leaves(params)[0].shape[0]
     norm_key, init_key, train_key, sub_key = jax.random.split(key, 4)
-    reward_norm = reward_normalization(domain, norm_key, params)
+    reward_norm = reward_normalization(domain, norm_key, params, mesh)
+    if mesh is None:
+        place, fetch = (lambda tree: tree), jax.device_get
+    else:
+        place = lambda tree: distributed.pad_and_shard(tree, mesh)[0]  # noqa: E731
+        fetch = lambda tree: distributed.to_host(tree, n)  # noqa: E731
+    run_params, run_norm = place((params, reward_norm))
     trainer = ddqn.make_train(config, env)
-    state = jax.jit(jax.vmap(trainer.init))(jax.random.split(init_key, n), params)
+    state = jax.jit(jax.vmap(trainer.init))(place(jax.random.split(init_key, n)), run_params)
     chunk = min(EXPERT_CHUNK_EPISODES, config.num_episodes)
     run_chunk = jax.jit(
         jax.vmap(lambda s, k, p, r: trainer.train_episodes(s, k, p, r, chunk)),
@@ -138,10 +159,10 @@ def train_experts(
         size = min(chunk, config.num_episodes - done)
         fn = run_chunk if size == chunk else run_tail
         state, chunk_returns, chunk_traj = fn(
-            state, jax.random.split(chunk_key, n), params, reward_norm
+            state, place(jax.random.split(chunk_key, n)), run_params, run_norm
         )
-        returns.append(np.asarray(chunk_returns))
-        trajs.append(jax.device_get(chunk_traj))
+        returns.append(np.asarray(fetch(chunk_returns)))
+        trajs.append(fetch(chunk_traj))
         done += size
         bar.update(size)
     bar.close()
@@ -152,8 +173,11 @@ def train_experts(
         traj.obs, traj.action, traj.next_obs, traj.valid & ~traj.fault
     )
     data = subsample_transitions(sub_key, traj, bnn_max_transitions)
+    q_params = state.online_params
+    if mesh is not None:
+        q_params = jax.tree_util.tree_map(jnp.asarray, fetch(q_params))
     return ExpertStage(
-        q_params=state.online_params,
+        q_params=q_params,
         episode_returns=jnp.asarray(np.concatenate(returns, axis=1)),
         reward_norm=reward_norm,
         bnn_data=data,
@@ -290,8 +314,9 @@ def train_batch(
     config: TransferConfig,
     cache: StageCache,
     progress: Progress = _null_progress,
+    mesh: Mesh | None = None,
 ) -> BatchArtifacts:
-    """Run (or resume) the four batch-phase stages for ``domain``."""
+    """Run (or resume) the four batch-phase stages for ``domain`` (experts sharded on ``mesh``)."""
     k_experts, k_bnn, k_roll, k_distill, k_pca = jax.random.split(key, 5)
     env = domain.env
     n = domain.num_train
@@ -311,6 +336,7 @@ def train_batch(
             config.ddqn,
             config.bnn_max_transitions,
             progress,
+            mesh=mesh,
         ),
         lambda: expert_stage_template(
             domain, domain.train_params, config.ddqn, config.bnn_max_transitions
