@@ -8,8 +8,10 @@ over the remaining steps without adaptation. No ``lax.cond`` is needed, so the f
 cheap under
 ``vmap`` over runs and instances.
 
-The transitions seen so far live in fixed-size arrays of length ``env.max_steps`` with a ``valid``
-mask (:class:`SeenTransitions`), so adaptation compiles once whatever their number.
+The transitions seen so far live in fixed-size arrays with a ``valid`` mask
+(:class:`SeenTransitions`), so adaptation compiles once whatever their number. They hold only the
+``adaptive_blocks * update_every`` steps that an adaptation can ever see (the tail after the last
+update is not recorded), which keeps each re-fit of ``w_b`` as small as the schedule allows.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ AdaptFn = Callable[[PyTree, jax.Array, "SeenTransitions"], PyTree]
 
 @struct.dataclass
 class SeenTransitions:
-    """The transitions of the current episode so far, padded to ``max_steps`` rows."""
+    """The transitions of the current episode so far, padded to a fixed number of rows."""
 
     obs: jax.Array
     action: jax.Array
@@ -40,13 +42,13 @@ class SeenTransitions:
     valid: jax.Array
 
     @classmethod
-    def empty(cls, max_steps: int, obs_dim: int) -> SeenTransitions:
-        """No transitions yet."""
+    def empty(cls, capacity: int, obs_dim: int) -> SeenTransitions:
+        """No transitions yet, room for ``capacity``."""
         return cls(
-            obs=jnp.zeros((max_steps, obs_dim), jnp.float32),
-            action=jnp.zeros((max_steps,), jnp.int32),
-            next_obs=jnp.zeros((max_steps, obs_dim), jnp.float32),
-            valid=jnp.zeros((max_steps,), bool),
+            obs=jnp.zeros((capacity, obs_dim), jnp.float32),
+            action=jnp.zeros((capacity,), jnp.int32),
+            next_obs=jnp.zeros((capacity, obs_dim), jnp.float32),
+            valid=jnp.zeros((capacity,), bool),
         )
 
 
@@ -85,10 +87,11 @@ def adaptive_episode(
     """Run the first episode on instance ``params``; return its record and the final adapt state."""
     T = env.max_steps
     blocks, remaining = schedule_blocks(T, update_every, max_updates)
+    capacity = max(1, blocks * update_every)
     reset_key, block_key, tail_key = jax.random.split(key, 3)
     obs0, env_state0 = env.reset(reset_key, params)
 
-    def env_step(carry, step_key):
+    def step(carry, step_key, record: bool):
         obs, env_state, done, t, seen, astate = carry
         act_key, env_key = jax.random.split(step_key)
         action = act(astate, act_key, obs)
@@ -96,12 +99,13 @@ def adaptive_episode(
             env_key, env_state, action, params
         )
         valid = ~done
-        seen = SeenTransitions(
-            obs=seen.obs.at[t].set(jnp.where(valid, obs, seen.obs[t])),
-            action=seen.action.at[t].set(jnp.where(valid, action, seen.action[t])),
-            next_obs=seen.next_obs.at[t].set(jnp.where(valid, next_obs, seen.next_obs[t])),
-            valid=seen.valid.at[t].set(valid & ~info["fault"]),
-        )
+        if record:
+            seen = SeenTransitions(
+                obs=seen.obs.at[t].set(jnp.where(valid, obs, seen.obs[t])),
+                action=seen.action.at[t].set(jnp.where(valid, action, seen.action[t])),
+                next_obs=seen.next_obs.at[t].set(jnp.where(valid, next_obs, seen.next_obs[t])),
+                valid=seen.valid.at[t].set(valid & ~info["fault"]),
+            )
         keep = lambda new, old: jnp.where(done, old, new)  # noqa: E731
         new_carry = (
             keep(next_obs, obs),
@@ -116,9 +120,15 @@ def adaptive_episode(
         )
         return new_carry, record
 
+    def record_step(carry, step_key):
+        return step(carry, step_key, record=True)
+
+    def tail_step(carry, step_key):
+        return step(carry, step_key, record=False)
+
     def block(carry, bkey):
         steps_key, adapt_key = jax.random.split(bkey)
-        carry, records = jax.lax.scan(env_step, carry, jax.random.split(steps_key, update_every))
+        carry, records = jax.lax.scan(record_step, carry, jax.random.split(steps_key, update_every))
         obs, env_state, done, t, seen, astate = carry
         astate = adapt(astate, adapt_key, seen)
         return (obs, env_state, done, t, seen, astate), records
@@ -128,7 +138,7 @@ def adaptive_episode(
         env_state0,
         jnp.asarray(False),
         jnp.asarray(0, jnp.int32),
-        SeenTransitions.empty(T, env.obs_dim),
+        SeenTransitions.empty(capacity, env.obs_dim),
         adapt_state,
     )
     records = []
@@ -138,7 +148,7 @@ def adaptive_episode(
             jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), block_records)
         )
     if remaining > 0:
-        carry, tail_records = jax.lax.scan(env_step, carry, jax.random.split(tail_key, remaining))
+        carry, tail_records = jax.lax.scan(tail_step, carry, jax.random.split(tail_key, remaining))
         records.append(tail_records)
     result = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=0), *records)
     return result, carry[-1]
