@@ -21,6 +21,7 @@ devices.
 
 from __future__ import annotations
 
+import argparse
 import math
 import os
 from collections.abc import Callable, Mapping
@@ -71,9 +72,7 @@ def distributed_settings(
         if process_id is not None and process_id < 0:
             raise ValueError(f"process_id must be >= 0, got {process_id}")
         if None not in (num_processes, process_id) and process_id >= num_processes:
-            raise ValueError(
-                f"process_id must be in [0, {num_processes - 1}], got {process_id}"
-            )
+            raise ValueError(f"process_id must be in [0, {num_processes - 1}], got {process_id}")
         return given
     for var in ("SLURM_NTASKS", "OMPI_COMM_WORLD_SIZE"):
         if _int_setting(var, None, env.get(var)) not in (None, 0, 1):
@@ -119,6 +118,36 @@ def initialize(
     return True
 
 
+def add_cli_flags(parser: argparse.ArgumentParser) -> None:
+    """Add ``--coordinator``, ``--num-processes``, ``--process-id`` (JAX's standard settings)."""
+    parser.add_argument(
+        "--coordinator",
+        default=None,
+        help=f"HOST:PORT of process 0's coordinator (multi-host; default ${ENV_COORDINATOR})",
+    )
+    parser.add_argument(
+        "--num-processes",
+        type=int,
+        default=None,
+        help=f"number of processes of a multi-host run (default ${ENV_NUM_PROCESSES})",
+    )
+    parser.add_argument(
+        "--process-id",
+        type=int,
+        default=None,
+        help=f"this process's index in [0, num-processes) (default ${ENV_PROCESS_ID})",
+    )
+
+
+def initialize_from_argv(argv: list[str]) -> bool:
+    """:func:`initialize` from the ``--coordinator/--num-processes/--process-id`` in ``argv``
+    (other arguments are ignored), falling back to the environment."""
+    parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    add_cli_flags(parser)
+    known, _ = parser.parse_known_args(argv)
+    return initialize(known.coordinator, known.num_processes, known.process_id)
+
+
 def is_primary() -> bool:
     """True on process 0, the one that writes results and artifacts."""
     return jax.process_index() == 0
@@ -138,7 +167,7 @@ def instance_sharding(mesh: Mesh) -> NamedSharding:
 def padded_size(n: int, mesh: Mesh) -> int:
     """``n`` rounded up to a multiple of the mesh's device count."""
     d = mesh.devices.size
-    return int(math.ceil(n / d) * d) if n > 0 else d
+    return int(math.ceil(n / d) * d)
 
 
 def leading_size(tree: PyTree) -> int:
@@ -208,3 +237,44 @@ def jit_instances(fn: Callable[..., Any], mesh: Mesh | None) -> Callable[..., An
 
 def _is_key(x: Any) -> bool:
     return hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+class PrimaryWritesCache:
+    """A :class:`dpt_jax.artifacts.StageCache` for multi-process runs: process 0 alone reads and
+    writes checkpoints and broadcasts what it loaded, so every process makes the same
+    load-or-compute decision (and takes part in the same collectives) without a shared disk."""
+
+    def __init__(self, cache: Any):
+        self.cache = cache
+
+    def run(
+        self,
+        name: str,
+        config: Any,
+        compute: Callable[[], PyTree],
+        template: Callable[[], PyTree],
+    ) -> PyTree:
+        """Like ``StageCache.run``: load (on process 0, then broadcast) or compute everywhere."""
+        from jax.experimental import multihost_utils
+
+        from dpt_jax.artifacts import ArtifactError, load
+
+        loaded = None
+        if is_primary() and self.cache.has(name, config):
+            path = self.cache.path(name, config)
+            try:
+                loaded = load(path, template(), config)
+                self.cache.on_event(f"{name}: loaded checkpoint {path.name}")
+            except ArtifactError as err:
+                self.cache.on_event(f"{name}: {err}; retraining")
+        hit = multihost_utils.broadcast_one_to_all(np.int32(loaded is not None))
+        if int(hit):
+            zeros = jax.tree_util.tree_map(lambda t: np.zeros(t.shape, t.dtype), template())
+            tree = multihost_utils.broadcast_one_to_all(loaded if is_primary() else zeros)
+            return jax.tree_util.tree_map(jnp.asarray, tree)
+        out = compute()
+        if is_primary():
+            from dpt_jax.artifacts import save
+
+            save(self.cache.path(name, config), out, config)
+        return out

@@ -4,7 +4,8 @@ Each domain module (``experiments.hiv``, ``.acrobot``, ``.navigation``) supplies
 :class:`ExperimentSpec`; :func:`main` does the rest:
 
     python -m experiments.hiv [--quick] [--out DIR] [--seed N] [--runs N]
-                              [--num-test N | --test-instances FILE]
+                              [--num-test N | --test-instances FILE] [--shard]
+                              [--coordinator HOST:PORT --num-processes N --process-id I]
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from dpt_jax import distributed
 from dpt_jax.artifacts import ArtifactError, StageCache, atomic_write_json
 from dpt_jax.envs.core import index_tree
 from dpt_jax.transfer import methods
@@ -104,6 +106,12 @@ def build_parser(spec: ExperimentSpec) -> argparse.ArgumentParser:
         help="JSON file of test instances; reuses trained artifacts in --out",
     )
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    p.add_argument(
+        "--shard",
+        action="store_true",
+        help="shard the instance axis over all devices (implied with several processes)",
+    )
+    distributed.add_cli_flags(p)
     return p
 
 
@@ -185,6 +193,30 @@ def _time_episodes(
     return compile_s, returns, seconds, rewards, faults, paths
 
 
+def _time_episodes_sharded(
+    fn: methods.EpisodeFn, keys: jax.Array, domain: Domain, runs: int, mesh: Any
+) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray, list]:
+    """:func:`_time_episodes` with all (instance, run) episodes in one vmapped call sharded over
+    ``mesh``; each episode's seconds are the call's wall time divided by the episode count."""
+    n, T = domain.num_test, domain.env.max_steps
+    params = jax.tree_util.tree_map(
+        lambda x: np.repeat(np.asarray(x), runs, axis=0), domain.test_params
+    )
+    placed, total = distributed.pad_and_shard((keys.reshape(n * runs), params), mesh)
+    t0 = time.perf_counter()
+    compiled = jax.jit(jax.vmap(fn)).lower(*placed).compile()
+    compile_s = time.perf_counter() - t0
+    t = time.perf_counter()
+    res = distributed.to_host(jax.block_until_ready(compiled(*placed)), total)
+    seconds = np.full((n, runs), (time.perf_counter() - t) / total)
+    valid = res.valid.reshape(n, runs, T)
+    rewards = np.where(valid, res.reward.reshape(n, runs, T), 0.0)
+    faults = res.fault.reshape(n, runs, T).any(axis=-1)
+    first = jax.tree_util.tree_map(lambda x: x.reshape((n, runs) + x.shape[1:])[:, 0], res)
+    paths = [_path(jax.tree_util.tree_map(lambda x, i=i: x[i], first)) for i in range(n)]
+    return compile_s, rewards.sum(axis=-1), seconds, rewards, faults, paths
+
+
 def _path(res) -> list[list[float]] | None:
     """The visited observations of one episode, kept only for 2-D observations (navigation)."""
     obs = np.asarray(res.obs)
@@ -196,6 +228,12 @@ def _path(res) -> list[list[float]] | None:
 def run_experiment(spec: ExperimentSpec, argv: list[str] | None = None) -> dict[str, Any]:
     """Parse ``argv``, run the whole pipeline, write the outputs, and return results.json's dict."""
     args, instances = parse_args(spec, argv)
+    try:
+        distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+    except (ValueError, RuntimeError) as err:
+        raise CLIError(str(err)) from err
+    mesh = distributed.make_mesh() if args.shard or jax.process_count() > 1 else None
+    primary = distributed.is_primary()
     config = spec.config(args.quick)
     if args.runs is not None:
         config = config.replace(num_runs=args.runs)
@@ -203,16 +241,19 @@ def run_experiment(spec: ExperimentSpec, argv: list[str] | None = None) -> dict[
         config = config.replace(num_runs=2)
     domain = spec.build_domain(args.num_test, instances)
     out: Path = args.out
-    out.mkdir(parents=True, exist_ok=True)
-    progress = _progress_factory(not args.no_progress)
-    log = lambda msg: print(f"[{spec.name}] {msg}", flush=True)  # noqa: E731
+    if primary:
+        out.mkdir(parents=True, exist_ok=True)
+    progress = _progress_factory(not args.no_progress and primary)
+    log = lambda msg: primary and print(f"[{spec.name}] {msg}", flush=True)  # noqa: E731
     cache = StageCache(out / "artifacts", on_event=log)
+    if jax.process_count() > 1:
+        cache = distributed.PrimaryWritesCache(cache)
     key = jax.random.key(args.seed)
     batch_key, oracle_key, test_key = jax.random.split(key, 3)
     started = time.perf_counter()
 
     log(f"batch phase: {domain.num_train} training instances ({', '.join(domain.train_names)})")
-    art = train_batch(domain, batch_key, config, cache, progress)
+    art = train_batch(domain, batch_key, config, cache, progress, mesh)
     batch_s = time.perf_counter() - started
 
     log(f"oracle: DDQN on each of {domain.num_test} test instances with the batch budget")
@@ -226,7 +267,7 @@ def run_experiment(spec: ExperimentSpec, argv: list[str] | None = None) -> dict[
         "oracle",
         oracle_cfg,
         lambda: train_experts(
-            domain, oracle_key, domain.test_params, config.ddqn, 1, progress, "oracle"
+            domain, oracle_key, domain.test_params, config.ddqn, 1, progress, "oracle", mesh
         ),
         lambda: expert_stage_template(domain, domain.test_params, config.ddqn, 1),
     )
@@ -247,7 +288,12 @@ def run_experiment(spec: ExperimentSpec, argv: list[str] | None = None) -> dict[
     }
     for name in ("DPT", "PCA", "random", "HiP-MDP"):
         log(f"test phase: {name}, {domain.num_test} instance(s) x {runs} run(s)")
-        results[name] = _method_entry(*_time_episodes(method_fns[name], keys, domain, runs))
+        timed = (
+            _time_episodes(method_fns[name], keys, domain, runs)
+            if mesh is None
+            else _time_episodes_sharded(method_fns[name], keys, domain, runs, mesh)
+        )
+        results[name] = _method_entry(*timed)
     log("test phase: oracle")
     entry = _oracle_entry(oracle_fns, keys, domain, runs, oracle)
     results["oracle"] = entry
@@ -260,6 +306,8 @@ def run_experiment(spec: ExperimentSpec, argv: list[str] | None = None) -> dict[
         "config": dataclasses.asdict(config),
         "versions": versions(),
         "devices": [str(d) for d in jax.devices()],
+        "process_count": jax.process_count(),
+        "sharded": mesh is not None,
         "test_instances": _instance_docs(domain),
         "train_instances": list(domain.train_names),
         "methods": {m: results[m] for m in METHODS},
@@ -269,6 +317,8 @@ def run_experiment(spec: ExperimentSpec, argv: list[str] | None = None) -> dict[
         "total_s": time.perf_counter() - started,
         "units": "raw environment returns (sum of per-step rewards of the first episode)",
     }
+    if not primary:
+        return doc
     atomic_write_json(out / "results.json", doc)
     from experiments import report
 
