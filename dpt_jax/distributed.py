@@ -228,13 +228,6 @@ def to_host(tree: PyTree, n: int | None = None) -> PyTree:
     return jax.tree_util.tree_map(fetch, tree)
 
 
-def jit_instances(fn: Callable[..., Any], mesh: Mesh | None) -> Callable[..., Any]:
-    """``jax.jit(fn)``; with a mesh, outputs keep their leading axis sharded over it."""
-    if mesh is None:
-        return jax.jit(fn)
-    return jax.jit(fn, out_shardings=instance_sharding(mesh))
-
-
 def _is_key(x: Any) -> bool:
     return hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
 
