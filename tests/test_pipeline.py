@@ -91,7 +91,14 @@ def test_navigation_quick_end_to_end_and_resume(tmp_path, monkeypatch, capsys):
     assert again["methods"]["oracle"]["returns"] == doc["methods"]["oracle"]["returns"]
 
 
-@pytest.mark.parametrize("spec,domain", [(hiv_exp.SPEC, "hiv"), (acrobot_exp.SPEC, "acrobot")])
+@pytest.mark.parametrize(
+    "spec,domain",
+    [
+        (hiv_exp.SPEC, "hiv"),
+        # Same code paths as navigation and HIV; deselected by default to keep the suite short.
+        pytest.param(acrobot_exp.SPEC, "acrobot", marks=pytest.mark.slow),
+    ],
+)
 def test_quick_end_to_end(tmp_path, spec, domain):
     out = tmp_path / domain
     doc = run_experiment(
