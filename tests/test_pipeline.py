@@ -216,6 +216,13 @@ def test_dpt_latent_inference_finds_the_right_class():
         )
         dists = np.linalg.norm(w - np.asarray(wb)[None], axis=1)
         assert dists[cls] < dists[1 - cls], (cls, dists)
+        # Multi-start from the training latents: lands at least as near its own class.
+        wb_ms = bnn.infer_latent(
+            jax.random.key(3), cfg, state, roll.obs[0], roll.action[0], roll.next_obs[0],
+            roll.valid[0], bnn.latent_mean(state), 200, candidates=state.latents,
+        )
+        dists_ms = np.linalg.norm(w - np.asarray(wb_ms)[None], axis=1)
+        assert dists_ms[cls] < dists_ms[1 - cls], (cls, dists_ms)
 
 
 def test_transfer_config_validation():

@@ -85,6 +85,8 @@ class BNNConfig:
     """Initial log of the output noise variance (standardized target units)."""
     infer_num_samples: int | None = None
     """K of infer_latent (fixed samples for all its steps); None uses num_samples."""
+    infer_learning_rate: float | None = None
+    """Adam step size of infer_latent; None uses latent_learning_rate."""
     posterior_steps: int = 100
     """Posterior minibatch steps per alternation (latents fixed)."""
     latent_steps: int = 50
@@ -110,6 +112,8 @@ class BNNConfig:
         check_range("init_log_noise_var", self.init_log_noise_var, -20.0, 20.0)
         if self.infer_num_samples is not None:
             check_int("infer_num_samples", self.infer_num_samples, 1)
+        if self.infer_learning_rate is not None:
+            check_range("infer_learning_rate", self.infer_learning_rate, 0.0, low_inclusive=False)
         check_int("posterior_steps", self.posterior_steps, 0)
         check_int("latent_steps", self.latent_steps, 0)
         check_int("num_alternations", self.num_alternations, 1)
@@ -564,8 +568,14 @@ def infer_latent(
     w0: jax.Array,
     num_steps: int,
     num_samples: int | None = None,
+    candidates: jax.Array | None = None,
 ) -> jax.Array:
     """Fit one ``w_b`` to ``M`` transitions (posterior fixed) by full-batch Adam from ``w0``.
+
+    With ``candidates`` (``(C, latent_dim)``, e.g. the training latents), the fit starts from
+    whichever of ``w0`` and the candidates has the lowest objective (a multi-start for this
+    non-convex fit: a short Adam run from the mean of the training latents can stall between
+    instances whose dynamics differ sharply).
 
     ``obs``/``next_obs`` ``(M, d)``, ``action`` ``(M,)``, ``valid`` ``(M,)``: fixed shapes, so one
     compile serves any number of real rows. The K weight samples (``num_samples``, else
@@ -597,7 +607,7 @@ def infer_latent(
         rows = (jax.nn.logsumexp(a * (ll - lf[:, None]), axis=0) - math.log(k)) / a
         return -jnp.sum(rows * mask)
 
-    opt = optax.adam(config.latent_learning_rate)
+    opt = optax.adam(config.infer_learning_rate or config.latent_learning_rate)
 
     def step(carry, _):
         w, opt_state = carry
@@ -606,7 +616,11 @@ def infer_latent(
         return (optax.apply_updates(w, updates), opt_state), None
 
     w0 = jnp.asarray(w0, jnp.float32)
-    (w, _), _ = jax.lax.scan(step, (w0, opt.init(w0)), None, length=num_steps)
+    start = w0
+    if candidates is not None:
+        starts = jnp.concatenate([w0[None], jnp.asarray(candidates, jnp.float32)], axis=0)
+        start = starts[jnp.argmin(jax.vmap(objective)(starts))]
+    (w, _), _ = jax.lax.scan(step, (start, opt.init(start)), None, length=num_steps)
     return jnp.where(jnp.any(valid), w, w0)
 
 

@@ -36,6 +36,8 @@ class TransferConfig:
     """Test phase: exploration rate of DPT, HiP-MDP and PCA while acting."""
     infer_steps: int = 100
     """Gradient steps of each w_b re-fit (posterior fixed)."""
+    infer_multistart: bool = True
+    """Start each w_b re-fit from the best-fitting of the current w_b and the training w_n."""
     hipmdp_ddqn: DDQNConfig = DDQNConfig(num_episodes=50)
     """HiP-MDP baseline: its DDQN; ``num_episodes`` simulated BNN episodes after each w_b update."""
     hipmdp_model_samples: int = 10
@@ -52,6 +54,8 @@ class TransferConfig:
         check_int("max_updates", self.max_updates, 0)
         check_range("test_epsilon", self.test_epsilon, 0.0, 1.0)
         check_int("infer_steps", self.infer_steps, 1)
+        if not isinstance(self.infer_multistart, bool):
+            raise ValueError(f"infer_multistart must be a bool, got {self.infer_multistart!r}")
         check_int("hipmdp_model_samples", self.hipmdp_model_samples, 1)
         check_int("num_runs", self.num_runs, 1)
 

@@ -5,8 +5,9 @@ instance (vmappable over keys and instances; jit it once and call it for every r
 methods share the schedule of :func:`dpt_jax.transfer.episode.adaptive_episode`.
 
 - DPT: ``w_b`` starts at the mean of the training ``w_n``; act with ``pi(s, w_b)``; every
-  ``update_every`` transitions re-fit ``w_b`` (posterior fixed, warm-started from the current
-  ``w_b``).
+  ``update_every`` transitions re-fit ``w_b`` (posterior fixed), starting from the current ``w_b``
+  or, with ``infer_multistart``, from whichever of it and the training ``w_n`` fits the
+  transitions best.
 - HiP-MDP: the same ``w_b`` updates; before the first action and after each update, train a DDQN
   (warm-started, ``hipmdp_ddqn.num_episodes`` simulated BNN episodes) and act with it greedily.
 - PCA: after each block, ``psi_b`` from the transitions so far, ``w_PCA = project(psi_b)``; act with
@@ -42,6 +43,14 @@ def _from_trajectory(traj) -> EpisodeResult:
         obs=traj.obs,
         valid=traj.valid,
         fault=traj.fault & traj.valid,
+    )
+
+
+def _refit_latent(key, cfg: TransferConfig, bnn_state, seen, w) -> jax.Array:
+    """One w_b re-fit on the transitions seen so far (posterior fixed), warm-started at ``w``."""
+    return bnn.infer_latent(
+        key, cfg.bnn, bnn_state, seen.obs, seen.action, seen.next_obs, seen.valid, w,
+        cfg.infer_steps, candidates=bnn_state.latents if cfg.infer_multistart else None,
     )
 
 

@@ -15,6 +15,7 @@ stage (see :mod:`dpt_jax.artifacts`).
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from typing import Any
@@ -343,7 +344,7 @@ def train_batch(
         ),
     )
     _check_faults("batch training", experts.faults, domain.train_names)
-    bnn_cfg = {"experts": config_key(experts_cfg), "bnn": config.bnn}
+    bnn_cfg = {"experts": config_key(experts_cfg), "bnn": bnn_training_fields(config.bnn)}
     bnn_state = cache.run(
         "bnn",
         bnn_cfg,
@@ -419,6 +420,13 @@ def train_batch(
     return BatchArtifacts(
         experts=experts, bnn_state=bnn_state, distill=distill_stage, pca=pca_stage
     )
+
+
+def bnn_training_fields(config: bnn.BNNConfig) -> dict[str, Any]:
+    """The BNN settings the batch fit depends on (test-time ``infer_*`` settings left out), so
+    changing how ``w_b`` is inferred never retrains the model."""
+    fields = dataclasses.asdict(config)
+    return {k: v for k, v in fields.items() if not k.startswith("infer_")}
 
 
 def _sds(shape: tuple[int, ...], dtype: Any = jnp.float32) -> jax.ShapeDtypeStruct:
