@@ -62,17 +62,7 @@ def make_dpt(env: Environment, art: BatchArtifacts, cfg: TransferConfig) -> Epis
         return epsilon_greedy(key, policy.act(pol, obs, w), cfg.test_epsilon, env.num_actions)
 
     def adapt(w, key, seen):
-        return bnn.infer_latent(
-            key,
-            cfg.bnn,
-            bnn_state,
-            seen.obs,
-            seen.action,
-            seen.next_obs,
-            seen.valid,
-            w,
-            cfg.infer_steps,
-        )
+        return _refit_latent(key, cfg, bnn_state, seen, w)
 
     def episode(key, params):
         w0 = bnn.latent_mean(bnn_state)
@@ -132,17 +122,7 @@ def make_hipmdp(
     def adapt(astate, key, seen):
         w, q_state = astate
         infer_key, plan_key = jax.random.split(key)
-        w = bnn.infer_latent(
-            infer_key,
-            cfg.bnn,
-            bnn_state,
-            seen.obs,
-            seen.action,
-            seen.next_obs,
-            seen.valid,
-            w,
-            cfg.infer_steps,
-        )
+        w = _refit_latent(infer_key, cfg, bnn_state, seen, w)
         return w, plan(q_state, plan_key, w)
 
     def episode(key, params):
