@@ -16,7 +16,9 @@ import pytest
 
 from dpt_jax.envs.core import batch_rollout
 from dpt_jax.learn import bnn
-from dpt_jax.transfer import training
+from dpt_jax.transfer import methods, training
+from dpt_jax.transfer.config import TransferConfig
+from dpt_jax.transfer.episode import SeenTransitions
 from dpt_jax.transfer.families import navigation_domain, parse_instances
 from experiments import acrobot as acrobot_exp
 from experiments import hiv as hiv_exp
@@ -223,11 +225,20 @@ def test_dpt_latent_inference_finds_the_right_class():
         )
         dists_ms = np.linalg.norm(w - np.asarray(wb_ms)[None], axis=1)
         assert dists_ms[cls] < dists_ms[1 - cls], (cls, dists_ms)
+        # The test-phase re-fit honours TransferConfig.infer_multistart.
+        seen = SeenTransitions(
+            obs=roll.obs[0], action=roll.action[0], next_obs=roll.next_obs[0], valid=roll.valid[0]
+        )
+        tcfg = TransferConfig(bnn=cfg, infer_steps=200)
+        for flag, ref in ((True, wb_ms), (False, wb)):
+            got = methods._refit_latent(
+                jax.random.key(3), tcfg.replace(infer_multistart=flag), state, seen,
+                bnn.latent_mean(state),
+            )
+            np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-5, atol=1e-6)
 
 
 def test_transfer_config_validation():
-    from dpt_jax.transfer.config import TransferConfig
-
     with pytest.raises(ValueError, match="update_every"):
         TransferConfig(update_every=0)
     with pytest.raises(ValueError, match="test_epsilon"):
