@@ -92,6 +92,12 @@ def test_navigation_quick_end_to_end_and_resume(tmp_path, monkeypatch, capsys):
     assert again["methods"]["DPT"]["returns"] == doc["methods"]["DPT"]["returns"]
     assert again["methods"]["oracle"]["returns"] == doc["methods"]["oracle"]["returns"]
 
+    # Another seed: other numbers.
+    other = run_experiment(nav_exp.SPEC, [*argv, "--seed", "1"])
+    assert other["seed"] == 1
+    assert other["methods"]["random"]["returns"] != doc["methods"]["random"]["returns"]
+    assert other["experts"] != doc["experts"]
+
 
 @pytest.mark.parametrize(
     "spec,domain",
