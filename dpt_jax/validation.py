@@ -23,6 +23,18 @@ def is_concrete(value: Any) -> bool:
     )
 
 
+def as_numbers(value: Any) -> np.ndarray | None:
+    """``value`` as a float64 array, or ``None`` for tracers and non-numeric placeholders
+    (so validation in a pytree's constructor is skipped under ``jit``, ``vmap`` and tree ops)."""
+    if not is_concrete(value):
+        return None
+    try:
+        arr = np.asarray(value)
+    except (TypeError, ValueError):
+        return None
+    return arr.astype(np.float64) if arr.dtype.kind in "biuf" else None
+
+
 def check_finite(name: str, value: Any) -> None:
     """Raise if any element of ``value`` is NaN or infinite."""
     if not is_concrete(value):

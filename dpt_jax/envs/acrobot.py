@@ -32,7 +32,7 @@ from flax import struct
 from dpt_jax.envs.core import Environment
 from dpt_jax.envs.integrate import rk4_step
 from dpt_jax.envs.presets import load_presets
-from dpt_jax.validation import is_concrete
+from dpt_jax.validation import as_numbers
 
 DT = 0.2
 """Seconds per decision (one RK4 step)."""
@@ -51,17 +51,6 @@ MIN_DELTA = -0.5
 PARAM_NAMES = ("link_mass_1", "link_mass_2", "link_length_1", "link_length_2")
 
 
-def _as_numbers(value: Any) -> np.ndarray | None:
-    """``value`` as a float64 array, or ``None`` for tracers and non-numeric placeholders."""
-    if not is_concrete(value):
-        return None
-    try:
-        arr = np.asarray(value)
-    except (TypeError, ValueError):
-        return None
-    return arr.astype(np.float64) if arr.dtype.kind in "biuf" else None
-
-
 @struct.dataclass
 class AcrobotParams:
     """One Acrobot instance's hidden parameters (SI units); leaves may carry a batch axis."""
@@ -77,7 +66,7 @@ class AcrobotParams:
 
     def __post_init__(self) -> None:
         for name in PARAM_NAMES:
-            arr = _as_numbers(getattr(self, name))
+            arr = as_numbers(getattr(self, name))
             if arr is None:
                 continue
             if not (np.all(np.isfinite(arr)) and np.all(arr > 0)):

@@ -62,7 +62,7 @@ from flax import struct
 from dpt_jax.envs.core import Environment
 from dpt_jax.envs.integrate import rk4_compensated
 from dpt_jax.envs.presets import load_presets
-from dpt_jax.validation import is_concrete
+from dpt_jax.validation import as_numbers
 
 DECISION_DAYS = 5.0
 """Days per decision."""
@@ -88,17 +88,6 @@ HEALTHY = jnp.asarray([967839.0, 621.0, 76.0, 6.0, 415.0, 353108.0], dtype=jnp.f
 """The healthy steady state."""
 ACTIONS = jnp.asarray([[0.0, 0.0], [0.7, 0.0], [0.0, 0.3], [0.7, 0.3]], dtype=jnp.float32)
 """``(eps1, eps2)`` of each action, Ernst's order."""
-
-
-def _as_numbers(value: Any) -> np.ndarray | None:
-    """``value`` as a float64 array, or ``None`` for tracers and non-numeric placeholders."""
-    if not is_concrete(value):
-        return None
-    try:
-        arr = np.asarray(value)
-    except (TypeError, ValueError):
-        return None
-    return arr.astype(np.float64) if arr.dtype.kind in "biuf" else None
 
 
 @struct.dataclass
@@ -148,7 +137,7 @@ class HIVParams:
 
     def __post_init__(self) -> None:
         for name in PARAM_NAMES:
-            arr = _as_numbers(getattr(self, name))
+            arr = as_numbers(getattr(self, name))
             if arr is None:
                 continue
             if not (np.all(np.isfinite(arr)) and np.all(arr > 0)):

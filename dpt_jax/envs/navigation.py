@@ -33,7 +33,7 @@ import numpy as np
 from flax import struct
 
 from dpt_jax.envs.core import Environment
-from dpt_jax.validation import is_concrete
+from dpt_jax.validation import as_numbers
 
 STEP = 0.3
 """Length of a move (and the drift's scale factor)."""
@@ -60,17 +60,6 @@ _MOVES = np.array(
 _DRIFT_DIRS = np.array([[-1.0, 0.0], [0.0, -1.0]], dtype=np.float32)
 
 
-def _as_numbers(value: Any) -> np.ndarray | None:
-    """``value`` as a float64 array, or ``None`` for tracers and non-numeric placeholders."""
-    if not is_concrete(value):
-        return None
-    try:
-        arr = np.asarray(value)
-    except (TypeError, ValueError):
-        return None
-    return arr.astype(np.float64) if arr.dtype.kind in "biuf" else None
-
-
 @struct.dataclass
 class NavParams:
     """One navigation instance's hidden parameters; leaves may carry a batch axis."""
@@ -81,10 +70,10 @@ class NavParams:
     """Drift strength, finite and >= 0."""
 
     def __post_init__(self) -> None:
-        theta = _as_numbers(self.theta)
+        theta = as_numbers(self.theta)
         if theta is not None and not np.all((theta == 0) | (theta == 1)):
             raise ValueError(f"theta must be 0 or 1, got {self.theta!r}")
-        beta = _as_numbers(self.beta)
+        beta = as_numbers(self.beta)
         if beta is not None and not (np.all(np.isfinite(beta)) and np.all(beta >= 0)):
             raise ValueError(f"beta must be finite and >= 0, got {self.beta!r}")
 
