@@ -81,3 +81,30 @@ def check_choice(name: str, value: Any, choices: tuple) -> None:
     """Raise unless ``value`` is one of ``choices``."""
     if value not in choices:
         raise ValueError(f"{name} must be one of {choices}, got {value!r}")
+
+
+def check_positive_fields(obj: Any, names: tuple[str, ...]) -> None:
+    """Raise unless every concrete field ``names`` of ``obj`` is finite and > 0 (tracers pass)."""
+    for name in names:
+        arr = as_numbers(getattr(obj, name))
+        if arr is not None and not (np.all(np.isfinite(arr)) and np.all(arr > 0)):
+            raise ValueError(f"{name} must be positive and finite, got {getattr(obj, name)!r}")
+
+
+def perturbed_fields(obj: Any, names: tuple[str, ...], deltas: Any) -> dict[str, Any]:
+    """``{name: value * (1 + delta)}`` for a mapping of fractional perturbations ``deltas``.
+
+    Raises naming the field for an unknown name, a non-number, a non-finite delta or delta <= -1.
+    """
+    updates = {}
+    for name, delta in deltas.items():
+        if name not in names:
+            raise ValueError(f"unknown parameter {name!r}; expected one of {names}")
+        try:
+            d = float(delta)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"delta for {name} must be a number, got {delta!r}") from err
+        if not np.isfinite(d) or d <= -1.0:
+            raise ValueError(f"delta for {name} must be finite and > -1, got {delta!r}")
+        updates[name] = getattr(obj, name) * (1.0 + d)
+    return updates

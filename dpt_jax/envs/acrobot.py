@@ -32,7 +32,7 @@ from flax import struct
 from dpt_jax.envs.core import Environment
 from dpt_jax.envs.integrate import rk4_step
 from dpt_jax.envs.presets import load_presets
-from dpt_jax.validation import as_numbers
+from dpt_jax.validation import check_positive_fields, perturbed_fields
 
 DT = 0.2
 """Seconds per decision (one RK4 step)."""
@@ -65,24 +65,11 @@ class AcrobotParams:
     """Length of the lower link [m], > 0."""
 
     def __post_init__(self) -> None:
-        for name in PARAM_NAMES:
-            arr = as_numbers(getattr(self, name))
-            if arr is None:
-                continue
-            if not (np.all(np.isfinite(arr)) and np.all(arr > 0)):
-                raise ValueError(f"{name} must be positive and finite, got {getattr(self, name)!r}")
+        check_positive_fields(self, PARAM_NAMES)
 
     def perturb(self, deltas: Mapping[str, float]) -> AcrobotParams:
         """A copy with each named constant multiplied by ``1 + delta``."""
-        updates = {}
-        for name, delta in deltas.items():
-            if name not in PARAM_NAMES:
-                raise ValueError(f"unknown parameter {name!r}; expected one of {PARAM_NAMES}")
-            d = float(delta)
-            if not np.isfinite(d) or d <= -1.0:
-                raise ValueError(f"delta for {name} must be finite and > -1, got {delta!r}")
-            updates[name] = getattr(self, name) * (1.0 + d)
-        return self.replace(**updates)
+        return self.replace(**perturbed_fields(self, PARAM_NAMES, deltas))
 
 
 @struct.dataclass

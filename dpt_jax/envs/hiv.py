@@ -62,7 +62,7 @@ from flax import struct
 from dpt_jax.envs.core import Environment
 from dpt_jax.envs.integrate import rk4_compensated
 from dpt_jax.envs.presets import load_presets
-from dpt_jax.validation import as_numbers
+from dpt_jax.validation import as_numbers, check_positive_fields, perturbed_fields
 
 DECISION_DAYS = 5.0
 """Days per decision."""
@@ -136,29 +136,14 @@ class HIVParams:
     """Natural death rate of E [1/day], > 0."""
 
     def __post_init__(self) -> None:
-        for name in PARAM_NAMES:
-            arr = as_numbers(getattr(self, name))
-            if arr is None:
-                continue
-            if not (np.all(np.isfinite(arr)) and np.all(arr > 0)):
-                raise ValueError(f"{name} must be positive and finite, got {getattr(self, name)!r}")
-            if name == "f" and np.any(arr > MAX_F):
-                raise ValueError(f"f must be in (0, 1], got {self.f!r}")
+        check_positive_fields(self, PARAM_NAMES)
+        f = as_numbers(self.f)
+        if f is not None and np.any(f > MAX_F):
+            raise ValueError(f"f must be in (0, 1], got {self.f!r}")
 
     def perturb(self, deltas: Mapping[str, float]) -> HIVParams:
         """A copy with each named constant multiplied by ``1 + delta`` (any of the 20 names)."""
-        updates = {}
-        for name, delta in deltas.items():
-            if name not in PARAM_NAMES:
-                raise ValueError(f"unknown parameter {name!r}; expected one of {PARAM_NAMES}")
-            try:
-                d = float(delta)
-            except (TypeError, ValueError) as err:
-                raise ValueError(f"delta for {name} must be a number, got {delta!r}") from err
-            if not np.isfinite(d) or d <= -1.0:
-                raise ValueError(f"delta for {name} must be finite and > -1, got {delta!r}")
-            updates[name] = getattr(self, name) * (1.0 + d)
-        return self.replace(**updates)
+        return self.replace(**perturbed_fields(self, PARAM_NAMES, deltas))
 
 
 @struct.dataclass
