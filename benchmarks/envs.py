@@ -20,7 +20,6 @@ import json
 import os
 import platform
 import time
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +29,7 @@ import numpy as np
 
 from dpt_jax.envs import acrobot, hiv
 from dpt_jax.envs.core import Environment
+from experiments.runner import versions
 
 DEFAULT_OUT = Path("runs/benchmarks/envs.json")
 
@@ -152,16 +152,6 @@ def bench_acrobot_gym(num_decisions: int) -> dict[str, float]:
     }
 
 
-def _versions() -> dict[str, str]:
-    out = {"python": platform.python_version()}
-    for pkg in ("jax", "jaxlib", "flax", "numpy", "scipy", "gymnasium"):
-        try:
-            out[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            out[pkg] = "absent"
-    return out
-
-
 def run(quick: bool, sizes: tuple[int, ...] = (1, 100, 1000)) -> dict[str, Any]:
     """All measurements as a JSON-ready dict (``sizes``: numbers of vmapped instances)."""
     hiv_steps = 10 if quick else 50
@@ -201,7 +191,7 @@ def run(quick: bool, sizes: tuple[int, ...] = (1, 100, 1000)) -> dict[str, Any]:
             "jax_backend": jax.default_backend(),
             "jax_devices": [str(d) for d in jax.devices()],
         },
-        "versions": _versions(),
+        "versions": versions(extra=("scipy",)),
         "settings": {
             "sizes": list(sizes),
             "hiv_substeps_per_decision": hiv.NUM_SUBSTEPS,

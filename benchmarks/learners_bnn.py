@@ -11,12 +11,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
+from benchmarks.timing import compile_and_time
 from dpt_jax.learn import bnn
 
 OBS_DIM, NUM_ACTIONS, NUM_INSTANCES, STEPS = 6, 4, 10, 200
@@ -35,19 +34,6 @@ def _data(key: jax.Array, episodes: int) -> bnn.TransitionData:
     )
 
 
-def _time(fn, *args, repeats: int) -> tuple[float, float]:
-    """(compile seconds, median run seconds) of an already-jitted ``fn`` lowered on ``args``."""
-    start = time.perf_counter()
-    compiled = fn.lower(*args).compile()
-    compile_s = time.perf_counter() - start
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        times.append(time.perf_counter() - start)
-    return compile_s, float(np.median(times))
-
-
 def bench_bnn(quick: bool) -> dict:
     """Time ``fit`` per alternation and ``infer_latent`` (1 and 100 instances, vmapped)."""
     config = bnn.BNNConfig(alpha=0.45, batch_size=100)
@@ -63,7 +49,7 @@ def bench_bnn(quick: bool) -> dict:
     def fit_chunk(k, s, d):
         return bnn._fit_jit(k, config, s, d, chunk)
 
-    fit_compile, fit_run = _time(jax.jit(fit_chunk), k_fit, state, data, repeats=repeats)
+    fit_compile, fit_run = compile_and_time(jax.jit(fit_chunk), k_fit, state, data, repeats=repeats)
 
     rows = _data(k_obs, 1)  # 10 × 200 rows; reuse instance 0's 200 for the single case
     obs, act, nxt = rows.obs[:infer_rows], rows.action[:infer_rows], rows.next_obs[:infer_rows]
@@ -73,7 +59,7 @@ def bench_bnn(quick: bool) -> dict:
     def infer_one(k, o, a, n, v, w):
         return bnn.infer_latent(k, config, state, o, a, n, v, w, infer_steps)
 
-    one_compile, one_run = _time(
+    one_compile, one_run = compile_and_time(
         jax.jit(infer_one), k_inf, obs, act, nxt, valid, w0, repeats=repeats + 2
     )
     many = 100
@@ -82,7 +68,7 @@ def bench_bnn(quick: bool) -> dict:
     def infer_many(k, o, a, n, v, w):
         return bnn.infer_latents(k, config, state, o, a, n, v, w, infer_steps)
 
-    many_compile, many_run = _time(
+    many_compile, many_run = compile_and_time(
         jax.jit(infer_many),
         k_inf,
         tile(obs),

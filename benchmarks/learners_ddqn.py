@@ -8,13 +8,11 @@ on a synthetic environment with negligible dynamics, which shows the learner's s
 
 from __future__ import annotations
 
-import time
-
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
+from benchmarks.timing import compile_and_time
 from dpt_jax.envs.core import Environment
 from dpt_jax.learn.ddqn import DDQNConfig, make_train
 
@@ -53,18 +51,6 @@ class SyntheticEnv(Environment):
         return obs, _State(t=t), reward, jnp.asarray(False), t >= self.max_steps, {"fault": fault}
 
 
-def _timed(fn, *args, repeats: int) -> tuple[float, float]:
-    start = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
-    compile_s = time.perf_counter() - start
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        times.append(time.perf_counter() - start)
-    return compile_s, float(np.median(times))
-
-
 def _filled_states(trainer, config: DDQNConfig, env: SyntheticEnv, n: int, key: jax.Array):
     def one(k):
         k_init, k_obs, k_act, k_rew = jax.random.split(k, 4)
@@ -97,8 +83,8 @@ def _bench_instances(trainer, config, env, n: int, num_updates: int, episodes: i
         fn = lambda s, k, p, r: trainer.train_episodes(s, k, p, r, episodes)  # noqa: E731
         return jax.vmap(fn)(states, keys, params, norms)
 
-    compile_s, run_s = _timed(jax.vmap(one), states, keys, repeats=repeats)
-    ep_compile_s, ep_run_s = _timed(run_episodes, states, keys, repeats=repeats)
+    compile_s, run_s = compile_and_time(jax.vmap(one), states, keys, repeats=repeats)
+    ep_compile_s, ep_run_s = compile_and_time(run_episodes, states, keys, repeats=repeats)
     return {
         "instances": n,
         "updates_per_run": num_updates,

@@ -149,10 +149,10 @@ def _progress_factory(enabled: bool):
     return make
 
 
-def versions() -> dict[str, str]:
-    """Versions of Python and the numerical stack."""
+def versions(extra: tuple[str, ...] = ()) -> dict[str, str]:
+    """Versions of Python, the numerical stack and the ``extra`` packages."""
     out = {"python": platform.python_version()}
-    for pkg in ("jax", "jaxlib", "flax", "optax", "gymnasium", "numpy", "chex", "dpt_jax"):
+    for pkg in ("jax", "jaxlib", "flax", "optax", "gymnasium", "numpy", "chex", "dpt_jax", *extra):
         try:
             out[pkg] = metadata.version(pkg)
         except metadata.PackageNotFoundError:
