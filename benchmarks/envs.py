@@ -3,8 +3,9 @@
     python -m benchmarks.envs [--quick] [--out FILE]
 
 * HIV: decisions per second of the jitted, vmapped :class:`dpt_jax.envs.hiv.HIV` step (a
-  ``lax.scan`` of random actions) over 1, 100 and 1000 patients, against the original code's
-  integrator, scipy ``ode(...).set_integrator("vode", method="bdf")``, one call per 5-day decision.
+  ``lax.scan`` of random actions) over 1, 100 and 1000 patients, for both integration schemes
+  (the default exponential RK4 and classical RK4), against the original code's integrator, scipy
+  ``ode(...).set_integrator("vode", method="bdf")``, one call per 5-day decision.
 * Acrobot: the same for :class:`dpt_jax.envs.acrobot.Acrobot` against Gymnasium's numpy
   ``Acrobot-v1`` (unwrapped) stepping.
 
@@ -159,13 +160,16 @@ def run(quick: bool, sizes: tuple[int, ...] = (1, 100, 1000)) -> dict[str, Any]:
     repeats = 1 if quick else 3
     families = {
         "hiv": {
-            "env": hiv.HIV(),
+            "envs": {
+                f"jax etdrk4 (default), {hiv.NUM_SUBSTEPS} steps": hiv.HIV(),
+                f"jax rk4, {hiv.RK4_SUBSTEPS} steps": hiv.HIV(integrator="rk4"),
+            },
             "steps": hiv_steps,
             "peer_name": "scipy.integrate.ode vode BDF (one call per 5-day decision)",
             "peer": lambda: bench_hiv_scipy(40 if quick else 400),
         },
         "acrobot": {
-            "env": acrobot.Acrobot(),
+            "envs": {"jax": acrobot.Acrobot()},
             "steps": acro_steps,
             "peer_name": "gymnasium Acrobot-v1 (numpy, unwrapped)",
             "peer": lambda: bench_acrobot_gym(2000 if quick else 20000),
@@ -175,10 +179,11 @@ def run(quick: bool, sizes: tuple[int, ...] = (1, 100, 1000)) -> dict[str, Any]:
     for name, fam in families.items():
         peer = fam["peer"]()
         rows = []
-        for n in sizes:
-            row = bench_jax(fam["env"], n, fam["steps"], repeats)
-            row["speedup_vs_peer"] = row["decisions_per_s"] / peer["decisions_per_s"]
-            rows.append(row)
+        for impl, env in fam["envs"].items():
+            for n in sizes:
+                row = {"impl": impl, **bench_jax(env, n, fam["steps"], repeats)}
+                row["speedup_vs_peer"] = row["decisions_per_s"] / peer["decisions_per_s"]
+                rows.append(row)
         results[name] = {"peer": {"name": fam["peer_name"], **peer}, "jax": rows}
     return {
         "benchmark": "envs",
@@ -194,7 +199,7 @@ def run(quick: bool, sizes: tuple[int, ...] = (1, 100, 1000)) -> dict[str, Any]:
         "versions": versions(extra=("scipy",)),
         "settings": {
             "sizes": list(sizes),
-            "hiv_substeps_per_decision": hiv.NUM_SUBSTEPS,
+            "hiv_substeps_per_decision": {"etdrk4": hiv.NUM_SUBSTEPS, "rk4": hiv.RK4_SUBSTEPS},
             "hiv_decisions_per_instance": hiv_steps,
             "acrobot_decisions_per_instance": acro_steps,
             "repeats": repeats,
@@ -212,7 +217,7 @@ def format_table(doc: dict[str, Any]) -> str:
         lines.append(f"{name:<8} {peer['name'][:44]:<44} {1:>5} {peer['decisions_per_s']:>12.4g}")
         for row in res["jax"]:
             lines.append(
-                f"{name:<8} {'jax jit+vmap':<44} {row['instances']:>5} "
+                f"{name:<8} {row['impl'][:44]:<44} {row['instances']:>5} "
                 f"{row['decisions_per_s']:>12.4g} {row['compile_s']:>9.2f} "
                 f"{row['speedup_vs_peer']:>7.1f}x"
             )

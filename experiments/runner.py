@@ -259,6 +259,7 @@ def run_experiment(spec: ExperimentSpec, argv: list[str] | None = None) -> dict[
     log(f"oracle: DDQN on each of {domain.num_test} test instances with the batch budget")
     oracle_cfg = {
         "domain": domain.name,
+        "env": domain.env.spec,
         "test_params": domain.test_params,
         "ddqn": config.ddqn,
         "seed": args.seed,

@@ -92,13 +92,15 @@ def policies(seed: int = 0) -> dict[str, list[int]]:
 
 
 # ------------------------------------------------------------------ JAX side
-@jax.jit
-def jax_trajectories(params: hiv.HIVParams, actions: jax.Array, x0: jax.Array) -> jax.Array:
+@functools.partial(jax.jit, static_argnames="integrate")
+def jax_trajectories(
+    params: hiv.HIVParams, actions: jax.Array, x0: jax.Array, integrate=hiv.integrate
+) -> jax.Array:
     """Raw states after each decision for a batch of (patient, action sequence) pairs."""
 
     def one(p, acts, x):
         def body(x, a):
-            x = hiv.integrate(p, x, a)
+            x = integrate(p, x, a)
             return x, x
 
         return jax.lax.scan(body, x, acts)[1]
@@ -106,14 +108,16 @@ def jax_trajectories(params: hiv.HIVParams, actions: jax.Array, x0: jax.Array) -
     return jax.vmap(one)(params, actions, x0)
 
 
-def compare(cases: list[tuple[dict, list[int]]], x0=UNHEALTHY) -> tuple[np.ndarray, np.ndarray]:
+def compare(
+    cases: list[tuple[dict, list[int]]], x0=UNHEALTHY, integrate=hiv.integrate
+) -> tuple[np.ndarray, np.ndarray]:
     """Worst |log10 error| and relative return error (of summed |reward|) of each case."""
     params = hiv.HIVParams(
         **{n: jnp.asarray([c[0][n] for c in cases], jnp.float32) for n in BASELINE}
     )
     acts = jnp.asarray([c[1] for c in cases], jnp.int32)
     x0s = jnp.broadcast_to(jnp.asarray(x0, jnp.float32), (len(cases), 6))
-    got = np.asarray(jax_trajectories(params, acts, x0s), np.float64)
+    got = np.asarray(jax_trajectories(params, acts, x0s, integrate), np.float64)
     log_err, ret_err = [], []
     for (p, a), x in zip(cases, got, strict=True):
         ref = ref_trajectory(p, a, x0)
@@ -131,28 +135,64 @@ def preset_dicts() -> list[dict]:
     return [as_dict(ENV.presets(), i) for i in range(6)]
 
 
-def test_integrate_matches_lsoda_representative():
+@pytest.mark.parametrize("integrate", [hiv.integrate, hiv.integrate_rk4], ids=["etdrk4", "rk4"])
+def test_integrate_matches_lsoda_representative(integrate):
     pols = policies()
     cases = [(BASELINE, pols[k]) for k in ("always_0", "always_3", "random", "treat3_76_stop")]
     for i, p in enumerate(preset_dicts()):
         cases.append((p, pols["treat3_60_stop"] if i % 2 else pols["treat3_40_stop"]))
     sampled = ENV.sample_params(jax.random.key(7), 2)
     cases += [(as_dict(sampled, 0), pols["random"]), (as_dict(sampled, 1), pols["treat3_20_stop"])]
-    log_err, ret_err = compare(cases)
+    log_err, ret_err = compare(cases, integrate=integrate)
     assert np.all(log_err <= LOG10_TOL), log_err
     assert np.all(ret_err <= RETURN_TOL), ret_err
 
 
 @pytest.mark.slow
-def test_integrate_matches_lsoda_exhaustive():
+@pytest.mark.parametrize("integrate", [hiv.integrate, hiv.integrate_rk4], ids=["etdrk4", "rk4"])
+def test_integrate_matches_lsoda_exhaustive(integrate):
     """Baseline, the 6 presets and 6 sampled patients under every policy of :func:`policies`."""
     sampled = ENV.sample_params(jax.random.key(11), 6)
     patients = [BASELINE, *preset_dicts(), *(as_dict(sampled, i) for i in range(6))]
     cases = [(p, a) for p in patients for a in policies().values()]
-    log_err, ret_err = compare(cases)
+    log_err, ret_err = compare(cases, integrate=integrate)
     print(f"worst log10 error {log_err.max():.3g}, worst return error {ret_err.max():.3g}")
     assert np.all(log_err <= LOG10_TOL), log_err
     assert np.all(ret_err <= RETURN_TOL), ret_err
+
+
+def sweep_policies() -> np.ndarray:
+    """26 policies: constant 0-3, treat-then-stop after 10..190 decisions, two more, one random."""
+    pols = [[a] * 200 for a in range(4)]
+    pols += [[3] * k + [0] * (200 - k) for k in range(10, 200, 10)]
+    pols += [[1] * 76 + [0] * 124, [2] * 40 + [0] * 160]
+    pols.append(list(np.random.default_rng(5).integers(0, 4, 200)))
+    return np.asarray(pols, np.int32)
+
+
+@pytest.mark.slow
+def test_schemes_agree_on_100_prior_patients():
+    """Stability sweep: 100 prior patients x 26 policies, exponential RK4 against classical RK4.
+
+    No faults in either, and agreement within the accuracy bound on every trajectory that stays
+    well-conditioned (no count below 1e-3: below that, rebounds hinge on the last digits of
+    tiny counts and the schemes may legitimately differ, see the module docstring).
+    """
+    pols = sweep_policies()
+    n = 100
+    params = ENV.sample_params(jax.random.key(123), n)
+    params = jax.tree_util.tree_map(lambda v: jnp.repeat(v, len(pols)), params)
+    acts = jnp.asarray(np.tile(pols, (n, 1)))
+    x0 = jnp.broadcast_to(hiv.UNHEALTHY, (acts.shape[0], 6))
+    got = np.asarray(jax_trajectories(params, acts, x0), np.float64)
+    ref = np.asarray(jax_trajectories(params, acts, x0, hiv.integrate_rk4), np.float64)
+    for x in (got, ref):
+        assert np.all(np.isfinite(x) & (x > 0))
+    diff = np.abs(np.log10(got) - np.log10(ref)).max(axis=(1, 2))
+    well = np.minimum(got.min(axis=(1, 2)), ref.min(axis=(1, 2))) > 1e-3
+    print(f"{well.sum()} well-conditioned, worst {diff[well].max():.3g}, all {diff.max():.3g}")
+    assert well.sum() > 0.75 * len(well)  # 2011 of 2600 measured
+    assert np.all(diff[well] <= LOG10_TOL)
 
 
 @pytest.mark.parametrize(
@@ -306,6 +346,27 @@ def test_jit_vmap_and_no_retrace():
     assert not np.any(np.asarray(f_v["fault"]))
 
 
+def test_integrator_choice():
+    with pytest.raises(ValueError, match="integrator"):
+        hiv.HIV(integrator="euler")
+    # the scheme is part of what cached artifacts are keyed by
+    assert ENV.spec == {"name": "HIV", "integrator": "etdrk4", "substeps": hiv.NUM_SUBSTEPS}
+    assert hiv.HIV(integrator="rk4").spec["integrator"] == "rk4"
+    params = ENV.presets()
+    x = jnp.broadcast_to(hiv.UNHEALTHY, (6, 6))
+    for action in range(4):
+        a = jnp.full((6,), action)
+        fast = jax.vmap(hiv.integrate)(params, x, a)
+        slow = jax.vmap(hiv.integrate_rk4)(params, x, a)
+        np.testing.assert_allclose(np.log10(fast), np.log10(slow), atol=1e-4)
+    state = hiv.HIVState(x=hiv.UNHEALTHY, time=jnp.asarray(0, jnp.int32))
+    one = ENV.default_params
+    _, s_etd, *_ = ENV.step(jax.random.key(0), state, 3, one)
+    _, s_rk4, *_ = hiv.HIV(integrator="rk4").step(jax.random.key(0), state, 3, one)
+    np.testing.assert_array_equal(s_etd.x, hiv.integrate(one, hiv.UNHEALTHY, 3))
+    np.testing.assert_array_equal(s_rk4.x, hiv.integrate_rk4(one, hiv.UNHEALTHY, 3))
+
+
 def test_fault_flag():
     params = ENV.default_params
     for bad in (-1.0, math.nan, 0.0, math.inf):
@@ -318,10 +379,13 @@ def test_fault_flag():
             assert not np.all(np.isfinite(np.asarray(new.x)))  # garbage stays visible
     assert bool(hiv.is_fault(jnp.asarray([1.0, 1.0, -1e-3, 1.0, 1.0, 1.0])))
     assert not bool(hiv.is_fault(hiv.HEALTHY))
-    # an absurdly fast infection makes the fixed-step integrator blow up: flagged, never finite
-    wild = hiv.HIVParams().perturb({"k2": 2000.0})
-    traj = jax.jit(lambda p: rollout(ENV, lambda k, o: jnp.asarray(0), jax.random.key(0), p, 5))(
-        wild
-    )
-    assert bool(traj.any_fault)
-    assert not np.isfinite(float(traj.episode_return))
+    # absurd rates make each fixed-step scheme blow up: flagged, never finite. The exponential
+    # scheme treats T2's loss exactly, so it needs a stiff mode it treats explicitly (V's clearance)
+    cases = [(ENV, {"c": 1000.0}), (hiv.HIV(integrator="rk4"), {"k2": 2000.0})]
+    for env, deltas in cases:
+        wild = hiv.HIVParams().perturb(deltas)
+        traj = jax.jit(
+            lambda p, env=env: rollout(env, lambda k, o: jnp.asarray(0), jax.random.key(0), p, 5)
+        )(wild)
+        assert bool(traj.any_fault), deltas
+        assert not np.isfinite(float(traj.episode_return)), deltas

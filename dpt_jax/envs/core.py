@@ -35,6 +35,11 @@ class Environment:
     max_steps: int
 
     @property
+    def spec(self) -> dict[str, Any]:
+        """What identifies the dynamics besides ``params`` (name, numerical scheme): cache keys."""
+        return {"name": self.name}
+
+    @property
     def default_params(self) -> PyTree:
         """The nominal instance (no perturbation)."""
         raise NotImplementedError

@@ -149,13 +149,18 @@ def _family(name: str) -> Environment:
 
 
 class HIVGymEnv(JaxGymEnv):
-    """HIV treatment: preset patient ``instance`` (0-5), explicit ``params``, or the baseline."""
+    """HIV treatment: preset patient ``instance`` (0-5), explicit ``params``, or the baseline.
+
+    ``integrator`` is passed to :class:`~dpt_jax.envs.hiv.HIV` (``"etdrk4"`` or ``"rk4"``).
+    """
 
     def __init__(
         self, instance: int | None = None, params: PyTree | None = None,
-        render_mode: str | None = None,
+        render_mode: str | None = None, integrator: str = "etdrk4",
     ):
-        env = _family("hiv")
+        from dpt_jax.envs import hiv
+
+        env = hiv.HIV(integrator=integrator)
         super().__init__(env, _choose_params(env, instance, params), render_mode)
 
 

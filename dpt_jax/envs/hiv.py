@@ -20,27 +20,41 @@ Hidden parameters
     ``f * eps1``). :class:`HIVParams` validates every constant as finite and > 0, and ``f <= 1``.
 
 Integration (stiffness)
-    :func:`integrate` is classical RK4 with ``NUM_SUBSTEPS = 1000`` fixed steps per 5-day decision
-    (h = 0.005 day) and compensated (TwoSum) accumulation of the increments, in float32 on the raw
-    state. The stiff mode is the T2 loss rate ``(1 - f eps1) k2 V``: it reaches ~330/day when the
-    viral load peaks (V ~ 2e6) after a treat-then-stop policy in a patient with large ``k2``; RK4
-    is stable for ``h * rate < 2.78``. Measured on 100 prior patients x 26 policies
-    (treat-then-stop, random, constant): h = 0.01 (500 steps) diverged in 29 of 2600 trajectories,
-    600 steps in 8, 700 steps in none; 1000 steps (stable to ~550/day) keeps a margin for the
-    tails of the prior. Compensation matters: without it float32 rounding grows with the step
-    count and, amplified by the model's sensitivity, reached 1.5e-2 in log10 at 500 steps, where
-    the compensated scheme gave 1e-4 on the same patient. Integrating ``log x`` was measured too
-    and rejected: float32 ``exp`` of a ~13 log-state loses ~1e-6 relative accuracy per stage and
-    gave errors up to 0.7 in log10.
+    The stiff mode is the T2 loss rate ``d2 + (1 - f eps1) k2 V``: it reaches ~330/day when the
+    viral load peaks (V ~ 2e6) after a treat-then-stop policy in a patient with large ``k2``.
+    Every other rate stays below ~20/day. Two fixed-step schemes, both float32 on the raw state
+    with compensated (TwoSum) accumulation of the increments:
+
+    * :func:`integrate` (default): exponential RK4 (ETDRK4, Cox & Matthews 2002) that treats
+      T2's loss exactly as a linear decay, its rate frozen at the start of each step, and takes
+      classical RK4 stages on the other five components; ``NUM_SUBSTEPS = 150`` steps per
+      decision (h = 1/30 day). The stiff mode no longer limits the step: no trajectory diverged
+      even at 20 steps; the step count is set by accuracy.
+    * :func:`integrate_rk4` (``HIV(integrator="rk4")``): classical RK4, ``RK4_SUBSTEPS = 1000``
+      (h = 0.005 day). RK4 is stable for ``h * rate < 2.78``; on 100 prior patients x 26
+      policies h = 0.01 (500 steps) diverged in 29 of 2600 trajectories, 600 steps in 8, 700 in
+      none; 1000 keeps a margin for the tails of the prior.
 
     Measured error against scipy LSODA (rtol 1e-10, float64), 200-decision trajectories from
     :data:`UNHEALTHY` (``tests/test_hiv.py -m slow``): the baseline, the 6 presets and 6 sampled
-    patients under 12 policies (constant 0-3, random, treat-then-stop after 20-80 decisions):
-    worst |log10 error| 1.5e-5, worst relative return error (of the summed |reward|) 2.2e-6.
+    patients under 12 policies (constant 0-3, random, treat-then-stop after 20-80 decisions).
+    Worst |log10 error|: 1.1e-4 for the default (50 steps: 1.2e-3; 100: 3.1e-4; 200: 5.1e-5) and
+    1.5e-5 for RK4; worst relative return error (of the summed |reward|) 2.2e-6 for both. Over
+    the 2600-trajectory sweep the two schemes agree within 4.1e-4 in log10 on every trajectory
+    whose counts stay above 1e-3 (2011 of them), and neither faults. The default is 7x faster
+    (``python -m benchmarks.envs``). Compensation matters: without it, float32 rounding grows
+    with the step count (1.5e-2 in log10 for RK4 at 500 steps, where the compensated scheme
+    gave 1e-4; for the exponential scheme at 100 steps, 14 sweep trajectories beyond 2e-3 of
+    RK4, against 3 compensated).
+    Integrating ``log x`` was measured too and rejected: float32 ``exp`` of a ~13 log-state
+    loses ~1e-6 relative accuracy per stage and gave errors up to 0.7 in log10. Putting the
+    other loss rates into the exponential part too was measured and rejected: freezing their
+    state-dependent rates over a step made the scheme 10x less accurate.
+
     Caveat: trajectories whose infection is driven to ~1e-8 cells and then rebounds (seen under
     random policies) are ill-conditioned, their rebound time depending on the last digits of tiny
-    counts; in the 2600-trajectory sweep, 4 such runs differed by more than 2e-3 (at most 0.16)
-    in log10 between 1000 and 2000 float32 steps.
+    counts: there, either scheme may differ from LSODA by up to ~1e-2 in log10 (RK4 measured at
+    6.6e-3, the default at 6.3e-3 on such a trajectory), and from each other by up to 7e-3.
 
 Faults
     ``info["fault"]`` is true when the new raw state (or the state it started from) has any
@@ -60,14 +74,18 @@ import numpy as np
 from flax import struct
 
 from dpt_jax.envs.core import Environment
-from dpt_jax.envs.integrate import rk4_compensated
+from dpt_jax.envs.integrate import etdrk4_compensated, rk4_compensated
 from dpt_jax.envs.presets import load_presets
-from dpt_jax.validation import as_numbers, check_positive_fields, perturbed_fields
+from dpt_jax.validation import as_numbers, check_choice, check_positive_fields, perturbed_fields
 
 DECISION_DAYS = 5.0
 """Days per decision."""
-NUM_SUBSTEPS = 1000
-"""RK4 steps per decision (h = 0.005 day); see the module docstring for the measurements."""
+NUM_SUBSTEPS = 150
+"""Exponential RK4 steps per decision (h = 1/30 day); see the module docstring."""
+RK4_SUBSTEPS = 1000
+"""Classical RK4 steps per decision of :func:`integrate_rk4` (h = 0.005 day)."""
+INTEGRATORS = ("etdrk4", "rk4")
+"""Names accepted by ``HIV(integrator=...)``."""
 PRIOR_STD = 0.25
 """Standard deviation of the fractional perturbations drawn by :meth:`HIV.sample_params`."""
 MIN_DELTA = -0.9
@@ -197,14 +215,35 @@ def derivatives(params: HIVParams, x: jax.Array, eps1: jax.Array, eps2: jax.Arra
     return jnp.stack(_rhs(rates, tuple(x[..., i] for i in range(6))), axis=-1)
 
 
+def _t2_loss(r: dict[str, Any], y: tuple[jax.Array, ...]) -> dict[int, jax.Array]:
+    """The stiff mode, as a diagonal linear coefficient: T2's loss rate ``-(d2 + a2 V)``."""
+    return {1: -(r["p"].d2 + r["a2"] * y[4])}
+
+
 @jax.jit
 def integrate(params: HIVParams, x: jax.Array, action: jax.Array) -> jax.Array:
-    """Raw state after one 5-day decision interval under ``action`` (0-3), starting from ``x``."""
+    """Raw state after one 5-day decision under ``action`` (0-3) from ``x`` (exponential RK4)."""
+    eps = ACTIONS[action]
+    rates = _rates(params, eps[0], eps[1])
+    x = jnp.asarray(x, jnp.float32)
+    y = etdrk4_compensated(
+        lambda y: _rhs(rates, y),
+        lambda y: _t2_loss(rates, y),
+        tuple(x[i] for i in range(6)),
+        DECISION_DAYS,
+        NUM_SUBSTEPS,
+    )
+    return jnp.stack(y)
+
+
+@jax.jit
+def integrate_rk4(params: HIVParams, x: jax.Array, action: jax.Array) -> jax.Array:
+    """Like :func:`integrate` with classical RK4, ``RK4_SUBSTEPS`` steps (the reference scheme)."""
     eps = ACTIONS[action]
     rates = _rates(params, eps[0], eps[1])
     x = jnp.asarray(x, jnp.float32)
     y = rk4_compensated(
-        lambda y: _rhs(rates, y), tuple(x[i] for i in range(6)), DECISION_DAYS, NUM_SUBSTEPS
+        lambda y: _rhs(rates, y), tuple(x[i] for i in range(6)), DECISION_DAYS, RK4_SUBSTEPS
     )
     return jnp.stack(y)
 
@@ -247,12 +286,26 @@ def _preset_table() -> dict[str, np.ndarray]:
 
 
 class HIV(Environment):
-    """The HIV treatment family (stateless; all methods are pure and jittable)."""
+    """The HIV treatment family (stateless; all methods are pure and jittable).
+
+    ``integrator`` picks the scheme of :meth:`step`: ``"etdrk4"`` (default, :func:`integrate`)
+    or ``"rk4"`` (:func:`integrate_rk4`, 7x slower, the scheme before the exponential one).
+    """
 
     name = "HIV"
     num_actions = 4
     obs_dim = 6
     max_steps = 200
+
+    def __init__(self, integrator: str = "etdrk4"):
+        check_choice("integrator", integrator, INTEGRATORS)
+        self.integrator = integrator
+        self._integrate = integrate if integrator == "etdrk4" else integrate_rk4
+
+    @property
+    def spec(self) -> dict[str, Any]:
+        steps = NUM_SUBSTEPS if self.integrator == "etdrk4" else RK4_SUBSTEPS
+        return {"name": self.name, "integrator": self.integrator, "substeps": steps}
 
     @property
     def default_params(self) -> HIVParams:
@@ -295,7 +348,7 @@ class HIV(Environment):
         entry) keeps its state as computed and has a NaN reward.
         """
         del key
-        x_next = integrate(params, state.x, action)
+        x_next = self._integrate(params, state.x, action)
         fault = is_fault(state.x) | is_fault(x_next)
         r = jnp.where(fault, jnp.nan, reward(x_next, action)).astype(jnp.float32)
         time = state.time + 1
@@ -306,5 +359,5 @@ class HIV(Environment):
 
 __all__ = [
     "ACTIONS", "HEALTHY", "HIV", "HIVParams", "HIVState", "UNHEALTHY", "VARIED",
-    "derivatives", "integrate", "is_fault", "observe", "reward", "unobserve",
+    "derivatives", "integrate", "integrate_rk4", "is_fault", "observe", "reward", "unobserve",
 ]  # fmt: skip

@@ -323,6 +323,7 @@ def train_batch(
     n = domain.num_train
     base = {
         "domain": domain.name,
+        "env": env.spec,
         "train_params": domain.train_params,
         "key": np.asarray(jax.random.key_data(key)) if _is_typed(key) else np.asarray(key),
     }
