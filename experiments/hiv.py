@@ -38,6 +38,10 @@ EXPERT_DDQN = DDQNConfig(
     buffer_capacity=40_000,
 )
 
+# Distillation sees only the training latents; jittering them (std 0.5 after standardization)
+# keeps pi(s, w) on the right expert when the re-fitted w_b lands between or beside them.
+LATENT_NOISE = 0.5
+
 
 def config(quick: bool) -> TransferConfig:
     """Default (or ``--quick``) budgets for HIV."""
@@ -76,7 +80,7 @@ def config(quick: bool) -> TransferConfig:
     return TransferConfig(
         ddqn=EXPERT_DDQN,
         bnn=BNNConfig(alpha=0.45, batch_size=100, num_alternations=40, infer_num_samples=10),
-        policy=PolicyConfig(num_steps=5000),
+        policy=PolicyConfig(num_steps=5000, latent_noise=LATENT_NOISE),
         expert_rollout_episodes=20,
         expert_rollout_epsilon=0.1,
         bnn_max_transitions=20_000,

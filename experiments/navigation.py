@@ -25,6 +25,10 @@ EXPERT_DDQN = DDQNConfig(
     hidden=(128, 128), num_episodes=300, eps_decay=0.99, buffer_capacity=30_000
 )
 
+# Distillation sees only the training latents; jittering them (std 0.5 after standardization)
+# keeps pi(s, w) on the right expert when the re-fitted w_b lands between or beside them.
+LATENT_NOISE = 0.5
+
 
 def config(quick: bool) -> TransferConfig:
     """Default (or ``--quick``) budgets for 2D navigation."""
@@ -59,7 +63,7 @@ def config(quick: bool) -> TransferConfig:
             num_alternations=40,
             infer_num_samples=10,
         ),
-        policy=PolicyConfig(num_steps=5000),
+        policy=PolicyConfig(num_steps=5000, latent_noise=LATENT_NOISE),
         update_every=5,
         max_updates=20,
         test_epsilon=0.15,

@@ -15,6 +15,15 @@ ROWS = ("PCA", "HiP-MDP", "DPT", "oracle", "random")
 PAPER_TIME_S = {"PCA": "17-181", "HiP-MDP": "1.0e4-1.9e4", "DPT": "1.1e3-1.2e3"}
 
 
+def _undefined_note(doc: dict[str, Any], names: list[str]) -> str:
+    """Names the instances whose oracle is no better than random (no score; not averaged)."""
+    bad = doc["scores"].get("DPT", {}).get("undefined", [])
+    if not bad:
+        return ""
+    listed = ", ".join(names[i] for i in bad)
+    return f" (left out, their oracle no better than random: {listed})"
+
+
 def _mean_std(values: Any) -> tuple[float, float]:
     arr = np.asarray(values, dtype=float)
     return float(arr.mean()), float(arr.std())
@@ -67,7 +76,9 @@ def write_table(path: Path, doc: dict[str, Any], paper: dict[str, Any]) -> None:
         )
     lines += [
         "",
-        "Score = (R - R_random) / (R_oracle - R_random), averaged over test instances.",
+        "Score = (R - R_random) / (R_oracle - R_random), averaged over test instances"
+        + _undefined_note(doc, names)
+        + ".",
         "The paper's times come from its own hardware and budgets; ours from this run.",
         "",
         "## Experts (batch phase)",

@@ -389,15 +389,26 @@ def _single(fn, keys, params, runs, T):
 
 
 def _scores(results: dict[str, Any]) -> dict[str, Any]:
-    """(R - R_random) / (R_oracle - R_random) per method, per test instance (means over runs)."""
+    """(R - R_random) / (R_oracle - R_random) per method, per test instance (means over runs).
+
+    An instance whose oracle is no better than random has no meaningful score (the ratio's sign
+    flips): its score is NaN (``null`` in JSON), it is listed under ``"undefined"`` and left out
+    of the mean.
+    """
     rand = np.mean(results["random"]["returns"], axis=1)
     orc = np.mean(results["oracle"]["returns"], axis=1)
     span = orc - rand
-    out = {}
+    defined = span > 0
+    out: dict[str, Any] = {}
     for m in ("DPT", "HiP-MDP", "PCA"):
         r = np.mean(results[m]["returns"], axis=1)
-        per = np.where(np.abs(span) > 0, (r - rand) / np.where(span == 0, 1, span), np.nan)
-        out[m] = {"per_instance": per.tolist(), "mean": float(np.nanmean(per))}
+        per = np.where(defined, (r - rand) / np.where(defined, span, 1.0), np.nan)
+        mean = float(np.mean(per[defined])) if defined.any() else None
+        out[m] = {
+            "per_instance": [None if np.isnan(v) else float(v) for v in per],
+            "mean": mean,
+            "undefined": [int(i) for i in np.flatnonzero(~defined)],
+        }
     return out
 
 

@@ -251,3 +251,23 @@ def test_transfer_config_validation():
         TransferConfig(test_epsilon=1.5)
     cfg = TransferConfig().replace(num_runs=3)
     assert dataclasses.asdict(cfg)["num_runs"] == 3
+
+
+def test_scores_leave_out_instances_whose_oracle_is_no_better_than_random():
+    from experiments.runner import _scores
+
+    def returns(*per_instance):
+        return {"returns": [[v, v] for v in per_instance]}
+
+    results = {
+        "random": returns(0.0, 10.0, 5.0),
+        "oracle": returns(100.0, 4.0, 5.0),  # instance 1 worse than random, 2 equal
+        "DPT": returns(80.0, 50.0, 7.0),
+        "PCA": returns(20.0, 1.0, 5.0),
+        "HiP-MDP": returns(100.0, 10.0, 5.0),
+    }
+    s = _scores(results)
+    assert s["DPT"]["per_instance"] == [0.8, None, None] and s["DPT"]["mean"] == 0.8
+    assert s["PCA"]["mean"] == pytest.approx(0.2) and s["HiP-MDP"]["mean"] == 1.0
+    assert s["DPT"]["undefined"] == [1, 2]
+    json.dumps(s, allow_nan=False)  # valid JSON: no NaN

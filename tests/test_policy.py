@@ -43,6 +43,8 @@ def test_config_validation():
         P.PolicyConfig(hidden=(32, 0))
     with pytest.raises(ValueError, match="weight_decay"):
         P.PolicyConfig(weight_decay=-1.0)
+    with pytest.raises(ValueError, match="latent_noise"):
+        P.PolicyConfig(latent_noise=-0.1)
     assert P.PolicyConfig(hidden=[8, 8]).hidden == (8, 8)  # lists become hashable tuples
 
 
@@ -180,3 +182,42 @@ def test_distillation_data_layout():
         P.distillation_data(obs, actions, valid, latents)  # 4 latent rows for 3 groups
     with pytest.raises(ValueError, match="actions"):
         P.distillation_data(obs, actions[:, :1], valid, latents, instance)
+
+
+def _two_latent_data(seed: int, n: int, w_noise: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Only two training latents, (1, 1) and (-1, -1), as in navigation's two classes."""
+    rng = np.random.default_rng(seed)
+    s = rng.uniform(-1.0, 1.0, (n, 2))
+    w = np.where(rng.random((n, 1)) < 0.5, 1.0, -1.0) * np.ones((n, 2))
+    w = w + w_noise * rng.normal(size=w.shape)
+    return np.concatenate([s, w], axis=1).astype(np.float32), _rule(s, w)
+
+
+def test_latent_noise_makes_the_policy_robust_near_the_training_latents():
+    x, y = _two_latent_data(0, 4096)
+    valid = np.ones(len(y), bool)
+    cfg = P.PolicyConfig(learning_rate=1e-2, num_steps=3000, latent_noise=0.3)
+    state = P.init(jax.random.key(0), cfg, x, 4, latent_dim=2)
+    np.testing.assert_array_equal(np.asarray(state.latent_mask), [0, 0, 1, 1])
+    state, _ = P.fit(jax.random.key(1), cfg, state, x, y, valid)
+    # w_b off the two points (noise 0.3 in raw units): the rule is still sign(w[0]) there
+    xt, yt = _two_latent_data(1, 4096, w_noise=0.3)
+    assert float(P.accuracy(state, xt, yt)) >= 0.9
+    with pytest.raises(ValueError, match="latent_dim"):
+        P.init(jax.random.key(0), cfg, x, 4, latent_dim=5)
+
+
+def test_latent_noise_leaves_state_columns_alone():
+    x, y = _data(3, 512)
+    valid = np.ones(len(y), bool)
+    plain = P.PolicyConfig(num_steps=30, batch_size=32)
+    noisy = P.PolicyConfig(num_steps=30, batch_size=32, latent_noise=1.0)
+    a, _ = P.fit(jax.random.key(1), plain, P.init(jax.random.key(0), plain, x, 4), x, y, valid)
+    b, _ = P.fit(jax.random.key(1), noisy, P.init(jax.random.key(0), noisy, x, 4), x, y, valid)
+    chex.assert_trees_all_equal(a.params, b.params)  # latent_dim=0: no column is noised
+    c_state = P.init(jax.random.key(0), noisy, x, 4, latent_dim=1)
+    c, _ = P.fit(jax.random.key(1), noisy, c_state, x, y, valid)
+    assert not np.allclose(
+        np.asarray(c.params["params"]["Dense_0"]["kernel"]),
+        np.asarray(a.params["params"]["Dense_0"]["kernel"]),
+    )

@@ -42,6 +42,8 @@ class PolicyConfig:
     """Default number of gradient steps of :func:`fit` and :func:`train`, >= 1."""
     weight_decay: float = 0.0
     """Decoupled weight decay (AdamW) when > 0; plain Adam when 0. In [0, 1]."""
+    latent_noise: float = 0.0
+    """Std of Gaussian noise on the standardized latent inputs of each minibatch, in [0, 10]."""
 
     def __post_init__(self) -> None:
         hidden = tuple(self.hidden)
@@ -52,6 +54,7 @@ class PolicyConfig:
         check_int("batch_size", self.batch_size, 1)
         check_int("num_steps", self.num_steps, 1)
         check_range("weight_decay", self.weight_decay, 0.0, 1.0)
+        check_range("latent_noise", self.latent_noise, 0.0, 10.0)
 
 
 class _MLP(nn.Module):
@@ -73,6 +76,8 @@ class PolicyState:
     opt_state: optax.OptState
     input_mean: jax.Array
     input_std: jax.Array
+    latent_mask: jax.Array
+    """1.0 on the input columns that are latents (where ``latent_noise`` applies), else 0.0."""
     hidden: tuple[int, ...] = struct.field(pytree_node=False)
     num_actions: int = struct.field(pytree_node=False)
 
@@ -89,11 +94,13 @@ def init(
     inputs: jax.Array,
     num_actions: int,
     valid: jax.Array | None = None,
+    latent_dim: int = 0,
 ) -> PolicyState:
     """A fresh policy for ``inputs`` of shape ``(N, d)`` (rows ``[s, w]``) and ``num_actions``.
 
     The standardization uses the rows with ``valid`` (all rows when omitted); a feature whose std is
-    below 1e-6 (e.g. a latent that is constant in the data) is only centred.
+    below 1e-6 (e.g. a latent that is constant in the data) is only centred. The last
+    ``latent_dim`` columns are the latent ``w`` (they get ``config.latent_noise`` in :func:`fit`).
     """
     check_int("num_actions", num_actions, 1)
     inputs = jnp.asarray(inputs, jnp.float32)
@@ -107,6 +114,10 @@ def init(
     var = (weights[:, None] * (inputs - mean) ** 2).sum(0) / total
     std = jnp.sqrt(var)
     std = jnp.where(std < _STD_FLOOR, 1.0, std)
+    check_int("latent_dim", latent_dim, 0)
+    if latent_dim > inputs.shape[1]:
+        raise ValueError(f"latent_dim must be <= {inputs.shape[1]} (input width), got {latent_dim}")
+    mask = (jnp.arange(inputs.shape[1]) >= inputs.shape[1] - latent_dim).astype(jnp.float32)
     net = _MLP(tuple(config.hidden), num_actions)
     params = net.init(key, jnp.zeros((1, inputs.shape[1]), jnp.float32))
     return PolicyState(
@@ -114,6 +125,7 @@ def init(
         opt_state=_optimizer(config).init(params),
         input_mean=mean,
         input_std=std,
+        latent_mask=mask,
         hidden=tuple(config.hidden),
         num_actions=num_actions,
     )
@@ -156,19 +168,23 @@ def _fit_impl(
     valid_idx = jnp.nonzero(valid, size=n_rows, fill_value=0)[0]
     n_valid = valid.sum()
 
-    def loss_fn(params, x, y, w):
-        out = _MLP(state.hidden, state.num_actions).apply(
-            params, (x - state.input_mean) / state.input_std
-        )
+    def loss_fn(params, x, y, w, noise):
+        x = (x - state.input_mean) / state.input_std
+        x = x + config.latent_noise * state.latent_mask * noise
+        out = _MLP(state.hidden, state.num_actions).apply(params, x)
         ce = optax.softmax_cross_entropy_with_integer_labels(out, y)
         return jnp.sum(ce * w) / jnp.maximum(jnp.sum(w), 1.0)
 
     def body(carry, step_key):
         params, opt_state = carry
-        pick = jax.random.randint(step_key, (config.batch_size,), 0, jnp.maximum(n_valid, 1))
+        pick_key, noise_key = jax.random.split(step_key)
+        pick = jax.random.randint(pick_key, (config.batch_size,), 0, jnp.maximum(n_valid, 1))
         rows = valid_idx[pick]
         weight = valid[rows].astype(jnp.float32)  # all ones unless there is no valid row at all
-        loss, grads = jax.value_and_grad(loss_fn)(params, inputs[rows], actions[rows], weight)
+        noise = jax.random.normal(noise_key, (config.batch_size, inputs.shape[1]), jnp.float32)
+        loss, grads = jax.value_and_grad(loss_fn)(
+            params, inputs[rows], actions[rows], weight, noise
+        )
         updates, opt_state = optimizer.update(grads, opt_state, params)
         return (optax.apply_updates(params, updates), opt_state), loss
 

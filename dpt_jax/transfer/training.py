@@ -298,7 +298,7 @@ def distill(
         rollouts.obs, rollouts.action, rollouts.valid & ~rollouts.fault, latents, instance
     )
     init_key, fit_key = jax.random.split(key)
-    state = policy.init(init_key, config, inputs, num_actions, valid)
+    state = policy.init(init_key, config, inputs, num_actions, valid, latent_dim=latents.shape[1])
     chunks = 10
     per = max(1, config.num_steps // chunks)
     bar = progress(per * chunks, desc)
@@ -465,7 +465,10 @@ def expert_stage_template(
 def policy_template(config: policy.PolicyConfig, env: Any, latent_dim: int) -> policy.PolicyState:
     """The structure of a distilled policy's state on ``[obs, w]`` inputs."""
     inputs = jnp.zeros((2, env.obs_dim + latent_dim), jnp.float32)
-    return jax.eval_shape(lambda: policy.init(jax.random.key(0), config, inputs, env.num_actions))
+    key = jax.random.key(0)
+    return jax.eval_shape(
+        lambda: policy.init(key, config, inputs, env.num_actions, latent_dim=latent_dim)
+    )
 
 
 def pca_template(config: TransferConfig, env: Any, psi: jax.Array) -> PCAStage:
