@@ -41,7 +41,7 @@ Integration (stiffness)
     Worst |log10 error|: 1.1e-4 for the default (50 steps: 1.2e-3; 100: 3.1e-4; 200: 5.1e-5) and
     1.5e-5 for RK4; worst relative return error (of the summed |reward|) 2.2e-6 for both. Over
     the 2600-trajectory sweep the two schemes agree within 4.1e-4 in log10 on every trajectory
-    whose counts stay above 1e-3 (2011 of them), and neither faults. The default is 7x faster
+    whose counts stay above 1e-3 (2011 of them), and neither faults. The default is ~4x faster
     (``python -m benchmarks.envs``). Compensation matters: without it, float32 rounding grows
     with the step count (1.5e-2 in log10 for RK4 at 500 steps, where the compensated scheme
     gave 1e-4; for the exponential scheme at 100 steps, 14 sweep trajectories beyond 2e-3 of
@@ -289,7 +289,7 @@ class HIV(Environment):
     """The HIV treatment family (stateless; all methods are pure and jittable).
 
     ``integrator`` picks the scheme of :meth:`step`: ``"etdrk4"`` (default, :func:`integrate`)
-    or ``"rk4"`` (:func:`integrate_rk4`, 7x slower, the scheme before the exponential one).
+    or ``"rk4"`` (:func:`integrate_rk4`, about 4x slower; the scheme before the exponential one).
     """
 
     name = "HIV"
