@@ -86,7 +86,9 @@ def config(quick: bool) -> TransferConfig:
         bnn_max_transitions=20_000,
         update_every=5,
         max_updates=10,
-        infer_steps=100,
+        # 50 Adam steps per w_b re-fit: on 10 new patients (the 2 defaults and 8 more) the
+        # same DPT scores as 100, at half the cost (100 new patients adapt in one call in < 10 s)
+        infer_steps=50,
         hipmdp_ddqn=dataclasses.replace(EXPERT_DDQN, num_episodes=10, buffer_capacity=20_000),
     )
 
