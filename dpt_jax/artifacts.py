@@ -153,6 +153,23 @@ class StageCache:
         p = self.path(name, config)
         return p.with_suffix(".json").exists() and p.with_suffix(".msgpack").exists()
 
+    def try_load(self, name: str, config: Any, template: Callable[[], PyTree]) -> PyTree | None:
+        """The valid checkpoint of ``(name, config)``, else None (absent, or corrupt: reported)."""
+        if not self.has(name, config):
+            return None
+        p = self.path(name, config)
+        try:
+            out = load(p, template(), config)
+        except ArtifactError as err:
+            self.on_event(f"{name}: {err}; retraining")
+            return None
+        self.on_event(f"{name}: loaded checkpoint {p.name}")
+        return out
+
+    def store(self, name: str, config: Any, tree: PyTree) -> None:
+        """Checkpoint ``tree`` as stage ``name`` under ``config``."""
+        save(self.path(name, config), tree, config)
+
     def run(
         self,
         name: str,
@@ -161,14 +178,9 @@ class StageCache:
         template: Callable[[], PyTree],
     ) -> PyTree:
         """Load stage ``name`` for ``config`` if checkpointed and valid, else compute and save."""
-        p = self.path(name, config)
-        if self.has(name, config):
-            try:
-                out = load(p, template(), config)
-                self.on_event(f"{name}: loaded checkpoint {p.name}")
-                return out
-            except ArtifactError as err:
-                self.on_event(f"{name}: {err}; retraining")
+        out = self.try_load(name, config, template)
+        if out is not None:
+            return out
         out = compute()
-        save(p, out, config)
+        self.store(name, config, out)
         return out

@@ -250,16 +250,7 @@ class PrimaryWritesCache:
         """Like ``StageCache.run``: load (on process 0, then broadcast) or compute everywhere."""
         from jax.experimental import multihost_utils
 
-        from dpt_jax.artifacts import ArtifactError, load
-
-        loaded = None
-        if is_primary() and self.cache.has(name, config):
-            path = self.cache.path(name, config)
-            try:
-                loaded = load(path, template(), config)
-                self.cache.on_event(f"{name}: loaded checkpoint {path.name}")
-            except ArtifactError as err:
-                self.cache.on_event(f"{name}: {err}; retraining")
+        loaded = self.cache.try_load(name, config, template) if is_primary() else None
         hit = multihost_utils.broadcast_one_to_all(np.int32(loaded is not None))
         if int(hit):
             zeros = jax.tree_util.tree_map(lambda t: np.zeros(t.shape, t.dtype), template())
@@ -267,7 +258,5 @@ class PrimaryWritesCache:
             return jax.tree_util.tree_map(jnp.asarray, tree)
         out = compute()
         if is_primary():
-            from dpt_jax.artifacts import save
-
-            save(self.cache.path(name, config), out, config)
+            self.cache.store(name, config, out)
         return out

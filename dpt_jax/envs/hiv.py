@@ -220,32 +220,34 @@ def _t2_loss(r: dict[str, Any], y: tuple[jax.Array, ...]) -> dict[int, jax.Array
     return {1: -(r["p"].d2 + r["a2"] * y[4])}
 
 
-@jax.jit
-def integrate(params: HIVParams, x: jax.Array, action: jax.Array) -> jax.Array:
-    """Raw state after one 5-day decision under ``action`` (0-3) from ``x`` (exponential RK4)."""
+def _one_decision(params: HIVParams, x: jax.Array, action: jax.Array, solve) -> jax.Array:
+    """``solve(rates, y0)`` over one decision, on the tuple of the six components of ``x``."""
     eps = ACTIONS[action]
     rates = _rates(params, eps[0], eps[1])
     x = jnp.asarray(x, jnp.float32)
-    y = etdrk4_compensated(
-        lambda y: _rhs(rates, y),
-        lambda y: _t2_loss(rates, y),
-        tuple(x[i] for i in range(6)),
-        DECISION_DAYS,
-        NUM_SUBSTEPS,
-    )
-    return jnp.stack(y)
+    return jnp.stack(solve(rates, tuple(x[i] for i in range(6))))
+
+
+@jax.jit
+def integrate(params: HIVParams, x: jax.Array, action: jax.Array) -> jax.Array:
+    """Raw state after one 5-day decision under ``action`` (0-3) from ``x`` (exponential RK4)."""
+
+    def solve(rates, y0):
+        return etdrk4_compensated(
+            lambda y: _rhs(rates, y), lambda y: _t2_loss(rates, y), y0, DECISION_DAYS, NUM_SUBSTEPS
+        )
+
+    return _one_decision(params, x, action, solve)
 
 
 @jax.jit
 def integrate_rk4(params: HIVParams, x: jax.Array, action: jax.Array) -> jax.Array:
     """Like :func:`integrate` with classical RK4, ``RK4_SUBSTEPS`` steps (the reference scheme)."""
-    eps = ACTIONS[action]
-    rates = _rates(params, eps[0], eps[1])
-    x = jnp.asarray(x, jnp.float32)
-    y = rk4_compensated(
-        lambda y: _rhs(rates, y), tuple(x[i] for i in range(6)), DECISION_DAYS, RK4_SUBSTEPS
-    )
-    return jnp.stack(y)
+
+    def solve(rates, y0):
+        return rk4_compensated(lambda y: _rhs(rates, y), y0, DECISION_DAYS, RK4_SUBSTEPS)
+
+    return _one_decision(params, x, action, solve)
 
 
 def reward(x_next: jax.Array, action: jax.Array) -> jax.Array:
@@ -300,11 +302,10 @@ class HIV(Environment):
     def __init__(self, integrator: str = "etdrk4"):
         check_choice("integrator", integrator, INTEGRATORS)
         self.integrator = integrator
-        self._integrate = integrate if integrator == "etdrk4" else integrate_rk4
 
     @property
     def spec(self) -> dict[str, Any]:
-        steps = NUM_SUBSTEPS if self.integrator == "etdrk4" else RK4_SUBSTEPS
+        steps = {"etdrk4": NUM_SUBSTEPS, "rk4": RK4_SUBSTEPS}[self.integrator]
         return {"name": self.name, "integrator": self.integrator, "substeps": steps}
 
     @property
@@ -348,7 +349,8 @@ class HIV(Environment):
         entry) keeps its state as computed and has a NaN reward.
         """
         del key
-        x_next = self._integrate(params, state.x, action)
+        scheme = integrate if self.integrator == "etdrk4" else integrate_rk4
+        x_next = scheme(params, state.x, action)
         fault = is_fault(state.x) | is_fault(x_next)
         r = jnp.where(fault, jnp.nan, reward(x_next, action)).astype(jnp.float32)
         time = state.time + 1

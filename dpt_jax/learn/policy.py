@@ -181,7 +181,9 @@ def _fit_impl(
         pick = jax.random.randint(pick_key, (config.batch_size,), 0, jnp.maximum(n_valid, 1))
         rows = valid_idx[pick]
         weight = valid[rows].astype(jnp.float32)  # all ones unless there is no valid row at all
-        noise = jax.random.normal(noise_key, (config.batch_size, inputs.shape[1]), jnp.float32)
+        noise = jnp.zeros((config.batch_size, inputs.shape[1]), jnp.float32)
+        if config.latent_noise > 0:  # static: no draw when jitter is off
+            noise = jax.random.normal(noise_key, noise.shape, jnp.float32)
         loss, grads = jax.value_and_grad(loss_fn)(
             params, inputs[rows], actions[rows], weight, noise
         )
