@@ -14,7 +14,7 @@ from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.learn.policy import PolicyConfig
 from dpt_jax.transfer.config import TransferConfig
 from dpt_jax.transfer.families import acrobot_domain, parse_instances
-from experiments.runner import ExperimentSpec, main
+from experiments.runner import DAGGER, QUICK_DAGGER, ExperimentSpec, main
 
 PAPER = {"returns": {"PCA": "-42.7", "HiP-MDP": "-30.8", "DPT": "-27.7"}}
 
@@ -40,6 +40,7 @@ def config(quick: bool) -> TransferConfig:
             infer_steps=20,
             hipmdp_ddqn=DDQNConfig(hidden=(64, 64), num_episodes=1, buffer_capacity=2_000),
             hipmdp_model_samples=5,
+            **QUICK_DAGGER,
         )
     return TransferConfig(
         ddqn=EXPERT_DDQN,
@@ -49,6 +50,7 @@ def config(quick: bool) -> TransferConfig:
         update_every=20,
         max_updates=20,
         hipmdp_ddqn=dataclasses.replace(EXPERT_DDQN, num_episodes=3, buffer_capacity=30_000),
+        **DAGGER,
     )
 
 

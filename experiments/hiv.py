@@ -14,7 +14,7 @@ from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.learn.policy import PolicyConfig
 from dpt_jax.transfer.config import TransferConfig
 from dpt_jax.transfer.families import hiv_domain, parse_instances
-from experiments.runner import ExperimentSpec, main
+from experiments.runner import DAGGER, QUICK_DAGGER, ExperimentSpec, main
 
 PAPER = {
     "returns": {"PCA": "100.8 / 207.8", "HiP-MDP": "726.7 / 580.0", "DPT": "1425.0 / 562.2"},
@@ -76,6 +76,7 @@ def config(quick: bool) -> TransferConfig:
                 buffer_capacity=2_000,
             ),
             hipmdp_model_samples=5,
+            **QUICK_DAGGER,
         )
     return TransferConfig(
         ddqn=EXPERT_DDQN,
@@ -90,6 +91,7 @@ def config(quick: bool) -> TransferConfig:
         # same DPT scores as 100, at half the cost (100 new patients adapt in one call in < 10 s)
         infer_steps=50,
         hipmdp_ddqn=dataclasses.replace(EXPERT_DDQN, num_episodes=10, buffer_capacity=20_000),
+        **DAGGER,
     )
 
 

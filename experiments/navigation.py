@@ -15,7 +15,7 @@ from dpt_jax.learn.policy import PolicyConfig
 from dpt_jax.transfer.config import TransferConfig
 from dpt_jax.transfer.families import navigation_domain, parse_instances
 from experiments import report
-from experiments.runner import ExperimentSpec, main
+from experiments.runner import DAGGER, QUICK_DAGGER, ExperimentSpec, main
 
 PAPER = {"returns": {"PCA": "317.9", "HiP-MDP": "809.9", "DPT": "891.9"}}
 
@@ -53,6 +53,7 @@ def config(quick: bool) -> TransferConfig:
             infer_steps=20,
             hipmdp_ddqn=DDQNConfig(hidden=(64, 64), num_episodes=2, buffer_capacity=2_000),
             hipmdp_model_samples=5,
+            **QUICK_DAGGER,
         )
     return TransferConfig(
         ddqn=EXPERT_DDQN,
@@ -68,6 +69,7 @@ def config(quick: bool) -> TransferConfig:
         max_updates=20,
         test_epsilon=0.15,
         hipmdp_ddqn=dataclasses.replace(EXPERT_DDQN, num_episodes=10, buffer_capacity=20_000),
+        **DAGGER,
     )
 
 

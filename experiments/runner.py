@@ -40,6 +40,17 @@ from dpt_jax.transfer.training import (
 PyTree = Any
 METHODS = ("DPT", "HiP-MDP", "PCA", "oracle", "random")
 
+# Every domain's default budget relabels the distilled policies (DPT's and PCA's alike) in three
+# DAgger rounds (see dpt_jax.transfer.training.student_rollouts): behaviour cloning alone never
+# shows pi(s, w) the states a transfer episode reaches while w_b is still wrong (a navigation
+# agent pinned against the box edge, an HIV patient under another patient's schedule). On the
+# default runs DPT rose from 0.97 to 0.99 (navigation), 0.94 to 1.00 (Acrobot), 0.50 to 0.68
+# (HIV) and on 8 hidden HIV patients from 0.98 to 1.12; 3 rounds against 0 and 6 were compared
+# on a separate set of 6 HIV patients (seed 777), never on these.
+DAGGER = {"dagger_rounds": 3}
+QUICK_DAGGER = {"dagger_rounds": 1, "dagger_episodes": 2, "dagger_steps": 100}
+"""The smallest relabelling that still runs every code path, for ``--quick``."""
+
 
 @dataclasses.dataclass(frozen=True)
 class ExperimentSpec:

@@ -24,6 +24,12 @@ class TransferConfig:
     """Greedy expert episodes per training instance used for distillation."""
     expert_rollout_epsilon: float = 0.0
     """Exploration of the distillation rollouts; labels stay the expert's greedy action."""
+    dagger_rounds: int = 0
+    """DAgger relabelling rounds after the first distillation fit (0: plain cloning, the paper)."""
+    dagger_episodes: int = 10
+    """Episodes of the distilled policy per training instance in each relabelling round."""
+    dagger_steps: int = 2500
+    """Gradient steps of the refit on all rows after each relabelling round."""
     bnn_max_transitions: int = 20_000
     """Cap on the transitions of D used to fit the BNN (a seeded uniform subsample)."""
     pca_components: int = 3
@@ -48,6 +54,9 @@ class TransferConfig:
     def __post_init__(self) -> None:
         check_int("expert_rollout_episodes", self.expert_rollout_episodes, 1)
         check_range("expert_rollout_epsilon", self.expert_rollout_epsilon, 0.0, 1.0)
+        check_int("dagger_rounds", self.dagger_rounds, 0)
+        check_int("dagger_episodes", self.dagger_episodes, 1)
+        check_int("dagger_steps", self.dagger_steps, 1)
         check_int("bnn_max_transitions", self.bnn_max_transitions, 1)
         check_int("pca_components", self.pca_components, 1)
         check_int("update_every", self.update_every, 1)

@@ -28,11 +28,12 @@ from jax.sharding import Mesh
 
 from dpt_jax import distributed
 from dpt_jax.artifacts import StageCache, config_key
-from dpt_jax.envs.core import Trajectory, batch_rollout
+from dpt_jax.envs.core import Trajectory, batch_rollout, rollout
 from dpt_jax.learn import bnn, ddqn, pca, policy
 from dpt_jax.learn.reward_stats import random_policy_reward_stats
 from dpt_jax.transfer.config import TransferConfig
 from dpt_jax.transfer.domain import Domain
+from dpt_jax.transfer.episode import epsilon_greedy
 
 PyTree = Any
 Progress = Callable[[int, str], Any]
@@ -282,6 +283,61 @@ def expert_rollouts(
     return jax.jit(jax.vmap(per_instance))(jax.random.split(key, n), q_params, domain.train_params)
 
 
+def student_rollouts(
+    domain: Domain,
+    key: jax.Array,
+    policy_state: policy.PolicyState,
+    latents: jax.Array,
+    q_params: PyTree,
+    config: ddqn.DDQNConfig,
+    episodes: int,
+    epsilon: float = 0.0,
+) -> Trajectory:
+    """Episodes of the distilled policy in each training instance, labelled by its expert.
+
+    In instance ``n`` each episode acts epsilon-greedily with ``pi(s, w)`` at one latent drawn
+    uniformly from those the test phase acts at (the mean of ``latents``, where ``w_b`` starts,
+    and each row of ``latents``, near which a re-fit lands), so the rollouts visit the states a
+    transfer episode reaches before and after ``w_b`` settles. The returned ``action`` field
+    holds expert ``n``'s greedy action in every visited state (DAgger's labels, Ross et al. 2011).
+    Leaves (n, E, T, ...).
+    """
+    env = domain.env
+    trainer = ddqn.make_train(config, env)
+    starts = jnp.concatenate([jnp.mean(latents, axis=0, keepdims=True), latents], axis=0)
+
+    def per_episode(k, qp, p):
+        pick_key, run_key = jax.random.split(k)
+        w = starts[jax.random.randint(pick_key, (), 0, starts.shape[0])]
+
+        def pol(pk, obs):
+            return epsilon_greedy(pk, policy.act(policy_state, obs, w), epsilon, env.num_actions)
+
+        traj = rollout(env, pol, run_key, p)
+        greedy = jnp.argmax(trainer.q_values(qp, traj.obs), axis=-1).astype(jnp.int32)
+        return traj.replace(action=greedy)
+
+    def per_instance(k, qp, p):
+        return jax.vmap(per_episode, in_axes=(0, None, None))(jax.random.split(k, episodes), qp, p)
+
+    n = domain.num_train
+    return jax.jit(jax.vmap(per_instance))(jax.random.split(key, n), q_params, domain.train_params)
+
+
+@dataclasses.dataclass(frozen=True)
+class Relabelling:
+    """DAgger rounds of :func:`distill`: ``rollouts(key, state)`` gives new labelled episodes."""
+
+    rollouts: Callable[[jax.Array, policy.PolicyState], Trajectory]
+    """``(key, current policy) -> Trajectory`` with leaves (n, E, T, ...) and expert labels."""
+    rounds: int
+    """Number of rounds."""
+    episodes: int
+    """E, the episodes per instance that ``rollouts`` returns."""
+    steps: int
+    """Gradient steps on all rows after each round."""
+
+
 def distill(
     key: jax.Array,
     config: policy.PolicyConfig,
@@ -290,21 +346,52 @@ def distill(
     num_actions: int,
     progress: Progress = _null_progress,
     desc: str = "distill pi(s, w)",
+    relabelling: Relabelling | None = None,
 ) -> tuple[policy.PolicyState, jax.Array]:
-    """Fit ``pi(s, w)`` to the experts' actions with ``w = latents[n]``: (state, accuracy)."""
+    """Fit ``pi(s, w)`` to the experts' actions with ``w = latents[n]``: (state, accuracy).
+
+    With ``relabelling``, each round after the first fit adds the rows of
+    ``relabelling.rollouts`` (the current policy's own episodes, labelled by the experts) to the
+    data and fits on all of them. The rows of every round are allocated up front and masked
+    until filled, so each fit compiles once. The accuracy is over all rows.
+    """
     n = latents.shape[0]
     instance = jnp.broadcast_to(jnp.arange(n)[:, None, None], rollouts.action.shape)
     inputs, actions, valid = policy.distillation_data(
         rollouts.obs, rollouts.action, rollouts.valid & ~rollouts.fault, latents, instance
     )
-    init_key, fit_key = jax.random.split(key)
-    state = policy.init(init_key, config, inputs, num_actions, valid, latent_dim=latents.shape[1])
+    rounds = 0 if relabelling is None else relabelling.rounds
+    base_rows = inputs.shape[0]
+    round_rows = 0 if relabelling is None else n * relabelling.episodes * rollouts.obs.shape[2]
+    if rounds:
+        pad = rounds * round_rows
+        inputs = jnp.concatenate([inputs, jnp.zeros((pad, inputs.shape[1]), inputs.dtype)])
+        actions = jnp.concatenate([actions, jnp.zeros((pad,), actions.dtype)])
+        valid = jnp.concatenate([valid, jnp.zeros((pad,), bool)])
+    init_key, fit_key, dagger_key = jax.random.split(key, 3)
+    state = policy.init(
+        init_key, config, inputs[:base_rows], num_actions, valid[:base_rows],
+        latent_dim=latents.shape[1],
+    )
     chunks = 10
     per = max(1, config.num_steps // chunks)
-    bar = progress(per * chunks, desc)
+    extra = 0 if relabelling is None else rounds * relabelling.steps
+    bar = progress(per * chunks + extra, desc)
     for chunk_key in jax.random.split(fit_key, chunks):
         state, _ = policy.fit(chunk_key, config, state, inputs, actions, valid, per)
         bar.update(per)
+    for r, round_key in enumerate(jax.random.split(dagger_key, rounds)):
+        roll_key, fit_key = jax.random.split(round_key)
+        new = relabelling.rollouts(roll_key, state)
+        x, y, v = policy.distillation_data(
+            new.obs, new.action, new.valid & ~new.fault, latents
+        )
+        start = base_rows + r * round_rows
+        inputs = jax.lax.dynamic_update_slice(inputs, x, (start, 0))
+        actions = jax.lax.dynamic_update_slice(actions, y, (start,))
+        valid = jax.lax.dynamic_update_slice(valid, v, (start,))
+        state, _ = policy.fit(fit_key, config, state, inputs, actions, valid, relabelling.steps)
+        bar.update(relabelling.steps)
     bar.close()
     return state, policy.accuracy(state, inputs, actions, valid)
 
@@ -359,6 +446,13 @@ def train_batch(
         "episodes": config.expert_rollout_episodes,
         "epsilon": config.expert_rollout_epsilon,
     }
+    if config.dagger_rounds:  # absent when off, so plain distillation keeps its checkpoints
+        rollouts_cfg["dagger"] = {
+            "rounds": config.dagger_rounds,
+            "episodes": config.dagger_episodes,
+            "steps": config.dagger_steps,
+            "epsilon": config.test_epsilon,
+        }
     rollouts_cache: dict[str, Trajectory] = {}
 
     def rollouts() -> Trajectory:
@@ -369,10 +463,25 @@ def train_batch(
             )
         return rollouts_cache["r"]
 
+    def relabelling(latents: jax.Array) -> Relabelling | None:
+        if config.dagger_rounds == 0:
+            return None
+
+        def run(key: jax.Array, state: policy.PolicyState) -> Trajectory:
+            return student_rollouts(
+                domain, key, state, latents, experts.q_params, config.ddqn,
+                config.dagger_episodes, config.test_epsilon,
+            )
+
+        return Relabelling(
+            run, config.dagger_rounds, config.dagger_episodes, config.dagger_steps
+        )
+
     def run_distill() -> DistillStage:
         r = rollouts()
         state, acc = distill(
-            k_distill, config.policy, r, bnn_state.latents, env.num_actions, progress
+            k_distill, config.policy, r, bnn_state.latents, env.num_actions, progress,
+            relabelling=relabelling(bnn_state.latents),
         )
         greedy = r
         if config.expert_rollout_epsilon > 0:
@@ -409,6 +518,7 @@ def train_batch(
             env.num_actions,
             progress,
             "distill pi_PCA(s, w_PCA)",
+            relabelling(latents),
         )
         return PCAStage(embedding=emb, latents=latents, policy_state=state, accuracy=acc)
 

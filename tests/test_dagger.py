@@ -1,0 +1,109 @@
+"""DAgger relabelling of the distilled policy: student rollouts and the relabelled distillation."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dpt_jax.envs import navigation
+from dpt_jax.envs.core import Trajectory, index_tree
+from dpt_jax.learn import ddqn, policy
+from dpt_jax.transfer import training
+from dpt_jax.transfer.config import TransferConfig
+from dpt_jax.transfer.families import navigation_domain
+
+
+def _trajectory(obs: np.ndarray, action: np.ndarray) -> Trajectory:
+    """A Trajectory with leaves (n, E, T, ...) where every step is valid."""
+    shape = action.shape
+    return Trajectory(
+        obs=jnp.asarray(obs, jnp.float32),
+        action=jnp.asarray(action, jnp.int32),
+        reward=jnp.zeros(shape),
+        next_obs=jnp.asarray(obs, jnp.float32),
+        terminated=jnp.zeros(shape, bool),
+        truncated=jnp.zeros(shape, bool),
+        valid=jnp.ones(shape, bool),
+        fault=jnp.zeros(shape, bool),
+    )
+
+
+def test_student_rollouts_act_with_pi_at_a_test_phase_latent_and_carry_expert_labels():
+    domain = navigation_domain()
+    env = domain.env
+    cfg = ddqn.DDQNConfig(hidden=(16,), buffer_capacity=10)
+    trainer = ddqn.make_train(cfg, env)
+    q_params = jax.vmap(lambda k: trainer.init(k, None).online_params)(
+        jax.random.split(jax.random.key(0), domain.num_train)
+    )
+    latents = jnp.array([[1.0, -1.0], [-1.0, 1.0]])
+    inputs = jax.random.normal(jax.random.key(1), (64, env.obs_dim + 2))
+    pol = policy.init(jax.random.key(2), policy.PolicyConfig(hidden=(8,)), inputs, 4, latent_dim=2)
+    episodes = 6
+    traj = training.student_rollouts(
+        domain, jax.random.key(3), pol, latents, q_params, cfg, episodes, epsilon=0.0
+    )
+    assert traj.obs.shape == (domain.num_train, episodes, env.max_steps, env.obs_dim)
+
+    starts = np.concatenate([np.mean(latents, 0, keepdims=True), latents])
+    used = set()
+    for n in range(domain.num_train):
+        params = index_tree(domain.train_params, n)
+        q = index_tree(q_params, n)
+        labels = np.argmax(np.asarray(trainer.q_values(q, traj.obs[n])), axis=-1)
+        np.testing.assert_array_equal(np.asarray(traj.action[n]), labels)
+        for e in range(episodes):
+            valid = np.asarray(traj.valid[n, e])
+            obs = traj.obs[n, e][valid]
+            moves = []
+            for w in starts:  # which test-phase latent explains the whole episode?
+                acts = policy.act(pol, obs, jnp.asarray(w))
+                nxt = jax.vmap(lambda s, a, p=params: navigation.transition(p, s, a)[0])(obs, acts)
+                moves.append(np.allclose(np.asarray(nxt), np.asarray(traj.next_obs[n, e][valid])))
+            assert any(moves), (n, e)
+            used.add(int(np.argmax(moves)))
+    assert len(used) >= 2  # the latent is drawn per episode
+
+
+def test_relabelling_rounds_teach_the_states_cloning_never_saw():
+    """Cloning on x > 0 labelled 0 says 0 everywhere; one round labelling x < 0 as 1 fixes it."""
+    rng = np.random.default_rng(0)
+    n, e, t = 2, 4, 25
+    latents = jnp.array([[0.0], [1.0]])
+    base_obs = rng.uniform(0.5, 2.0, (n, e, t, 1))
+    base = _trajectory(base_obs, np.zeros((n, e, t)))
+    new_obs = rng.uniform(-2.0, -0.5, (n, 2, t, 1))
+    seen_states = []
+
+    def rollouts(key, state):
+        assert isinstance(state, policy.PolicyState)
+        seen_states.append(state)
+        return _trajectory(new_obs, np.ones((n, 2, t)))
+
+    cfg = policy.PolicyConfig(hidden=(16,), num_steps=400, learning_rate=1e-2)
+    probe = jnp.array([[-1.5, 0.0], [-1.0, 1.0], [1.0, 0.0], [1.5, 1.0]])
+
+    plain, _ = training.distill(jax.random.key(0), cfg, base, latents, 2)
+    np.testing.assert_array_equal(np.asarray(jnp.argmax(policy.apply(plain, probe), -1)), 0)
+
+    before = policy._fit_jit._cache_size()
+    relabel = training.Relabelling(rollouts, rounds=2, episodes=2, steps=40)
+    state, acc = training.distill(
+        jax.random.key(0), cfg, base, latents, 2, relabelling=relabel
+    )
+    assert len(seen_states) == 2
+    np.testing.assert_array_equal(
+        np.asarray(jnp.argmax(policy.apply(state, probe), -1)), [1, 1, 0, 0]
+    )
+    assert float(acc) > 0.99
+    # Rows of later rounds are preallocated: one compile for the chunks, one for the rounds.
+    assert policy._fit_jit._cache_size() - before <= 2
+
+
+def test_dagger_config_validation_and_defaults():
+    assert TransferConfig().dagger_rounds == 0  # the paper's plain behaviour cloning
+    for field, bad in (("dagger_rounds", -1), ("dagger_episodes", 0), ("dagger_steps", 0)):
+        with pytest.raises(ValueError, match=field):
+            TransferConfig(**{field: bad})
