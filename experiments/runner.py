@@ -4,7 +4,7 @@ Each domain module (``experiments.hiv``, ``.acrobot``, ``.navigation``) supplies
 :class:`ExperimentSpec`; :func:`main` does the rest:
 
     python -m experiments.hiv [--quick] [--out DIR] [--seed N] [--runs N]
-                              [--num-test N | --test-instances FILE] [--shard]
+                              [--num-test N [--test-seed S] | --test-instances FILE] [--shard]
                               [--coordinator HOST:PORT --num-processes N --process-id I]
 """
 
@@ -58,8 +58,8 @@ class ExperimentSpec:
 
     name: str
     """Domain name (``hiv``, ``acrobot``, ``navigation``)."""
-    build_domain: Callable[[int | None, list[dict] | None], Domain]
-    """``(num_test, test_instances) -> Domain``; ``test_instances`` parsed from --test-instances."""
+    build_domain: Callable[..., Domain]
+    """``(num_test, test_instances, test_seed=None) -> Domain``; instances from --test-instances."""
     config: Callable[[bool], TransferConfig]
     """``quick -> TransferConfig``."""
     paper: dict[str, Any]
@@ -116,6 +116,13 @@ def build_parser(spec: ExperimentSpec) -> argparse.ArgumentParser:
         default=None,
         help="JSON file of test instances; reuses trained artifacts in --out",
     )
+    p.add_argument(
+        "--test-seed",
+        type=int,
+        default=None,
+        help="seed of the --num-test draw (default: the domain's fixed seed), e.g. for a "
+        "validation set apart from the reported one",
+    )
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     p.add_argument(
         "--shard",
@@ -135,6 +142,11 @@ def parse_args(spec: ExperimentSpec, argv: list[str] | None) -> tuple[argparse.N
         raise CLIError(f"--num-test must be >= 1, got {args.num_test}")
     if args.seed < 0:
         raise CLIError(f"--seed must be >= 0, got {args.seed}")
+    if args.test_seed is not None:
+        if args.num_test is None:
+            raise CLIError("--test-seed needs --num-test (it seeds that draw)")
+        if args.test_seed < 0:
+            raise CLIError(f"--test-seed must be >= 0, got {args.test_seed}")
     instances = None
     if args.test_instances is not None:
         path = args.test_instances
@@ -250,7 +262,7 @@ def run_experiment(spec: ExperimentSpec, argv: list[str] | None = None) -> dict[
         config = config.replace(num_runs=args.runs)
     elif args.quick:
         config = config.replace(num_runs=2)
-    domain = spec.build_domain(args.num_test, instances)
+    domain = spec.build_domain(args.num_test, instances, test_seed=args.test_seed)
     out: Path = args.out
     if primary:
         out.mkdir(parents=True, exist_ok=True)
@@ -314,6 +326,7 @@ def run_experiment(spec: ExperimentSpec, argv: list[str] | None = None) -> dict[
     doc = {
         "domain": spec.name,
         "seed": args.seed,
+        "test_seed": args.test_seed,
         "quick": bool(args.quick),
         "config": dataclasses.asdict(config),
         "versions": versions(),

@@ -133,6 +133,8 @@ def _cli(module: str, *args: str) -> subprocess.CompletedProcess:
         (["--bogus"], "unrecognized arguments: --bogus"),
         (["--seed", "x"], "invalid int value"),
         (["--num-test", "2", "--test-instances", "f.json"], "not allowed with"),
+        (["--test-seed", "3"], "--test-seed needs --num-test"),
+        (["--num-test", "2", "--test-seed", "-1"], "--test-seed must be >= 0"),
     ],
 )
 def test_cli_bad_flags_one_line(args, needle):
@@ -152,6 +154,23 @@ def test_cli_bad_instance_file_fails_before_training(tmp_path):
     assert not (tmp_path / "o").exists()
     proc = _cli("experiments.hiv", "--test-instances", str(tmp_path / "missing.json"))
     assert proc.returncode == 2 and "does not exist" in proc.stderr
+
+
+def _same_tree(a, b) -> bool:
+    pairs = zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True)
+    return all(np.array_equal(x, y) for x, y in pairs)
+
+
+def test_test_seed_draws_other_instances_and_is_reproducible():
+    from dpt_jax.transfer.families import acrobot_domain, hiv_domain
+
+    for build in (hiv_domain, acrobot_domain, navigation_domain):
+        default = build(6).test_params
+        same = build(6, test_seed=None).test_params
+        other = build(6, test_seed=777).test_params
+        again = build(6, test_seed=777).test_params
+        assert _same_tree(default, same) and _same_tree(other, again)
+        assert not _same_tree(default, other)
 
 
 def test_parse_instances_validation():

@@ -8,8 +8,8 @@
 
 Instances are fixed by the constants below, not by the learning seed, so different ``--seed``
 values compare learning randomness on the same patients. ``num_test`` draws that many new test
-instances from the prior instead; ``instances`` gives them explicitly (see
-:func:`parse_instances`).
+instances from the prior instead (with the domain's fixed seed, or ``test_seed``); ``instances``
+gives them explicitly (see :func:`parse_instances`).
 
 Model rewards (for the HiP-MDP baseline's simulated episodes) score predicted observations with the
 known reward function: HIV's exactly (the observation is invertible); Acrobot's with the nominal
@@ -39,6 +39,11 @@ NAV_TEST_SEED = 20183
 """Seed of navigation test instances drawn with ``num_test``."""
 NAV_STUCK = 0.05
 """Navigation model reward: a predicted move shorter than this counts as invalid (-5)."""
+
+
+def _seed(test_seed: int | None, default: int) -> int:
+    """The seed of a ``num_test`` draw: ``test_seed`` when given, else the domain's fixed one."""
+    return default if test_seed is None else int(test_seed)
 
 
 def parse_instances(doc: Any, kind: str) -> list[dict[str, Any]]:
@@ -110,8 +115,12 @@ def hiv_model_reward(obs: jax.Array, action: jax.Array, next_obs: jax.Array):
     return hiv.reward(hiv.unobserve(next_obs), action), jnp.asarray(False)
 
 
-def hiv_domain(num_test: int | None = None, instances: list[dict] | None = None) -> Domain:
-    """10 training patients and 2 (or ``num_test``, or the given) test patients."""
+def hiv_domain(
+    num_test: int | None = None,
+    instances: list[dict] | None = None,
+    test_seed: int | None = None,
+) -> Domain:
+    """10 training patients; 2 test patients (or ``num_test`` drawn with ``test_seed``, or given)"""
     env = hiv.HIV()
     extra = env.sample_params(jax.random.key(HIV_SAMPLE_SEED), 4)
     train = _cat(env.presets(), extra)
@@ -121,7 +130,7 @@ def hiv_domain(num_test: int | None = None, instances: list[dict] | None = None)
         test_names = tuple(e["name"] for e in instances)
     else:
         n = 2 if num_test is None else num_test
-        test = env.sample_params(jax.random.key(HIV_TEST_SEED), n)
+        test = env.sample_params(jax.random.key(_seed(test_seed, HIV_TEST_SEED)), n)
         test_names = tuple(f"new_patient_{i}" for i in range(n))
     return Domain("hiv", env, train, train_names, test, test_names, hiv_model_reward, True)
 
@@ -139,7 +148,11 @@ def acrobot_model_reward(obs: jax.Array, action: jax.Array, next_obs: jax.Array)
     return acrobot.reward_and_done(acrobot.AcrobotParams(), s)
 
 
-def acrobot_domain(num_test: int | None = None, instances: list[dict] | None = None) -> Domain:
+def acrobot_domain(
+    num_test: int | None = None,
+    instances: list[dict] | None = None,
+    test_seed: int | None = None,
+) -> Domain:
     """The first 8 presets for training; presets 8 and 9 (or ``num_test`` draws) for testing."""
     env = acrobot.Acrobot()
     presets = env.presets()
@@ -149,7 +162,7 @@ def acrobot_domain(num_test: int | None = None, instances: list[dict] | None = N
         test = _stack([acrobot.AcrobotParams().perturb(e["perturbation"]) for e in instances])
         test_names = tuple(e["name"] for e in instances)
     elif num_test is not None:
-        test = env.sample_params(jax.random.key(ACROBOT_TEST_SEED), num_test)
+        test = env.sample_params(jax.random.key(_seed(test_seed, ACROBOT_TEST_SEED)), num_test)
         test_names = tuple(f"new_acrobot_{i}" for i in range(num_test))
     else:
         test = jax.tree_util.tree_map(lambda x: x[8:10], presets)
@@ -177,7 +190,11 @@ def navigation_model_reward(obs: jax.Array, action: jax.Array, next_obs: jax.Arr
     return reward.astype(jnp.float32), entered
 
 
-def navigation_domain(num_test: int | None = None, instances: list[dict] | None = None) -> Domain:
+def navigation_domain(
+    num_test: int | None = None,
+    instances: list[dict] | None = None,
+    test_seed: int | None = None,
+) -> Domain:
     """Both classes for training and, by default, for testing."""
     env = navigation.Navigation()
     train = env.presets()
@@ -189,7 +206,7 @@ def navigation_domain(num_test: int | None = None, instances: list[dict] | None 
         )
         test_names = tuple(e["name"] for e in instances)
     elif num_test is not None:
-        test = env.sample_params(jax.random.key(NAV_TEST_SEED), num_test)
+        test = env.sample_params(jax.random.key(_seed(test_seed, NAV_TEST_SEED)), num_test)
         test_names = tuple(f"new_theta{int(t)}_{i}" for i, t in enumerate(np.asarray(test.theta)))
     else:
         test, test_names = train, names
