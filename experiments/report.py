@@ -71,7 +71,7 @@ def write_table(path: Path, doc: dict[str, Any], paper: dict[str, Any]) -> None:
             f"{PAPER_TIME_S.get(m, '-')} | "
             + " | ".join(cells)
             + f" | {paper.get('returns', {}).get(m, '-')} | "
-            + (f"{score:.2f}" if score is not None else "-")
+            + (f"{score:.3f}" if score is not None else "-")
             + " |"
         )
     lines += [
@@ -138,7 +138,7 @@ def summary(doc: dict[str, Any]) -> str:
         t = np.mean(e["compute_s"])
         rets = " ".join(f"{_fmt(np.mean(e['returns'][i])):>16}" for i in range(len(names)))
         s = doc["scores"].get(m, {}).get("mean")
-        rows.append(f"{m:<8} {t:>9.3g} {rets}  " + (f"{s:.2f}" if s is not None else "-"))
+        rows.append(f"{m:<8} {t:>9.3g} {rets}  " + (f"{s:.3f}" if s is not None else "-"))
     return "\n".join(rows)
 
 
