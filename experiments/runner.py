@@ -41,7 +41,7 @@ PyTree = Any
 METHODS = ("DPT", "HiP-MDP", "PCA", "oracle", "random")
 
 # Every domain's default budget relabels the distilled policies (DPT's and PCA's alike) in three
-# DAgger rounds (see dpt_jax.transfer.training.student_rollouts): behaviour cloning alone never
+# DAgger rounds (see dpt_jax.transfer.training.make_student_rollouts): behaviour cloning alone never
 # shows pi(s, w) the states a transfer episode reaches while w_b is still wrong (a navigation
 # agent pinned against the box edge, an HIV patient under another patient's schedule). On the
 # default runs DPT rose from 0.97 to 0.995 (navigation), 0.94 to 1.00 (Acrobot), 0.50 to 0.68

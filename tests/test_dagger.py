@@ -42,9 +42,12 @@ def test_student_rollouts_act_with_pi_at_a_test_phase_latent_and_carry_expert_la
     inputs = jax.random.normal(jax.random.key(1), (64, env.obs_dim + 2))
     pol = policy.init(jax.random.key(2), policy.PolicyConfig(hidden=(8,)), inputs, 4, latent_dim=2)
     episodes = 6
-    traj = training.student_rollouts(
-        domain, jax.random.key(3), pol, latents, q_params, cfg, episodes, epsilon=0.0
-    )
+    rollouts = training.make_student_rollouts(domain, latents, q_params, cfg, episodes, 0.0)
+    traj = rollouts(jax.random.key(3), pol)
+    # A new policy (the next round's) reuses the compiled rollout.
+    other = pol.replace(params=jax.tree_util.tree_map(lambda x: x + 0.1, pol.params))
+    assert not np.array_equal(np.asarray(rollouts(jax.random.key(3), other).obs), traj.obs)
+    assert rollouts._cache_size() == 1
     assert traj.obs.shape == (domain.num_train, episodes, env.max_steps, env.obs_dim)
 
     starts = np.concatenate([np.mean(latents, 0, keepdims=True), latents])

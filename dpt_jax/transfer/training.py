@@ -283,30 +283,30 @@ def expert_rollouts(
     return jax.jit(jax.vmap(per_instance))(jax.random.split(key, n), q_params, domain.train_params)
 
 
-def student_rollouts(
+def make_student_rollouts(
     domain: Domain,
-    key: jax.Array,
-    policy_state: policy.PolicyState,
     latents: jax.Array,
     q_params: PyTree,
     config: ddqn.DDQNConfig,
     episodes: int,
     epsilon: float = 0.0,
-) -> Trajectory:
-    """Episodes of the distilled policy in each training instance, labelled by its expert.
+) -> Callable[[jax.Array, policy.PolicyState], Trajectory]:
+    """``rollouts(key, policy_state)``: the distilled policy's episodes, labelled by the experts.
 
     In instance ``n`` each episode acts epsilon-greedily with ``pi(s, w)`` at one latent drawn
     uniformly from those the test phase acts at (the mean of ``latents``, where ``w_b`` starts,
     and each row of ``latents``, near which a re-fit lands), so the rollouts visit the states a
     transfer episode reaches before and after ``w_b`` settles. The returned ``action`` field
     holds expert ``n``'s greedy action in every visited state (DAgger's labels, Ross et al. 2011).
-    Leaves (n, E, T, ...).
+    Leaves (n, E, T, ...). Jitted once, with the policy an argument: every round reuses the
+    compiled rollout.
     """
     env = domain.env
     trainer = ddqn.make_train(config, env)
     starts = jnp.concatenate([jnp.mean(latents, axis=0, keepdims=True), latents], axis=0)
+    n = domain.num_train
 
-    def per_episode(k, qp, p):
+    def per_episode(k, policy_state, qp, p):
         pick_key, run_key = jax.random.split(k)
         w = starts[jax.random.randint(pick_key, (), 0, starts.shape[0])]
 
@@ -317,11 +317,17 @@ def student_rollouts(
         greedy = jnp.argmax(trainer.q_values(qp, traj.obs), axis=-1).astype(jnp.int32)
         return traj.replace(action=greedy)
 
-    def per_instance(k, qp, p):
-        return jax.vmap(per_episode, in_axes=(0, None, None))(jax.random.split(k, episodes), qp, p)
+    def per_instance(k, policy_state, qp, p):
+        keys = jax.random.split(k, episodes)
+        return jax.vmap(per_episode, in_axes=(0, None, None, None))(keys, policy_state, qp, p)
 
-    n = domain.num_train
-    return jax.jit(jax.vmap(per_instance))(jax.random.split(key, n), q_params, domain.train_params)
+    @jax.jit
+    def rollouts(key: jax.Array, policy_state: policy.PolicyState) -> Trajectory:
+        return jax.vmap(per_instance, in_axes=(0, None, 0, 0))(
+            jax.random.split(key, n), policy_state, q_params, domain.train_params
+        )
+
+    return rollouts
 
 
 @dataclasses.dataclass(frozen=True)
@@ -467,12 +473,10 @@ def train_batch(
         if config.dagger_rounds == 0:
             return None
 
-        def run(key: jax.Array, state: policy.PolicyState) -> Trajectory:
-            return student_rollouts(
-                domain, key, state, latents, experts.q_params, config.ddqn,
-                config.dagger_episodes, config.test_epsilon,
-            )
-
+        run = make_student_rollouts(
+            domain, latents, experts.q_params, config.ddqn, config.dagger_episodes,
+            config.test_epsilon,
+        )
         return Relabelling(
             run, config.dagger_rounds, config.dagger_episodes, config.dagger_steps
         )
