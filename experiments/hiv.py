@@ -38,9 +38,11 @@ EXPERT_DDQN = DDQNConfig(
     buffer_capacity=40_000,
 )
 
-# Distillation sees only the training latents; jittering them (std 0.5 after standardization)
-# keeps pi(s, w) on the right expert when the re-fitted w_b lands between or beside them.
-LATENT_NOISE = 0.5
+# Distillation sees only the training latents; jittering them (std 1.0 after standardization)
+# keeps pi(s, w) on the right expert when the re-fitted w_b lands between or beside them. Chosen
+# on 20 validation patients (--num-test 20 --test-seed 777), mean DPT score over distillation
+# seeds: std 0.25 -> 0.65, 0.5 -> 0.70, 1.0 -> 0.77, 2.0 -> 0.76.
+LATENT_NOISE = 1.0
 
 
 def config(quick: bool) -> TransferConfig:

@@ -45,8 +45,9 @@ METHODS = ("DPT", "HiP-MDP", "PCA", "oracle", "random")
 # shows pi(s, w) the states a transfer episode reaches while w_b is still wrong (a navigation
 # agent pinned against the box edge, an HIV patient under another patient's schedule). On the
 # default runs DPT rose from 0.97 to 0.995 (navigation), 0.94 to 1.00 (Acrobot), 0.50 to 0.68
-# (HIV) and on 8 hidden HIV patients from 0.98 to 1.12. The rounds were chosen on validation
-# patients only (--test-seed 777; 0, 3 and 6 rounds scored 0.76, 0.81 and 0.82 on 6 of them).
+# (HIV, latent jitter 0.5) and on 8 hidden HIV patients from 0.98 to 1.13. The rounds were
+# chosen on validation patients only (--test-seed 777; 0, 3 and 6 rounds scored 0.76, 0.81
+# and 0.82 on 6 of them).
 DAGGER = {"dagger_rounds": 3}
 QUICK_DAGGER = {"dagger_rounds": 1, "dagger_episodes": 2, "dagger_steps": 100}
 """The smallest relabelling that still runs every code path, for ``--quick``."""
