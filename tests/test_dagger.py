@@ -92,7 +92,7 @@ def test_relabelling_rounds_teach_the_states_cloning_never_saw():
     np.testing.assert_array_equal(np.asarray(jnp.argmax(policy.apply(plain, probe), -1)), 0)
 
     before = policy._fit_jit._cache_size()
-    relabel = training.Relabelling(rollouts, rounds=2, episodes=2, steps=40)
+    relabel = training.Relabelling(rollouts, rounds=2, steps=40)
     state, acc = training.distill(
         jax.random.key(0), cfg, base, latents, 2, relabelling=relabel
     )

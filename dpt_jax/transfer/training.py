@@ -249,6 +249,12 @@ def fit_model(
     return state
 
 
+def _with_expert_labels(trainer: ddqn.DDQNTrainer, q_params: PyTree, traj: Trajectory):
+    """``traj`` with ``action`` replaced by the expert's greedy action in every visited state."""
+    greedy = jnp.argmax(trainer.q_values(q_params, traj.obs), axis=-1).astype(jnp.int32)
+    return traj.replace(action=greedy)
+
+
 def expert_rollouts(
     domain: Domain,
     key: jax.Array,
@@ -277,8 +283,7 @@ def expert_rollouts(
             keys,
             jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (episodes,) + jnp.shape(x)), p),
         )
-        greedy = jnp.argmax(trainer.q_values(qp, traj.obs), axis=-1).astype(jnp.int32)
-        return traj.replace(action=greedy)
+        return _with_expert_labels(trainer, qp, traj)
 
     return jax.jit(jax.vmap(per_instance))(jax.random.split(key, n), q_params, domain.train_params)
 
@@ -314,8 +319,7 @@ def make_student_rollouts(
             return epsilon_greedy(pk, policy.act(policy_state, obs, w), epsilon, env.num_actions)
 
         traj = rollout(env, pol, run_key, p)
-        greedy = jnp.argmax(trainer.q_values(qp, traj.obs), axis=-1).astype(jnp.int32)
-        return traj.replace(action=greedy)
+        return _with_expert_labels(trainer, qp, traj)
 
     def per_instance(k, policy_state, qp, p):
         keys = jax.random.split(k, episodes)
@@ -338,8 +342,6 @@ class Relabelling:
     """``(key, current policy) -> Trajectory`` with leaves (n, E, T, ...) and expert labels."""
     rounds: int
     """Number of rounds."""
-    episodes: int
-    """E, the episodes per instance that ``rollouts`` returns."""
     steps: int
     """Gradient steps on all rows after each round."""
 
@@ -358,8 +360,8 @@ def distill(
 
     With ``relabelling``, each round after the first fit adds the rows of
     ``relabelling.rollouts`` (the current policy's own episodes, labelled by the experts) to the
-    data and fits on all of them. The rows of every round are allocated up front and masked
-    until filled, so each fit compiles once. The accuracy is over all rows.
+    data and fits on all of them. The first round allocates the rows of every round, masked
+    until filled, so the refits compile once. The accuracy is over all rows.
     """
     n = latents.shape[0]
     instance = jnp.broadcast_to(jnp.arange(n)[:, None, None], rollouts.action.shape)
@@ -368,17 +370,8 @@ def distill(
     )
     rounds = 0 if relabelling is None else relabelling.rounds
     base_rows = inputs.shape[0]
-    round_rows = 0 if relabelling is None else n * relabelling.episodes * rollouts.obs.shape[2]
-    if rounds:
-        pad = rounds * round_rows
-        inputs = jnp.concatenate([inputs, jnp.zeros((pad, inputs.shape[1]), inputs.dtype)])
-        actions = jnp.concatenate([actions, jnp.zeros((pad,), actions.dtype)])
-        valid = jnp.concatenate([valid, jnp.zeros((pad,), bool)])
     init_key, fit_key, dagger_key = jax.random.split(key, 3)
-    state = policy.init(
-        init_key, config, inputs[:base_rows], num_actions, valid[:base_rows],
-        latent_dim=latents.shape[1],
-    )
+    state = policy.init(init_key, config, inputs, num_actions, valid, latent_dim=latents.shape[1])
     chunks = 10
     per = max(1, config.num_steps // chunks)
     extra = 0 if relabelling is None else rounds * relabelling.steps
@@ -389,13 +382,18 @@ def distill(
     for r, round_key in enumerate(jax.random.split(dagger_key, rounds)):
         roll_key, fit_key = jax.random.split(round_key)
         new = relabelling.rollouts(roll_key, state)
-        x, y, v = policy.distillation_data(
-            new.obs, new.action, new.valid & ~new.fault, latents
-        )
+        rows = policy.distillation_data(new.obs, new.action, new.valid & ~new.fault, latents)
+        round_rows = rows[0].shape[0]
+        if r == 0:
+            inputs, actions, valid = (
+                jnp.concatenate([a, jnp.zeros((rounds * round_rows,) + a.shape[1:], a.dtype)])
+                for a in (inputs, actions, valid)
+            )
         start = base_rows + r * round_rows
-        inputs = jax.lax.dynamic_update_slice(inputs, x, (start, 0))
-        actions = jax.lax.dynamic_update_slice(actions, y, (start,))
-        valid = jax.lax.dynamic_update_slice(valid, v, (start,))
+        inputs, actions, valid = (
+            jax.lax.dynamic_update_slice(a, b, (start,) + (0,) * (a.ndim - 1))
+            for a, b in zip((inputs, actions, valid), rows, strict=True)
+        )
         state, _ = policy.fit(fit_key, config, state, inputs, actions, valid, relabelling.steps)
         bar.update(relabelling.steps)
     bar.close()
@@ -477,9 +475,7 @@ def train_batch(
             domain, latents, experts.q_params, config.ddqn, config.dagger_episodes,
             config.test_epsilon,
         )
-        return Relabelling(
-            run, config.dagger_rounds, config.dagger_episodes, config.dagger_steps
-        )
+        return Relabelling(run, config.dagger_rounds, config.dagger_steps)
 
     def run_distill() -> DistillStage:
         r = rollouts()
