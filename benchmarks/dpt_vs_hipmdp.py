@@ -340,7 +340,8 @@ def breakdown(domain, art, cfg, keys, hip_keys) -> dict[str, Any]:
     w0 = bnn.latent_mean(bnn_state)
 
     # Realistic transitions: one episode of pi(s, w0) in the test instance.
-    traj = jax.jit(lambda k: rollout(env, lambda pk, o: policy.act(pol, o, w0), k, params))(keys[0])
+    act = lambda pk, o: policy.ensemble_act(pol, o, w0)  # noqa: E731
+    traj = jax.jit(lambda k: rollout(env, act, k, params))(keys[0])
     ok = traj.valid & ~traj.fault
     masks = _seen_masks(ok, cfg.update_every, max(blocks, 1))
 
@@ -365,7 +366,8 @@ def breakdown(domain, art, cfg, keys, hip_keys) -> dict[str, Any]:
     def act_all(key, obs):
         def one(_, inp):
             k, o = inp
-            a = epsilon_greedy(k, policy.act(pol, o, w0), cfg.test_epsilon, env.num_actions)
+            greedy = policy.ensemble_act(pol, o, w0)
+            a = epsilon_greedy(k, greedy, cfg.test_epsilon, env.num_actions)
             return None, a
 
         return jax.lax.scan(one, None, (jax.random.split(key, obs.shape[0]), obs))[1]

@@ -44,6 +44,11 @@ EXPERT_DDQN = DDQNConfig(
 # seeds: std 0.25 -> 0.65, 0.5 -> 0.70, 1.0 -> 0.77, 2.0 -> 0.76.
 LATENT_NOISE = 1.0
 
+# Three distilled networks act on their mean log-probabilities: one network's score moved with its
+# seed (0.73 to 0.79 over 5 seeds on the 20 validation patients, mean 0.76); ensembles of 2, 3, 4
+# and 5 of them scored 0.77, 0.80, 0.80 and 0.79. Three costs three fits of 5000 + 3 x 2500 steps.
+DISTILL_MEMBERS = 3
+
 
 def config(quick: bool) -> TransferConfig:
     """Default (or ``--quick``) budgets for HIV."""
@@ -65,6 +70,7 @@ def config(quick: bool) -> TransferConfig:
                 latent_steps=20,
             ),
             policy=PolicyConfig(num_steps=200),
+            distill_members=2,
             expert_rollout_episodes=2,
             bnn_max_transitions=4_000,
             update_every=5,
@@ -84,6 +90,7 @@ def config(quick: bool) -> TransferConfig:
         ddqn=EXPERT_DDQN,
         bnn=BNNConfig(alpha=0.45, batch_size=100, num_alternations=40, infer_num_samples=10),
         policy=PolicyConfig(num_steps=5000, latent_noise=LATENT_NOISE),
+        distill_members=DISTILL_MEMBERS,
         expert_rollout_episodes=20,
         expert_rollout_epsilon=0.1,
         bnn_max_transitions=20_000,

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import types
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -110,3 +112,29 @@ def test_dagger_config_validation_and_defaults():
     for field, bad in (("dagger_rounds", -1), ("dagger_episodes", 0), ("dagger_steps", 0)):
         with pytest.raises(ValueError, match=field):
             TransferConfig(**{field: bad})
+
+
+def test_ensemble_member_zero_is_the_single_distillation_and_members_differ():
+    rng = np.random.default_rng(1)
+    n, e, t = 2, 3, 20
+    obs = rng.uniform(-1.0, 1.0, (n, e, t, 1))
+    base = _trajectory(obs, (obs[..., 0] > 0).astype(np.int32))
+    latents = jnp.array([[0.0], [1.0]])
+    cfg = policy.PolicyConfig(hidden=(8,), num_steps=100, learning_rate=1e-2)
+    key = jax.random.key(4)
+    single, single_acc = training.distill(key, cfg, base, latents, 2)
+    members, acc = training.distill_ensemble(key, cfg, base, latents, 2, members=3)
+    first = jax.tree_util.tree_map(lambda x: x[0], members)
+    leaves = jax.tree_util.tree_leaves
+    for a, b in zip(leaves(first), leaves(single), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    w0 = members.params["params"]["Dense_0"]["kernel"]
+    assert w0.shape[0] == 3 and not np.allclose(w0[0], w0[1]) and not np.allclose(w0[1], w0[2])
+    assert 0.0 <= float(acc) <= 1.0
+    # The checkpoint template has the stacked shapes.
+    env = types.SimpleNamespace(obs_dim=1, num_actions=2)
+    template = training.policy_template(cfg, env, latent_dim=1, members=3)
+    shapes = lambda tree: jax.tree_util.tree_map(lambda x: tuple(x.shape), tree)  # noqa: E731
+    assert shapes(template) == shapes(members)
+    with pytest.raises(ValueError, match="distill_members"):
+        TransferConfig(distill_members=0)

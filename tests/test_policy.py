@@ -221,3 +221,35 @@ def test_latent_noise_leaves_state_columns_alone():
         np.asarray(c.params["params"]["Dense_0"]["kernel"]),
         np.asarray(a.params["params"]["Dense_0"]["kernel"]),
     )
+
+
+def test_ensemble_acts_on_the_mean_log_probabilities(fitted):
+    state, _ = fitted
+    # A second member that prefers action 3 everywhere by a margin set through its output bias.
+    params = jax.tree_util.tree_map(jnp.zeros_like, state.params)
+    bias = params["params"]["Dense_1"]["bias"].at[3].set(2.0)
+    params["params"]["Dense_1"]["bias"] = bias
+    biased = state.replace(params=params)
+    members = P.stack([state, biased])
+    chex.assert_shape(members.input_mean, (2,) + state.input_mean.shape)
+    rng = np.random.default_rng(3)
+    obs = rng.uniform(-1, 1, (64, 2)).astype(np.float32)
+    w = np.array([0.5], np.float32)
+    got = np.asarray(P.ensemble_logits(members, obs, w))
+    # Reference: numpy log-softmax of each member's logits, averaged.
+    def log_softmax(z):
+        z = np.asarray(z, np.float64)
+        z = z - z.max(-1, keepdims=True)
+        return z - np.log(np.exp(z).sum(-1, keepdims=True))
+
+    want = 0.5 * (log_softmax(P.logits(state, obs, w)) + log_softmax(P.logits(biased, obs, w)))
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(P.ensemble_act(members, obs, w)), want.argmax(-1))
+    # The bias pulls some, not all, of the first member's choices to action 3.
+    alone = np.asarray(P.act(state, obs, w))
+    mixed = np.asarray(P.ensemble_act(members, obs, w))
+    assert 0 < np.sum(mixed != alone) < len(obs) and np.all(mixed[mixed != alone] == 3)
+    # One member acts exactly as the network itself.
+    np.testing.assert_array_equal(np.asarray(P.ensemble_act(P.stack([state]), obs, w)), alone)
+    with pytest.raises(ValueError, match="at least one"):
+        P.stack([])

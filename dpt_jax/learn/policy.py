@@ -9,6 +9,9 @@ predicts the expert's action from ``[s, w_n]``; the PCA baseline is the same net
     state, losses = fit(key, config, state, inputs, actions, valid, num_steps=1000)  # one chunk
     a = act(state, obs, w)
 
+Several independently fitted networks act as one through :func:`stack` and
+:func:`ensemble_act` (the mean of their log-probabilities).
+
 ``fit`` is jitted with ``config`` and ``num_steps`` static: repeated chunks of the same size and
 the same data shapes compile once. Rows with ``valid=False`` are padding; they are never sampled.
 """
@@ -16,6 +19,7 @@ the same data shapes compile once. Rows with ``valid=False`` are padding; they a
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 
 import flax.linen as nn
 import jax
@@ -148,6 +152,25 @@ def logits(state: PolicyState, obs: jax.Array, w: jax.Array) -> jax.Array:
 def act(state: PolicyState, obs: jax.Array, w: jax.Array) -> jax.Array:
     """Greedy action ``argmax_a pi(s, w)[a]`` (int32); pure, so it vmaps over obs and instances."""
     return jnp.argmax(logits(state, obs, w), axis=-1).astype(jnp.int32)
+
+
+def stack(states: Sequence[PolicyState]) -> PolicyState:
+    """Fitted ``states`` of one architecture as one ensemble: each array leaf gains a leading
+    member axis (what :func:`ensemble_logits` and :func:`ensemble_act` take)."""
+    if not states:
+        raise ValueError("stack needs at least one policy state")
+    return jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *states)
+
+
+def ensemble_logits(members: PolicyState, obs: jax.Array, w: jax.Array) -> jax.Array:
+    """Mean over the members (leading axis, see :func:`stack`) of log pi(a | s, w): (..., A)."""
+    log_probs = jax.vmap(lambda m: jax.nn.log_softmax(logits(m, obs, w), axis=-1))(members)
+    return jnp.mean(log_probs, axis=0)
+
+
+def ensemble_act(members: PolicyState, obs: jax.Array, w: jax.Array) -> jax.Array:
+    """Greedy action of the members' mean log-probabilities (int32); one member: :func:`act`."""
+    return jnp.argmax(ensemble_logits(members, obs, w), axis=-1).astype(jnp.int32)
 
 
 def _fit_impl(

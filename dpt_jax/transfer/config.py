@@ -24,6 +24,9 @@ class TransferConfig:
     """Greedy expert episodes per training instance used for distillation."""
     expert_rollout_epsilon: float = 0.0
     """Exploration of the distillation rollouts; labels stay the expert's greedy action."""
+    distill_members: int = 1
+    """Networks per distilled policy, fitted with their own keys; they act on their mean
+    log-probabilities (1: the paper's single network)."""
     dagger_rounds: int = 0
     """DAgger relabelling rounds after the first distillation fit (0: plain cloning, the paper)."""
     dagger_episodes: int = 10
@@ -54,6 +57,7 @@ class TransferConfig:
     def __post_init__(self) -> None:
         check_int("expert_rollout_episodes", self.expert_rollout_episodes, 1)
         check_range("expert_rollout_epsilon", self.expert_rollout_epsilon, 0.0, 1.0)
+        check_int("distill_members", self.distill_members, 1)
         check_int("dagger_rounds", self.dagger_rounds, 0)
         check_int("dagger_episodes", self.dagger_episodes, 1)
         check_int("dagger_steps", self.dagger_steps, 1)

@@ -59,7 +59,8 @@ def make_dpt(env: Environment, art: BatchArtifacts, cfg: TransferConfig) -> Epis
     bnn_state, pol = art.bnn_state, art.distill.policy_state
 
     def act(w, key, obs):
-        return epsilon_greedy(key, policy.act(pol, obs, w), cfg.test_epsilon, env.num_actions)
+        greedy = policy.ensemble_act(pol, obs, w)
+        return epsilon_greedy(key, greedy, cfg.test_epsilon, env.num_actions)
 
     def adapt(w, key, seen):
         return _refit_latent(key, cfg, bnn_state, seen, w)
@@ -79,7 +80,8 @@ def make_pca(env: Environment, art: BatchArtifacts, cfg: TransferConfig) -> Epis
     emb, pol = art.pca.embedding, art.pca.policy_state
 
     def act(w, key, obs):
-        return epsilon_greedy(key, policy.act(pol, obs, w), cfg.test_epsilon, env.num_actions)
+        greedy = policy.ensemble_act(pol, obs, w)
+        return epsilon_greedy(key, greedy, cfg.test_epsilon, env.num_actions)
 
     def adapt(w, key, seen):
         psi = pca.transition_features(

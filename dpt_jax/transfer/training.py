@@ -5,7 +5,8 @@
 2. ``bnn``: the BB-alpha BNN and the latents ``w_n`` fitted on (a capped subsample of) D.
 3. ``distill``: each expert rolled for ``expert_rollout_episodes`` episodes in its instance
    (greedy, or epsilon-greedy with greedy labels when ``expert_rollout_epsilon > 0``); one policy
-   ``pi(s, w)`` distilled from all of them with ``w = w_n``.
+   ``pi(s, w)`` distilled from all of them with ``w = w_n`` (``distill_members`` networks, each
+   fitted with its own key, acting on their mean log-probabilities).
 4. ``pca``: ``psi_n`` from all of D, the PCA basis, and ``pi_PCA(s, w_PCA)`` from the same rollouts.
 
 Each stage's checkpoint key covers its own configuration and its upstream stages' keys, so a
@@ -67,6 +68,7 @@ class DistillStage:
     """Stage 3's output."""
 
     policy_state: policy.PolicyState
+    """The distilled members, stacked (leading axis ``distill_members``; see policy.stack)."""
     greedy_returns: jax.Array
     accuracy: jax.Array
 
@@ -78,6 +80,7 @@ class PCAStage:
     embedding: pca.PCAEmbedding
     latents: jax.Array
     policy_state: policy.PolicyState
+    """The distilled members of pi_PCA, stacked like :attr:`DistillStage.policy_state`."""
     accuracy: jax.Array
 
 
@@ -400,6 +403,34 @@ def distill(
     return state, policy.accuracy(state, inputs, actions, valid)
 
 
+def distill_ensemble(
+    key: jax.Array,
+    config: policy.PolicyConfig,
+    rollouts: Trajectory,
+    latents: jax.Array,
+    num_actions: int,
+    members: int,
+    progress: Progress = _null_progress,
+    desc: str = "distill pi(s, w)",
+    relabelling: Relabelling | None = None,
+) -> tuple[policy.PolicyState, jax.Array]:
+    """``members`` runs of :func:`distill`, stacked (see policy.stack): (members, mean accuracy).
+
+    Member 0 uses ``key`` itself (so one member is exactly :func:`distill`), member ``j`` the key
+    ``fold_in(key, j)``: its own initialization, minibatches, jitter and relabelling episodes.
+    """
+    states, accuracies = [], []
+    for j in range(members):
+        member_key = key if j == 0 else jax.random.fold_in(key, j)
+        label = desc if members == 1 else f"{desc} [{j + 1}/{members}]"
+        state, acc = distill(
+            member_key, config, rollouts, latents, num_actions, progress, label, relabelling
+        )
+        states.append(state)
+        accuracies.append(acc)
+    return policy.stack(states), jnp.mean(jnp.stack(accuracies))
+
+
 def train_batch(
     domain: Domain,
     key: jax.Array,
@@ -457,6 +488,8 @@ def train_batch(
             "steps": config.dagger_steps,
             "epsilon": config.test_epsilon,
         }
+    # always keyed: policies are stored stacked, so no pre-ensemble checkpoint may load as one
+    members_cfg = {"members": config.distill_members}
     rollouts_cache: dict[str, Trajectory] = {}
 
     def rollouts() -> Trajectory:
@@ -479,9 +512,9 @@ def train_batch(
 
     def run_distill() -> DistillStage:
         r = rollouts()
-        state, acc = distill(
-            k_distill, config.policy, r, bnn_state.latents, env.num_actions, progress,
-            relabelling=relabelling(bnn_state.latents),
+        state, acc = distill_ensemble(
+            k_distill, config.policy, r, bnn_state.latents, env.num_actions,
+            config.distill_members, progress, relabelling=relabelling(bnn_state.latents),
         )
         greedy = r
         if config.expert_rollout_epsilon > 0:
@@ -497,10 +530,12 @@ def train_batch(
 
     distill_stage = cache.run(
         "distill",
-        {**rollouts_cfg, "bnn": config_key(bnn_cfg), "policy": config.policy},
+        {**rollouts_cfg, "bnn": config_key(bnn_cfg), "policy": config.policy, **members_cfg},
         run_distill,
         lambda: DistillStage(
-            policy_state=policy_template(config.policy, env, bnn_state.latents.shape[1]),
+            policy_state=policy_template(
+                config.policy, env, bnn_state.latents.shape[1], config.distill_members
+            ),
             greedy_returns=_sds((n,)),
             accuracy=_sds(()),
         ),
@@ -510,12 +545,13 @@ def train_batch(
         k = pca_template(config, env, experts.psi).latents.shape[1]
         emb = pca.fit_pca(experts.psi, k)
         latents = pca.project(emb, experts.psi)
-        state, acc = distill(
+        state, acc = distill_ensemble(
             k_pca,
             config.policy,
             rollouts(),
             latents,
             env.num_actions,
+            config.distill_members,
             progress,
             "distill pi_PCA(s, w_PCA)",
             relabelling(latents),
@@ -524,7 +560,7 @@ def train_batch(
 
     pca_stage = cache.run(
         "pca",
-        {**rollouts_cfg, "k": config.pca_components, "policy": config.policy},
+        {**rollouts_cfg, "k": config.pca_components, "policy": config.policy, **members_cfg},
         run_pca,
         lambda: pca_template(config, env, experts.psi),
     )
@@ -572,13 +608,14 @@ def expert_stage_template(
     )
 
 
-def policy_template(config: policy.PolicyConfig, env: Any, latent_dim: int) -> policy.PolicyState:
-    """The structure of a distilled policy's state on ``[obs, w]`` inputs."""
+def policy_template(
+    config: policy.PolicyConfig, env: Any, latent_dim: int, members: int = 1
+) -> policy.PolicyState:
+    """The structure of ``members`` stacked distilled policies on ``[obs, w]`` inputs."""
     inputs = jnp.zeros((2, env.obs_dim + latent_dim), jnp.float32)
     key = jax.random.key(0)
-    return jax.eval_shape(
-        lambda: policy.init(key, config, inputs, env.num_actions, latent_dim=latent_dim)
-    )
+    one = lambda: policy.init(key, config, inputs, env.num_actions, latent_dim=latent_dim)  # noqa: E731
+    return jax.eval_shape(lambda: policy.stack([one()] * members))
 
 
 def pca_template(config: TransferConfig, env: Any, psi: jax.Array) -> PCAStage:
@@ -590,7 +627,7 @@ def pca_template(config: TransferConfig, env: Any, psi: jax.Array) -> PCAStage:
             mean=_sds((dim,)), components=_sds((dim, k)), singular_values=_sds((k,))
         ),
         latents=_sds((n, k)),
-        policy_state=policy_template(config.policy, env, k),
+        policy_state=policy_template(config.policy, env, k, config.distill_members),
         accuracy=_sds(()),
     )
 
