@@ -91,6 +91,9 @@ def config(quick: bool) -> TransferConfig:
         bnn=BNNConfig(alpha=0.45, batch_size=100, num_alternations=40, infer_num_samples=10),
         policy=PolicyConfig(num_steps=5000, latent_noise=LATENT_NOISE),
         distill_members=DISTILL_MEMBERS,
+        # A patient's greedy episodes are all the same (the ODE and its start are deterministic):
+        # exploring rollouts (labels stay greedy) show pi more states. On the 20 validation
+        # patients: 50 greedy episodes (the paper) 0.71, 50 with epsilon 0.1 0.78, 20 with 0.1 0.80.
         expert_rollout_episodes=20,
         expert_rollout_epsilon=0.1,
         bnn_max_transitions=20_000,
