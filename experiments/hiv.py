@@ -93,7 +93,8 @@ def config(quick: bool) -> TransferConfig:
         distill_members=DISTILL_MEMBERS,
         # A patient's greedy episodes are all the same (the ODE and its start are deterministic):
         # exploring rollouts (labels stay greedy) show pi more states. On the 20 validation
-        # patients: 50 greedy episodes (the paper) 0.71, 50 with epsilon 0.1 0.78, 20 with 0.1 0.80.
+        # patients: 50 greedy episodes (the paper) 0.71, 50 with epsilon 0.1 0.78, 20 with 0.1 0.80
+        # (20 with 0.2: 0.77, with 0.3: 0.81, single patients flipping; 0.1 stays).
         expert_rollout_episodes=20,
         expert_rollout_epsilon=0.1,
         bnn_max_transitions=20_000,
