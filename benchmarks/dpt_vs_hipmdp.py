@@ -63,7 +63,7 @@ from dpt_jax.envs.core import rollout
 from dpt_jax.learn import bnn, ddqn, policy
 from dpt_jax.transfer import methods
 from dpt_jax.transfer.config import TransferConfig
-from dpt_jax.transfer.episode import epsilon_greedy, schedule_blocks
+from dpt_jax.transfer.episode import schedule_blocks
 from dpt_jax.transfer.model_env import ModelEnv, ModelParams
 
 PyTree = Any
@@ -363,12 +363,12 @@ def breakdown(domain, art, cfg, keys, hip_keys) -> dict[str, Any]:
         for k in keys
     ]
 
+    test_act = methods.distilled_act(env, cfg, pol)
+
     def act_all(key, obs):
         def one(_, inp):
             k, o = inp
-            greedy = policy.ensemble_act(pol, o, w0)
-            a = epsilon_greedy(k, greedy, cfg.test_epsilon, env.num_actions)
-            return None, a
+            return None, test_act(w0, k, o)
 
         return jax.lax.scan(one, None, (jax.random.split(key, obs.shape[0]), obs))[1]
 

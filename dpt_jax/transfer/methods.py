@@ -54,7 +54,7 @@ def _refit_latent(key, cfg: TransferConfig, bnn_state, seen, w) -> jax.Array:
     )
 
 
-def _distilled_act(env: Environment, cfg: TransferConfig, members: policy.PolicyState):
+def distilled_act(env: Environment, cfg: TransferConfig, members: policy.PolicyState):
     """``act(w, key, obs)``: the distilled members' greedy action at ``w``, epsilon-greedy."""
 
     def act(w, key, obs):
@@ -68,7 +68,7 @@ def make_dpt(env: Environment, art: BatchArtifacts, cfg: TransferConfig) -> Epis
     """DPT: act with the distilled ``pi(s, w_b)``, re-fitting ``w_b`` on schedule."""
     bnn_state, pol = art.bnn_state, art.distill.policy_state
 
-    act = _distilled_act(env, cfg, pol)
+    act = distilled_act(env, cfg, pol)
 
     def adapt(w, key, seen):
         return _refit_latent(key, cfg, bnn_state, seen, w)
@@ -87,7 +87,7 @@ def make_pca(env: Environment, art: BatchArtifacts, cfg: TransferConfig) -> Epis
     """PCA baseline: ``w_PCA`` from the mean state change per action seen so far."""
     emb, pol = art.pca.embedding, art.pca.policy_state
 
-    act = _distilled_act(env, cfg, pol)
+    act = distilled_act(env, cfg, pol)
 
     def adapt(w, key, seen):
         psi = pca.transition_features(
