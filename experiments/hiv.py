@@ -28,7 +28,9 @@ PAPER = {
 
 # A 2-core CPU budget: (128, 128) instead of the paper's (256, 512) (about 8x fewer FLOPs per
 # update) and 200 episodes per patient; the standardized rewards are compressed with symlog so
-# Q-learning can fit them (see dpt_jax.learn.ddqn).
+# Q-learning can fit them (see dpt_jax.learn.ddqn). On the 20 validation patients the paper's 500
+# episodes (decay 0.995, best greedy chunk kept: expert_snapshot_episodes=1) scored 0.66 and 200
+# with the best chunk kept 0.73, against 0.80 (README).
 EXPERT_DDQN = DDQNConfig(
     hidden=(128, 128),
     num_episodes=200,

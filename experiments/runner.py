@@ -288,11 +288,14 @@ def run_experiment(spec: ExperimentSpec, argv: list[str] | None = None) -> dict[
         "ddqn": config.ddqn,
         "seed": args.seed,
     }
+    if config.expert_snapshot_episodes:
+        oracle_cfg["snapshot_episodes"] = config.expert_snapshot_episodes
     oracle = cache.run(
         "oracle",
         oracle_cfg,
         lambda: train_experts(
-            domain, oracle_key, domain.test_params, config.ddqn, 1, progress, "oracle", mesh
+            domain, oracle_key, domain.test_params, config.ddqn, 1, progress, "oracle", mesh,
+            config.expert_snapshot_episodes,
         ),
         lambda: expert_stage_template(domain, domain.test_params, config.ddqn, 1),
     )

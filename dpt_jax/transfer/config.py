@@ -20,6 +20,9 @@ class TransferConfig:
     """The BB-alpha BNN transition model with latent embeddings."""
     policy: PolicyConfig = PolicyConfig()
     """The distilled policies pi(s, w) and pi_PCA(s, w_PCA)."""
+    expert_snapshot_episodes: int = 0
+    """Greedy episodes scoring each expert's (and the oracle's) network after every chunk of
+    training; the best-scoring chunk's network is kept (0: the last one, as in the paper)."""
     expert_rollout_episodes: int = 50
     """Greedy expert episodes per training instance used for distillation."""
     expert_rollout_epsilon: float = 0.0
@@ -55,6 +58,7 @@ class TransferConfig:
     """Test phase: independent runs (keys) per test instance."""
 
     def __post_init__(self) -> None:
+        check_int("expert_snapshot_episodes", self.expert_snapshot_episodes, 0)
         check_int("expert_rollout_episodes", self.expert_rollout_episodes, 1)
         check_range("expert_rollout_epsilon", self.expert_rollout_epsilon, 0.0, 1.0)
         check_int("distill_members", self.distill_members, 1)

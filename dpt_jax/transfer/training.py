@@ -1,7 +1,8 @@
 """The batch training phase of Algorithm 1, stage by stage, each stage checkpointed.
 
 1. ``experts``: one Double DQN per training instance, all trained at once (``vmap``), epsilon-greedy
-   down to ``eps_min``. Their transitions are the batch D; their greedy networks are the experts.
+   down to ``eps_min``. Their transitions are the batch D; their greedy networks are the experts
+   (the last ones, or with ``expert_snapshot_episodes`` the best-scoring of every chunk's).
 2. ``bnn``: the BB-alpha BNN and the latents ``w_n`` fitted on (a capped subsample of) D.
 3. ``distill``: each expert rolled for ``expert_rollout_episodes`` episodes in its instance
    (greedy, or epsilon-greedy with greedy labels when ``expert_rollout_epsilon > 0``); one policy
@@ -132,8 +133,14 @@ def train_experts(
     progress: Progress = _null_progress,
     desc: str = "experts",
     mesh: Mesh | None = None,
+    snapshot_episodes: int = 0,
 ) -> ExpertStage:
     """Train one DDQN per instance in ``params`` (vmapped), in chunks of episodes for progress.
+
+    With ``snapshot_episodes > 0``, each instance's online network is scored after every chunk by
+    its mean greedy return over that many episodes (a non-finite or faulted episode scores
+    ``-inf``) and the best-scoring network is kept (ties go to the later chunk); otherwise the
+    last one. A DDQN's greedy policy can collapse between chunks late in training.
 
     With ``mesh`` the instance axis of keys, params and learner states is padded and sharded over
     its devices (:mod:`dpt_jax.distributed`); the results are the unsharded ones, padding dropped.
@@ -141,6 +148,8 @@ def train_experts(
     env = domain.env
     n = jax.tree_util.tree_leaves(params)[0].shape[0]
     norm_key, init_key, train_key, sub_key = jax.random.split(key, 4)
+    if snapshot_episodes:
+        sub_key, eval_key = jax.random.split(sub_key)
     reward_norm = reward_normalization(domain, norm_key, params, mesh)
     if mesh is None:
         place, fetch = (lambda tree: tree), jax.device_get
@@ -156,16 +165,27 @@ def train_experts(
     )
     tail = config.num_episodes % chunk
     run_tail = jax.jit(jax.vmap(lambda s, k, p, r: trainer.train_episodes(s, k, p, r, tail)))
+    num_chunks = -(-config.num_episodes // chunk)
+    if snapshot_episodes:
+        keep_best = _snapshot_keeper(env, trainer, snapshot_episodes)
+        eval_keys = jax.random.split(eval_key, num_chunks)
+        best_params = state.online_params
+        best_score = place(jnp.full((n,), -jnp.inf, jnp.float32))
     bar = progress(config.num_episodes, f"{desc}: DDQN x{n}")
     returns, trajs = [], []
     start = time.perf_counter()
     done = 0
-    for chunk_key in jax.random.split(train_key, -(-config.num_episodes // chunk)):
+    for i, chunk_key in enumerate(jax.random.split(train_key, num_chunks)):
         size = min(chunk, config.num_episodes - done)
         fn = run_chunk if size == chunk else run_tail
         state, chunk_returns, chunk_traj = fn(
             state, place(jax.random.split(chunk_key, n)), run_params, run_norm
         )
+        if snapshot_episodes:
+            best_params, best_score = keep_best(
+                best_params, best_score, state.online_params,
+                place(jax.random.split(eval_keys[i], n)), run_params,
+            )
         returns.append(np.asarray(fetch(chunk_returns)))
         trajs.append(fetch(chunk_traj))
         done += size
@@ -178,7 +198,7 @@ def train_experts(
         traj.obs, traj.action, traj.next_obs, traj.valid & ~traj.fault
     )
     data = subsample_transitions(sub_key, traj, bnn_max_transitions)
-    q_params = state.online_params
+    q_params = best_params if snapshot_episodes else state.online_params
     if mesh is not None:
         q_params = jax.tree_util.tree_map(jnp.asarray, fetch(q_params))
     return ExpertStage(
@@ -190,6 +210,25 @@ def train_experts(
         faults=jnp.asarray(faults),
         train_seconds=jnp.asarray(seconds, jnp.float32),
     )
+
+
+def _snapshot_keeper(env: Any, trainer: ddqn.DDQNTrainer, episodes: int):
+    """Jitted ``(best, best_score, online, keys, params) -> (best, best_score)``, per instance."""
+
+    def score(q_params, key, p):
+        greedy = lambda k, obs: trainer.act(q_params, k, obs, jnp.asarray(0.0))  # noqa: E731
+        traj = jax.vmap(lambda k: rollout(env, greedy, k, p))(jax.random.split(key, episodes))
+        ret = jnp.mean(traj.episode_return)
+        ok = jnp.isfinite(ret) & ~jnp.any(traj.fault & traj.valid)
+        return jnp.where(ok, ret, -jnp.inf)
+
+    def keep(best, best_score, online, keys, params):
+        scores = jax.vmap(score)(online, keys, params)
+        better = scores >= best_score
+        pick = lambda o, b: jnp.where(better.reshape((-1,) + (1,) * (o.ndim - 1)), o, b)  # noqa: E731
+        return jax.tree_util.tree_map(pick, online, best), jnp.maximum(scores, best_score)
+
+    return jax.jit(keep)
 
 
 def subsample_transitions(key: jax.Array, traj: Trajectory, cap: int) -> bnn.TransitionData:
@@ -450,6 +489,8 @@ def train_batch(
         "key": np.asarray(jax.random.key_data(key)) if _is_typed(key) else np.asarray(key),
     }
     experts_cfg = {**base, "ddqn": config.ddqn, "bnn_max_transitions": config.bnn_max_transitions}
+    if config.expert_snapshot_episodes:  # absent when off, so last-network experts keep their key
+        experts_cfg["snapshot_episodes"] = config.expert_snapshot_episodes
     experts = cache.run(
         "experts",
         experts_cfg,
@@ -461,6 +502,7 @@ def train_batch(
             config.bnn_max_transitions,
             progress,
             mesh=mesh,
+            snapshot_episodes=config.expert_snapshot_episodes,
         ),
         lambda: expert_stage_template(
             domain, domain.train_params, config.ddqn, config.bnn_max_transitions
