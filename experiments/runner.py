@@ -32,6 +32,7 @@ from dpt_jax.transfer.config import TransferConfig
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.training import (
     NumericalFault,
+    expert_snapshot_fields,
     expert_stage_template,
     train_batch,
     train_experts,
@@ -287,9 +288,8 @@ def run_experiment(spec: ExperimentSpec, argv: list[str] | None = None) -> dict[
         "test_params": domain.test_params,
         "ddqn": config.ddqn,
         "seed": args.seed,
+        **expert_snapshot_fields(config),
     }
-    if config.expert_snapshot_episodes:
-        oracle_cfg["snapshot_episodes"] = config.expert_snapshot_episodes
     oracle = cache.run(
         "oracle",
         oracle_cfg,

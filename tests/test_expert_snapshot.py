@@ -34,10 +34,6 @@ def _preferring(action_values: tuple[float, float, float]):
     return jax.tree_util.tree_unflatten(treedef, new)
 
 
-def _stacked(*trees):
-    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
-
-
 def _greedy_return(q_params, params) -> float:
     pol = lambda k, obs: TRAINER.act(q_params, k, obs, jnp.asarray(0.0))  # noqa: E731
     return float(rollout(ENV, pol, jax.random.key(3), params).episode_return)
@@ -48,12 +44,12 @@ def test_keeper_keeps_the_best_scoring_network_per_instance():
     rewards = stack_trees([pe.one_step_action_reward((1.0, 0.0, -1.0))] * 2)
     good, bad = _preferring((1.0, 0.0, 0.0)), _preferring((0.0, 0.0, 1.0))
     keys = jax.random.split(jax.random.key(1), 2)
-    best, score = _stacked(bad, bad), jnp.full((2,), -jnp.inf)
-    best, score = keep(best, score, _stacked(bad, bad), keys, rewards)
+    best, score = stack_trees([bad, bad]), jnp.full((2,), -jnp.inf)
+    best, score = keep(best, score, stack_trees([bad, bad]), keys, rewards)
     np.testing.assert_allclose(score, [-1.0, -1.0])
-    best, score = keep(best, score, _stacked(good, bad), keys, rewards)  # instance 0 improves
+    best, score = keep(best, score, stack_trees([good, bad]), keys, rewards)  # instance 0 improves
     np.testing.assert_allclose(score, [1.0, -1.0])
-    best, score = keep(best, score, _stacked(bad, good), keys, rewards)  # 0 keeps, 1 improves
+    best, score = keep(best, score, stack_trees([bad, good]), keys, rewards)  # 0 keeps, 1 improves
     np.testing.assert_allclose(score, [1.0, 1.0])
     for i in range(2):
         assert _greedy_return(index_tree(best, i), index_tree(rewards, i)) == 1.0
@@ -63,7 +59,7 @@ def test_faulted_snapshot_never_replaces_a_finite_one():
     keep = training._snapshot_keeper(ENV, TRAINER, 1)
     params = stack_trees([pe.faulty(), pe.one_step_action_reward((1.0, 0.0, -1.0))])
     keys = jax.random.split(jax.random.key(1), 2)
-    net = _stacked(_preferring((1.0, 0.0, 0.0)), _preferring((1.0, 0.0, 0.0)))
+    net = stack_trees([_preferring((1.0, 0.0, 0.0))] * 2)
     _, score = keep(net, jnp.asarray([0.5, 0.5]), net, keys, params)
     np.testing.assert_allclose(score, [0.5, 1.0])  # the faulted episode scored -inf
 

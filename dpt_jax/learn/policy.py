@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from dpt_jax.envs.core import stack_trees
 from dpt_jax.validation import check_int, check_range
 
 _STD_FLOOR = 1e-6
@@ -159,7 +160,7 @@ def stack(states: Sequence[PolicyState]) -> PolicyState:
     member axis (what :func:`ensemble_logits` and :func:`ensemble_act` take)."""
     if not states:
         raise ValueError("stack needs at least one policy state")
-    return jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *states)
+    return stack_trees(list(states))
 
 
 def ensemble_logits(members: PolicyState, obs: jax.Array, w: jax.Array) -> jax.Array:

@@ -219,7 +219,7 @@ def _snapshot_keeper(env: Any, trainer: ddqn.DDQNTrainer, episodes: int):
         greedy = lambda k, obs: trainer.act(q_params, k, obs, jnp.asarray(0.0))  # noqa: E731
         traj = jax.vmap(lambda k: rollout(env, greedy, k, p))(jax.random.split(key, episodes))
         ret = jnp.mean(traj.episode_return)
-        ok = jnp.isfinite(ret) & ~jnp.any(traj.fault & traj.valid)
+        ok = jnp.isfinite(ret) & ~jnp.any(traj.any_fault)
         return jnp.where(ok, ret, -jnp.inf)
 
     def keep(best, best_score, online, keys, params):
@@ -488,9 +488,12 @@ def train_batch(
         "train_params": domain.train_params,
         "key": np.asarray(jax.random.key_data(key)) if _is_typed(key) else np.asarray(key),
     }
-    experts_cfg = {**base, "ddqn": config.ddqn, "bnn_max_transitions": config.bnn_max_transitions}
-    if config.expert_snapshot_episodes:  # absent when off, so last-network experts keep their key
-        experts_cfg["snapshot_episodes"] = config.expert_snapshot_episodes
+    experts_cfg = {
+        **base,
+        "ddqn": config.ddqn,
+        "bnn_max_transitions": config.bnn_max_transitions,
+        **expert_snapshot_fields(config),
+    }
     experts = cache.run(
         "experts",
         experts_cfg,
@@ -609,6 +612,14 @@ def train_batch(
     return BatchArtifacts(
         experts=experts, bnn_state=bnn_state, distill=distill_stage, pca=pca_stage
     )
+
+
+def expert_snapshot_fields(config: TransferConfig) -> dict[str, Any]:
+    """The snapshot setting for an experts' (or the oracle's) checkpoint key: absent when off, so
+    last-network checkpoints keep the keys they had before the option existed."""
+    if not config.expert_snapshot_episodes:
+        return {}
+    return {"snapshot_episodes": config.expert_snapshot_episodes}
 
 
 def bnn_training_fields(config: bnn.BNNConfig) -> dict[str, Any]:
