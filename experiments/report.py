@@ -91,7 +91,52 @@ def write_table(path: Path, doc: dict[str, Any], paper: dict[str, Any]) -> None:
             f"| {e['name']} | {_fmt(e['greedy_return'])} | {_fmt(e['best_constant_return'])} "
             f"(action {e['best_constant_action']}) |"
         )
+    if "transfer_gap" in doc:
+        lines += ["", *_gap_lines(doc, names)]
     atomic_write_bytes(Path(path), ("\n".join(lines) + "\n").encode())
+
+
+def _best_cell(scores: list, names: list[str]) -> str:
+    """``score (name)`` of the best non-null entry of ``scores``, or ``-``."""
+    finite = [(v, n) for v, n in zip(scores, names, strict=True) if v is not None]
+    if not finite:
+        return "-"
+    v, n = max(finite)
+    return f"{v:.2f} ({n})"
+
+
+def _gap_lines(doc: dict[str, Any], names: list[str]) -> list[str]:
+    """Where the gap is: DPT against pi held at fixed latents and the training experts."""
+    gap = doc["transfer_gap"]
+    dpt = doc["scores"]["DPT"]["per_instance"]
+    cell = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+    lines = [
+        "## Where the gap is (scores)",
+        "",
+        "pi(s, w) held for the whole episode at the mean training latent (where DPT's w_b starts) "
+        "and at the best single training latent, and the best training expert acting greedily "
+        "(`transfer_gap` in results.json). pi good at some latent but DPT not: the inference "
+        "missed it; pi poor at every latent: the needed behaviour is not in pi(s, w) there.",
+        "",
+        "| test instance | DPT | pi at mean latent | pi at best latent | best training expert |",
+        "|---|---|---|---|---|",
+    ]
+    for i, name in enumerate(names):
+        held = gap["held_scores"][i]
+        lines.append(
+            f"| {name} | {cell(dpt[i])} | {cell(held[-1])} | "
+            f"{_best_cell(held[:-1], gap['held_latents'][:-1])} | "
+            f"{_best_cell(gap['expert_scores'][i], gap['experts'])} |"
+        )
+    s = gap["summary"]
+    lines.append(
+        f"| mean | {cell(s['DPT'])} | {cell(s['held_at_mean'])} | "
+        f"{cell(s['held_at_best_latent'])} | {cell(s['best_expert'])} |"
+    )
+    faulted = sum(map(sum, gap["held_faults"])) + sum(map(sum, gap["expert_faults"]))
+    if faulted:
+        lines.append(f"\n{faulted} reference (instance, policy) pair(s) faulted: no score.")
+    return lines
 
 
 def write_curves(out: Path, doc: dict[str, Any]) -> list[str]:

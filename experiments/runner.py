@@ -27,7 +27,7 @@ import numpy as np
 from dpt_jax import distributed
 from dpt_jax.artifacts import ArtifactError, StageCache, atomic_write_json
 from dpt_jax.envs.core import index_tree
-from dpt_jax.transfer import methods
+from dpt_jax.transfer import diagnostics, methods
 from dpt_jax.transfer.config import TransferConfig
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.training import (
@@ -327,6 +327,8 @@ def run_experiment(spec: ExperimentSpec, argv: list[str] | None = None) -> dict[
     results["oracle"] = entry
 
     experts = _expert_entries(domain, art, test_key)
+    log("diagnostics: pi(s, w) held at each training latent; each training expert")
+    gap = _gap_entry(domain, diagnostics.transfer_gap(domain, art, config, keys), results)
     doc = {
         "domain": spec.name,
         "seed": args.seed,
@@ -342,6 +344,7 @@ def run_experiment(spec: ExperimentSpec, argv: list[str] | None = None) -> dict[
         "methods": {m: results[m] for m in METHODS},
         "scores": _scores(results),
         "experts": experts,
+        "transfer_gap": gap,
         "batch_phase_s": batch_s,
         "total_s": time.perf_counter() - started,
         "units": "raw environment returns (sum of per-step rewards of the first episode)",
@@ -438,6 +441,56 @@ def _scores(results: dict[str, Any]) -> dict[str, Any]:
             "undefined": [int(i) for i in np.flatnonzero(~defined)],
         }
     return out
+
+
+def _gap_entry(domain: Domain, gap: diagnostics.TransferGap, results: dict) -> dict[str, Any]:
+    """results.json's ``transfer_gap``: the references of :mod:`dpt_jax.transfer.diagnostics`,
+    as mean raw returns over runs and scores against this run's oracle and random."""
+    rand = np.mean(results["random"]["returns"], axis=1)
+    span = np.mean(results["oracle"]["returns"], axis=1) - rand
+    defined = span > 0
+
+    def scored(returns, faults):
+        mean, bad = np.asarray(returns).mean(axis=-1), np.asarray(faults).any(axis=-1)
+        ok = defined[:, None] & ~bad
+        score = np.where(ok, (mean - rand[:, None]) / np.where(defined, span, 1.0)[:, None], np.nan)
+        return mean, bad, score
+
+    held, held_bad, held_score = scored(gap.held_returns, gap.held_faults)
+    expert, expert_bad, expert_score = scored(gap.expert_returns, gap.expert_faults)
+
+    def mean_of(per: np.ndarray) -> float | None:
+        per = per[defined & np.isfinite(per)]
+        return float(per.mean()) if per.size else None
+
+    def best(score: np.ndarray) -> np.ndarray:
+        finite = np.isfinite(score).any(axis=1)
+        return np.where(finite, np.nanmax(np.where(finite[:, None], score, 0.0), axis=1), np.nan)
+
+    json_scores = lambda a: [[None if np.isnan(v) else float(v) for v in row] for row in a]  # noqa: E731
+    dpt = np.asarray([np.nan if v is None else v for v in _scores(results)["DPT"]["per_instance"]])
+    return {
+        "note": (
+            "pi(s, w) held for the whole first episode at each training latent (last: their mean, "
+            "where w_b starts), acting as DPT acts; and each training expert acting greedily. "
+            "Returns are means over the test phase's runs (same keys); scores as in 'scores', "
+            "null where the oracle is no better than random or an episode faulted."
+        ),
+        "held_latents": [*domain.train_names, "mean"],
+        "held_returns": held.tolist(),
+        "held_scores": json_scores(held_score),
+        "held_faults": held_bad.tolist(),
+        "experts": list(domain.train_names),
+        "expert_returns": expert.tolist(),
+        "expert_scores": json_scores(expert_score),
+        "expert_faults": expert_bad.tolist(),
+        "summary": {
+            "DPT": mean_of(dpt),
+            "held_at_mean": mean_of(held_score[:, -1]),
+            "held_at_best_latent": mean_of(best(held_score[:, :-1])),
+            "best_expert": mean_of(best(expert_score)),
+        },
+    }
 
 
 def _expert_entries(domain: Domain, art, key) -> list[dict[str, Any]]:

@@ -49,6 +49,13 @@ def _check_results(doc: dict, domain: str, num_test: int, runs: int) -> None:
     assert len(doc["experts"]) == len(doc["train_instances"])
     for e in doc["experts"]:
         assert {"name", "greedy_return", "best_constant_return"} <= set(e)
+    gap = doc["transfer_gap"]
+    n_train = len(doc["train_instances"])
+    assert gap["held_latents"] == [*doc["train_instances"], "mean"]
+    assert np.asarray(gap["held_returns"]).shape == (num_test, n_train + 1)
+    assert np.asarray(gap["expert_returns"]).shape == (num_test, n_train)
+    assert np.all(np.isfinite(gap["held_returns"])) and np.all(np.isfinite(gap["expert_returns"]))
+    assert gap["summary"]["DPT"] == doc["scores"]["DPT"]["mean"]
 
 
 def _stage_files(out: Path) -> set[str]:

@@ -1,0 +1,116 @@
+"""The transfer-gap diagnostics: vmapped references against plain loops, and their scoring."""
+
+from __future__ import annotations
+
+import json
+import types
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dpt_jax.envs.core import index_tree, rollout, stack_trees
+from dpt_jax.learn import ddqn, policy
+from dpt_jax.transfer import diagnostics, methods
+from dpt_jax.transfer.config import TransferConfig
+from dpt_jax.transfer.families import navigation_domain
+from experiments.runner import _gap_entry
+
+
+def _fake_artifacts(env, n_train: int, latent_dim: int, ddqn_cfg: ddqn.DDQNConfig):
+    """Only the fields transfer_gap reads: two distilled members, latents, expert networks."""
+    key = jax.random.key(0)
+    k_rows, k_lab, k_lat, k_q, *k_members = jax.random.split(key, 6)
+    rows = jax.random.normal(k_rows, (256, env.obs_dim + latent_dim))
+    labels = jax.random.randint(k_lab, (256,), 0, env.num_actions)
+    cfg = policy.PolicyConfig(hidden=(16,), num_steps=50)
+    members = [
+        policy.train(k, cfg, rows, labels, jnp.ones(256, bool), env.num_actions)[0]
+        for k in k_members[:2]
+    ]
+    trainer = ddqn.make_train(ddqn_cfg, env)
+    q_keys = jax.random.split(k_q, n_train)
+    experts = stack_trees([trainer.init(k, None).online_params for k in q_keys])
+    return types.SimpleNamespace(
+        distill=types.SimpleNamespace(policy_state=policy.stack(members)),
+        bnn_state=types.SimpleNamespace(latents=jax.random.normal(k_lat, (n_train, latent_dim))),
+        experts=types.SimpleNamespace(q_params=experts),
+    )
+
+
+def test_transfer_gap_matches_plain_loops():
+    domain = navigation_domain()
+    env = domain.env
+    ddqn_cfg = ddqn.DDQNConfig(hidden=(8,))
+    cfg = TransferConfig(ddqn=ddqn_cfg, test_epsilon=0.15)
+    art = _fake_artifacts(env, domain.num_train, 3, ddqn_cfg)
+    runs = 2
+    keys = jax.random.split(jax.random.key(5), domain.num_test * runs).reshape(-1, runs)
+    gap = diagnostics.transfer_gap(domain, art, cfg, keys)
+    n = domain.num_train
+    assert gap.held_returns.shape == (domain.num_test, n + 1, runs)
+    assert gap.expert_returns.shape == (domain.num_test, n, runs)
+
+    act = methods.distilled_act(env, cfg, art.distill.policy_state)
+    trainer = ddqn.make_train(ddqn_cfg, env)
+    ws = np.concatenate([art.bnn_state.latents, art.bnn_state.latents.mean(0, keepdims=True)])
+    for i in range(domain.num_test):
+        params = domain.test_instance(i)
+        for r in range(runs):
+            for j, w in enumerate(ws):
+                traj = rollout(env, lambda k, o, w=w: act(jnp.asarray(w), k, o), keys[i, r], params)
+                assert float(gap.held_returns[i, j, r]) == pytest.approx(
+                    float(traj.episode_return), rel=1e-6, abs=1e-4
+                ), (i, j, r)
+            for j in range(n):
+                qp = index_tree(art.experts.q_params, j)
+                traj = rollout(
+                    env, lambda k, o, qp=qp: trainer.act(qp, k, o, jnp.asarray(0.0)), keys[i, r],
+                    params,
+                )
+                assert float(gap.expert_returns[i, j, r]) == pytest.approx(
+                    float(traj.episode_return), rel=1e-6, abs=1e-4
+                ), (i, j, r)
+    assert not np.asarray(gap.held_faults).any() and not np.asarray(gap.expert_faults).any()
+    # Different latents make different episodes (the latent input is not ignored).
+    assert len(np.unique(np.asarray(gap.held_returns)[:, :, 0])) > 1
+
+    with pytest.raises(ValueError, match="keys must have shape"):
+        diagnostics.transfer_gap(domain, art, cfg, keys[:1])
+
+
+def test_gap_entry_scores_nulls_and_summary():
+    domain = types.SimpleNamespace(train_names=("a", "b"))
+
+    def returns(*per_instance):
+        return {"returns": [[v, v] for v in per_instance]}
+
+    results = {
+        "random": returns(0.0, 10.0, 0.0),
+        "oracle": returns(100.0, 4.0, 10.0),  # instance 1: oracle worse than random, no score
+        "DPT": returns(50.0, 7.0, 5.0),
+        "PCA": returns(0.0, 0.0, 0.0),
+        "HiP-MDP": returns(0.0, 0.0, 0.0),
+    }
+    held = np.array([[[90.0, 70.0], [20.0, 20.0], [40.0, 40.0]]] * 3)  # (3, n + 1, 2 runs)
+    held[2] = [[5.0, 5.0], [8.0, 8.0], [1.0, 1.0]]
+    held_faults = np.zeros(held.shape, bool)
+    held_faults[2, 1, 1] = True  # one faulted run: that (instance, latent) has no score
+    expert = np.array([[[100.0, 100.0], [0.0, 0.0]]] * 3)
+    gap = diagnostics.TransferGap(
+        held_returns=held, held_faults=held_faults,
+        expert_returns=expert, expert_faults=np.zeros(expert.shape, bool),
+    )
+    entry = _gap_entry(domain, gap, results)
+    assert entry["held_latents"] == ["a", "b", "mean"]
+    assert entry["held_scores"][0] == pytest.approx([0.8, 0.2, 0.4])
+    assert entry["held_scores"][1] == [None, None, None]
+    assert entry["held_scores"][2][1] is None and entry["held_faults"][2] == [False, True, False]
+    assert entry["held_scores"][2][0] == pytest.approx(0.5)
+    s = entry["summary"]
+    assert s["DPT"] == pytest.approx((0.5 + 0.5) / 2)
+    assert s["held_at_mean"] == pytest.approx((0.4 + 0.1) / 2)
+    assert s["held_at_best_latent"] == pytest.approx((0.8 + 0.5) / 2)  # the faulted 0.8 left out
+    assert s["best_expert"] == pytest.approx((1.0 + 10.0) / 2)
+    json.dumps(entry, allow_nan=False)
