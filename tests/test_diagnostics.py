@@ -54,24 +54,27 @@ def test_transfer_gap_matches_plain_loops():
 
     act = methods.distilled_act(env, cfg, art.distill.policy_state)
     trainer = ddqn.make_train(ddqn_cfg, env)
+    # One episode at a time (jitted once each, the latent or network an argument).
+    held_one = jax.jit(
+        lambda k, p, w: rollout(env, lambda kk, o: act(w, kk, o), k, p).episode_return
+    )
+    expert_one = jax.jit(
+        lambda k, p, qp: rollout(
+            env, lambda kk, o: trainer.act(qp, kk, o, jnp.asarray(0.0)), k, p
+        ).episode_return
+    )
     ws = np.concatenate([art.bnn_state.latents, art.bnn_state.latents.mean(0, keepdims=True)])
     for i in range(domain.num_test):
         params = domain.test_instance(i)
         for r in range(runs):
             for j, w in enumerate(ws):
-                traj = rollout(env, lambda k, o, w=w: act(jnp.asarray(w), k, o), keys[i, r], params)
-                assert float(gap.held_returns[i, j, r]) == pytest.approx(
-                    float(traj.episode_return), rel=1e-6, abs=1e-4
-                ), (i, j, r)
+                ref = float(held_one(keys[i, r], params, jnp.asarray(w)))
+                got = float(gap.held_returns[i, j, r])
+                assert got == pytest.approx(ref, rel=1e-6, abs=1e-4), (i, j, r)
             for j in range(n):
-                qp = index_tree(art.experts.q_params, j)
-                traj = rollout(
-                    env, lambda k, o, qp=qp: trainer.act(qp, k, o, jnp.asarray(0.0)), keys[i, r],
-                    params,
-                )
-                assert float(gap.expert_returns[i, j, r]) == pytest.approx(
-                    float(traj.episode_return), rel=1e-6, abs=1e-4
-                ), (i, j, r)
+                ref = float(expert_one(keys[i, r], params, index_tree(art.experts.q_params, j)))
+                got = float(gap.expert_returns[i, j, r])
+                assert got == pytest.approx(ref, rel=1e-6, abs=1e-4), (i, j, r)
     assert not np.asarray(gap.held_faults).any() and not np.asarray(gap.expert_faults).any()
     # Different latents make different episodes (the latent input is not ignored).
     assert len(np.unique(np.asarray(gap.held_returns)[:, :, 0])) > 1
