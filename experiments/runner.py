@@ -419,6 +419,22 @@ def _single(fn, keys, params, runs, T):
     return compile_s, returns, seconds, rewards, faults, path
 
 
+def _score_bounds(results: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per test instance: random's mean return, the oracle's margin over it, and margin > 0."""
+    rand = np.mean(results["random"]["returns"], axis=1)
+    span = np.mean(results["oracle"]["returns"], axis=1) - rand
+    return rand, span, span > 0
+
+
+def _normalize(
+    mean_returns: np.ndarray, rand: np.ndarray, span: np.ndarray, defined: np.ndarray
+) -> np.ndarray:
+    """(R - R_random) / (R_oracle - R_random) over a leading instance axis; NaN where undefined."""
+    shape = (-1,) + (1,) * (np.ndim(mean_returns) - 1)
+    safe = np.where(defined, span, 1.0).reshape(shape)
+    return np.where(defined.reshape(shape), (mean_returns - rand.reshape(shape)) / safe, np.nan)
+
+
 def _scores(results: dict[str, Any]) -> dict[str, Any]:
     """(R - R_random) / (R_oracle - R_random) per method, per test instance (means over runs).
 
@@ -426,14 +442,11 @@ def _scores(results: dict[str, Any]) -> dict[str, Any]:
     flips): its score is NaN (``null`` in JSON), it is listed under ``"undefined"`` and left out
     of the mean.
     """
-    rand = np.mean(results["random"]["returns"], axis=1)
-    orc = np.mean(results["oracle"]["returns"], axis=1)
-    span = orc - rand
-    defined = span > 0
+    bounds = _score_bounds(results)
+    defined = bounds[2]
     out: dict[str, Any] = {}
     for m in ("DPT", "HiP-MDP", "PCA"):
-        r = np.mean(results[m]["returns"], axis=1)
-        per = np.where(defined, (r - rand) / np.where(defined, span, 1.0), np.nan)
+        per = _normalize(np.mean(results[m]["returns"], axis=1), *bounds)
         mean = float(np.mean(per[defined])) if defined.any() else None
         out[m] = {
             "per_instance": [None if np.isnan(v) else float(v) for v in per],
@@ -446,15 +459,12 @@ def _scores(results: dict[str, Any]) -> dict[str, Any]:
 def _gap_entry(domain: Domain, gap: diagnostics.TransferGap, results: dict) -> dict[str, Any]:
     """results.json's ``transfer_gap``: the references of :mod:`dpt_jax.transfer.diagnostics`,
     as mean raw returns over runs and scores against this run's oracle and random."""
-    rand = np.mean(results["random"]["returns"], axis=1)
-    span = np.mean(results["oracle"]["returns"], axis=1) - rand
-    defined = span > 0
+    bounds = _score_bounds(results)
+    defined = bounds[2]
 
     def scored(returns, faults):
         mean, bad = np.asarray(returns).mean(axis=-1), np.asarray(faults).any(axis=-1)
-        ok = defined[:, None] & ~bad
-        score = np.where(ok, (mean - rand[:, None]) / np.where(defined, span, 1.0)[:, None], np.nan)
-        return mean, bad, score
+        return mean, bad, np.where(bad, np.nan, _normalize(mean, *bounds))
 
     held, held_bad, held_score = scored(gap.held_returns, gap.held_faults)
     expert, expert_bad, expert_score = scored(gap.expert_returns, gap.expert_faults)
@@ -463,12 +473,9 @@ def _gap_entry(domain: Domain, gap: diagnostics.TransferGap, results: dict) -> d
         per = per[defined & np.isfinite(per)]
         return float(per.mean()) if per.size else None
 
-    def best(score: np.ndarray) -> np.ndarray:
-        finite = np.isfinite(score).any(axis=1)
-        return np.where(finite, np.nanmax(np.where(finite[:, None], score, 0.0), axis=1), np.nan)
-
+    best = lambda score: np.fmax.reduce(score, axis=1)  # noqa: E731  (NaN only if all are)
     json_scores = lambda a: [[None if np.isnan(v) else float(v) for v in row] for row in a]  # noqa: E731
-    dpt = np.asarray([np.nan if v is None else v for v in _scores(results)["DPT"]["per_instance"]])
+    dpt = _normalize(np.mean(results["DPT"]["returns"], axis=1), *bounds)
     return {
         "note": (
             "pi(s, w) held for the whole first episode at each training latent (last: their mean, "

@@ -21,10 +21,10 @@ import jax
 import jax.numpy as jnp
 
 from dpt_jax.envs.core import rollout
-from dpt_jax.learn import bnn, ddqn
+from dpt_jax.learn import bnn
 from dpt_jax.transfer.config import TransferConfig
 from dpt_jax.transfer.domain import Domain
-from dpt_jax.transfer.methods import distilled_act
+from dpt_jax.transfer.methods import distilled_act, make_greedy
 from dpt_jax.transfer.training import BatchArtifacts
 
 
@@ -56,16 +56,14 @@ def transfer_gap(
         raise ValueError(f"keys must have shape ({domain.num_test}, runs), got {keys.shape}")
     env = domain.env
     act = distilled_act(env, cfg, art.distill.policy_state)
-    trainer = ddqn.make_train(cfg.ddqn, env)
-    zero = jnp.asarray(0.0)
 
     def held(key, params, w):
         traj = rollout(env, lambda k, obs: act(w, k, obs), key, params)
         return traj.episode_return, traj.any_fault
 
-    def expert(key, params, q_params):
-        traj = rollout(env, lambda k, obs: trainer.act(q_params, k, obs, zero), key, params)
-        return traj.episode_return, traj.any_fault
+    def expert(key, params, q_params):  # acting as the oracle acts
+        res = make_greedy(env, cfg.ddqn, q_params)(key, params)
+        return res.episode_return, jnp.any(res.fault)
 
     def per_instance(run_keys, params, ws, q_params):
         over_runs = lambda f, x: jax.vmap(lambda k: f(k, params, x))(run_keys)  # noqa: E731
