@@ -83,13 +83,21 @@ def write_table(path: Path, doc: dict[str, Any], paper: dict[str, Any]) -> None:
         "",
         "## Experts (batch phase)",
         "",
-        "| training instance | greedy return | best constant-action return |",
-        "|---|---|---|",
+        "Each expert's greedy return, the best constant-action policy's, and the distilled "
+        "pi(s, w) on the same instance, held at that instance's own latent and at the mean "
+        "latent, acting as DPT acts (how well distillation kept each expert; - where an "
+        "episode faulted).",
+        "",
+        "| training instance | greedy return | best constant-action return "
+        "| pi at own latent | pi at mean latent |",
+        "|---|---|---|---|---|",
     ]
+    opt = lambda x: "-" if x is None else _fmt(x)  # noqa: E731
     for e in doc["experts"]:
         lines.append(
             f"| {e['name']} | {_fmt(e['greedy_return'])} | {_fmt(e['best_constant_return'])} "
-            f"(action {e['best_constant_action']}) |"
+            f"(action {e['best_constant_action']}) | {opt(e.get('distilled_return'))} "
+            f"| {opt(e.get('distilled_at_mean_return'))} |"
         )
     if "transfer_gap" in doc:
         lines += ["", *_gap_lines(doc, names)]

@@ -326,8 +326,8 @@ def run_experiment(spec: ExperimentSpec, argv: list[str] | None = None) -> dict[
     entry = _oracle_entry(oracle_fns, keys, domain, runs, oracle)
     results["oracle"] = entry
 
-    experts = _expert_entries(domain, art, test_key)
     log("diagnostics: pi(s, w) held at each training latent; each training expert")
+    experts = _expert_entries(domain, art, test_key, config)
     gap = _gap_entry(domain, diagnostics.transfer_gap(domain, art, config, keys), results)
     doc = {
         "domain": spec.name,
@@ -500,7 +500,10 @@ def _gap_entry(domain: Domain, gap: diagnostics.TransferGap, results: dict) -> d
     }
 
 
-def _expert_entries(domain: Domain, art, key) -> list[dict[str, Any]]:
+def _expert_entries(domain: Domain, art, key, config: TransferConfig) -> list[dict[str, Any]]:
+    """results.json's ``experts``: each training expert's greedy return, the best constant-action
+    policy's, and pi held at the instance's own latent and at the mean latent (acting as DPT
+    acts; ``null`` where an episode faulted), each a mean over ``episodes`` keys."""
     env = domain.env
     episodes = 5
     consts = []
@@ -513,12 +516,27 @@ def _expert_entries(domain: Domain, art, key) -> list[dict[str, Any]]:
         res = fn(keys, domain.train_params)
         consts.append(np.asarray(res.episode_return).mean(axis=1))
     consts = np.stack(consts, axis=1)  # (n_train, A)
+    fid_keys = jax.random.split(
+        jax.random.fold_in(key, env.num_actions), domain.num_train * episodes
+    )
+    fid = diagnostics.distillation_fidelity(
+        domain, art, config, fid_keys.reshape(domain.num_train, episodes)
+    )
+
+    def mean_or_null(returns, faults) -> list[float | None]:
+        mean, bad = np.asarray(returns).mean(axis=1), np.asarray(faults).any(axis=1)
+        return [None if b else float(m) for m, b in zip(mean, bad, strict=True)]
+
+    own = mean_or_null(fid.own_returns, fid.own_faults)
+    at_mean = mean_or_null(fid.mean_returns, fid.mean_faults)
     return [
         {
             "name": name,
             "greedy_return": float(art.distill.greedy_returns[i]),
             "best_constant_return": float(consts[i].max()),
             "best_constant_action": int(consts[i].argmax()),
+            "distilled_return": own[i],
+            "distilled_at_mean_return": at_mean[i],
         }
         for i, name in enumerate(domain.train_names)
     ]

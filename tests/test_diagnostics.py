@@ -83,6 +83,37 @@ def test_transfer_gap_matches_plain_loops():
         diagnostics.transfer_gap(domain, art, cfg, keys[:1])
 
 
+def test_distillation_fidelity_matches_plain_loops():
+    domain = navigation_domain()
+    env = domain.env
+    ddqn_cfg = ddqn.DDQNConfig(hidden=(8,))
+    cfg = TransferConfig(ddqn=ddqn_cfg, test_epsilon=0.15)
+    art = _fake_artifacts(env, domain.num_train, 3, ddqn_cfg)
+    episodes = 3
+    keys = jax.random.split(jax.random.key(7), domain.num_train * episodes).reshape(-1, episodes)
+    fid = diagnostics.distillation_fidelity(domain, art, cfg, keys)
+    assert fid.own_returns.shape == fid.mean_returns.shape == (domain.num_train, episodes)
+
+    act = methods.distilled_act(env, cfg, art.distill.policy_state)
+    held_one = jax.jit(
+        lambda k, p, w: rollout(env, lambda kk, o: act(w, kk, o), k, p).episode_return
+    )
+    w_mean = jnp.mean(art.bnn_state.latents, axis=0)
+    for n in range(domain.num_train):
+        params = index_tree(domain.train_params, n)
+        for e in range(episodes):
+            own = float(held_one(keys[n, e], params, art.bnn_state.latents[n]))
+            at_mean = float(held_one(keys[n, e], params, w_mean))
+            assert float(fid.own_returns[n, e]) == pytest.approx(own, rel=1e-6, abs=1e-4)
+            assert float(fid.mean_returns[n, e]) == pytest.approx(at_mean, rel=1e-6, abs=1e-4)
+    assert not np.asarray(fid.own_faults).any() and not np.asarray(fid.mean_faults).any()
+    # The own latent is the instance's, not a shared one: the two instances' latents differ.
+    assert not np.allclose(fid.own_returns, fid.mean_returns)
+
+    with pytest.raises(ValueError, match="keys must have shape"):
+        diagnostics.distillation_fidelity(domain, art, cfg, keys[:1])
+
+
 def test_gap_entry_scores_nulls_and_summary():
     domain = types.SimpleNamespace(train_names=("a", "b"))
 

@@ -49,6 +49,8 @@ def _check_results(doc: dict, domain: str, num_test: int, runs: int) -> None:
     assert len(doc["experts"]) == len(doc["train_instances"])
     for e in doc["experts"]:
         assert {"name", "greedy_return", "best_constant_return"} <= set(e)
+        for field in ("distilled_return", "distilled_at_mean_return"):
+            assert e[field] is None or np.isfinite(e[field]), (e["name"], field)
     gap = doc["transfer_gap"]
     n_train = len(doc["train_instances"])
     assert gap["held_latents"] == [*doc["train_instances"], "mean"]

@@ -11,6 +11,10 @@ two references on each test instance, with the test phase's own keys:
   training instance's behaviour works there at all.
 
 Returns and fault flags only; one compiled call covers every (instance, reference, run).
+
+:func:`distillation_fidelity` asks the question before those: on each *training* instance, does
+``pi(s, w_n)`` at that instance's own latent still act like its expert (and how does the mean
+latent do there)? If it does, a gap on a test instance is one of generalization, not of fitting.
 """
 
 from __future__ import annotations
@@ -41,6 +45,19 @@ class TransferGap(NamedTuple):
     """Same shape, True where the episode hit a numerical fault."""
 
 
+class DistillFidelity(NamedTuple):
+    """Raw returns and fault flags of pi on the training instances themselves."""
+
+    own_returns: jax.Array
+    """(num_train, episodes): pi held at the instance's own latent ``w_n``."""
+    own_faults: jax.Array
+    """Same shape, True where the episode hit a numerical fault."""
+    mean_returns: jax.Array
+    """(num_train, episodes): pi held at the mean latent."""
+    mean_faults: jax.Array
+    """Same shape, True where the episode hit a numerical fault."""
+
+
 def held_latents(art: BatchArtifacts) -> jax.Array:
     """The latents pi is held at: each training ``w_n``, then their mean, shape (n + 1, k)."""
     latents = art.bnn_state.latents
@@ -51,15 +68,9 @@ def transfer_gap(
     domain: Domain, art: BatchArtifacts, cfg: TransferConfig, keys: jax.Array
 ) -> TransferGap:
     """Both references on every test instance; ``keys`` (num_test, runs), e.g. the test phase's."""
-    keys = jnp.asarray(keys)
-    if keys.ndim != 2 or keys.shape[0] != domain.num_test:
-        raise ValueError(f"keys must have shape ({domain.num_test}, runs), got {keys.shape}")
+    keys = _check_keys(keys, domain.num_test, "runs")
     env = domain.env
-    act = distilled_act(env, cfg, art.distill.policy_state)
-
-    def held(key, params, w):
-        traj = rollout(env, lambda k, obs: act(w, k, obs), key, params)
-        return traj.episode_return, traj.any_fault
+    held = _held_episode(domain, art, cfg)
 
     def expert(key, params, q_params):  # acting as the oracle acts
         res = make_greedy(env, cfg.ddqn, q_params)(key, params)
@@ -75,3 +86,42 @@ def transfer_gap(
         keys, domain.test_params, held_latents(art), art.experts.q_params
     )
     return TransferGap(held_returns=hr, held_faults=hf, expert_returns=er, expert_faults=ef)
+
+
+def distillation_fidelity(
+    domain: Domain, art: BatchArtifacts, cfg: TransferConfig, keys: jax.Array
+) -> DistillFidelity:
+    """pi at each training instance's own latent, and at the mean latent, acting in that instance
+    as DPT acts; ``keys`` (num_train, episodes). Compare with the experts' greedy returns."""
+    keys = _check_keys(keys, domain.num_train, "episodes")
+    held = _held_episode(domain, art, cfg)
+    w_mean = bnn.latent_mean(art.bnn_state)
+
+    def per_instance(episode_keys, params, w_own):
+        over = lambda w: jax.vmap(lambda k: held(k, params, w))(episode_keys)  # noqa: E731
+        return over(w_own), over(w_mean)
+
+    (own_r, own_f), (mean_r, mean_f) = jax.jit(jax.vmap(per_instance))(
+        keys, domain.train_params, art.bnn_state.latents
+    )
+    return DistillFidelity(
+        own_returns=own_r, own_faults=own_f, mean_returns=mean_r, mean_faults=mean_f
+    )
+
+
+def _held_episode(domain: Domain, art: BatchArtifacts, cfg: TransferConfig):
+    """``(key, params, w) -> (return, any_fault)``: one episode of pi held at latent ``w``."""
+    act = distilled_act(domain.env, cfg, art.distill.policy_state)
+
+    def held(key, params, w):
+        traj = rollout(domain.env, lambda k, obs: act(w, k, obs), key, params)
+        return traj.episode_return, traj.any_fault
+
+    return held
+
+
+def _check_keys(keys: jax.Array, rows: int, per: str) -> jax.Array:
+    keys = jnp.asarray(keys)
+    if keys.ndim != 2 or keys.shape[0] != rows:
+        raise ValueError(f"keys must have shape ({rows}, {per}), got {keys.shape}")
+    return keys
