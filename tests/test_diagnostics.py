@@ -39,12 +39,16 @@ def _fake_artifacts(env, n_train: int, latent_dim: int, ddqn_cfg: ddqn.DDQNConfi
     )
 
 
-def test_transfer_gap_matches_plain_loops():
+def _navigation_setup():
+    """Navigation with fake artifacts and a config that explores like its test phase."""
     domain = navigation_domain()
-    env = domain.env
     ddqn_cfg = ddqn.DDQNConfig(hidden=(8,))
     cfg = TransferConfig(ddqn=ddqn_cfg, test_epsilon=0.15)
-    art = _fake_artifacts(env, domain.num_train, 3, ddqn_cfg)
+    return domain, domain.env, cfg, _fake_artifacts(domain.env, domain.num_train, 3, ddqn_cfg)
+
+
+def test_transfer_gap_matches_plain_loops():
+    domain, env, cfg, art = _navigation_setup()
     runs = 2
     keys = jax.random.split(jax.random.key(5), domain.num_test * runs).reshape(-1, runs)
     gap = diagnostics.transfer_gap(domain, art, cfg, keys)
@@ -53,7 +57,7 @@ def test_transfer_gap_matches_plain_loops():
     assert gap.expert_returns.shape == (domain.num_test, n, runs)
 
     act = methods.distilled_act(env, cfg, art.distill.policy_state)
-    trainer = ddqn.make_train(ddqn_cfg, env)
+    trainer = ddqn.make_train(cfg.ddqn, env)
     # One episode at a time (jitted once each, the latent or network an argument).
     held_one = jax.jit(
         lambda k, p, w: rollout(env, lambda kk, o: act(w, kk, o), k, p).episode_return
@@ -84,11 +88,7 @@ def test_transfer_gap_matches_plain_loops():
 
 
 def test_distillation_fidelity_matches_plain_loops():
-    domain = navigation_domain()
-    env = domain.env
-    ddqn_cfg = ddqn.DDQNConfig(hidden=(8,))
-    cfg = TransferConfig(ddqn=ddqn_cfg, test_epsilon=0.15)
-    art = _fake_artifacts(env, domain.num_train, 3, ddqn_cfg)
+    domain, env, cfg, art = _navigation_setup()
     episodes = 3
     keys = jax.random.split(jax.random.key(7), domain.num_train * episodes).reshape(-1, episodes)
     fid = diagnostics.distillation_fidelity(domain, art, cfg, keys)
