@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from dpt_jax import distributed
@@ -506,16 +507,18 @@ def _expert_entries(domain: Domain, art, key, config: TransferConfig) -> list[di
     acts; ``null`` where an episode faulted), each a mean over ``episodes`` keys."""
     env = domain.env
     episodes = 5
-    consts = []
-    for a in range(env.num_actions):
-        fn = jax.jit(
-            jax.vmap(jax.vmap(methods.make_constant(env, a), in_axes=(0, None)), in_axes=(0, 0))
-        )
-        keys = jax.random.split(jax.random.fold_in(key, a), domain.num_train * episodes)
-        keys = keys.reshape(domain.num_train, episodes)
-        res = fn(keys, domain.train_params)
-        consts.append(np.asarray(res.episode_return).mean(axis=1))
-    consts = np.stack(consts, axis=1)  # (n_train, A)
+    actions = jnp.arange(env.num_actions, dtype=jnp.int32)
+    const_keys = jax.vmap(
+        lambda a: jax.random.split(jax.random.fold_in(key, a), domain.num_train * episodes)
+    )(actions).reshape(env.num_actions, domain.num_train, episodes)
+
+    def per_action(keys, a):  # (n_train, episodes) returns of always-``a``
+        episode = methods.make_constant(env, a)
+        over = jax.vmap(jax.vmap(episode, in_axes=(0, None)), in_axes=(0, 0))
+        return over(keys, domain.train_params).episode_return
+
+    const_returns = jax.jit(jax.vmap(per_action))(const_keys, actions)
+    consts = np.asarray(const_returns).mean(axis=2).T  # (n_train, A)
     fid_keys = jax.random.split(
         jax.random.fold_in(key, env.num_actions), domain.num_train * episodes
     )

@@ -167,8 +167,9 @@ def make_random(env: Environment) -> EpisodeFn:
     return episode
 
 
-def make_constant(env: Environment, action: int) -> EpisodeFn:
-    """Always the same action (for the best-constant-policy reference)."""
+def make_constant(env: Environment, action: int | jax.Array) -> EpisodeFn:
+    """Always the same action (for the best-constant-policy reference); ``action`` may be traced,
+    so one compiled call can vmap over every action."""
 
     def episode(key, params):
         pol = lambda k, obs: jnp.asarray(action, jnp.int32)  # noqa: E731
