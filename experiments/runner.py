@@ -519,6 +519,7 @@ def _expert_entries(domain: Domain, art, key, config: TransferConfig) -> list[di
 
     const_returns = jax.jit(jax.vmap(per_action))(const_keys, actions)
     consts = np.asarray(const_returns).mean(axis=2).T  # (n_train, A)
+    # fold_in(key, a) for a < num_actions keyed the constants: num_actions is a fresh branch
     fid_keys = jax.random.split(
         jax.random.fold_in(key, env.num_actions), domain.num_train * episodes
     )
