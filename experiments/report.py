@@ -94,10 +94,16 @@ def write_table(path: Path, doc: dict[str, Any], paper: dict[str, Any]) -> None:
     ]
     opt = lambda x: "-" if x is None else _fmt(x)  # noqa: E731
     for e in doc["experts"]:
+        const = (
+            "- (every action faulted)"
+            if e["best_constant_return"] is None
+            else f"{_fmt(e['best_constant_return'])} (action {e['best_constant_action']})"
+        )
+        if e.get("constant_faulted_actions"):
+            const += f"; faulted: {e['constant_faulted_actions']}"
         lines.append(
-            f"| {e['name']} | {_fmt(e['greedy_return'])} | {_fmt(e['best_constant_return'])} "
-            f"(action {e['best_constant_action']}) | {opt(e.get('distilled_return'))} "
-            f"| {opt(e.get('distilled_at_mean_return'))} |"
+            f"| {e['name']} | {_fmt(e['greedy_return'])} | {const} "
+            f"| {opt(e.get('distilled_return'))} | {opt(e.get('distilled_at_mean_return'))} |"
         )
     if "transfer_gap" in doc:
         lines += ["", *_gap_lines(doc, names)]

@@ -512,13 +512,18 @@ def _expert_entries(domain: Domain, art, key, config: TransferConfig) -> list[di
         lambda a: jax.random.split(jax.random.fold_in(key, a), domain.num_train * episodes)
     )(actions).reshape(env.num_actions, domain.num_train, episodes)
 
-    def per_action(keys, a):  # (n_train, episodes) returns of always-``a``
+    def per_action(keys, a):  # (n_train, episodes) returns and faults of always-``a``
         episode = methods.make_constant(env, a)
-        over = jax.vmap(jax.vmap(episode, in_axes=(0, None)), in_axes=(0, 0))
-        return over(keys, domain.train_params).episode_return
+        res = jax.vmap(jax.vmap(episode, in_axes=(0, None)), in_axes=(0, 0))(
+            keys, domain.train_params
+        )
+        return res.episode_return, jnp.any(res.fault, axis=-1)
 
-    const_returns = jax.jit(jax.vmap(per_action))(const_keys, actions)
-    consts = np.asarray(const_returns).mean(axis=2).T  # (n_train, A)
+    const_returns, const_faults = jax.jit(jax.vmap(per_action))(const_keys, actions)
+    best = [
+        best_constant(np.asarray(const_returns)[:, i], np.asarray(const_faults)[:, i])
+        for i in range(domain.num_train)
+    ]
     # fold_in(key, a) for a < num_actions keyed the constants: num_actions is a fresh branch
     fid_keys = jax.random.split(
         jax.random.fold_in(key, env.num_actions), domain.num_train * episodes
@@ -537,13 +542,29 @@ def _expert_entries(domain: Domain, art, key, config: TransferConfig) -> list[di
         {
             "name": name,
             "greedy_return": float(art.distill.greedy_returns[i]),
-            "best_constant_return": float(consts[i].max()),
-            "best_constant_action": int(consts[i].argmax()),
+            "best_constant_return": best[i][0],
+            "best_constant_action": best[i][1],
+            "constant_faulted_actions": best[i][2],
             "distilled_return": own[i],
             "distilled_at_mean_return": at_mean[i],
         }
         for i, name in enumerate(domain.train_names)
     ]
+
+
+def best_constant(
+    returns: np.ndarray, faults: np.ndarray
+) -> tuple[float | None, int | None, list[int]]:
+    """Of the constant-action policies, ``returns`` and ``faults`` (actions, episodes): the best
+    mean return and its action among those whose episodes never faulted, and the faulted actions
+    (a faulted episode's return is NaN and says nothing; (None, None, all) if every one faulted)."""
+    faulted = np.asarray(faults).any(axis=1)
+    means = np.where(faulted, -np.inf, np.asarray(returns).mean(axis=1))
+    bad = [int(a) for a in np.flatnonzero(faulted)]
+    if faulted.all():
+        return None, None, bad
+    a = int(np.argmax(means))
+    return float(means[a]), a, bad
 
 
 def _instance_docs(domain: Domain) -> list[dict[str, Any]]:

@@ -15,7 +15,7 @@ from dpt_jax.learn import ddqn, policy
 from dpt_jax.transfer import diagnostics, methods
 from dpt_jax.transfer.config import TransferConfig
 from dpt_jax.transfer.families import navigation_domain
-from experiments.runner import _gap_entry
+from experiments.runner import _gap_entry, best_constant
 
 
 def _fake_artifacts(env, n_train: int, latent_dim: int, ddqn_cfg: ddqn.DDQNConfig):
@@ -148,3 +148,12 @@ def test_gap_entry_scores_nulls_and_summary():
     assert s["held_at_best_latent"] == pytest.approx((0.8 + 0.5) / 2)  # the faulted 0.8 left out
     assert s["best_expert"] == pytest.approx((1.0 + 10.0) / 2)
     json.dumps(entry, allow_nan=False)
+
+
+def test_best_constant_skips_faulted_actions():
+    returns = np.array([[5.0, 7.0], [np.nan, 100.0], [8.0, 8.0]])  # (actions, episodes)
+    faults = np.array([[False, False], [True, False], [False, False]])
+    assert best_constant(returns, faults) == (8.0, 2, [1])  # action 1's 100 is not evidence
+    clean = np.array([[5.0, 7.0], [90.0, 100.0], [8.0, 8.0]])
+    assert best_constant(clean, np.zeros_like(faults)) == (95.0, 1, [])
+    assert best_constant(returns, np.ones_like(faults)) == (None, None, [0, 1, 2])

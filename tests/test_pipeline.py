@@ -49,6 +49,7 @@ def _check_results(doc: dict, domain: str, num_test: int, runs: int) -> None:
     assert len(doc["experts"]) == len(doc["train_instances"])
     for e in doc["experts"]:
         assert {"name", "greedy_return", "best_constant_return"} <= set(e)
+        assert np.isfinite(e["best_constant_return"]) and e["constant_faulted_actions"] == []
         for field in ("distilled_return", "distilled_at_mean_return"):
             assert e[field] is None or np.isfinite(e[field]), (e["name"], field)
     gap = doc["transfer_gap"]
