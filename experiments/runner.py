@@ -519,11 +519,10 @@ def _expert_entries(domain: Domain, art, key, config: TransferConfig) -> list[di
         )
         return res.episode_return, jnp.any(res.fault, axis=-1)
 
-    const_returns, const_faults = jax.jit(jax.vmap(per_action))(const_keys, actions)
-    best = [
-        best_constant(np.asarray(const_returns)[:, i], np.asarray(const_faults)[:, i])
-        for i in range(domain.num_train)
-    ]
+    const_returns, const_faults = (
+        np.asarray(x).swapaxes(0, 1)  # (n_train, A, episodes)
+        for x in jax.jit(jax.vmap(per_action))(const_keys, actions)
+    )
     # fold_in(key, a) for a < num_actions keyed the constants: num_actions is a fresh branch
     fid_keys = jax.random.split(
         jax.random.fold_in(key, env.num_actions), domain.num_train * episodes
@@ -538,18 +537,19 @@ def _expert_entries(domain: Domain, art, key, config: TransferConfig) -> list[di
 
     own = mean_or_null(fid.own_returns, fid.own_faults)
     at_mean = mean_or_null(fid.mean_returns, fid.mean_faults)
-    return [
-        {
+    entries = []
+    for i, name in enumerate(domain.train_names):
+        const, const_action, faulted = best_constant(const_returns[i], const_faults[i])
+        entries.append({
             "name": name,
             "greedy_return": float(art.distill.greedy_returns[i]),
-            "best_constant_return": best[i][0],
-            "best_constant_action": best[i][1],
-            "constant_faulted_actions": best[i][2],
+            "best_constant_return": const,
+            "best_constant_action": const_action,
+            "constant_faulted_actions": faulted,
             "distilled_return": own[i],
             "distilled_at_mean_return": at_mean[i],
-        }
-        for i, name in enumerate(domain.train_names)
-    ]
+        })
+    return entries
 
 
 def best_constant(
