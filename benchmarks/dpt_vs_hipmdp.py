@@ -14,7 +14,8 @@ What is timed, per domain, with the trained artifacts of ``python -m experiments
   (``jax.jit(fn).lower(...).compile()``).
 - ``breakdown``: the same pieces jitted and timed on their own, with the same artifacts.
   DPT: ``latent_inference_s`` (the schedule's ``num_updates`` calls of ``bnn.infer_latent``, warm
-  started, on the episode's fixed-size transition buffer), ``acting_s`` (``pi(s, w)`` with
+  started, on the first ``num_updates x update_every`` transitions: the episode's buffer, which is
+  sized to what the schedule can fill), ``acting_s`` (``pi(s, w)`` with
   epsilon-greedy on each of the episode's ``max_steps`` observations, sequentially) and
   ``environment_s`` (the real environment stepped through the same actions); ``other_s`` is the
   episode total minus these (buffer writes and scan bookkeeping; it can be negative within noise).
@@ -356,9 +357,9 @@ def breakdown(domain, art, cfg, keys, hip_keys) -> dict[str, Any]:
         w, _ = jax.lax.scan(one, w0, (jax.random.split(key, masks.shape[0]), masks))
         return w
 
+    # The episode's buffer holds only what the schedule can fill (adaptive_episode's capacity).
     rows = max(blocks, 1) * cfg.update_every
-    infer_sets = [(k, traj.obs, traj.action, traj.next_obs, masks) for k in keys]
-    trimmed_sets = [
+    infer_sets = [
         (k, traj.obs[:rows], traj.action[:rows], traj.next_obs[:rows], masks[:, :rows])
         for k in keys
     ]
@@ -388,18 +389,10 @@ def breakdown(domain, art, cfg, keys, hip_keys) -> dict[str, Any]:
     pieces = {}
     if blocks > 0:
         pieces["latent_inference"] = timed(infer_all, infer_sets)
-        if rows < T:
-            pieces["latent_inference_trimmed_rows"] = timed(infer_all, trimmed_sets)
     pieces["acting"] = timed(act_all, [(k, traj.obs) for k in keys])
     pieces["environment"] = timed(env_all, [(k, traj.action) for k in keys])
     for name, r in pieces.items():
         dpt[f"{name}_s"] = r["median_s"]
-    if "latent_inference_trimmed_rows" in pieces:
-        dpt["latent_inference_trimmed_rows_note"] = (
-            f"the same {blocks} infer_latent calls on the first {rows} rows only (the most the "
-            f"schedule can fill) instead of the {T}-row padded buffer: what sizing the buffer to "
-            "the schedule would give"
-        )
 
     # HiP-MDP: one plan and its pieces.
     hcfg = cfg.hipmdp_ddqn
@@ -610,11 +603,9 @@ def format_table(doc: dict[str, Any]) -> str:
         b = r["breakdown"]
         dp, hp = b["DPT"], b["HiP-MDP"]
         inf = dp.get("latent_inference_s", 0.0)
-        trimmed = dp.get("latent_inference_trimmed_rows_s")
-        trimmed = "" if trimmed is None else f"; {trimmed:.3g} on trimmed rows"
         lines.append(
             f"- {d}: DPT {dp['total_s']:.3g} = latent inference {inf:.3g}"
-            f" ({dp['num_updates']} x infer_latent{trimmed})"
+            f" ({dp['num_updates']} x infer_latent)"
             f" + acting {dp['acting_s']:.3g} + environment "
             f"{dp['environment_s']:.3g} + other {dp['other_s']:.3g}"
         )

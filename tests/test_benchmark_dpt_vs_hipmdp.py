@@ -76,7 +76,7 @@ def test_quick_navigation_json_schema(tmp_path, monkeypatch, capsys):
     assert b["DPT"]["num_updates"] == 3 and b["HiP-MDP"]["num_plans"] == 4
     # 1 simulated episode x ceil(100 / train_every 10) blocks x 5 updates per block.
     assert b["HiP-MDP"]["ddqn_updates_per_plan"] == 50
-    for k in ("latent_inference_s", "latent_inference_trimmed_rows_s", "acting_s"):
+    for k in ("latent_inference_s", "acting_s"):
         assert b["DPT"][k] > 0, k
     np.testing.assert_allclose(
         b["DPT"]["other_s"],
