@@ -100,7 +100,11 @@ def config(quick: bool) -> TransferConfig:
         expert_rollout_episodes=20,
         expert_rollout_epsilon=0.1,
         bnn_max_transitions=20_000,
-        update_every=5,
+        # 10 re-fits of w_b, one after every 2 transitions (the paper: "a few"): w_b settles by the
+        # 20th of 200 steps, while the treatment's course is still open. Mean DPT score on the 20
+        # validation patients over pipeline seeds 0-4: every 2 transitions 0.75, 3 0.73, 4 0.71,
+        # 5 0.70 (2 above 5 on 4 of the 5 seeds), every transition 0.73 (README).
+        update_every=2,
         max_updates=10,
         # 50 Adam steps per w_b re-fit: on 10 new patients (the 2 defaults and 8 more) the
         # same DPT scores as 100, at half the cost (100 new patients adapt in one call in < 10 s)
