@@ -64,7 +64,7 @@ from dpt_jax.envs.core import rollout
 from dpt_jax.learn import bnn, ddqn, policy
 from dpt_jax.transfer import methods
 from dpt_jax.transfer.config import TransferConfig
-from dpt_jax.transfer.episode import schedule_blocks
+from dpt_jax.transfer.episode import schedule_blocks, seen_capacity
 from dpt_jax.transfer.model_env import ModelEnv, ModelParams
 
 PyTree = Any
@@ -326,7 +326,7 @@ def time_methods(domain, art, cfg, keys, hip_keys) -> dict[str, dict[str, Any]]:
 
 
 def _seen_masks(valid: jax.Array, update_every: int, blocks: int) -> jax.Array:
-    """``(blocks, T)``: the rows ``SeenTransitions.valid`` holds at each update."""
+    """``(blocks, rows)``: the rows ``SeenTransitions.valid`` holds at each update."""
     t = jnp.arange(valid.shape[0])
     limits = (jnp.arange(blocks) + 1) * update_every
     return (t[None, :] < limits[:, None]) & valid[None, :]
@@ -343,7 +343,9 @@ def breakdown(domain, art, cfg, keys, hip_keys) -> dict[str, Any]:
     # Realistic transitions: one episode of pi(s, w0) in the test instance.
     act = lambda pk, o: policy.ensemble_act(pol, o, w0)  # noqa: E731
     traj = jax.jit(lambda k: rollout(env, act, k, params))(keys[0])
-    ok = traj.valid & ~traj.fault
+    # Inference sees the episode's buffer: only the rows the schedule can fill.
+    rows = seen_capacity(blocks, cfg.update_every)
+    ok = (traj.valid & ~traj.fault)[:rows]
     masks = _seen_masks(ok, cfg.update_every, max(blocks, 1))
 
     def infer_all(key, obs, action, next_obs, masks):
@@ -357,11 +359,8 @@ def breakdown(domain, art, cfg, keys, hip_keys) -> dict[str, Any]:
         w, _ = jax.lax.scan(one, w0, (jax.random.split(key, masks.shape[0]), masks))
         return w
 
-    # The episode's buffer holds only what the schedule can fill (adaptive_episode's capacity).
-    rows = max(blocks, 1) * cfg.update_every
     infer_sets = [
-        (k, traj.obs[:rows], traj.action[:rows], traj.next_obs[:rows], masks[:, :rows])
-        for k in keys
+        (k, traj.obs[:rows], traj.action[:rows], traj.next_obs[:rows], masks) for k in keys
     ]
 
     test_act = methods.distilled_act(env, cfg, pol)

@@ -74,6 +74,11 @@ def schedule_blocks(max_steps: int, update_every: int, max_updates: int) -> tupl
     return blocks, max_steps - blocks * update_every
 
 
+def seen_capacity(blocks: int, update_every: int) -> int:
+    """Rows of the seen-transitions buffer: all that ``blocks`` adaptive blocks can fill (>= 1)."""
+    return max(1, blocks * update_every)
+
+
 def adaptive_episode(
     env: Environment,
     key: jax.Array,
@@ -87,7 +92,7 @@ def adaptive_episode(
     """Run the first episode on instance ``params``; return its record and the final adapt state."""
     T = env.max_steps
     blocks, remaining = schedule_blocks(T, update_every, max_updates)
-    capacity = max(1, blocks * update_every)
+    capacity = seen_capacity(blocks, update_every)
     reset_key, block_key, tail_key = jax.random.split(key, 3)
     obs0, env_state0 = env.reset(reset_key, params)
 
