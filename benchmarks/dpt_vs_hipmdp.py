@@ -13,12 +13,13 @@ What is timed, per domain, with the trained artifacts of ``python -m experiments
   median over ``--repeats`` keys of the run time after compilation; ``compile_s`` apart
   (``jax.jit(fn).lower(...).compile()``).
 - ``breakdown``: the same pieces jitted and timed on their own, with the same artifacts.
-  DPT: ``latent_inference_s`` (the schedule's ``num_updates`` calls of ``bnn.infer_latent``, warm
-  started, on the first ``num_updates x update_every`` transitions: the episode's buffer, which is
-  sized to what the schedule can fill), ``acting_s`` (``pi(s, w)`` with
-  epsilon-greedy on each of the episode's ``max_steps`` observations, sequentially) and
-  ``environment_s`` (the real environment stepped through the same actions); ``other_s`` is the
-  episode total minus these (buffer writes and scan bookkeeping; it can be negative within noise).
+  DPT: ``latent_inference_s`` (the schedule's ``num_updates`` calls of ``methods.refit_latent``,
+  the episode's own re-fit, warm started, on the first ``num_updates x update_every``
+  transitions: the episode's buffer, which is sized to what the schedule can fill),
+  ``acting_s`` (``pi(s, w)`` with epsilon-greedy on each of the episode's ``max_steps``
+  observations, sequentially) and ``environment_s`` (the real environment stepped through the
+  same actions); ``other_s`` is the episode total minus these (buffer writes and scan
+  bookkeeping; it can be negative within noise).
   HiP-MDP: one plan (``num_plans = num_updates + 1``: before the first action and after every
   update) is ``trainer.train_episodes`` on the BNN model for the simulated-episode count. Its
   pieces: ``bnn_rollouts`` (the same number of simulated episodes with the same epsilon-greedy
@@ -64,7 +65,7 @@ from dpt_jax.envs.core import rollout
 from dpt_jax.learn import bnn, ddqn, policy
 from dpt_jax.transfer import methods
 from dpt_jax.transfer.config import TransferConfig
-from dpt_jax.transfer.episode import schedule_blocks, seen_capacity
+from dpt_jax.transfer.episode import SeenTransitions, schedule_blocks, seen_capacity
 from dpt_jax.transfer.model_env import ModelEnv, ModelParams
 
 PyTree = Any
@@ -351,10 +352,8 @@ def breakdown(domain, art, cfg, keys, hip_keys) -> dict[str, Any]:
     def infer_all(key, obs, action, next_obs, masks):
         def one(w, inp):
             k, m = inp
-            w = bnn.infer_latent(
-                k, cfg.bnn, bnn_state, obs, action, next_obs, m, w, cfg.infer_steps
-            )
-            return w, None
+            seen = SeenTransitions(obs=obs, action=action, next_obs=next_obs, valid=m)
+            return methods.refit_latent(k, cfg, bnn_state, seen, w), None
 
         w, _ = jax.lax.scan(one, w0, (jax.random.split(key, masks.shape[0]), masks))
         return w
@@ -604,7 +603,7 @@ def format_table(doc: dict[str, Any]) -> str:
         inf = dp.get("latent_inference_s", 0.0)
         lines.append(
             f"- {d}: DPT {dp['total_s']:.3g} = latent inference {inf:.3g}"
-            f" ({dp['num_updates']} x infer_latent)"
+            f" ({dp['num_updates']} x refit_latent)"
             f" + acting {dp['acting_s']:.3g} + environment "
             f"{dp['environment_s']:.3g} + other {dp['other_s']:.3g}"
         )

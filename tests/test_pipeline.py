@@ -266,7 +266,7 @@ def test_dpt_latent_inference_finds_the_right_class():
         )
         tcfg = TransferConfig(bnn=cfg, infer_steps=200)
         for flag, ref in ((True, wb_ms), (False, wb)):
-            got = methods._refit_latent(
+            got = methods.refit_latent(
                 jax.random.key(3), tcfg.replace(infer_multistart=flag), state, seen,
                 bnn.latent_mean(state),
             )

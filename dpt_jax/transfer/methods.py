@@ -46,8 +46,9 @@ def _from_trajectory(traj) -> EpisodeResult:
     )
 
 
-def _refit_latent(key, cfg: TransferConfig, bnn_state, seen, w) -> jax.Array:
-    """One w_b re-fit on the transitions seen so far (posterior fixed), warm-started at ``w``."""
+def refit_latent(key, cfg: TransferConfig, bnn_state, seen, w) -> jax.Array:
+    """One test-phase w_b re-fit on the transitions seen so far (posterior fixed), warm-started at
+    ``w`` (or, with ``cfg.infer_multistart``, from the best of it and the training latents)."""
     return bnn.infer_latent(
         key, cfg.bnn, bnn_state, seen.obs, seen.action, seen.next_obs, seen.valid, w,
         cfg.infer_steps, candidates=bnn_state.latents if cfg.infer_multistart else None,
@@ -71,7 +72,7 @@ def make_dpt(env: Environment, art: BatchArtifacts, cfg: TransferConfig) -> Epis
     act = distilled_act(env, cfg, pol)
 
     def adapt(w, key, seen):
-        return _refit_latent(key, cfg, bnn_state, seen, w)
+        return refit_latent(key, cfg, bnn_state, seen, w)
 
     def episode(key, params):
         w0 = bnn.latent_mean(bnn_state)
@@ -130,7 +131,7 @@ def make_hipmdp(
     def adapt(astate, key, seen):
         w, q_state = astate
         infer_key, plan_key = jax.random.split(key)
-        w = _refit_latent(infer_key, cfg, bnn_state, seen, w)
+        w = refit_latent(infer_key, cfg, bnn_state, seen, w)
         return w, plan(q_state, plan_key, w)
 
     def episode(key, params):
