@@ -13,7 +13,7 @@ from dpt_jax.learn.bnn import BNNConfig
 from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.learn.policy import PolicyConfig
 from dpt_jax.transfer.config import TransferConfig
-from dpt_jax.transfer.families import hiv_domain, parse_instances
+from dpt_jax.transfer.families import HIV_PANEL_SEED, hiv_domain, parse_instances
 from experiments.runner import DAGGER, QUICK_DAGGER, ExperimentSpec, main
 
 PAPER = {
@@ -120,6 +120,9 @@ SPEC = ExperimentSpec(
     config=config,
     paper=PAPER,
     parse_instances=lambda doc: parse_instances(doc, "hiv"),
+    panel_size=20,
+    quick_panel_size=2,
+    panel_seed=HIV_PANEL_SEED,
 )
 
 if __name__ == "__main__":

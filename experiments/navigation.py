@@ -79,6 +79,7 @@ SPEC = ExperimentSpec(
     config=config,
     paper=PAPER,
     parse_instances=lambda doc: parse_instances(doc, "navigation"),
+    fixed_instances=True,
     extra_figures=lambda out, domain, art, doc: report.write_paths(out, doc),
 )
 

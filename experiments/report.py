@@ -15,13 +15,11 @@ ROWS = ("PCA", "HiP-MDP", "DPT", "oracle", "random")
 PAPER_TIME_S = {"PCA": "17-181", "HiP-MDP": "1.0e4-1.9e4", "DPT": "1.1e3-1.2e3"}
 
 
-def _undefined_note(doc: dict[str, Any], names: list[str]) -> str:
-    """Names the instances whose oracle is no better than random (no score; not averaged)."""
-    bad = doc["scores"].get("DPT", {}).get("undefined", [])
-    if not bad:
-        return ""
-    listed = ", ".join(names[i] for i in bad)
-    return f" (left out, their oracle no better than random: {listed})"
+def _ci(e: dict[str, Any] | None) -> str:
+    """``mean [lo, hi]`` of a bootstrap entry, or ``-``."""
+    if not e or e.get("mean") is None:
+        return "-"
+    return f"{e['mean']:.3f} [{e['lo']:.3f}, {e['hi']:.3f}]"
 
 
 def _mean_std(values: Any) -> tuple[float, float]:
@@ -37,8 +35,38 @@ def _fmt(x: float) -> str:
     return f"{x:.1f}"
 
 
+SCORE_NOTE = (
+    "Score = (R - R_random) / (R_best - R_random) per instance, R_best the best mean return of "
+    "any policy evaluated on it in this run (the oracle, every training expert, pi held at each "
+    "training latent, the methods): at most 1 for every policy's mean, undefined where nothing "
+    "beats random. Means with a 95% bootstrap interval over {over}. The oracle-ratio score, "
+    "(R - R_random) / (R_oracle - R_random), is beside it for continuity with earlier figures."
+)
+
+
+def _score_lines(doc: dict[str, Any], names: list[str]) -> list[str]:
+    """Paired differences, the oracle's check, and the instances without a score."""
+    sc = doc["scores"]
+    lines = ["", "| comparison (paired per instance) | mean difference [95% CI] | won / lost |",
+             "|---|---|---|"]
+    for name, d in sc["paired"].items():
+        lines.append(f"| {name} | {_ci(d)} | {d['wins']} / {d['losses']} |")
+    chk = sc["oracle_check"]
+    lines += [
+        "",
+        f"Oracle within 5% of R_best on {chk['within_5pct']} of {chk['defined']} instances. "
+        "R_best came from: "
+        + ", ".join(f"{n}: {b}" for n, b in zip(names, sc["best_policy"], strict=True))
+        + ".",
+    ]
+    if sc["undefined"]:
+        lines.append(f"No score (nothing beats random): {', '.join(sc['undefined'])}.")
+    return lines
+
+
 def write_table(path: Path, doc: dict[str, Any], paper: dict[str, Any]) -> None:
-    """Table 1's layout: time and return per method (mean ± std over runs), per test instance."""
+    """Table 1's layout on the default instances (time and return per method, mean ± std over
+    runs), the scores with intervals and paired differences, the panel, experts and the gap."""
     names = [t["name"] for t in doc["test_instances"]]
     lines = [
         f"# {doc['domain']}: first episode on a new instance"
@@ -49,13 +77,15 @@ def write_table(path: Path, doc: dict[str, Any], paper: dict[str, Any]) -> None:
         "Computation time is wall-clock seconds of the test phase per episode after compilation "
         "(compile time listed apart); for the oracle it is its DDQN training time on the instance.",
         "",
+        SCORE_NOTE.format(over=doc["scores"]["ci"]["over"]),
+        "",
     ]
     if paper.get("unit_note"):
         lines += [paper["unit_note"], ""]
     header = (
         "| method | compile s | time s (ours) | time s (paper) | "
         + " | ".join(f"return: {n} (ours)" for n in names)
-        + " | return (paper) | score |"
+        + " | return (paper) | score [95% CI] | oracle-ratio score |"
     )
     lines += [header, "|" + "---|" * (header.count("|") - 1)]
     for m in ROWS:
@@ -65,21 +95,21 @@ def write_table(path: Path, doc: dict[str, Any], paper: dict[str, Any]) -> None:
         for i in range(len(names)):
             mu, sd = _mean_std(e["returns"][i])
             cells.append(f"{_fmt(mu)} ± {_fmt(sd)}")
-        score = doc["scores"].get(m, {}).get("mean")
+        score = doc["scores"]["methods"].get(m)
+        ratio = doc["scores"]["oracle_ratio"].get(m, {}).get("mean")
         lines.append(
             f"| {m} | {e['compile_s']:.1f} | {t_mean:.3g} ± {t_std:.2g} | "
             f"{PAPER_TIME_S.get(m, '-')} | "
             + " | ".join(cells)
-            + f" | {paper.get('returns', {}).get(m, '-')} | "
-            + (f"{score:.3f}" if score is not None else "-")
+            + f" | {paper.get('returns', {}).get(m, '-')} | {_ci(score)} | "
+            + (f"{ratio:.3f}" if ratio is not None else "-")
             + " |"
         )
+    lines += _score_lines(doc, names)
+    lines += ["", "The paper's times come from its own hardware and budgets; ours from this run."]
+    if doc.get("panel"):
+        lines += ["", *_panel_lines(doc["panel"])]
     lines += [
-        "",
-        "Score = (R - R_random) / (R_oracle - R_random), averaged over test instances"
-        + _undefined_note(doc, names)
-        + ".",
-        "The paper's times come from its own hardware and budgets; ours from this run.",
         "",
         "## Experts (batch phase)",
         "",
@@ -110,6 +140,38 @@ def write_table(path: Path, doc: dict[str, Any], paper: dict[str, Any]) -> None:
     atomic_write_bytes(Path(path), ("\n".join(lines) + "\n").encode())
 
 
+def _panel_lines(panel: dict[str, Any]) -> list[str]:
+    """The panel: each method's score with its interval, the comparisons, the diagnostics."""
+    names = [t["name"] for t in panel["test_instances"]]
+    sc = panel["scores"]
+    lines = [
+        f"## Panel: {len(names)} instances from the prior (test seed {panel.get('test_seed')}, "
+        f"{panel.get('role', 'reported')}: no setting is chosen on it)",
+        "",
+        f"{len(panel['methods']['DPT']['returns'][0])} run(s) per instance; every episode of a "
+        "method in one vmapped call. Intervals over " + sc["ci"]["over"] + ".",
+        "",
+        "| method | score [95% CI] | oracle-ratio score | per-instance scores |",
+        "|---|---|---|---|",
+    ]
+    for m, e in sc["methods"].items():
+        ratio = sc["oracle_ratio"].get(m, {}).get("mean")
+        per = " ".join("-" if v is None else f"{v:.2f}" for v in e["per_instance"])
+        lines.append(
+            f"| {m} | {_ci(e)} | {'-' if ratio is None else f'{ratio:.3f}'} | {per} |"
+        )
+    lines += _score_lines(panel, names)
+    s = panel["transfer_gap"]["summary"]
+    fmt = lambda x: "-" if x is None else f"{x:.3f}"  # noqa: E731
+    lines += [
+        "",
+        f"Diagnostics: pi at the mean latent {fmt(s['held_at_mean'])}, pi at the best training "
+        f"latent (in hindsight) {fmt(s['held_at_best_latent'])}, best training expert "
+        f"{fmt(s['best_expert'])}.",
+    ]
+    return lines
+
+
 def _best_cell(scores: list, names: list[str]) -> str:
     """``score (name)`` of the best non-null entry of ``scores``, or ``-``."""
     finite = [(v, n) for v, n in zip(scores, names, strict=True) if v is not None]
@@ -122,10 +184,10 @@ def _best_cell(scores: list, names: list[str]) -> str:
 def _gap_lines(doc: dict[str, Any], names: list[str]) -> list[str]:
     """Where the gap is: DPT against pi held at fixed latents and the training experts."""
     gap = doc["transfer_gap"]
-    dpt = doc["scores"]["DPT"]["per_instance"]
+    dpt = doc["scores"]["methods"]["DPT"]["per_instance"]
     cell = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
     lines = [
-        "## Where the gap is (scores)",
+        "## Where the gap is (scores against R_best, default instances)",
         "",
         "pi(s, w) held for the whole episode at the mean training latent (where DPT's w_b starts) "
         "and at the best single training latent, and the best training expert acting greedily "
@@ -171,12 +233,17 @@ def write_curves(out: Path, doc: dict[str, Any]) -> list[str]:
             ax.plot(x, mean, label=m)
             ax.fill_between(x, mean - std, mean + std, alpha=0.2)
         ax.set_title(f"{doc['domain']}: {name}")
+        runs = len(doc["methods"]["DPT"]["returns"][i])
         ax.set_xlabel("step of the first episode")
         ax.set_ylabel("cumulative raw reward")
         if doc["domain"] == "hiv":
             ax.set_yscale("symlog")
         ax.grid(alpha=0.3)
     axes[0][0].legend()
+    fig.suptitle(
+        f"lines: mean over {runs} run(s) of the first episode; bands: ±1 std over runs",
+        fontsize=9,
+    )
     fig.tight_layout()
     name = "figure2_cumulative_reward.png"
     import io
@@ -189,15 +256,25 @@ def write_curves(out: Path, doc: dict[str, Any]) -> list[str]:
 
 
 def summary(doc: dict[str, Any]) -> str:
-    """A plain-text table for the console."""
+    """A plain-text table for the console (and the panel's scores, if any)."""
     names = [t["name"] for t in doc["test_instances"]]
-    rows = [f"{'method':<8} {'time s':>9} " + " ".join(f"{n[:14]:>16}" for n in names) + "  score"]
+    rows = [
+        f"{'method':<8} {'time s':>9} " + " ".join(f"{n[:14]:>16}" for n in names)
+        + "  score [95% CI]"
+    ]
     for m in ROWS:
         e = doc["methods"][m]
         t = np.mean(e["compute_s"])
         rets = " ".join(f"{_fmt(np.mean(e['returns'][i])):>16}" for i in range(len(names)))
-        s = doc["scores"].get(m, {}).get("mean")
-        rows.append(f"{m:<8} {t:>9.3g} {rets}  " + (f"{s:.3f}" if s is not None else "-"))
+        rows.append(f"{m:<8} {t:>9.3g} {rets}  {_ci(doc['scores']['methods'].get(m))}")
+    for name, d in doc["scores"]["paired"].items():
+        rows.append(f"{name}: {_ci(d)}")
+    panel = doc.get("panel")
+    if panel:
+        rows.append(f"panel of {len(panel['test_instances'])}: " + ", ".join(
+            f"{m} {_ci(e)}" for m, e in panel["scores"]["methods"].items()
+        ))
+        rows += [f"panel {name}: {_ci(d)}" for name, d in panel["scores"]["paired"].items()]
     return "\n".join(rows)
 
 
@@ -211,7 +288,7 @@ def write_paths(out: Path, doc: dict[str, Any]) -> list[str]:
     import matplotlib.pyplot as plt
 
     names = [t["name"] for t in doc["test_instances"]]
-    fig, axes = plt.subplots(1, len(names), figsize=(4.5 * len(names), 4.5), squeeze=False)
+    fig, axes = plt.subplots(1, len(names), figsize=(4.5 * len(names), 5.4), squeeze=False)
     labels = {"DPT": "DPT", "HiP-MDP": "HiP-MDP", "oracle": "model-free DDQN"}
     for i, (ax, name) in enumerate(zip(axes[0], names, strict=True)):
         ax.add_patch(plt.Rectangle((0, 0), 2, 2, color="tab:green", alpha=0.15, label="goal"))
@@ -230,7 +307,9 @@ def write_paths(out: Path, doc: dict[str, Any]) -> list[str]:
         ax.set_ylim(-2, 2)
         ax.set_aspect("equal")
         ax.set_title(f"{name}")
-        ax.legend(fontsize=7, loc="lower right")
+        ax.set_xlabel("x")
+        ax.set_ylabel("y")
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2)
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)

@@ -3,8 +3,9 @@
 Each domain module (``experiments.hiv``, ``.acrobot``, ``.navigation``) supplies an
 :class:`ExperimentSpec`; :func:`main` does the rest:
 
-    python -m experiments.hiv [--quick] [--out DIR] [--seed N] [--runs N]
-                              [--num-test N [--test-seed S] | --test-instances FILE] [--shard]
+    python -m experiments.hiv [--quick] [--out DIR] [--seed N | --seeds 0,1,2] [--runs N]
+                              [--num-test N [--test-seed S] | --test-instances FILE]
+                              [--panel N] [--shard]
                               [--coordinator HOST:PORT --num-processes N --process-id I]
 """
 
@@ -15,32 +16,22 @@ import dataclasses
 import json
 import platform
 import sys
-import time
 from collections.abc import Callable
 from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 import jax
-import jax.numpy as jnp
-import numpy as np
 
 from dpt_jax import distributed
 from dpt_jax.artifacts import ArtifactError, StageCache, atomic_write_json
-from dpt_jax.envs.core import index_tree
-from dpt_jax.transfer import diagnostics, methods
+from dpt_jax.transfer import pipeline
 from dpt_jax.transfer.config import TransferConfig
 from dpt_jax.transfer.domain import Domain
-from dpt_jax.transfer.training import (
-    NumericalFault,
-    expert_snapshot_fields,
-    expert_stage_template,
-    train_batch,
-    train_experts,
-)
+from dpt_jax.transfer.training import NumericalFault
 
 PyTree = Any
-METHODS = ("DPT", "HiP-MDP", "PCA", "oracle", "random")
+METHODS = pipeline.METHODS
 
 # Every domain's default budget relabels the distilled policies (DPT's and PCA's alike) in three
 # DAgger rounds (see dpt_jax.transfer.training.make_student_rollouts): behaviour cloning alone
@@ -71,6 +62,14 @@ class ExperimentSpec:
     """Validate a --test-instances JSON document; raises ValueError naming the bad entry."""
     extra_figures: Callable[..., list[str]] | None = None
     """Optional ``(out_dir, domain, artifacts, results) -> [png names]`` for domain figures."""
+    panel_size: int = 0
+    """Test instances of the panel drawn from the prior beside the default ones (0: none)."""
+    quick_panel_size: int = 0
+    """The panel's size with ``--quick``."""
+    panel_seed: int | None = None
+    """The panel's fixed test seed (reported only: never used to choose settings)."""
+    fixed_instances: bool = False
+    """The default test instances are a fixed set (intervals resample runs, not instances)."""
 
 
 class CLIError(Exception):
@@ -95,6 +94,21 @@ def build_parser(spec: ExperimentSpec) -> argparse.ArgumentParser:
         help="output directory: results.json, table.md, figures, artifacts/",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of all learning randomness")
+    p.add_argument(
+        "--seeds",
+        type=_seed_list,
+        default=None,
+        help="comma-separated seeds, e.g. 0,1,2: one pipeline per seed in OUT/seed_N (reused "
+        "when checkpointed), then OUT/aggregate.json and aggregate.md over seeds x instances",
+    )
+    p.add_argument(
+        "--panel",
+        type=int,
+        default=None,
+        help="size of the reported panel drawn from the prior with the domain's fixed panel "
+        f"seed (default {spec.panel_size} beside the default test instances, "
+        f"{spec.quick_panel_size} with --quick; 0: none)",
+    )
     p.add_argument(
         "--runs",
         type=int,
@@ -136,6 +150,17 @@ def build_parser(spec: ExperimentSpec) -> argparse.ArgumentParser:
     return p
 
 
+def _seed_list(text: str) -> list[int]:
+    try:
+        seeds = [int(part) for part in text.split(",") if part.strip()]
+    except ValueError as err:
+        msg = f"expected comma-separated integers, got {text!r}"
+        raise argparse.ArgumentTypeError(msg) from err
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise argparse.ArgumentTypeError(f"expected distinct seeds >= 0, got {text!r}")
+    return seeds
+
+
 def parse_args(spec: ExperimentSpec, argv: list[str] | None) -> tuple[argparse.Namespace, Any]:
     """Parse and validate the CLI; returns (args, parsed test instances or None)."""
     args = build_parser(spec).parse_args(argv)
@@ -145,6 +170,8 @@ def parse_args(spec: ExperimentSpec, argv: list[str] | None) -> tuple[argparse.N
         raise CLIError(f"--num-test must be >= 1, got {args.num_test}")
     if args.seed < 0:
         raise CLIError(f"--seed must be >= 0, got {args.seed}")
+    if args.panel is not None and args.panel < 0:
+        raise CLIError(f"--panel must be >= 0, got {args.panel}")
     if args.test_seed is not None:
         if args.num_test is None:
             raise CLIError("--test-seed needs --num-test (it seeds that draw)")
@@ -186,78 +213,46 @@ def versions(extra: tuple[str, ...] = ()) -> dict[str, str]:
     return out
 
 
-def _time_episodes(
-    fn: methods.EpisodeFn, keys: jax.Array, domain: Domain, runs: int
-) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Compile once, then time each (instance, run) episode; returns compile s, returns, seconds,
-    per-step rewards and validity masks, and fault flags."""
-    jitted = jax.jit(fn)
-    p0 = domain.test_instance(0)
-    t0 = time.perf_counter()
-    compiled = jitted.lower(keys[0, 0], p0).compile()
-    compile_s = time.perf_counter() - t0
-    n = domain.num_test
-    T = domain.env.max_steps
-    returns = np.zeros((n, runs))
-    seconds = np.zeros((n, runs))
-    rewards = np.zeros((n, runs, T))
-    faults = np.zeros((n, runs), bool)
-    paths = []
-    for i in range(n):
-        params = domain.test_instance(i)
-        for r in range(runs):
-            t = time.perf_counter()
-            res = jax.block_until_ready(compiled(keys[i, r], params))
-            seconds[i, r] = time.perf_counter() - t
-            valid = np.asarray(res.valid)
-            step_rewards = np.where(valid, np.asarray(res.reward), 0.0)
-            rewards[i, r] = step_rewards
-            returns[i, r] = float(step_rewards.sum())
-            faults[i, r] = bool(np.any(np.asarray(res.fault)))
-            if r == 0:
-                paths.append(_path(res))
-    return compile_s, returns, seconds, rewards, faults, paths
-
-
-def _time_episodes_sharded(
-    fn: methods.EpisodeFn, keys: jax.Array, domain: Domain, runs: int, mesh: Any
-) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray, list]:
-    """:func:`_time_episodes` with all (instance, run) episodes in one vmapped call sharded over
-    ``mesh``; each episode's seconds are the call's wall time divided by the episode count."""
-    n, T = domain.num_test, domain.env.max_steps
-    params = jax.tree_util.tree_map(
-        lambda x: np.repeat(np.asarray(x), runs, axis=0), domain.test_params
-    )
-    placed, total = distributed.pad_and_shard((keys.reshape(n * runs), params), mesh)
-    t0 = time.perf_counter()
-    compiled = jax.jit(jax.vmap(fn)).lower(*placed).compile()
-    compile_s = time.perf_counter() - t0
-    t = time.perf_counter()
-    res = distributed.to_host(jax.block_until_ready(compiled(*placed)), total)
-    seconds = np.full((n, runs), (time.perf_counter() - t) / total)
-    valid = res.valid.reshape(n, runs, T)
-    rewards = np.where(valid, res.reward.reshape(n, runs, T), 0.0)
-    faults = res.fault.reshape(n, runs, T).any(axis=-1)
-    first = jax.tree_util.tree_map(lambda x: x.reshape((n, runs) + x.shape[1:])[:, 0], res)
-    paths = [_path(jax.tree_util.tree_map(lambda x, i=i: x[i], first)) for i in range(n)]
-    return compile_s, rewards.sum(axis=-1), seconds, rewards, faults, paths
-
-
-def _path(res) -> list[list[float]] | None:
-    """The visited observations of one episode, kept only for 2-D observations (navigation)."""
-    obs = np.asarray(res.obs)
-    if obs.shape[-1] > 2:
+def _panel_domain(spec: ExperimentSpec, args: argparse.Namespace, quick: bool) -> Domain | None:
+    """The panel of test instances drawn from the prior with the domain's fixed panel seed."""
+    size = args.panel
+    if size is None:  # default: only beside the default test instances
+        default_set = args.num_test is None and args.test_instances is None
+        size = (spec.quick_panel_size if quick else spec.panel_size) if default_set else 0
+    if size == 0:
         return None
-    return obs[np.asarray(res.valid)].tolist()
+    if spec.panel_seed is None:
+        raise CLIError(f"--panel: the {spec.name} domain has no prior to draw a panel from")
+    return spec.build_domain(size, None, test_seed=spec.panel_seed)
 
 
 def run_experiment(spec: ExperimentSpec, argv: list[str] | None = None) -> dict[str, Any]:
-    """Parse ``argv``, run the whole pipeline, write the outputs, and return results.json's dict."""
+    """Parse ``argv``, run the whole pipeline (once per seed with ``--seeds``), write the outputs,
+    and return results.json's dict (with ``--seeds``: aggregate.json's)."""
     args, instances = parse_args(spec, argv)
     try:
         distributed.initialize(args.coordinator, args.num_processes, args.process_id)
     except (ValueError, RuntimeError) as err:
         raise CLIError(str(err)) from err
+    if args.seeds is None:
+        return _run_one(spec, args, instances, args.seed, args.out)
+    from experiments import aggregate
+
+    dirs = []
+    for i, seed in enumerate(args.seeds):
+        if distributed.is_primary():
+            print(f"[{spec.name}] seed {seed} ({i + 1} of {len(args.seeds)})", flush=True)
+        _run_one(spec, args, instances, seed, args.out / f"seed_{seed}")
+        dirs.append(args.out / f"seed_{seed}")
+    if not distributed.is_primary():
+        return {}
+    return aggregate.write(args.out, dirs)
+
+
+def _run_one(
+    spec: ExperimentSpec, args: argparse.Namespace, instances: Any, seed: int, out: Path
+) -> dict[str, Any]:
+    """One seed's pipeline into ``out``."""
     mesh = distributed.make_mesh() if args.shard or jax.process_count() > 1 else None
     primary = distributed.is_primary()
     config = spec.config(args.quick)
@@ -266,7 +261,7 @@ def run_experiment(spec: ExperimentSpec, argv: list[str] | None = None) -> dict[
     elif args.quick:
         config = config.replace(num_runs=2)
     domain = spec.build_domain(args.num_test, instances, test_seed=args.test_seed)
-    out: Path = args.out
+    panel = _panel_domain(spec, args, args.quick)
     if primary:
         out.mkdir(parents=True, exist_ok=True)
     progress = _progress_factory(not args.no_progress and primary)
@@ -274,82 +269,20 @@ def run_experiment(spec: ExperimentSpec, argv: list[str] | None = None) -> dict[
     cache = StageCache(out / "artifacts", on_event=log)
     if jax.process_count() > 1:
         cache = distributed.PrimaryWritesCache(cache)
-    key = jax.random.key(args.seed)
-    batch_key, oracle_key, test_key = jax.random.split(key, 3)
-    started = time.perf_counter()
-
-    log(f"batch phase: {domain.num_train} training instances ({', '.join(domain.train_names)})")
-    art = train_batch(domain, batch_key, config, cache, progress, mesh)
-    batch_s = time.perf_counter() - started
-
-    log(f"oracle: DDQN on each of {domain.num_test} test instances with the batch budget")
-    oracle_cfg = {
-        "domain": domain.name,
-        "env": domain.env.spec,
-        "test_params": domain.test_params,
-        "ddqn": config.ddqn,
-        "seed": args.seed,
-        **expert_snapshot_fields(config),
-    }
-    oracle = cache.run(
-        "oracle",
-        oracle_cfg,
-        lambda: train_experts(
-            domain, oracle_key, domain.test_params, config.ddqn, 1, progress, "oracle", mesh,
-            config.expert_snapshot_episodes,
-        ),
-        lambda: expert_stage_template(domain, domain.test_params, config.ddqn, 1),
+    doc = pipeline.run(
+        domain, config, seed=seed, cache=cache, panel=panel, progress=progress, mesh=mesh,
+        log=log, fixed_instances=spec.fixed_instances,
     )
-
-    runs = config.num_runs
-    keys = jax.random.split(test_key, domain.num_test * runs).reshape(domain.num_test, runs)
-    env = domain.env
-    results: dict[str, Any] = {}
-    oracle_fns = [
-        methods.make_greedy(env, config.ddqn, index_tree(oracle.q_params, i))
-        for i in range(domain.num_test)
-    ]
-    method_fns = {
-        "DPT": methods.make_dpt(env, art, config),
-        "HiP-MDP": methods.make_hipmdp(env, art, config, domain.model_reward),
-        "PCA": methods.make_pca(env, art, config),
-        "random": methods.make_random(env),
-    }
-    for name in ("DPT", "PCA", "random", "HiP-MDP"):
-        log(f"test phase: {name}, {domain.num_test} instance(s) x {runs} run(s)")
-        timed = (
-            _time_episodes(method_fns[name], keys, domain, runs)
-            if mesh is None
-            else _time_episodes_sharded(method_fns[name], keys, domain, runs, mesh)
-        )
-        results[name] = _method_entry(*timed)
-    log("test phase: oracle")
-    entry = _oracle_entry(oracle_fns, keys, domain, runs, oracle)
-    results["oracle"] = entry
-
-    log("diagnostics: pi(s, w) held at each training latent; each training expert")
-    experts = _expert_entries(domain, art, test_key, config)
-    gap = _gap_entry(domain, diagnostics.transfer_gap(domain, art, config, keys), results)
     doc = {
         "domain": spec.name,
-        "seed": args.seed,
+        "seed": seed,
         "test_seed": args.test_seed,
         "quick": bool(args.quick),
-        "config": dataclasses.asdict(config),
         "versions": versions(),
-        "devices": [str(d) for d in jax.devices()],
-        "process_count": jax.process_count(),
-        "sharded": mesh is not None,
-        "test_instances": _instance_docs(domain),
-        "train_instances": list(domain.train_names),
-        "methods": {m: results[m] for m in METHODS},
-        "scores": _scores(results),
-        "experts": experts,
-        "transfer_gap": gap,
-        "batch_phase_s": batch_s,
-        "total_s": time.perf_counter() - started,
-        "units": "raw environment returns (sum of per-step rewards of the first episode)",
+        **doc,
     }
+    if panel is not None:
+        doc["panel"] = {"test_seed": spec.panel_seed, "role": "reported", **doc["panel"]}
     if not primary:
         return doc
     atomic_write_json(out / "results.json", doc)
@@ -358,222 +291,15 @@ def run_experiment(spec: ExperimentSpec, argv: list[str] | None = None) -> dict[
     report.write_table(out / "table.md", doc, spec.paper)
     figures = report.write_curves(out, doc)
     if spec.extra_figures is not None:
-        figures += spec.extra_figures(out, domain, art, doc)
-    log(f"wrote {out / 'results.json'}, {out / 'table.md'}, " + ", ".join(figures))
+        figures += spec.extra_figures(out, domain, None, doc)
+    written = [out / "results.json", out / "table.md", *(out / f for f in figures)]
+    log("wrote " + ", ".join(str(p) for p in written))
     print(report.summary(doc), flush=True)
-    for m in METHODS:
-        if any(results[m]["faults"]):
-            log(f"WARNING: {m} hit numerical faults in some runs (see results.json 'faults')")
+    for where, part in (("", doc), ("panel: ", doc.get("panel"))):
+        for m in METHODS if part else ():
+            if any(part["methods"][m]["faults"]):
+                log(f"WARNING: {where}{m} hit numerical faults in some runs (see 'faults')")
     return doc
-
-
-def _method_entry(compile_s, returns, seconds, rewards, faults, paths) -> dict[str, Any]:
-    entry = {
-        "returns": returns.tolist(),
-        "compute_s": seconds.tolist(),
-        "curves": np.cumsum(rewards, axis=-1).mean(axis=1).tolist(),
-        "curves_std": np.cumsum(rewards, axis=-1).std(axis=1).tolist(),
-        "compile_s": compile_s,
-        "faults": faults.any(axis=1).tolist(),
-    }
-    if any(p is not None for p in paths):
-        entry["paths"] = paths
-    return entry
-
-
-def _oracle_entry(fns, keys, domain, runs, oracle) -> dict[str, Any]:
-    n = domain.num_test
-    T = domain.env.max_steps
-    returns, seconds = np.zeros((n, runs)), np.zeros((n, runs))
-    rewards, faults = np.zeros((n, runs, T)), np.zeros((n, runs), bool)
-    compile_s = 0.0
-    train_s = float(oracle.train_seconds) / n
-    paths = []
-    for i, fn in enumerate(fns):
-        c, ret, _, rew, flt, path = _single(fn, keys[i], domain.test_instance(i), runs, T)
-        compile_s = max(compile_s, c)
-        returns[i], rewards[i], faults[i] = ret, rew, flt
-        seconds[i] = train_s
-        paths.append(path)
-    entry = _method_entry(compile_s, returns, seconds, rewards, faults, paths)
-    entry["note"] = "compute_s is the DDQN training time on the test instance (amortized)"
-    return entry
-
-
-def _single(fn, keys, params, runs, T):
-    jitted = jax.jit(fn)
-    t0 = time.perf_counter()
-    compiled = jitted.lower(keys[0], params).compile()
-    compile_s = time.perf_counter() - t0
-    returns, seconds = np.zeros(runs), np.zeros(runs)
-    rewards, faults = np.zeros((runs, T)), np.zeros(runs, bool)
-    path = None
-    for r in range(runs):
-        t = time.perf_counter()
-        res = jax.block_until_ready(compiled(keys[r], params))
-        seconds[r] = time.perf_counter() - t
-        step = np.where(np.asarray(res.valid), np.asarray(res.reward), 0.0)
-        rewards[r], returns[r] = step, step.sum()
-        faults[r] = bool(np.any(np.asarray(res.fault)))
-        if r == 0:
-            path = _path(res)
-    return compile_s, returns, seconds, rewards, faults, path
-
-
-def _score_bounds(results: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per test instance: random's mean return, the oracle's margin over it, and margin > 0."""
-    rand = np.mean(results["random"]["returns"], axis=1)
-    span = np.mean(results["oracle"]["returns"], axis=1) - rand
-    return rand, span, span > 0
-
-
-def _normalize(
-    mean_returns: np.ndarray, rand: np.ndarray, span: np.ndarray, defined: np.ndarray
-) -> np.ndarray:
-    """(R - R_random) / (R_oracle - R_random) over a leading instance axis; NaN where undefined."""
-    shape = (-1,) + (1,) * (np.ndim(mean_returns) - 1)
-    safe = np.where(defined, span, 1.0).reshape(shape)
-    return np.where(defined.reshape(shape), (mean_returns - rand.reshape(shape)) / safe, np.nan)
-
-
-def _scores(results: dict[str, Any]) -> dict[str, Any]:
-    """(R - R_random) / (R_oracle - R_random) per method, per test instance (means over runs).
-
-    An instance whose oracle is no better than random has no meaningful score (the ratio's sign
-    flips): its score is NaN (``null`` in JSON), it is listed under ``"undefined"`` and left out
-    of the mean.
-    """
-    bounds = _score_bounds(results)
-    defined = bounds[2]
-    out: dict[str, Any] = {}
-    for m in ("DPT", "HiP-MDP", "PCA"):
-        per = _normalize(np.mean(results[m]["returns"], axis=1), *bounds)
-        mean = float(np.mean(per[defined])) if defined.any() else None
-        out[m] = {
-            "per_instance": [None if np.isnan(v) else float(v) for v in per],
-            "mean": mean,
-            "undefined": [int(i) for i in np.flatnonzero(~defined)],
-        }
-    return out
-
-
-def _gap_entry(domain: Domain, gap: diagnostics.TransferGap, results: dict) -> dict[str, Any]:
-    """results.json's ``transfer_gap``: the references of :mod:`dpt_jax.transfer.diagnostics`,
-    as mean raw returns over runs and scores against this run's oracle and random."""
-    bounds = _score_bounds(results)
-    defined = bounds[2]
-
-    def scored(returns, faults):
-        mean, bad = np.asarray(returns).mean(axis=-1), np.asarray(faults).any(axis=-1)
-        return mean, bad, np.where(bad, np.nan, _normalize(mean, *bounds))
-
-    held, held_bad, held_score = scored(gap.held_returns, gap.held_faults)
-    expert, expert_bad, expert_score = scored(gap.expert_returns, gap.expert_faults)
-
-    def mean_of(per: np.ndarray) -> float | None:
-        per = per[defined & np.isfinite(per)]
-        return float(per.mean()) if per.size else None
-
-    best = lambda score: np.fmax.reduce(score, axis=1)  # noqa: E731  (NaN only if all are)
-    json_scores = lambda a: [[None if np.isnan(v) else float(v) for v in row] for row in a]  # noqa: E731
-    dpt = _normalize(np.mean(results["DPT"]["returns"], axis=1), *bounds)
-    return {
-        "note": (
-            "pi(s, w) held for the whole first episode at each training latent (last: their mean, "
-            "where w_b starts), acting as DPT acts; and each training expert acting greedily. "
-            "Returns are means over the test phase's runs (same keys); scores as in 'scores', "
-            "null where the oracle is no better than random or an episode faulted."
-        ),
-        "held_latents": [*domain.train_names, "mean"],
-        "held_returns": held.tolist(),
-        "held_scores": json_scores(held_score),
-        "held_faults": held_bad.tolist(),
-        "experts": list(domain.train_names),
-        "expert_returns": expert.tolist(),
-        "expert_scores": json_scores(expert_score),
-        "expert_faults": expert_bad.tolist(),
-        "summary": {
-            "DPT": mean_of(dpt),
-            "held_at_mean": mean_of(held_score[:, -1]),
-            "held_at_best_latent": mean_of(best(held_score[:, :-1])),
-            "best_expert": mean_of(best(expert_score)),
-        },
-    }
-
-
-def _expert_entries(domain: Domain, art, key, config: TransferConfig) -> list[dict[str, Any]]:
-    """results.json's ``experts``: each training expert's greedy return, the best constant-action
-    policy's, and pi held at the instance's own latent and at the mean latent (acting as DPT
-    acts; ``null`` where an episode faulted), each a mean over ``episodes`` keys."""
-    env = domain.env
-    episodes = 5
-    actions = jnp.arange(env.num_actions, dtype=jnp.int32)
-    const_keys = jax.vmap(
-        lambda a: jax.random.split(jax.random.fold_in(key, a), domain.num_train * episodes)
-    )(actions).reshape(env.num_actions, domain.num_train, episodes)
-
-    def per_action(keys, a):  # (n_train, episodes) returns and faults of always-``a``
-        episode = methods.make_constant(env, a)
-        res = jax.vmap(jax.vmap(episode, in_axes=(0, None)), in_axes=(0, 0))(
-            keys, domain.train_params
-        )
-        return res.episode_return, jnp.any(res.fault, axis=-1)
-
-    const_returns, const_faults = (
-        np.asarray(x).swapaxes(0, 1)  # (n_train, A, episodes)
-        for x in jax.jit(jax.vmap(per_action))(const_keys, actions)
-    )
-    # fold_in(key, a) for a < num_actions keyed the constants: num_actions is a fresh branch
-    fid_keys = jax.random.split(
-        jax.random.fold_in(key, env.num_actions), domain.num_train * episodes
-    )
-    fid = diagnostics.distillation_fidelity(
-        domain, art, config, fid_keys.reshape(domain.num_train, episodes)
-    )
-
-    def mean_or_null(returns, faults) -> list[float | None]:
-        mean, bad = np.asarray(returns).mean(axis=1), np.asarray(faults).any(axis=1)
-        return [None if b else float(m) for m, b in zip(mean, bad, strict=True)]
-
-    own = mean_or_null(fid.own_returns, fid.own_faults)
-    at_mean = mean_or_null(fid.mean_returns, fid.mean_faults)
-    entries = []
-    for i, name in enumerate(domain.train_names):
-        const, const_action, faulted = best_constant(const_returns[i], const_faults[i])
-        entries.append({
-            "name": name,
-            "greedy_return": float(art.distill.greedy_returns[i]),
-            "best_constant_return": const,
-            "best_constant_action": const_action,
-            "constant_faulted_actions": faulted,
-            "distilled_return": own[i],
-            "distilled_at_mean_return": at_mean[i],
-        })
-    return entries
-
-
-def best_constant(
-    returns: np.ndarray, faults: np.ndarray
-) -> tuple[float | None, int | None, list[int]]:
-    """Of the constant-action policies, ``returns`` and ``faults`` (actions, episodes): the best
-    mean return and its action among those whose episodes never faulted, and the faulted actions
-    (a faulted episode's return is NaN and says nothing; (None, None, all) if every one faulted)."""
-    faulted = np.asarray(faults).any(axis=1)
-    means = np.where(faulted, -np.inf, np.asarray(returns).mean(axis=1))
-    bad = [int(a) for a in np.flatnonzero(faulted)]
-    if faulted.all():
-        return None, None, bad
-    a = int(np.argmax(means))
-    return float(means[a]), a, bad
-
-
-def _instance_docs(domain: Domain) -> list[dict[str, Any]]:
-    docs = []
-    for i, name in enumerate(domain.test_names):
-        p = domain.test_instance(i)
-        fields = {f.name: float(np.asarray(getattr(p, f.name))) for f in dataclasses.fields(p)}
-        docs.append({"name": name, "params": fields})
-    return docs
 
 
 def main(spec: ExperimentSpec, argv: list[str] | None = None) -> int:

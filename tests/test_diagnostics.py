@@ -15,7 +15,8 @@ from dpt_jax.learn import ddqn, policy
 from dpt_jax.transfer import diagnostics, methods
 from dpt_jax.transfer.config import TransferConfig
 from dpt_jax.transfer.families import navigation_domain
-from experiments.runner import _gap_entry, best_constant
+from dpt_jax.transfer import pipeline
+from dpt_jax.transfer.pipeline import best_constant
 
 
 def _fake_artifacts(env, n_train: int, latent_dim: int, ddqn_cfg: ddqn.DDQNConfig):
@@ -114,15 +115,15 @@ def test_distillation_fidelity_matches_plain_loops():
         diagnostics.distillation_fidelity(domain, art, cfg, keys[:1])
 
 
-def test_gap_entry_scores_nulls_and_summary():
-    domain = types.SimpleNamespace(train_names=("a", "b"))
+def test_gap_entry_scores_against_r_best_nulls_and_summary():
+    domain = types.SimpleNamespace(train_names=("a", "b"), test_names=("x", "y", "z"))
 
     def returns(*per_instance):
-        return {"returns": [[v, v] for v in per_instance]}
+        return {"returns": [[v, v] for v in per_instance], "faults": [False] * 3}
 
     results = {
         "random": returns(0.0, 10.0, 0.0),
-        "oracle": returns(100.0, 4.0, 10.0),  # instance 1: oracle worse than random, no score
+        "oracle": returns(100.0, 4.0, 10.0),  # y: oracle worse than random; an expert is not
         "DPT": returns(50.0, 7.0, 5.0),
         "PCA": returns(0.0, 0.0, 0.0),
         "HiP-MDP": returns(0.0, 0.0, 0.0),
@@ -136,18 +137,22 @@ def test_gap_entry_scores_nulls_and_summary():
         held_returns=held, held_faults=held_faults,
         expert_returns=expert, expert_faults=np.zeros(expert.shape, bool),
     )
-    entry = _gap_entry(domain, gap, results)
+    sc = pipeline.score_results(domain, results, gap)
+    assert sc["r_best"] == [100.0, 100.0, 100.0]  # expert "a" everywhere, not the weak oracle
+    assert sc["best_policy"][1] == "expert a" and sc["undefined"] == []
+    entry = pipeline.gap_entry(domain, gap, results, sc)
     assert entry["held_latents"] == ["a", "b", "mean"]
     assert entry["held_scores"][0] == pytest.approx([0.8, 0.2, 0.4])
-    assert entry["held_scores"][1] == [None, None, None]
+    assert entry["held_scores"][1] == pytest.approx([70 / 90, 10 / 90, 30 / 90])
     assert entry["held_scores"][2][1] is None and entry["held_faults"][2] == [False, True, False]
-    assert entry["held_scores"][2][0] == pytest.approx(0.5)
+    assert entry["held_scores"][2][0] == pytest.approx(0.05)
     s = entry["summary"]
-    assert s["DPT"] == pytest.approx((0.5 + 0.5) / 2)
-    assert s["held_at_mean"] == pytest.approx((0.4 + 0.1) / 2)
-    assert s["held_at_best_latent"] == pytest.approx((0.8 + 0.5) / 2)  # the faulted 0.8 left out
-    assert s["best_expert"] == pytest.approx((1.0 + 10.0) / 2)
+    assert s["DPT"] == pytest.approx((0.5 - 3 / 90 + 0.05) / 3)
+    assert s["held_at_mean"] == pytest.approx((0.4 + 30 / 90 + 0.01) / 3)
+    assert s["held_at_best_latent"] == pytest.approx((0.8 + 70 / 90 + 0.05) / 3)  # 0.08 faulted
+    assert s["best_expert"] == pytest.approx(1.0)
     json.dumps(entry, allow_nan=False)
+    json.dumps(sc, allow_nan=False)
 
 
 def test_best_constant_skips_faulted_actions():

@@ -58,7 +58,13 @@ def _check_results(doc: dict, domain: str, num_test: int, runs: int) -> None:
     assert np.asarray(gap["held_returns"]).shape == (num_test, n_train + 1)
     assert np.asarray(gap["expert_returns"]).shape == (num_test, n_train)
     assert np.all(np.isfinite(gap["held_returns"])) and np.all(np.isfinite(gap["expert_returns"]))
-    assert gap["summary"]["DPT"] == doc["scores"]["DPT"]["mean"]
+    assert gap["summary"]["DPT"] == doc["scores"]["methods"]["DPT"]["mean"]
+    # Against the best known policy no policy's mean scores above 1, the oracle included.
+    for m, e in doc["scores"]["methods"].items():
+        assert all(v is None or v <= 1 + 1e-9 for v in e["per_instance"]), m
+        assert e["mean"] is None or e["lo"] <= e["mean"] <= e["hi"], m
+    assert set(doc["scores"]["paired"]) == {"DPT - HiP-MDP", "DPT - PCA"}
+    assert set(doc["scores"]["oracle_ratio"]) == {"DPT", "HiP-MDP", "PCA"}
 
 
 def _stage_files(out: Path) -> set[str]:
@@ -280,23 +286,3 @@ def test_transfer_config_validation():
         TransferConfig(test_epsilon=1.5)
     cfg = TransferConfig().replace(num_runs=3)
     assert dataclasses.asdict(cfg)["num_runs"] == 3
-
-
-def test_scores_leave_out_instances_whose_oracle_is_no_better_than_random():
-    from experiments.runner import _scores
-
-    def returns(*per_instance):
-        return {"returns": [[v, v] for v in per_instance]}
-
-    results = {
-        "random": returns(0.0, 10.0, 5.0),
-        "oracle": returns(100.0, 4.0, 5.0),  # instance 1 worse than random, 2 equal
-        "DPT": returns(80.0, 50.0, 7.0),
-        "PCA": returns(20.0, 1.0, 5.0),
-        "HiP-MDP": returns(100.0, 10.0, 5.0),
-    }
-    s = _scores(results)
-    assert s["DPT"]["per_instance"] == [0.8, None, None] and s["DPT"]["mean"] == 0.8
-    assert s["PCA"]["mean"] == pytest.approx(0.2) and s["HiP-MDP"]["mean"] == 1.0
-    assert s["DPT"]["undefined"] == [1, 2]
-    json.dumps(s, allow_nan=False)  # valid JSON: no NaN

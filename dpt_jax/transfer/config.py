@@ -56,6 +56,14 @@ class TransferConfig:
     """HiP-MDP baseline: sampled networks averaged per simulated transition."""
     num_runs: int = 5
     """Test phase: independent runs (keys) per test instance."""
+    oracle_episodes: int = 0
+    """Oracle: DDQN episodes on each test instance (0: the experts' ``ddqn.num_episodes``)."""
+    oracle_seeds: int = 1
+    """Oracle: independent DDQNs per test instance; the best greedy one is kept."""
+    oracle_warm_start: bool = False
+    """Oracle: start from the training expert that does best on the instance, then fine-tune."""
+    oracle_snapshot_episodes: int = 0
+    """Oracle: greedy episodes scoring its network after every chunk; the best kept (0: last)."""
 
     def __post_init__(self) -> None:
         check_int("expert_snapshot_episodes", self.expert_snapshot_episodes, 0)
@@ -75,6 +83,11 @@ class TransferConfig:
             raise ValueError(f"infer_multistart must be a bool, got {self.infer_multistart!r}")
         check_int("hipmdp_model_samples", self.hipmdp_model_samples, 1)
         check_int("num_runs", self.num_runs, 1)
+        check_int("oracle_episodes", self.oracle_episodes, 0)
+        check_int("oracle_seeds", self.oracle_seeds, 1)
+        if not isinstance(self.oracle_warm_start, bool):
+            raise ValueError(f"oracle_warm_start must be a bool, got {self.oracle_warm_start!r}")
+        check_int("oracle_snapshot_episodes", self.oracle_snapshot_episodes, 0)
 
     def replace(self, **changes) -> TransferConfig:
         """A copy with ``changes`` applied (validated again)."""

@@ -37,6 +37,12 @@ ACROBOT_TEST_SEED = 20182
 """Seed of Acrobot test instances drawn with ``num_test``."""
 NAV_TEST_SEED = 20183
 """Seed of navigation test instances drawn with ``num_test``."""
+HIV_PANEL_SEED = 20190
+"""Seed of the reported HIV panel (no setting is chosen on it; validation uses other seeds)."""
+ACROBOT_PANEL_SEED = 20191
+"""Seed of the reported Acrobot panel."""
+VALIDATION_TEST_SEED = 777
+"""The test seed settings are chosen on (``--num-test 20 --test-seed 777``): validation only."""
 NAV_STUCK = 0.05
 """Navigation model reward: a predicted move shorter than this counts as invalid (-5)."""
 

@@ -134,6 +134,7 @@ def train_experts(
     desc: str = "experts",
     mesh: Mesh | None = None,
     snapshot_episodes: int = 0,
+    init_q_params: PyTree | None = None,
 ) -> ExpertStage:
     """Train one DDQN per instance in ``params`` (vmapped), in chunks of episodes for progress.
 
@@ -141,6 +142,10 @@ def train_experts(
     its mean greedy return over that many episodes (a non-finite or faulted episode scores
     ``-inf``) and the best-scoring network is kept (ties go to the later chunk); otherwise the
     last one. A DDQN's greedy policy can collapse between chunks late in training.
+
+    With ``init_q_params`` (leading axis n) each DDQN starts from those networks (online and
+    target) instead of a fresh initialization; with snapshots on, the starting network is scored
+    too, so the kept network is never worse than the start on its scoring episodes.
 
     With ``mesh`` the instance axis of keys, params and learner states is padded and sharded over
     its devices (:mod:`dpt_jax.distributed`); the results are the unsharded ones, padding dropped.
@@ -159,6 +164,9 @@ def train_experts(
     run_params, run_norm = place((params, reward_norm))
     trainer = ddqn.make_train(config, env)
     state = jax.jit(jax.vmap(trainer.init))(place(jax.random.split(init_key, n)), run_params)
+    if init_q_params is not None:
+        warm = place(jax.tree_util.tree_map(jnp.asarray, init_q_params))
+        state = state.replace(online_params=warm, target_params=warm)
     chunk = min(EXPERT_CHUNK_EPISODES, config.num_episodes)
     run_chunk = jax.jit(
         jax.vmap(lambda s, k, p, r: trainer.train_episodes(s, k, p, r, chunk)),
@@ -171,6 +179,11 @@ def train_experts(
         eval_keys = jax.random.split(eval_key, num_chunks)
         best_params = state.online_params
         best_score = place(jnp.full((n,), -jnp.inf, jnp.float32))
+        if init_q_params is not None:  # a fresh branch of the key: the chunks' keys are unchanged
+            best_params, best_score = keep_best(
+                best_params, best_score, state.online_params,
+                place(jax.random.split(jax.random.fold_in(eval_key, num_chunks), n)), run_params,
+            )
     bar = progress(config.num_episodes, f"{desc}: DDQN x{n}")
     returns, trajs = [], []
     start = time.perf_counter()

@@ -1,0 +1,181 @@
+"""The oracle: the best DDQN policy we can find on a test instance with access to its true dynamics.
+
+It is the upper reference of the oracle-ratio score and one of the candidates of ``R_best``
+(:mod:`dpt_jax.transfer.scores`), so it should be strong. Three levers, each a
+:class:`~dpt_jax.transfer.config.TransferConfig` field:
+
+- ``oracle_warm_start``: each DDQN starts from the training expert whose greedy policy does best on
+  the instance (scored on the true instance, as the oracle may), and is fine-tuned there;
+- ``oracle_snapshot_episodes``: the greedy network is scored after every chunk of training (and at
+  the start) and the best one kept, since a DDQN's greedy policy can collapse late in training;
+- ``oracle_seeds``: several independent DDQNs per instance, the best-scoring kept.
+
+``oracle_episodes`` sets the training budget (0: the experts' ``ddqn.num_episodes``). The choice
+of defaults and what each lever buys are measured in docs/results.md (oracle study).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+from jax.sharding import Mesh
+
+from dpt_jax.envs.core import rollout
+from dpt_jax.learn import ddqn
+from dpt_jax.transfer.config import TransferConfig
+from dpt_jax.transfer.domain import Domain
+from dpt_jax.transfer.training import (
+    Progress,
+    _null_progress,
+    expert_stage_template,
+    train_experts,
+)
+
+PyTree = Any
+
+
+@struct.dataclass
+class OracleStage:
+    """The oracle's networks on each test instance and how they were chosen."""
+
+    q_params: PyTree
+    """Greedy Q-networks, leading axis num_test."""
+    score: jax.Array
+    """(num_test,) mean greedy return of the kept network on its selection episodes."""
+    seed_index: jax.Array
+    """(num_test,) int32: which of the ``oracle_seeds`` DDQNs was kept."""
+    warm_start_expert: jax.Array
+    """(num_test,) int32: index of the training expert it started from (-1: fresh network)."""
+    train_seconds: jax.Array
+    """() wall seconds of all the oracle's DDQN training (warm-start scoring included)."""
+
+
+def oracle_ddqn(config: TransferConfig) -> ddqn.DDQNConfig:
+    """The oracle's DDQN configuration: the experts' with the oracle's episode budget."""
+    if config.oracle_episodes:
+        return dataclasses.replace(config.ddqn, num_episodes=config.oracle_episodes)
+    return config.ddqn
+
+
+def oracle_key_fields(config: TransferConfig) -> dict[str, Any]:
+    """The settings an oracle checkpoint depends on (besides domain, instances and seed)."""
+    return {
+        "ddqn": oracle_ddqn(config),
+        "seeds": config.oracle_seeds,
+        "warm_start": config.oracle_warm_start,
+        "snapshot_episodes": config.oracle_snapshot_episodes,
+    }
+
+
+def greedy_returns(
+    domain: Domain, config: ddqn.DDQNConfig, q_params: PyTree, params: PyTree, keys: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """Greedy returns and fault flags of every network on every instance.
+
+    ``q_params`` leading axis m (networks), ``params`` leading axis n (instances), ``keys``
+    ``(n, episodes)``; returns ``(n, m, episodes)`` arrays.
+    """
+    env = domain.env
+    trainer = ddqn.make_train(config, env)
+
+    def episode(key, p, qp):
+        pol = lambda k, obs: trainer.act(qp, k, obs, jnp.asarray(0.0))  # noqa: E731
+        traj = rollout(env, pol, key, p)
+        return traj.episode_return, traj.any_fault
+
+    per_net = lambda ks, p, qp: jax.vmap(lambda k: episode(k, p, qp))(ks)  # noqa: E731
+    per_instance = lambda ks, p: jax.vmap(lambda qp: per_net(ks, p, qp))(q_params)  # noqa: E731
+    return jax.jit(jax.vmap(per_instance))(keys, params)
+
+
+def paired_greedy_returns(
+    domain: Domain, config: ddqn.DDQNConfig, q_params: PyTree, params: PyTree, keys: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """Network ``i`` on instance ``i``: greedy returns and faults, ``(n, episodes)`` each."""
+    env = domain.env
+    trainer = ddqn.make_train(config, env)
+
+    def episode(key, p, qp):
+        pol = lambda k, obs: trainer.act(qp, k, obs, jnp.asarray(0.0))  # noqa: E731
+        traj = rollout(env, pol, key, p)
+        return traj.episode_return, traj.any_fault
+
+    per_pair = lambda ks, p, qp: jax.vmap(lambda k: episode(k, p, qp))(ks)  # noqa: E731
+    return jax.jit(jax.vmap(per_pair))(keys, params, q_params)
+
+
+def _scores(returns: jax.Array, faults: jax.Array) -> np.ndarray:
+    """Mean over the last axis, ``-inf`` where an episode faulted or is not finite."""
+    r, f = np.asarray(returns, dtype=float), np.asarray(faults)
+    mean = r.mean(axis=-1)
+    return np.where(f.any(axis=-1) | ~np.isfinite(mean), -np.inf, mean)
+
+
+def train_oracle(
+    domain: Domain,
+    key: jax.Array,
+    config: TransferConfig,
+    expert_q_params: PyTree | None = None,
+    progress: Progress = _null_progress,
+    mesh: Mesh | None = None,
+) -> OracleStage:
+    """Train the oracle on every test instance of ``domain`` (all in one vmapped call).
+
+    ``expert_q_params`` (leading axis num_train) are the batch phase's experts; needed with
+    ``config.oracle_warm_start``.
+    """
+    n, seeds = domain.num_test, config.oracle_seeds
+    cfg = oracle_ddqn(config)
+    select_episodes = max(1, config.oracle_snapshot_episodes)
+    train_key, warm_key, select_key = jax.random.split(key, 3)
+    started = time.perf_counter()
+    warm_index = np.full((n,), -1, np.int32)
+    init = None
+    if config.oracle_warm_start:
+        if expert_q_params is None:
+            raise ValueError("oracle_warm_start needs the training experts' q_params")
+        keys = jax.random.split(warm_key, n * select_episodes).reshape(n, select_episodes)
+        ret, flt = greedy_returns(domain, config.ddqn, expert_q_params, domain.test_params, keys)
+        warm_index = np.argmax(_scores(ret, flt), axis=1).astype(np.int32)
+        init = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[warm_index], expert_q_params)
+        init = jax.tree_util.tree_map(lambda x: jnp.repeat(x, seeds, axis=0), init)
+    params = jax.tree_util.tree_map(lambda x: jnp.repeat(x, seeds, axis=0), domain.test_params)
+    stage = train_experts(
+        domain, train_key, params, cfg, 1, progress, f"oracle x{seeds}" if seeds > 1 else "oracle",
+        mesh, config.oracle_snapshot_episodes, init,
+    )
+    # choose among seeds on fresh greedy episodes of the true instance (every seed the same keys)
+    keys = jax.random.split(select_key, n * select_episodes).reshape(n, select_episodes)
+    keys = jnp.repeat(keys, seeds, axis=0)
+    ret, flt = paired_greedy_returns(domain, cfg, stage.q_params, params, keys)
+    scores = _scores(ret, flt).reshape(n, seeds)
+    pick = np.argmax(scores, axis=1).astype(np.int32)
+    per_seed = jax.tree_util.tree_map(lambda x: x.reshape((n, seeds) + x.shape[1:]), stage.q_params)
+    chosen = jax.tree_util.tree_map(lambda x: x[np.arange(n), pick], per_seed)
+    return OracleStage(
+        q_params=chosen,
+        score=jnp.asarray(scores[np.arange(n), pick], jnp.float32),
+        seed_index=jnp.asarray(pick),
+        warm_start_expert=jnp.asarray(warm_index),
+        train_seconds=jnp.asarray(time.perf_counter() - started, jnp.float32),
+    )
+
+
+def oracle_template(domain: Domain, config: TransferConfig) -> OracleStage:
+    """The structure of :func:`train_oracle`'s output, computed without training."""
+    n = domain.num_test
+    q = expert_stage_template(domain, domain.test_params, oracle_ddqn(config), 1).q_params
+    sds = jax.ShapeDtypeStruct
+    return OracleStage(
+        q_params=q,
+        score=sds((n,), jnp.float32),
+        seed_index=sds((n,), jnp.int32),
+        warm_start_expert=sds((n,), jnp.int32),
+        train_seconds=sds((), jnp.float32),
+    )

@@ -1,0 +1,205 @@
+"""Scores over several pipeline seeds: one table and JSON over seeds x instances.
+
+    python -m experiments.aggregate runs/hiv_s0 runs/hiv_s1 runs/hiv_s2 [--out DIR]
+
+reads each directory's ``results.json`` (the same domain and test instances, other ``--seed``)
+and writes ``aggregate.json`` and ``aggregate.md`` into ``--out`` (default: the first directory's
+parent). ``python -m experiments.<domain> --seeds 0,1,2`` runs the seeds and calls this itself.
+Means are over every (seed, instance, run) cell; the 95% bootstrap interval resamples seeds and
+instances (crossed: the same instances on every seed) and runs within each cell; comparisons are
+paired per (seed, instance).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dpt_jax.artifacts import atomic_write_bytes, atomic_write_json
+from dpt_jax.transfer import scores
+from dpt_jax.transfer.pipeline import SCORED
+
+PARTS = ("default", "panel")
+"""The test sets of a run: its default instances and, where it has one, its panel."""
+
+
+class AggregateError(ValueError):
+    """The run directories cannot be aggregated (missing, or not the same experiment)."""
+
+
+def load(dirs: list[Path]) -> list[dict[str, Any]]:
+    """Each directory's results.json; raises AggregateError naming the bad one."""
+    docs = []
+    for d in dirs:
+        path = Path(d) / "results.json"
+        try:
+            docs.append(json.loads(path.read_text()))
+        except FileNotFoundError as err:
+            raise AggregateError(f"{path} does not exist (run the experiment there first)") from err
+        except json.JSONDecodeError as err:
+            raise AggregateError(f"{path} is not valid JSON ({err})") from err
+    return docs
+
+
+def _part(doc: dict[str, Any], part: str) -> dict[str, Any] | None:
+    return doc if part == "default" else doc.get("panel")
+
+
+def aggregate(docs: list[dict[str, Any]], names: list[str] | None = None) -> dict[str, Any]:
+    """The aggregate document of several seeds' results (see the module docstring)."""
+    if not docs:
+        raise AggregateError("nothing to aggregate")
+    domain = {d["domain"] for d in docs}
+    if len(domain) != 1:
+        raise AggregateError(f"runs of different domains: {sorted(domain)}")
+    seeds = [d["seed"] for d in docs]
+    if len(set(seeds)) != len(seeds):
+        raise AggregateError(f"the same seed appears twice: {seeds}")
+    out: dict[str, Any] = {
+        "domain": docs[0]["domain"],
+        "seeds": seeds,
+        "runs": [str(n) for n in names] if names else None,
+        "quick": any(d.get("quick") for d in docs),
+        "parts": {},
+    }
+    for part in PARTS:
+        sets = [_part(d, part) for d in docs]
+        if any(s is None for s in sets):
+            continue
+        inst = [[t["name"] for t in s["test_instances"]] for s in sets]
+        if any(i != inst[0] for i in inst):
+            raise AggregateError(f"{part}: the runs were not on the same test instances")
+        resample = sets[0]["scores"]["ci"]["over"] != "runs (instances fixed)"
+        per_run = {
+            m: _stack([s["scores"]["methods"][m]["per_run"] for s in sets])
+            for m in (*SCORED, "oracle")
+        }
+        entry: dict[str, Any] = {
+            "test_instances": inst[0],
+            "test_seed": sets[0].get("test_seed", docs[0].get("test_seed")),
+            "ci_over": "seeds, " + ("instances and runs" if resample else "runs (instances fixed)"),
+            "methods": {},
+            "per_seed": {},
+            "paired": {},
+            "oracle_ratio": {},
+            "diagnostics": {},
+        }
+        for m, v in per_run.items():
+            entry["methods"][m] = scores.bootstrap_mean(v, resample_instances=resample)
+            entry["per_seed"][m] = [s["scores"]["methods"][m]["mean"] for s in sets]
+        for m in SCORED:
+            ratios = [s["scores"]["oracle_ratio"][m]["mean"] for s in sets]
+            entry["oracle_ratio"][m] = _mean_or_none(ratios)
+            if m != "DPT":
+                entry["paired"][f"DPT - {m}"] = scores.paired_difference(
+                    per_run["DPT"], per_run[m], resample_instances=resample
+                )
+        for k in ("held_at_mean", "held_at_best_latent", "best_expert"):
+            entry["diagnostics"][k] = _mean_or_none(
+                [s["transfer_gap"]["summary"][k] for s in sets]
+            )
+        checks = [s["scores"]["oracle_check"] for s in sets]
+        entry["oracle_check"] = {
+            "within_5pct": sum(c["within_5pct"] for c in checks),
+            "defined": sum(c["defined"] for c in checks),
+        }
+        out["parts"][part] = entry
+    return out
+
+
+def _stack(rows: list[list[list[float | None]]]) -> np.ndarray:
+    return np.asarray(
+        [[[np.nan if v is None else v for v in run] for run in inst] for inst in rows], float
+    )
+
+
+def _mean_or_none(values: list[float | None]) -> float | None:
+    vals = [v for v in values if v is not None]
+    return float(np.mean(vals)) if vals else None
+
+
+def _ci(e: dict[str, Any]) -> str:
+    if e["mean"] is None:
+        return "-"
+    return f"{e['mean']:.3f} [{e['lo']:.3f}, {e['hi']:.3f}]"
+
+
+def markdown(agg: dict[str, Any]) -> str:
+    """aggregate.md: per test set, each method's mean with its interval, and the comparisons."""
+    lines = [
+        f"# {agg['domain']}: scores over seeds {', '.join(map(str, agg['seeds']))}"
+        + (" (--quick budgets)" if agg["quick"] else ""),
+        "",
+        "Score = (R - R_random) / (R_best - R_random), R_best the best mean return of any policy "
+        "evaluated on the instance in that seed's run. Mean over seeds x instances x runs with a "
+        "95% bootstrap interval; differences are paired per (seed, instance).",
+    ]
+    for part, e in agg["parts"].items():
+        seeds_hdr = " | ".join(f"seed {s}" for s in agg["seeds"])
+        lines += [
+            "",
+            f"## {'default test instances' if part == 'default' else 'panel'} "
+            f"({len(e['test_instances'])} instances; intervals over {e['ci_over']})",
+            "",
+            f"| method | score [95% CI] | {seeds_hdr} | oracle-ratio score (mean of seeds) |",
+            "|---|---|" + "---|" * len(agg["seeds"]) + "---|",
+        ]
+        for m, v in e["methods"].items():
+            per = " | ".join("-" if x is None else f"{x:.3f}" for x in e["per_seed"][m])
+            ratio = e["oracle_ratio"].get(m)
+            lines.append(
+                f"| {m} | {_ci(v)} | {per} | {'-' if ratio is None else f'{ratio:.3f}'} |"
+            )
+        lines += ["", "| comparison | mean difference [95% CI] | instances won / lost |",
+                  "|---|---|---|"]
+        for name, d in e["paired"].items():
+            lines.append(f"| {name} | {_ci(d)} | {d['wins']} / {d['losses']} |")
+        diag = e["diagnostics"]
+        fmt = lambda x: "-" if x is None else f"{x:.3f}"  # noqa: E731
+        lines += [
+            "",
+            f"Diagnostics (mean of seeds): pi at the mean latent {fmt(diag['held_at_mean'])}, "
+            f"pi at the best training latent {fmt(diag['held_at_best_latent'])}, best training "
+            f"expert {fmt(diag['best_expert'])}. Oracle within 5% of R_best on "
+            f"{e['oracle_check']['within_5pct']} of {e['oracle_check']['defined']} "
+            "(seed, instance) pairs.",
+        ]
+    return "\n".join(lines) + "\n"
+
+
+def write(out: Path, dirs: list[Path]) -> dict[str, Any]:
+    """Aggregate ``dirs`` into ``out/aggregate.json`` and ``out/aggregate.md``; prints the table."""
+    agg = aggregate(load(dirs), names=dirs)
+    out = Path(out)
+    atomic_write_json(out / "aggregate.json", agg)
+    text = markdown(agg)
+    atomic_write_bytes(out / "aggregate.md", text.encode())
+    print(text, flush=True)
+    print(f"wrote {out / 'aggregate.json'}, {out / 'aggregate.md'}", flush=True)
+    return agg
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI entry point (errors: one line on stderr, status 2)."""
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.aggregate",
+        description="Aggregate the scores of several seeds' run directories.",
+    )
+    p.add_argument("dirs", type=Path, nargs="+", help="run directories (each with results.json)")
+    p.add_argument("--out", type=Path, default=None, help="output directory (default: parent)")
+    args = p.parse_args(argv)
+    try:
+        write(args.out or args.dirs[0].parent, args.dirs)
+    except AggregateError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

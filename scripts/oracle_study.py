@@ -1,0 +1,125 @@
+"""How strong is the oracle? Its variants against R_best on a validation panel (HIV by default).
+
+    python scripts/oracle_study.py --from runs/hiv --num-test 20 --test-seed 777 \
+        --variants fresh,snapshot,warm,warm2 --out runs/oracle_study
+
+Reuses the batch phase checkpointed in ``--from`` (run ``python -m experiments.hiv`` first), runs
+the test phase once (all methods, the transfer gap's references), then trains each oracle variant
+on the panel and reports, per variant, on how many patients it is within 5% of R_best (score
+>= 0.95, R_best over every policy including that variant) and what it cost. Validation seeds
+only: the reported panels are never used here. Results: ``OUT/oracle_study.json`` and ``.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from dpt_jax.artifacts import StageCache, atomic_write_bytes, atomic_write_json
+from dpt_jax.transfer import diagnostics, pipeline
+from dpt_jax.transfer.oracle import train_oracle
+from dpt_jax.transfer.training import train_batch
+
+VARIANTS = {
+    "fresh": {},
+    "snapshot": {"oracle_snapshot_episodes": 1},
+    "warm": {"oracle_warm_start": True, "oracle_snapshot_episodes": 1},
+    "warm2": {"oracle_warm_start": True, "oracle_snapshot_episodes": 1, "oracle_seeds": 2},
+    "snapshot3": {"oracle_snapshot_episodes": 1, "oracle_seeds": 3},
+    "warm400": {"oracle_warm_start": True, "oracle_snapshot_episodes": 1, "oracle_episodes": 400},
+}
+"""Oracle settings tried (TransferConfig fields); HIV's greedy episodes are deterministic, so one
+scoring episode is exact there."""
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--domain", default="hiv", choices=["hiv", "acrobot"])
+    p.add_argument("--from", dest="src", type=Path, default=Path("runs/hiv"))
+    p.add_argument("--num-test", type=int, default=20)
+    p.add_argument("--test-seed", type=int, default=777)
+    p.add_argument("--runs", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--variants", default="fresh,snapshot,warm")
+    p.add_argument("--out", type=Path, default=Path("runs/oracle_study"))
+    args = p.parse_args(argv)
+    names = args.variants.split(",")
+    bad = [v for v in names if v not in VARIANTS]
+    if bad:
+        print(f"error: unknown variant(s) {bad}; choose from {sorted(VARIANTS)}", file=sys.stderr)
+        return 2
+    if args.domain == "hiv":
+        from experiments.hiv import SPEC
+    else:
+        from experiments.acrobot import SPEC
+    config = SPEC.config(False).replace(num_runs=args.runs)
+    domain = SPEC.build_domain(args.num_test, None, test_seed=args.test_seed)
+    cache = StageCache(args.src / "artifacts", on_event=print)
+    batch_key, oracle_key, test_key = jax.random.split(jax.random.key(args.seed), 3)
+    art = train_batch(domain, batch_key, config, cache)
+    keys = jax.random.split(test_key, domain.num_test * args.runs).reshape(domain.num_test, -1)
+    base = {"name": "none"}
+    t0 = time.perf_counter()
+    # the methods and the references, once (the oracle row is replaced per variant below)
+    first = train_oracle(domain, oracle_key, config.replace(oracle_episodes=1), None)
+    results = pipeline.test_phase(domain, art, config, first, keys, timed=False)
+    gap = diagnostics.transfer_gap(domain, art, config, keys)
+    base["test_phase_s"] = time.perf_counter() - t0
+    rows = []
+    for name in names:
+        cfg = config.replace(**VARIANTS[name])
+        t = time.perf_counter()
+        oracle = train_oracle(domain, oracle_key, cfg, art.experts.q_params)
+        train_s = time.perf_counter() - t
+        results["oracle"] = pipeline.oracle_entry(domain, cfg, oracle, keys)
+        sc = pipeline.score_results(domain, results, gap)
+        ratio = np.asarray(
+            [np.nan if v is None else v for v in sc["methods"]["oracle"]["per_instance"]]
+        )
+        rows.append({
+            "variant": name,
+            "settings": VARIANTS[name],
+            "within_5pct": sc["oracle_check"]["within_5pct"],
+            "defined": sc["oracle_check"]["defined"],
+            "oracle_score": sc["methods"]["oracle"],
+            "oracle_scores": ratio.tolist(),
+            "DPT": sc["methods"]["DPT"]["mean"],
+            "best_policy": sc["best_policy"],
+            "train_s": train_s,
+            "warm_start_expert": np.asarray(oracle.warm_start_expert).tolist(),
+        })
+        print(
+            f"{name}: within 5% of R_best on {rows[-1]['within_5pct']}/{rows[-1]['defined']}, "
+            f"oracle score {sc['methods']['oracle']['mean']:.3f}, train {train_s:.0f} s",
+            flush=True,
+        )
+        doc = {"domain": args.domain, "num_test": args.num_test, "test_seed": args.test_seed,
+               "seed": args.seed, "runs": args.runs, **base, "variants": rows}
+        atomic_write_json(args.out / "oracle_study.json", doc)
+    lines = [
+        f"# Oracle study: {args.domain}, {args.num_test} validation instances "
+        f"(--test-seed {args.test_seed}), seed {args.seed}",
+        "",
+        "| variant | settings | within 5% of R_best | oracle score [95% CI] | train s |",
+        "|---|---|---|---|---|",
+    ]
+    for r in rows:
+        s = r["oracle_score"]
+        lines.append(
+            f"| {r['variant']} | {json.dumps(r['settings'])} | {r['within_5pct']} / "
+            f"{r['defined']} | {s['mean']:.3f} [{s['lo']:.3f}, {s['hi']:.3f}] | "
+            f"{r['train_s']:.0f} |"
+        )
+    atomic_write_bytes(args.out / "oracle_study.md", ("\n".join(lines) + "\n").encode())
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
