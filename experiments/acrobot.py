@@ -19,8 +19,8 @@ from experiments.runner import DAGGER, QUICK_DAGGER, ExperimentSpec, main
 PAPER = {"returns": {"PCA": "-42.7", "HiP-MDP": "-30.8", "DPT": "-27.7"}}
 
 
-# A 2-core CPU budget: (128, 128) instead of the paper's (256, 512) and 150 episodes per
-# instance.
+# 2-core CPU budget: (128, 128) instead of the paper's (256, 512), 150 episodes per instance
+# (docs/results.md#deviations-from-the-paper).
 EXPERT_DDQN = DDQNConfig(
     hidden=(128, 128), num_episodes=150, eps_decay=0.98, buffer_capacity=60_000
 )

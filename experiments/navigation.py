@@ -20,13 +20,14 @@ from experiments.runner import DAGGER, QUICK_DAGGER, ExperimentSpec, main
 PAPER = {"returns": {"PCA": "317.9", "HiP-MDP": "809.9", "DPT": "891.9"}}
 
 
-# A 2-core CPU budget: (128, 128) instead of the paper's (256, 512).
+# 2-core CPU budget: (128, 128) instead of the paper's (256, 512), 300 episodes
+# (docs/results.md#deviations-from-the-paper).
 EXPERT_DDQN = DDQNConfig(
     hidden=(128, 128), num_episodes=300, eps_decay=0.99, buffer_capacity=30_000
 )
 
-# Distillation sees only the training latents; jittering them (std 0.5 after standardization)
-# keeps pi(s, w) on the right expert when the re-fitted w_b lands between or beside them.
+# Jitter on the standardized latents: without it a re-fitted w_b beside the two training latents
+# fell off pi's map (DPT 0.75 against 0.97; docs/results.md#navigation-latent-jitter).
 LATENT_NOISE = 0.5
 
 

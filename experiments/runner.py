@@ -42,14 +42,8 @@ from dpt_jax.transfer.training import (
 PyTree = Any
 METHODS = ("DPT", "HiP-MDP", "PCA", "oracle", "random")
 
-# Every domain's default budget relabels the distilled policies (DPT's and PCA's alike) in three
-# DAgger rounds (see dpt_jax.transfer.training.make_student_rollouts): behaviour cloning alone
-# never shows pi(s, w) the states a transfer episode reaches while w_b is still wrong (a
-# navigation agent pinned against the box edge, an HIV patient under another patient's schedule).
-# On the default runs DPT rose from 0.97 to 0.995 (navigation), 0.94 to 1.00 (Acrobot; 0.98 once
-# the relabelling rollouts compiled once), 0.50 to 0.68 (HIV, latent jitter 0.5) and on 8 hidden
-# HIV patients from 0.98 to 1.13. The rounds were chosen on validation patients only (--test-seed
-# 777; 0, 3 and 6 rounds scored 0.76, 0.81 and 0.82 on 6 of them).
+# Three DAgger rounds in every domain: cloning never shows pi(s, w) the states a transfer episode
+# reaches; chosen on HIV validation patients (docs/results.md#relabelling-dagger-rounds).
 DAGGER = {"dagger_rounds": 3}
 QUICK_DAGGER = {"dagger_rounds": 1, "dagger_episodes": 2, "dagger_steps": 100}
 """The smallest relabelling that still runs every code path, for ``--quick``."""
