@@ -12,10 +12,9 @@ import pytest
 
 from dpt_jax.envs.core import index_tree, rollout, stack_trees
 from dpt_jax.learn import ddqn, policy
-from dpt_jax.transfer import diagnostics, methods
+from dpt_jax.transfer import diagnostics, methods, pipeline
 from dpt_jax.transfer.config import TransferConfig
 from dpt_jax.transfer.families import navigation_domain
-from dpt_jax.transfer import pipeline
 from dpt_jax.transfer.pipeline import best_constant
 
 
