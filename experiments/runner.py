@@ -134,6 +134,12 @@ def build_parser(spec: ExperimentSpec) -> argparse.ArgumentParser:
         help="seed of the --num-test draw (default: the domain's fixed seed), e.g. for a "
         "validation set apart from the reported one",
     )
+    p.add_argument(
+        "--hipmdp-episodes",
+        type=int,
+        default=None,
+        help="simulated BNN episodes per HiP-MDP plan (default: the domain's, 10; the paper: 500)",
+    )
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     p.add_argument(
         "--shard",
@@ -164,6 +170,8 @@ def parse_args(spec: ExperimentSpec, argv: list[str] | None) -> tuple[argparse.N
         raise CLIError(f"--num-test must be >= 1, got {args.num_test}")
     if args.seed < 0:
         raise CLIError(f"--seed must be >= 0, got {args.seed}")
+    if args.hipmdp_episodes is not None and args.hipmdp_episodes < 1:
+        raise CLIError(f"--hipmdp-episodes must be >= 1, got {args.hipmdp_episodes}")
     if args.panel is not None and args.panel < 0:
         raise CLIError(f"--panel must be >= 0, got {args.panel}")
     if args.test_seed is not None:
@@ -191,7 +199,7 @@ def _progress_factory(enabled: bool):
     from tqdm.auto import tqdm
 
     def make(total: int, desc: str):
-        return tqdm(total=total, desc=desc, disable=not enabled, leave=False, dynamic_ncols=True)
+        return tqdm(total=total, desc=desc, disable=not enabled, leave=True, dynamic_ncols=True)
 
     return make
 
@@ -254,6 +262,9 @@ def _run_one(
         config = config.replace(num_runs=args.runs)
     elif args.quick:
         config = config.replace(num_runs=2)
+    if args.hipmdp_episodes is not None:
+        hip = dataclasses.replace(config.hipmdp_ddqn, num_episodes=args.hipmdp_episodes)
+        config = config.replace(hipmdp_ddqn=hip)
     domain = spec.build_domain(args.num_test, instances, test_seed=args.test_seed)
     panel = _panel_domain(spec, args, args.quick)
     if primary:

@@ -237,6 +237,17 @@ def test_same_key_same_fit(family):
     assert not np.allclose(np.asarray(b.latents), np.asarray(a.latents))
 
 
+def test_fit_one_alternation_at_a_time_equals_one_call(family):
+    """What the batch phase does for a per-alternation progress bar: the same numbers."""
+    keys = jax.random.split(jax.random.key(1), CHUNK)
+    state = family["state0"]
+    for k in keys:
+        state, _ = bnn.fit_alternations(k[None], FAMILY, state, family["train"])
+    chex.assert_trees_all_close(state, family["state1"], rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="alt_keys"):
+        bnn.fit_alternations(keys[:0], FAMILY, state, family["train"])
+
+
 def test_heldout_prediction_error_falls(family):
     test = family["test"]
     mse1 = _mse(family["state1"], test, jax.random.key(5))

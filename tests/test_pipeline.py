@@ -72,7 +72,7 @@ def _stage_files(out: Path) -> set[str]:
 
 
 def test_navigation_quick_end_to_end_and_resume(tmp_path, monkeypatch, capsys):
-    out = tmp_path / "nav"
+    out = tmp_path / "seed_0"
     argv = ["--quick", "--out", str(out), "--runs", "1", "--no-progress"]
     # Crash in the BNN stage: the experts stage must already be checkpointed.
     real_fit = training.fit_model
@@ -108,11 +108,22 @@ def test_navigation_quick_end_to_end_and_resume(tmp_path, monkeypatch, capsys):
     assert again["methods"]["DPT"]["returns"] == doc["methods"]["DPT"]["returns"]
     assert again["methods"]["oracle"]["returns"] == doc["methods"]["oracle"]["returns"]
 
-    # Another seed: other numbers.
-    other = run_experiment(nav_exp.SPEC, [*argv, "--seed", "1"])
+    # Seeds in one command: seed 0 is this run (reused from its checkpoints), seed 1 is new.
+    agg = run_experiment(nav_exp.SPEC, [*argv[:2], str(tmp_path), *argv[3:], "--seeds", "0,1"])
+    log = capsys.readouterr().out
+    assert "experts: loaded checkpoint" in log.split("seed 1 (2 of 2)")[0]
+    other = json.loads((tmp_path / "seed_1" / "results.json").read_text())
     assert other["seed"] == 1
     assert other["methods"]["random"]["returns"] != doc["methods"]["random"]["returns"]
     assert other["experts"] != doc["experts"]
+    assert agg["seeds"] == [0, 1] and (tmp_path / "aggregate.md").exists()
+    part = json.loads((tmp_path / "aggregate.json").read_text())["parts"]["default"]
+    per_seed = [doc["scores"]["methods"]["DPT"]["mean"], other["scores"]["methods"]["DPT"]["mean"]]
+    assert part["per_seed"]["DPT"] == per_seed
+    dpt = part["methods"]["DPT"]
+    assert dpt["mean"] == pytest.approx(np.mean(per_seed)) and dpt["lo"] <= dpt["mean"] <= dpt["hi"]
+    assert part["ci_over"] == "seeds, runs (instances fixed)"  # navigation's two fixed classes
+    assert set(part["paired"]) == {"DPT - HiP-MDP", "DPT - PCA"}
 
 
 @pytest.mark.parametrize(
@@ -126,10 +137,21 @@ def test_navigation_quick_end_to_end_and_resume(tmp_path, monkeypatch, capsys):
 def test_quick_end_to_end(tmp_path, spec, domain):
     out = tmp_path / domain
     doc = run_experiment(
-        spec, ["--quick", "--out", str(out), "--runs", "1", "--num-test", "1", "--no-progress"]
+        spec,
+        ["--quick", "--out", str(out), "--runs", "1", "--num-test", "1", "--panel", "2",
+         "--no-progress"],
     )
     _check_results(doc, domain, 1, 1)
-    assert (out / "table.md").read_text().count("|") > 20
+    table = (out / "table.md").read_text()
+    assert table.count("|") > 20 and "## Panel: 2 instances from the prior" in table
+    panel = doc["panel"]
+    assert len(panel["test_instances"]) == 2 and panel["role"] == "reported"
+    for m in METHODS:
+        assert np.asarray(panel["methods"][m]["returns"]).shape == (2, 1), m
+    assert set(panel["scores"]["paired"]) == {"DPT - HiP-MDP", "DPT - PCA"}
+    assert panel["transfer_gap"]["summary"]["DPT"] == panel["scores"]["methods"]["DPT"]["mean"]
+    # The panel's instances are the domain's fixed panel draw, not the --num-test ones.
+    assert panel["test_instances"][0]["params"] != doc["test_instances"][0]["params"]
 
 
 def _cli(module: str, *args: str) -> subprocess.CompletedProcess:
@@ -151,6 +173,10 @@ def _cli(module: str, *args: str) -> subprocess.CompletedProcess:
         (["--num-test", "2", "--test-instances", "f.json"], "not allowed with"),
         (["--test-seed", "3"], "--test-seed needs --num-test"),
         (["--num-test", "2", "--test-seed", "-1"], "--test-seed must be >= 0"),
+        (["--panel", "-1"], "--panel must be >= 0"),
+        (["--panel", "3"], "no prior to draw a panel from"),
+        (["--seeds", "1,1"], "distinct seeds"),
+        (["--seeds", "0,x"], "comma-separated integers"),
     ],
 )
 def test_cli_bad_flags_one_line(args, needle):

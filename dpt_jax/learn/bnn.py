@@ -451,7 +451,7 @@ def _index_table(data: TransitionData, num_instances: int):
 
 
 def _fit_impl(
-    key: jax.Array, config: BNNConfig, state: BNNState, data: TransitionData, num_alternations: int
+    alt_keys: jax.Array, config: BNNConfig, state: BNNState, data: TransitionData
 ):
     num_inst = state.num_instances
     opt_post, opt_lat = _optimizers(config)
@@ -521,7 +521,7 @@ def _fit_impl(
 
     carry0 = (state.posterior, state.posterior_opt_state, state.latent_opt_state, state.latents)
     (posterior, post_opt, lat_opt, latents), (e_post, e_lat) = jax.lax.scan(
-        alternation, carry0, jax.random.split(key, num_alternations)
+        alternation, carry0, alt_keys
     )
     new_state = state.replace(
         posterior=posterior,
@@ -533,7 +533,7 @@ def _fit_impl(
     return new_state, {"energy": e_post, "latent_objective": e_lat}
 
 
-_fit_jit = jax.jit(_fit_impl, static_argnames=("config", "num_alternations"))
+_fit_jit = jax.jit(_fit_impl, static_argnames=("config",))
 
 
 def fit(
@@ -549,7 +549,17 @@ def fit(
     ``(config, num_alternations, data shape)``, so callers may chunk.
     """
     check_int("num_alternations", num_alternations, 1)
-    return _fit_jit(key, config, state, data, num_alternations)
+    return _fit_jit(jax.random.split(key, num_alternations), config, state, data)
+
+
+def fit_alternations(
+    alt_keys: jax.Array, config: BNNConfig, state: BNNState, data: TransitionData
+) -> tuple[BNNState, dict[str, jax.Array]]:
+    """:func:`fit` with one given key per alternation: ``fit(key, ..., n)`` equals calls of this
+    on consecutive slices of ``jax.random.split(key, n)`` (callers report progress per slice)."""
+    if alt_keys.ndim != 1 or alt_keys.shape[0] < 1:
+        raise ValueError(f"alt_keys must be a non-empty 1-D key array, got shape {alt_keys.shape}")
+    return _fit_jit(alt_keys, config, state, data)
 
 
 # --------------------------------------------------------------------------------------------

@@ -297,9 +297,11 @@ def fit_model(
     done = 0
     for chunk_key in jax.random.split(fit_key, -(-total // chunk)):
         size = min(chunk, total - done)
-        state, _ = bnn.fit(chunk_key, config, state, data, size)
+        # one call per alternation (the bar advances), keys as one call for the whole chunk
+        for alt_key in jax.random.split(chunk_key, size):
+            state, _ = bnn.fit_alternations(alt_key[None], config, state, data)
+            bar.update(1)
         done += size
-        bar.update(size)
     bar.close()
     return state
 
