@@ -1,0 +1,532 @@
+"""gymnax environments as HiP-MDP families (optional extra: ``pip install -e ".[gymnax]"``).
+
+``gymnax_family("CartPole-v1", {"masspole": 0.1, "length": 0.1})`` turns a registered gymnax
+environment into an :class:`~dpt_jax.envs.core.Environment` whose hidden parameters are the named
+float fields of its ``EnvParams``, each perturbed multiplicatively:
+
+    value = nominal * (1 + delta),  delta ~ N(0, std^2) clipped below at ``MIN_DELTA`` (-0.9)
+
+so a value keeps the sign of its nominal and at least 10% of its size (a 9-sigma event at std 0.1;
+at large stds the clip visibly skews the prior). Fields whose nominal value is 0 cannot be varied.
+
+Parameters are gymnax's own ``EnvParams`` with every leaf a JAX array (floats float32, ints int32);
+a batch has a leading axis on every leaf, so ``jax.vmap(env.step)`` over it steps a family and the
+same object can be handed to gymnax itself. Fields derived from others are recomputed after a
+perturbation (CartPole's ``total_mass`` and ``polemass_length``; pass ``derive`` for an env of your
+own) and cannot be varied themselves.
+
+Transitions are gymnax's ``reset_env`` / ``step_env`` (not the auto-resetting ``step``), with the
+key split as gymnax's ``step`` splits it, so at equal keys and parameters every transition before
+an episode ends equals ``gymnax_env.step``'s. ``terminated`` is the env's own end of episode,
+``truncated`` its time limit ``max_steps_in_episode`` (both may be true at once, as in gymnax);
+``info`` is gymnax's plus ``"fault"`` (a non-finite observation or state). Needs gymnax >= 1.0.1
+(older releases fold the time limit into ``terminated``).
+
+Model rewards (``(obs, action, next_obs) -> (reward, terminated)``, for the HiP-MDP baseline's
+simulated episodes) are built in where gymnax's reward is a function of the observation:
+CartPole-v1 (+1 a step, terminated past the nominal x / angle thresholds), Acrobot-v1 (-1 a step,
+0 and terminated once the tip is above the line, from the cos/sin observations), MountainCar-v0
+(-1 a step, terminated at the nominal goal position and velocity). They use nominal thresholds, so
+varying a threshold makes them approximate. Other envs need ``model_reward=fn``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import types
+from collections.abc import Callable, Mapping, Sequence
+from importlib import metadata
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+try:
+    import gymnax
+    from gymnax.environments import environment as _gymnax_environment
+    from gymnax.environments import spaces as _gymnax_spaces
+except ImportError as err:  # gymnax is an optional extra
+    raise ImportError(
+        'dpt_jax.envs.gymnax_family needs gymnax, an optional extra: pip install -e ".[gymnax]"'
+        ' (or pip install "gymnax>=1.0.1")'
+    ) from err
+
+from dpt_jax.envs.core import Environment, stack_trees
+from dpt_jax.validation import check_int, perturbed_fields
+
+if not hasattr(_gymnax_environment.Environment, "is_truncated"):  # gymnax < 1.0
+    raise ImportError(
+        "dpt_jax.envs.gymnax_family needs gymnax >= 1.0.1, whose step_env keeps the time limit "
+        'out of termination: pip install -U "gymnax>=1.0.1"'
+    )
+
+EnvParams = Any
+"""A gymnax ``EnvParams`` dataclass (each env defines its own)."""
+ModelReward = Callable[[jax.Array, jax.Array, jax.Array], tuple[jax.Array, jax.Array]]
+"""``(obs, action, next_obs) -> (reward, terminated)``, as ``dpt_jax.transfer.model_env``'s."""
+
+MIN_DELTA = -0.9
+"""Sampled perturbations are clipped below at this value, so values keep their nominal's sign."""
+PRESET_SEED = 20185
+"""Seed of the default presets: ``sample_params(jax.random.key(PRESET_SEED), num_presets)``."""
+NUM_PRESETS = 10
+"""Number of default presets."""
+TIME_LIMIT_FIELD = "max_steps_in_episode"
+"""gymnax's time limit: sets ``max_steps``; never a hidden parameter."""
+MODEL_REWARD_HELP = (
+    "pass gymnax_family(..., model_reward=fn) with fn(obs, action, next_obs) -> (reward, "
+    "terminated): a pure JAX function of one transition's observations returning a float32 "
+    "scalar reward and a bool scalar"
+)
+
+
+# ---------------------------------------------------------------------------------------------
+# Built-in derived fields and model rewards
+
+
+def _cartpole_derive(p: EnvParams) -> EnvParams:
+    """gymnax's CartPole stores these products as fields instead of computing them."""
+    return p.replace(total_mass=p.masscart + p.masspole, polemass_length=p.masspole * p.length)
+
+
+DERIVED: dict[str, tuple[Callable[[EnvParams], EnvParams], tuple[str, ...]]] = {
+    "CartPole-v1": (_cartpole_derive, ("total_mass", "polemass_length")),
+}
+"""Per env id: the function recomputing derived fields, and the fields it writes."""
+
+
+def _cartpole_model_reward(nominal: EnvParams) -> ModelReward:
+    x_limit, theta_limit = nominal.x_threshold, nominal.theta_threshold_radians
+
+    def failed(o: jax.Array) -> jax.Array:
+        return (jnp.abs(o[0]) > x_limit) | (jnp.abs(o[2]) > theta_limit)
+
+    def model_reward(obs: jax.Array, action: jax.Array, next_obs: jax.Array):
+        """CartPole-v1: 1 unless ``obs`` already failed; terminated when ``next_obs`` fails."""
+        del action
+        # gymnax pays 1 - (previous state terminal), so a terminating step still pays 1
+        return (1.0 - failed(obs)).astype(jnp.float32), failed(next_obs)
+
+    return model_reward
+
+
+def _acrobot_model_reward(nominal: EnvParams) -> ModelReward:
+    del nominal  # gymnax's target height (1) ignores the link lengths
+
+    def model_reward(obs: jax.Array, action: jax.Array, next_obs: jax.Array):
+        """Acrobot-v1: -1 a step, 0 and terminated once -cos t1 - cos(t1 + t2) > 1."""
+        del obs, action
+        c1, s1, c2, s2 = next_obs[0], next_obs[1], next_obs[2], next_obs[3]
+        done = -c1 - (c1 * c2 - s1 * s2) > 1.0
+        return jnp.where(done, 0.0, -1.0).astype(jnp.float32), done
+
+    return model_reward
+
+
+def _mountain_car_model_reward(nominal: EnvParams) -> ModelReward:
+    goal_position, goal_velocity = nominal.goal_position, nominal.goal_velocity
+
+    def model_reward(obs: jax.Array, action: jax.Array, next_obs: jax.Array):
+        """MountainCar-v0: -1 a step; terminated at the goal position and velocity."""
+        del obs, action
+        done = (next_obs[0] >= goal_position) & (next_obs[1] >= goal_velocity)
+        return jnp.asarray(-1.0, jnp.float32), done
+
+    return model_reward
+
+
+MODEL_REWARDS: dict[str, Callable[[EnvParams], ModelReward]] = {
+    "CartPole-v1": _cartpole_model_reward,
+    "Acrobot-v1": _acrobot_model_reward,
+    "MountainCar-v0": _mountain_car_model_reward,
+}
+"""Per env id: a factory building the model reward from the nominal parameters."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Parameter handling
+
+
+def _leaf_fields(params: EnvParams) -> list[str]:
+    """Names of the fields of ``params`` that are pytree leaves (not static metadata)."""
+    return [f.name for f in dataclasses.fields(params) if f.metadata.get("pytree_node", True)]
+
+
+def _is_float(value: Any) -> bool:
+    """A scalar float (Python, NumPy or a 0-d floating array); bools and ints are not."""
+    if isinstance(value, (bool, np.bool_, int, np.integer)):
+        return False
+    if isinstance(value, (float, np.floating)):
+        return True
+    return bool(
+        hasattr(value, "dtype") and np.ndim(value) == 0 and np.issubdtype(value.dtype, np.floating)
+    )
+
+
+def _as_leaf(name: str, value: Any) -> jax.Array:
+    """``value`` as a strongly typed JAX array (float32, int32 or bool for Python scalars)."""
+    if isinstance(value, (bool, np.bool_)):
+        return jnp.asarray(value, jnp.bool_)
+    if isinstance(value, (int, np.integer)):
+        return jnp.asarray(value, jnp.int32)
+    if isinstance(value, (float, np.floating)):
+        return jnp.asarray(value, jnp.float32)
+    try:
+        arr = jnp.asarray(value)
+    except TypeError as err:
+        raise ValueError(f"EnvParams field {name!r} is not numeric: {value!r}") from err
+    return jnp.asarray(arr, arr.dtype)  # an explicit dtype drops weak typing
+
+
+def _strong(tree: Any) -> Any:
+    """Every leaf strongly typed, so scan carries and jit signatures never change type."""
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.asarray(x).dtype), tree)
+
+
+def _kind(value: Any) -> str:
+    """A short description of a non-float field's value for error messages."""
+    if isinstance(value, (bool, np.bool_)):
+        return "a bool"
+    if isinstance(value, (int, np.integer)):
+        return "an int"
+    if hasattr(value, "shape") and np.ndim(value) > 0:
+        return f"an array of shape {tuple(np.shape(value))}"
+    return f"a {type(value).__name__}"
+
+
+# ---------------------------------------------------------------------------------------------
+# The family
+
+
+class GymnaxFamily(Environment):
+    """A gymnax environment whose varied ``EnvParams`` fields are a HiP-MDP's hidden parameters.
+
+    Stateless after construction; ``reset``, ``step`` and ``sample_params`` are pure and jittable.
+    See :func:`gymnax_family` for the arguments.
+    """
+
+    def __init__(
+        self,
+        env_id: str,
+        vary: Mapping[str, float],
+        *,
+        presets: int | Sequence[Mapping[str, float]] | Mapping[str, Mapping[str, float]] = (
+            NUM_PRESETS
+        ),
+        nominal: Mapping[str, Any] | None = None,
+        model_reward: ModelReward | None = None,
+        derive: Callable[[EnvParams], EnvParams] | None = None,
+        name: str | None = None,
+        env_kwargs: Mapping[str, Any] | None = None,
+    ):
+        if not isinstance(env_id, str):
+            raise ValueError(f"env_id must be a gymnax id string, got {env_id!r}")
+        if env_id not in gymnax.registered_envs:
+            raise ValueError(
+                f"unknown gymnax env_id {env_id!r}; registered: {sorted(gymnax.registered_envs)}"
+            )
+        self.env_id = env_id
+        self.env_kwargs = dict(env_kwargs or {})
+        self.gymnax_env, base = gymnax.make(env_id, **self.env_kwargs)
+        self.name = name or f"gymnax-{env_id}"
+        # a custom derive replaces the built-in one; the fields it writes are the caller's to keep
+        # out of vary
+        self._derive, derived = DERIVED.get(env_id, (None, ())) if derive is None else (derive, ())
+
+        fields = _leaf_fields(base)
+        self.overrides = dict(nominal or {})
+        params = base.replace(**{f: _as_leaf(f, getattr(base, f)) for f in fields})
+        params = params.replace(**self._checked_overrides(base, fields, params))
+        if self._derive is not None:
+            params = self._derive(params)
+        self._nominal = params
+
+        self._check_spaces()
+        self.max_steps = self._time_limit()
+
+        # the fields that may be varied: scalar floats, nonzero at the nominal instance
+        self.float_fields = tuple(
+            f
+            for f in fields
+            if f != TIME_LIMIT_FIELD
+            and f not in derived
+            and _is_float(getattr(base, f))
+            and float(getattr(params, f)) != 0.0
+        )
+        self.vary = self._checked_vary(vary, base, fields, derived)
+        self.vary_fields = tuple(self.vary)
+        self._stds = jnp.asarray([self.vary[f] for f in self.vary_fields], jnp.float32)
+
+        if model_reward is not None and not callable(model_reward):
+            raise ValueError(f"model_reward must be callable, got {model_reward!r}")
+        if model_reward is None and env_id in MODEL_REWARDS:
+            model_reward = MODEL_REWARDS[env_id](self._nominal)
+        self._model_reward = model_reward
+
+        self._presets, self._preset_names = self._build_presets(presets)
+
+    # -- validation --------------------------------------------------------------------------
+
+    def _checked_overrides(
+        self, base: EnvParams, fields: list[str], params: EnvParams
+    ) -> dict[str, jax.Array]:
+        """``nominal`` overrides as leaves of the original fields' dtypes and shapes."""
+        out = {}
+        for f, value in self.overrides.items():
+            if f not in fields:
+                raise ValueError(
+                    f"nominal: unknown field {f!r} of {self.env_id}'s EnvParams; fields: {fields}"
+                )
+            old = getattr(params, f)
+            new = jnp.asarray(value, old.dtype)
+            exact = jnp.issubdtype(old.dtype, jnp.inexact) or np.array_equal(new, value)
+            if new.shape != old.shape or not exact:  # no silent rounding of ints and bools
+                raise ValueError(
+                    f"nominal: {f!r} must be {_kind(getattr(base, f))} like {getattr(base, f)!r}, "
+                    f"got {value!r}"
+                )
+            out[f] = new
+        return out
+
+    def _check_spaces(self) -> None:
+        """Discrete actions and flat numeric observations, or a ValueError saying why not."""
+        space = self.gymnax_env.action_space(self._nominal)
+        if not isinstance(space, _gymnax_spaces.Discrete):
+            raise ValueError(
+                f"{self.env_id} has a {type(space).__name__} action space; DPT's experts are "
+                "Double DQNs and need discrete actions (a gymnax spaces.Discrete)"
+            )
+        self.num_actions = int(space.n)
+        obs, _ = jax.eval_shape(self.gymnax_env.reset_env, jax.random.key(0), self._nominal)
+        ok = isinstance(obs, jax.ShapeDtypeStruct) and len(obs.shape) == 1
+        if not ok or not (
+            jnp.issubdtype(obs.dtype, jnp.number) or jnp.issubdtype(obs.dtype, jnp.bool_)
+        ):
+            shape = getattr(obs, "shape", type(obs).__name__)
+            raise ValueError(
+                f"{self.env_id} observes {shape}; DPT needs flat numeric observation vectors "
+                "(wrap the env to flatten its observations)"
+            )
+        self.obs_dim = int(obs.shape[0])
+
+    def _time_limit(self) -> int:
+        """``max_steps`` from the nominal ``max_steps_in_episode`` (a positive whole number)."""
+        value = float(getattr(self._nominal, TIME_LIMIT_FIELD))
+        if not (math.isfinite(value) and value >= 1 and value == int(value)):
+            raise ValueError(f"{TIME_LIMIT_FIELD} must be a whole number >= 1, got {value!r}")
+        return int(value)
+
+    def _checked_vary(
+        self, vary: Mapping[str, float], base: EnvParams, fields: list[str], derived: tuple
+    ) -> dict[str, float]:
+        """``vary`` as ``{field: std}``, or a one-line ValueError naming the bad field."""
+        allowed = list(self.float_fields)
+        if not isinstance(vary, Mapping) or not vary:
+            raise ValueError(
+                f"vary must map at least one {self.env_id} EnvParams field to its prior std; "
+                f"float fields: {allowed}"
+            )
+        out = {}
+        for f, std in vary.items():
+            where = f"vary[{f!r}]"
+            if f not in fields:
+                raise ValueError(
+                    f"{where}: unknown field of {self.env_id}'s EnvParams; float fields: {allowed}"
+                )
+            if f == TIME_LIMIT_FIELD:
+                raise ValueError(f"{where}: the time limit is not a hidden parameter")
+            if f in derived:
+                raise ValueError(
+                    f"{where}: derived from other fields (recomputed after a perturbation); "
+                    f"vary those instead: {allowed}"
+                )
+            if not _is_float(getattr(base, f)):
+                raise ValueError(
+                    f"{where}: {_kind(getattr(base, f))} field, not a float; float fields: "
+                    f"{allowed}"
+                )
+            if f not in allowed:
+                raise ValueError(
+                    f"{where}: nominal value is 0, which a multiplicative perturbation cannot move"
+                )
+            if isinstance(std, bool) or not isinstance(std, (int, float, np.integer, np.floating)):
+                raise ValueError(f"{where}: prior std must be a number > 0, got {std!r}")
+            if not (math.isfinite(float(std)) and float(std) > 0):
+                raise ValueError(f"{where}: prior std must be finite and > 0, got {std!r}")
+            out[f] = float(std)
+        return out
+
+    def _build_presets(
+        self, presets: int | Sequence[Mapping[str, float]] | Mapping[str, Mapping[str, float]]
+    ) -> tuple[EnvParams, list[str]]:
+        """The reference instances and their names."""
+        if isinstance(presets, Mapping):
+            names = [str(k) for k in presets]
+            rows = list(presets.values())
+        elif isinstance(presets, Sequence) and not isinstance(presets, str):
+            names = [f"{self.env_id}_{i:03d}" for i in range(len(presets))]
+            rows = list(presets)
+        else:
+            check_int("presets", presets, low=1)
+            batch = self.sample_params(jax.random.key(PRESET_SEED), int(presets))
+            return batch, [f"{self.env_id}_{i:03d}" for i in range(int(presets))]
+        if not rows:
+            raise ValueError("presets must hold at least one instance")
+        stacked = []
+        for name, deltas in zip(names, rows, strict=True):
+            if not isinstance(deltas, Mapping):
+                raise ValueError(f"preset {name!r}: expected a mapping of field: delta")
+            try:
+                stacked.append(self.perturb(deltas))
+            except ValueError as err:
+                raise ValueError(f"preset {name!r}: {err}") from err
+        return stack_trees(stacked), names
+
+    # -- the Environment protocol ------------------------------------------------------------
+
+    @property
+    def spec(self) -> dict[str, Any]:
+        """The gymnax id and version, the varied fields' prior stds and the nominal overrides."""
+        return {
+            "name": self.name,
+            "gymnax_id": self.env_id,
+            "gymnax_version": metadata.version("gymnax"),
+            "vary": dict(self.vary),
+            "nominal": {k: np.asarray(v).tolist() for k, v in self.overrides.items()},
+            "env_kwargs": self.env_kwargs,
+            "derive": getattr(self._derive, "__qualname__", None),
+        }
+
+    @property
+    def default_params(self) -> EnvParams:
+        """gymnax's default ``EnvParams`` (with ``nominal`` overrides), leaves as JAX arrays."""
+        return self._nominal
+
+    def presets(self) -> EnvParams:
+        """The reference instances (leading axis); by default ``NUM_PRESETS`` seeded draws."""
+        return self._presets
+
+    def preset_names(self) -> list[str]:
+        """One label per preset, in order."""
+        return list(self._preset_names)
+
+    def perturb(self, deltas: Mapping[str, float]) -> EnvParams:
+        """The nominal instance with each named varied field times ``1 + delta``."""
+        params = self._nominal.replace(**perturbed_fields(self._nominal, self.vary_fields, deltas))
+        return self._derive(params) if self._derive is not None else params
+
+    def sample_params(self, key: jax.Array, n: int) -> EnvParams:
+        """``n`` instances: each varied field times ``1 + delta``, delta ~ N(0, std^2) >= -0.9."""
+        z = jax.random.normal(key, (len(self.vary_fields), n), jnp.float32)
+        deltas = jnp.maximum(self._stds[:, None] * z, MIN_DELTA)
+        batch = jax.tree_util.tree_map(
+            lambda x: jnp.broadcast_to(x, (n, *jnp.shape(x))), self._nominal
+        )
+        batch = batch.replace(
+            **{f: getattr(batch, f) * (1.0 + deltas[i]) for i, f in enumerate(self.vary_fields)}
+        )
+        return jax.vmap(self._derive)(batch) if self._derive is not None else batch
+
+    def reset(self, key: jax.Array, params: EnvParams) -> tuple[jax.Array, Any]:
+        """gymnax's ``reset_env`` (as its ``reset``), the observation as float32."""
+        obs, state = self.gymnax_env.reset_env(key, params)
+        return jnp.asarray(obs, jnp.float32), _strong(state)
+
+    def step(
+        self, key: jax.Array, state: Any, action: jax.Array, params: EnvParams
+    ) -> tuple[jax.Array, Any, jax.Array, jax.Array, jax.Array, dict[str, jax.Array]]:
+        """gymnax's ``step_env`` without its auto-reset; ``truncated`` is the time limit."""
+        step_key, _ = jax.random.split(key)  # as gymnax's step, so equal keys give equal steps
+        obs, next_state, reward, terminated, info = self.gymnax_env.step_env(
+            step_key, state, action, params
+        )
+        truncated = self.gymnax_env.is_truncated(next_state, params)
+        obs = jnp.asarray(obs, jnp.float32)
+        next_state = _strong(next_state)
+        finite = [jnp.all(jnp.isfinite(obs))] + [
+            jnp.all(jnp.isfinite(x))
+            for x in jax.tree_util.tree_leaves(next_state)
+            if jnp.issubdtype(x.dtype, jnp.inexact)
+        ]
+        info = {**info, "fault": ~jnp.all(jnp.stack(finite))}
+        return (
+            obs,
+            next_state,
+            jnp.asarray(reward, jnp.float32),
+            jnp.asarray(terminated, jnp.bool_),
+            jnp.asarray(truncated, jnp.bool_),
+            info,
+        )
+
+    # -- the HiP-MDP baseline's reward -------------------------------------------------------
+
+    @property
+    def has_model_reward(self) -> bool:
+        """Whether :attr:`model_reward` is available (built in or passed)."""
+        return self._model_reward is not None
+
+    @property
+    def model_reward(self) -> ModelReward:
+        """``(obs, action, next_obs) -> (reward, terminated)`` for simulated transitions.
+
+        Raises ``ValueError`` for an env without a built-in one when none was passed.
+        """
+        if self._model_reward is None:
+            raise ValueError(
+                f"{self.env_id} has no built-in model reward (built in: {sorted(MODEL_REWARDS)}); "
+                + MODEL_REWARD_HELP
+            )
+        return self._model_reward
+
+
+def gymnax_family(
+    env_id: str,
+    vary: Mapping[str, float],
+    *,
+    presets: int | Sequence[Mapping[str, float]] | Mapping[str, Mapping[str, float]] = NUM_PRESETS,
+    nominal: Mapping[str, Any] | None = None,
+    model_reward: ModelReward | None = None,
+    derive: Callable[[EnvParams], EnvParams] | None = None,
+    name: str | None = None,
+    env_kwargs: Mapping[str, Any] | None = None,
+) -> GymnaxFamily:
+    """A HiP-MDP family from the registered gymnax env ``env_id``.
+
+    Args:
+        env_id: a gymnax id with discrete actions and flat observations, e.g. ``"CartPole-v1"``.
+        vary: ``{field: prior std}`` of the ``EnvParams`` float fields to perturb.
+        presets: the reference instances: a count of seeded draws (seed ``PRESET_SEED``), a list
+            of ``{field: delta}``, or ``{name: {field: delta}}``.
+        nominal: overrides of gymnax's default ``EnvParams`` fields (e.g. the time limit).
+        model_reward: ``(obs, action, next_obs) -> (reward, terminated)``; built in for
+            CartPole-v1, Acrobot-v1 and MountainCar-v0.
+        derive: ``EnvParams -> EnvParams`` recomputing fields derived from others after a
+            perturbation (built in for CartPole-v1); replaces the built-in one, and the fields it
+            writes should not be varied.
+        name: the family's name in reports (default ``gymnax-<env_id>``).
+        env_kwargs: keyword arguments for ``gymnax.make``.
+    """
+    return GymnaxFamily(
+        env_id,
+        vary,
+        presets=presets,
+        nominal=nominal,
+        model_reward=model_reward,
+        derive=derive,
+        name=name,
+        env_kwargs=env_kwargs,
+    )
+
+
+class _CallableModule(types.ModuleType):
+    """Importing this module rebinds ``dpt_jax.envs.gymnax_family`` from the function to the
+    module, so the module calls through: ``dpt_jax.envs.gymnax_family(...)`` works either way."""
+
+    def __call__(self, *args: Any, **kwargs: Any) -> GymnaxFamily:
+        return gymnax_family(*args, **kwargs)
+
+
+sys.modules[__name__].__class__ = _CallableModule
