@@ -51,7 +51,7 @@ def run(
     config: TransferConfig,
     *,
     seed: int = 0,
-    cache: StageCache,
+    cache: StageCache | None = None,
     panel: Domain | None = None,
     progress: Progress = _null_progress,
     mesh: Mesh | None = None,
@@ -60,9 +60,11 @@ def run(
 ) -> dict[str, Any]:
     """The whole of Algorithm 1 on ``domain`` (and ``panel``); returns the results document.
 
-    ``fixed_instances``: the test instances are a fixed set (navigation's two classes), so the
-    intervals resample runs only, not instances.
+    ``cache``: where the stages are checkpointed and resumed from (``StageCache(dir)``); None
+    trains every stage and keeps nothing. ``fixed_instances``: the test instances are a fixed set
+    (navigation's two classes), so the intervals resample runs only, not instances.
     """
+    cache = NoCache() if cache is None else cache
     if panel is not None and panel.train_names != domain.train_names:
         raise ValueError("the panel must share the domain's training instances")
     key = jax.random.key(seed)
@@ -100,6 +102,14 @@ def run(
         )
     doc["total_s"] = time.perf_counter() - started
     return doc
+
+
+class NoCache:
+    """A stand-in for :class:`~dpt_jax.artifacts.StageCache` that always computes."""
+
+    def run(self, name: str, config: Any, compute: Callable[[], PyTree], template: Any) -> PyTree:
+        del name, config, template
+        return compute()
 
 
 def _evaluate_set(
@@ -484,6 +494,7 @@ def _scalar(x: Any) -> Any:
 
 __all__ = [
     "METHODS",
+    "NoCache",
     "SCORED",
     "best_constant",
     "expert_entries",
