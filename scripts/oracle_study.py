@@ -29,10 +29,12 @@ from dpt_jax.transfer.training import train_batch
 VARIANTS = {
     "fresh": {},
     "snapshot": {"oracle_snapshot_episodes": 1},
-    "warm": {"oracle_warm_start": True, "oracle_snapshot_episodes": 1},
-    "warm2": {"oracle_warm_start": True, "oracle_snapshot_episodes": 1, "oracle_seeds": 2},
-    "snapshot3": {"oracle_snapshot_episodes": 1, "oracle_seeds": 3},
-    "warm400": {"oracle_warm_start": True, "oracle_snapshot_episodes": 1, "oracle_episodes": 400},
+    "warm": {"oracle_starts": ("expert",), "oracle_snapshot_episodes": 1},
+    "mixed": {"oracle_starts": ("fresh", "expert"), "oracle_snapshot_episodes": 1},
+    "snapshot3": {"oracle_starts": ("fresh",) * 3, "oracle_snapshot_episodes": 1},
+    "warm400": {
+        "oracle_starts": ("expert",), "oracle_snapshot_episodes": 1, "oracle_episodes": 400
+    },
 }
 """Oracle settings tried (TransferConfig fields); HIV's greedy episodes are deterministic, so one
 scoring episode is exact there."""
@@ -66,10 +68,22 @@ def main(argv: list[str] | None = None) -> int:
     keys = jax.random.split(test_key, domain.num_test * args.runs).reshape(domain.num_test, -1)
     base = {"name": "none"}
     t0 = time.perf_counter()
-    # the methods and the references, once (the oracle row is replaced per variant below)
-    first = train_oracle(domain, oracle_key, config.replace(oracle_episodes=1), None)
-    results = pipeline.test_phase(domain, art, config, first, keys, timed=False)
-    gap = diagnostics.transfer_gap(domain, art, config, keys)
+    # the methods and the references, once (the oracle row is replaced per variant below); kept
+    # in OUT/test_phase.json so that later variants on the same panel reuse them
+    saved = args.out / "test_phase.json"
+    setting = [args.domain, args.num_test, args.test_seed, args.runs, args.seed, str(args.src)]
+    if saved.exists() and json.loads(saved.read_text())["setting"] == setting:
+        doc = json.loads(saved.read_text())
+        results = doc["results"]
+        gap = diagnostics.TransferGap(**{k: np.asarray(v) for k, v in doc["gap"].items()})
+    else:
+        first = train_oracle(domain, oracle_key, config.replace(oracle_episodes=1), None)
+        results = pipeline.test_phase(domain, art, config, first, keys, timed=False)
+        gap = diagnostics.transfer_gap(domain, art, config, keys)
+        atomic_write_json(saved, {
+            "setting": setting, "results": results,
+            "gap": {k: np.asarray(v).tolist() for k, v in gap._asdict().items()},
+        })
     base["test_phase_s"] = time.perf_counter() - t0
     rows = []
     for name in names:

@@ -58,10 +58,9 @@ class TransferConfig:
     """Test phase: independent runs (keys) per test instance."""
     oracle_episodes: int = 0
     """Oracle: DDQN episodes on each test instance (0: the experts' ``ddqn.num_episodes``)."""
-    oracle_seeds: int = 1
-    """Oracle: independent DDQNs per test instance; the best greedy one is kept."""
-    oracle_warm_start: bool = False
-    """Oracle: start from the training expert that does best on the instance, then fine-tune."""
+    oracle_starts: tuple[str, ...] = ("fresh",)
+    """Oracle: one DDQN per entry on each test instance, each from a fresh network ("fresh") or
+    from the training expert that does best on the instance ("expert"); the best is kept."""
     oracle_snapshot_episodes: int = 0
     """Oracle: greedy episodes scoring its network after every chunk; the best kept (0: last)."""
 
@@ -84,9 +83,17 @@ class TransferConfig:
         check_int("hipmdp_model_samples", self.hipmdp_model_samples, 1)
         check_int("num_runs", self.num_runs, 1)
         check_int("oracle_episodes", self.oracle_episodes, 0)
-        check_int("oracle_seeds", self.oracle_seeds, 1)
-        if not isinstance(self.oracle_warm_start, bool):
-            raise ValueError(f"oracle_warm_start must be a bool, got {self.oracle_warm_start!r}")
+        starts = self.oracle_starts
+        if (
+            not isinstance(starts, (tuple, list))
+            or not starts
+            or any(s not in ("fresh", "expert") for s in starts)
+        ):
+            raise ValueError(
+                "oracle_starts must be a non-empty tuple of 'fresh' or 'expert', got "
+                f"{starts!r}"
+            )
+        object.__setattr__(self, "oracle_starts", tuple(starts))
         check_int("oracle_snapshot_episodes", self.oracle_snapshot_episodes, 0)
 
     def replace(self, **changes) -> TransferConfig:

@@ -1,14 +1,15 @@
 """The oracle: the best DDQN policy we can find on a test instance with access to its true dynamics.
 
 It is the upper reference of the oracle-ratio score and one of the candidates of ``R_best``
-(:mod:`dpt_jax.transfer.scores`), so it should be strong. Three levers, each a
+(:mod:`dpt_jax.transfer.scores`), so it should be strong. Two levers, each a
 :class:`~dpt_jax.transfer.config.TransferConfig` field:
 
-- ``oracle_warm_start``: each DDQN starts from the training expert whose greedy policy does best on
-  the instance (scored on the true instance, as the oracle may), and is fine-tuned there;
+- ``oracle_starts``: several DDQNs per instance (vmapped together), each from a fresh network
+  (``"fresh"``) or from the training expert whose greedy policy does best on the instance
+  (``"expert"``, scored on the true instance, as the oracle may), fine-tuned there; the one whose
+  greedy policy scores best on the instance is kept;
 - ``oracle_snapshot_episodes``: the greedy network is scored after every chunk of training (and at
-  the start) and the best one kept, since a DDQN's greedy policy can collapse late in training;
-- ``oracle_seeds``: several independent DDQNs per instance, the best-scoring kept.
+  the start) and the best one kept, since a DDQN's greedy policy can collapse late in training.
 
 ``oracle_episodes`` sets the training budget (0: the experts' ``ddqn.num_episodes``). The choice
 of defaults and what each lever buys are measured in docs/results.md (oracle study).
@@ -49,9 +50,9 @@ class OracleStage:
     score: jax.Array
     """(num_test,) mean greedy return of the kept network on its selection episodes."""
     seed_index: jax.Array
-    """(num_test,) int32: which of the ``oracle_seeds`` DDQNs was kept."""
+    """(num_test,) int32: which entry of ``oracle_starts`` was kept."""
     warm_start_expert: jax.Array
-    """(num_test,) int32: index of the training expert it started from (-1: fresh network)."""
+    """(num_test,) int32: index of the training expert the kept DDQN started from (-1: fresh)."""
     train_seconds: jax.Array
     """() wall seconds of all the oracle's DDQN training (warm-start scoring included)."""
 
@@ -67,8 +68,7 @@ def oracle_key_fields(config: TransferConfig) -> dict[str, Any]:
     """The settings an oracle checkpoint depends on (besides domain, instances and seed)."""
     return {
         "ddqn": oracle_ddqn(config),
-        "seeds": config.oracle_seeds,
-        "warm_start": config.oracle_warm_start,
+        "starts": list(config.oracle_starts),
         "snapshot_episodes": config.oracle_snapshot_episodes,
     }
 
@@ -127,25 +127,35 @@ def train_oracle(
 ) -> OracleStage:
     """Train the oracle on every test instance of ``domain`` (all in one vmapped call).
 
-    ``expert_q_params`` (leading axis num_train) are the batch phase's experts; needed with
-    ``config.oracle_warm_start``.
+    ``expert_q_params`` (leading axis num_train) are the batch phase's experts; needed when
+    ``config.oracle_starts`` has an ``"expert"`` entry.
     """
-    n, seeds = domain.num_test, config.oracle_seeds
+    starts = config.oracle_starts
+    n, seeds = domain.num_test, len(starts)
     cfg = oracle_ddqn(config)
     select_episodes = max(1, config.oracle_snapshot_episodes)
     train_key, warm_key, select_key = jax.random.split(key, 3)
     started = time.perf_counter()
-    warm_index = np.full((n,), -1, np.int32)
+    params = jax.tree_util.tree_map(lambda x: jnp.repeat(x, seeds, axis=0), domain.test_params)
+    start_expert = np.full((n, seeds), -1, np.int32)
     init = None
-    if config.oracle_warm_start:
+    if "expert" in starts:
         if expert_q_params is None:
-            raise ValueError("oracle_warm_start needs the training experts' q_params")
+            raise ValueError("oracle_starts 'expert' needs the training experts' q_params")
         keys = jax.random.split(warm_key, n * select_episodes).reshape(n, select_episodes)
         ret, flt = greedy_returns(domain, config.ddqn, expert_q_params, domain.test_params, keys)
-        warm_index = np.argmax(_scores(ret, flt), axis=1).astype(np.int32)
-        init = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[warm_index], expert_q_params)
-        init = jax.tree_util.tree_map(lambda x: jnp.repeat(x, seeds, axis=0), init)
-    params = jax.tree_util.tree_map(lambda x: jnp.repeat(x, seeds, axis=0), domain.test_params)
+        best = np.argmax(_scores(ret, flt), axis=1).astype(np.int32)
+        start_expert[:, [i for i, s in enumerate(starts) if s == "expert"]] = best[:, None]
+        # fresh entries are overwritten by their own fresh network: take it from a fresh init
+        fresh = train_experts_init(domain, train_key, params, cfg)
+        pick = jnp.asarray(start_expert.reshape(-1))
+        init = jax.tree_util.tree_map(
+            lambda e, f: jnp.where(
+                (pick >= 0).reshape((-1,) + (1,) * (f.ndim - 1)), jnp.asarray(e)[pick], f
+            ),
+            expert_q_params,
+            fresh,
+        )
     stage = train_experts(
         domain, train_key, params, cfg, 1, progress, f"oracle x{seeds}" if seeds > 1 else "oracle",
         mesh, config.oracle_snapshot_episodes, init,
@@ -156,6 +166,7 @@ def train_oracle(
     ret, flt = paired_greedy_returns(domain, cfg, stage.q_params, params, keys)
     scores = _scores(ret, flt).reshape(n, seeds)
     pick = np.argmax(scores, axis=1).astype(np.int32)
+    warm_index = start_expert[np.arange(n), pick]
     per_seed = jax.tree_util.tree_map(lambda x: x.reshape((n, seeds) + x.shape[1:]), stage.q_params)
     chosen = jax.tree_util.tree_map(lambda x: x[np.arange(n), pick], per_seed)
     return OracleStage(
@@ -165,6 +176,16 @@ def train_oracle(
         warm_start_expert=jnp.asarray(warm_index),
         train_seconds=jnp.asarray(time.perf_counter() - started, jnp.float32),
     )
+
+
+def train_experts_init(
+    domain: Domain, key: jax.Array, params: PyTree, config: ddqn.DDQNConfig
+) -> PyTree:
+    """The fresh online networks :func:`train_experts` would start from with ``key``."""
+    init_key = jax.random.split(key, 4)[1]  # train_experts' (norm, init, train, sub) split
+    n = jax.tree_util.tree_leaves(params)[0].shape[0]
+    trainer = ddqn.make_train(config, domain.env)
+    return jax.jit(jax.vmap(trainer.init))(jax.random.split(init_key, n), params).online_params
 
 
 def oracle_template(domain: Domain, config: TransferConfig) -> OracleStage:
