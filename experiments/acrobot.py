@@ -40,6 +40,8 @@ def config(quick: bool) -> TransferConfig:
             infer_steps=20,
             hipmdp_ddqn=DDQNConfig(hidden=(64, 64), num_episodes=1, buffer_capacity=2_000),
             hipmdp_model_samples=5,
+            oracle_starts=("expert",),
+            oracle_snapshot_episodes=1,
             **QUICK_DAGGER,
         )
     return TransferConfig(
@@ -50,6 +52,10 @@ def config(quick: bool) -> TransferConfig:
         update_every=20,
         max_updates=20,
         hipmdp_ddqn=dataclasses.replace(EXPERT_DDQN, num_episodes=3, buffer_capacity=30_000),
+        # Oracle as HIV's (docs/results.md#oracle-study); 5 scoring episodes, since episodes
+        # here start from random states.
+        oracle_starts=("expert",),
+        oracle_snapshot_episodes=5,
         **DAGGER,
     )
 

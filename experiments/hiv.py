@@ -80,6 +80,8 @@ def config(quick: bool) -> TransferConfig:
                 buffer_capacity=2_000,
             ),
             hipmdp_model_samples=5,
+            oracle_starts=("expert",),
+            oracle_snapshot_episodes=1,
             **QUICK_DAGGER,
         )
     return TransferConfig(
@@ -100,6 +102,10 @@ def config(quick: bool) -> TransferConfig:
         # (docs/results.md#hiv-re-fit-steps).
         infer_steps=50,
         hipmdp_ddqn=dataclasses.replace(EXPERT_DDQN, num_episodes=10, buffer_capacity=20_000),
+        # Oracle: fine-tuned from the best training expert on the patient, best greedy chunk kept
+        # (16 of 20 validation patients within 5% of R_best; docs/results.md#oracle-study).
+        oracle_starts=("expert",),
+        oracle_snapshot_episodes=1,
         **DAGGER,
     )
 
