@@ -1,0 +1,65 @@
+"""The README stays true: its library snippet runs and prints, and every command it names answers
+``--help``."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+README = (ROOT / "README.md").read_text()
+
+
+def _section(title: str) -> str:
+    start = README.index(f"## {title}\n")
+    end = README.find("\n## ", start + 1)
+    return README[start : end if end > 0 else None]
+
+
+def test_readme_library_snippet_runs_and_prints():
+    blocks = re.findall(r"```python\n(.*?)```", _section("The library"), re.S)
+    assert blocks, "the README's library section has no python block"
+    proc = subprocess.run(
+        [sys.executable, "-c", blocks[0]], cwd=ROOT, capture_output=True, text=True, timeout=300
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "raw returns" in proc.stdout and "raw state" in proc.stdout, proc.stdout
+
+
+def _commands() -> list[str]:
+    """Every ``python -m MODULE`` and ``python path.py`` the README names, once each."""
+    found = re.findall(r"python (-m [\w.]+|[\w/]+\.py)", README)
+    out: list[str] = []
+    for cmd in found:
+        if cmd not in out and cmd != "-m pytest":
+            out.append(cmd)
+    return out
+
+
+def test_every_command_the_readme_names_answers_help():
+    commands = _commands()
+    assert "-m experiments.hiv" in commands and "-m experiments.aggregate" in commands
+    # One interpreter runs them all (JAX imports once): each must exit 0 on --help.
+    script = "\n".join(
+        [
+            "import runpy, sys",
+            "for target in sys.argv[1:]:",
+            "    kind, name = ('module', target[3:]) if target.startswith('-m ') else ('path', target)",
+            "    sys.argv = [name, '--help']",
+            "    try:",
+            "        (runpy.run_module(name, run_name='__main__', alter_sys=True) if kind == 'module'",
+            "         else runpy.run_path(name, run_name='__main__'))",
+            "    except SystemExit as e:",
+            "        if e.code not in (0, None):",
+            "            raise SystemExit(f'{target} --help exited {e.code}')",
+            "    print('ok', target, flush=True)",
+        ]
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", script, *commands],
+        cwd=ROOT, capture_output=True, text=True, timeout=300,
+    )
+    assert proc.returncode == 0, (proc.stdout[-2000:], proc.stderr[-3000:])
+    assert proc.stdout.count("ok ") == len(commands), proc.stdout
