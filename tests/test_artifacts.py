@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import stat
 
 import jax
 import jax.numpy as jnp
@@ -10,7 +12,15 @@ import numpy as np
 import pytest
 from flax import struct
 
-from dpt_jax.artifacts import ArtifactError, StageCache, config_key, load, save
+from dpt_jax.artifacts import (
+    ArtifactError,
+    StageCache,
+    atomic_write_bytes,
+    atomic_write_json,
+    config_key,
+    load,
+    save,
+)
 
 
 @struct.dataclass
@@ -85,3 +95,25 @@ def test_stage_cache_runs_once_and_retrains_corrupt(tmp_path):
     meta.write_text(json.dumps(doc))
     cache.run("stage", {"k": 1}, compute, _template)
     assert len(calls) == 3 and "retraining" in events[-1]
+
+
+@pytest.mark.parametrize("umask, want", [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)])
+def test_written_files_get_umask_permissions(tmp_path, umask, want):
+    """results.json, tables, figures and checkpoints: 0o666 less the umask, not mkstemp's 0o600."""
+    old = os.umask(umask)
+    try:
+        atomic_write_json(tmp_path / "results.json", {"a": 1})
+        atomic_write_bytes(tmp_path / "figure.png", b"png")
+        atomic_write_bytes(tmp_path / "figure.png", b"png again")  # replacing keeps the mode
+        save(tmp_path / "ckpt", _state(), {})
+    finally:
+        os.umask(old)
+    for name in ("results.json", "figure.png", "ckpt.msgpack", "ckpt.json"):
+        assert stat.S_IMODE((tmp_path / name).stat().st_mode) == want, name
+    assert (tmp_path / "figure.png").read_bytes() == b"png again"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "ckpt.json",
+        "ckpt.msgpack",
+        "figure.png",
+        "results.json",
+    ]  # no temporary file left behind
