@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import chex
 import gymnasium
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -19,6 +20,7 @@ from dpt_jax.envs.gym import (
     JaxVectorEnv,
     NavigationGymEnv,
     _family,
+    key_from_seed,
 )
 
 ACRO = _family("acrobot")
@@ -37,10 +39,12 @@ def test_check_env_passes(env_id):
     env = gymnasium.make(env_id, instance=1)
     check_env(env.unwrapped, skip_render_check=True)
     obs, info = env.reset(seed=0)
-    assert obs.dtype == np.float32 and env.observation_space.contains(obs) and info == {}
+    assert obs.dtype == np.float32 and env.observation_space.contains(obs)
+    assert set(info) == {"raw_state"}
     obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
     assert isinstance(reward, float) and isinstance(terminated, bool)
-    assert isinstance(truncated, bool) and info == {"fault": False}
+    assert isinstance(truncated, bool) and set(info) == {"fault", "raw_state"}
+    assert info["fault"] is False
 
 
 def test_hiv_check_env_and_instance_forwarding():
@@ -56,6 +60,60 @@ def test_hiv_check_env_and_instance_forwarding():
     assert np.abs(obs3 - obs0).max() > 1e-3 and r3 != r0
     with pytest.raises(ValueError, match="instance"):
         HIVGymEnv(instance=hiv.HIV().num_presets)
+
+
+def _raw(family: str, state) -> np.ndarray:
+    """The pure env state's raw vector: HIV ``x``, Acrobot ``s``, navigation ``pos``."""
+    return np.asarray({"HIV": lambda: state.x, "Acrobot": lambda: state.s,
+                       "Navigation": lambda: state.pos}[family]())  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "env_id, actions",
+    [
+        ("dpt_jax/HIV-v0", [3, 0, 1, 2, 3, 3]),
+        ("dpt_jax/Acrobot-v0", [2, 2, 0, 1, 2, 0, 0]),
+        ("dpt_jax/Navigation-v0", [1, 1, 2, 3, 0, 0]),
+    ],
+)
+def test_info_raw_state_matches_the_pure_env(env_id, actions):
+    """info["raw_state"] is the pure env's state after the same reset key and actions, and the
+    observation is the documented map of it (HIV: standardized log10, Acrobot: cos/sin)."""
+    if "HIV" in env_id:
+        hiv_module()
+    from dpt_jax.envs import hiv
+
+    genv = gymnasium.make(env_id, instance=1)
+    env, params = genv.unwrapped.jax_env, genv.unwrapped.params
+    obs, info = genv.reset(seed=7)
+    _, sub = jax.random.split(key_from_seed(7))  # the adapter's first key of the chain
+    pure_obs, state = env.reset(sub, params)
+    infos, observations, states = [info], [obs], [state]
+    for a in actions:
+        obs, _, terminated, truncated, info = genv.step(a)
+        pure_obs, state, *_ = env.step(jax.random.key(0), state, jnp.int32(a), params)
+        assert not (terminated or truncated)
+        infos.append(info)
+        observations.append(obs)
+        states.append(state)
+    for info, obs, state in zip(infos, observations, states, strict=True):
+        raw = info["raw_state"]
+        assert isinstance(raw, np.ndarray) and raw.dtype == np.float32
+        np.testing.assert_allclose(raw, _raw(env.name, state), rtol=1e-5, atol=1e-6)
+        if env.name == "HIV":  # observation = standardized log10 of the raw state
+            assert raw.shape == (6,)
+            np.testing.assert_allclose(np.asarray(hiv.unobserve(obs)), raw, rtol=1e-4)
+            np.testing.assert_allclose(obs, np.asarray(hiv.observe(raw)), atol=1e-5)
+        elif env.name == "Acrobot":  # observation = (cos t1, sin t1, cos t2, sin t2, dt1, dt2)
+            assert raw.shape == (4,)
+            angles = np.arctan2(obs[[1, 3]], obs[[0, 2]])
+            np.testing.assert_allclose(angles, raw[:2], atol=1e-5)
+            np.testing.assert_allclose(obs[4:], raw[2:], atol=1e-6)
+        else:  # navigation: the observation is the raw position
+            np.testing.assert_array_equal(obs, raw)
+    assert not np.allclose(infos[0]["raw_state"], infos[-1]["raw_state"])  # it moved
+    infos[-1]["raw_state"][:] = 0.0  # a copy: writing to it leaves the env alone
+    assert np.abs(_raw(env.name, genv.unwrapped.state)).max() > 0
 
 
 def test_instance_forwarding_changes_the_dynamics():
@@ -142,9 +200,12 @@ def test_vector_env_matches_single_envs():
     assert venv.observation_space.shape == (4, 6) and venv.action_space.shape == (4,)
     assert venv.metadata["autoreset_mode"] == gymnasium.vector.AutoresetMode.NEXT_STEP
     singles = [JaxGymEnv(ACRO, ACRO.preset(i)) for i in range(4)]
-    obs, _ = venv.reset(seed=10)
+    obs, vinfo = venv.reset(seed=10)
+    assert vinfo["raw_state"].shape == (4, 4) and vinfo["_raw_state"].all()
     for i, env in enumerate(singles):
-        np.testing.assert_allclose(obs[i], env.reset(seed=10 + i)[0], atol=1e-6)
+        o, inf = env.reset(seed=10 + i)
+        np.testing.assert_allclose(obs[i], o, atol=1e-6)
+        np.testing.assert_allclose(vinfo["raw_state"][i], inf["raw_state"], atol=1e-6)
     rng = np.random.default_rng(0)
     for _ in range(15):
         actions = rng.integers(0, 3, 4)
@@ -152,6 +213,7 @@ def test_vector_env_matches_single_envs():
         for i, env in enumerate(singles):
             o, r, te, tr, inf = env.step(int(actions[i]))
             np.testing.assert_allclose(obs[i], o, atol=1e-5)
+            np.testing.assert_allclose(info["raw_state"][i], inf["raw_state"], atol=1e-5)
             assert reward[i] == pytest.approx(r, abs=1e-5)
             assert (terminated[i], truncated[i], info["fault"][i]) == (te, tr, inf["fault"])
     # The four instances differ, and one compiled call stepped them all.

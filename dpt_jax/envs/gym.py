@@ -8,6 +8,12 @@
   ``gymnasium.make("dpt_jax/HIV-v0", instance=3)`` simulates preset patient 3.
 * :class:`JaxVectorEnv` steps N different instances in one jitted ``vmap`` call.
 
+Observations are what the learners see, not always the raw state: HIV's is the standardized
+``log10`` of the six cell counts, Acrobot's Gymnasium's ``(cos, sin)`` of both angles plus the two
+velocities, navigation's the position itself (see each adapter). The raw state comes with every
+observation as ``info["raw_state"]`` (a float32 numpy copy, on ``reset`` and ``step``; batched,
+with its ``"_raw_state"`` mask, in :class:`JaxVectorEnv`), and the whole JAX state as ``.state``.
+
 Keys: ``reset(seed=s)`` starts the key chain at a key derived from ``s``; ``reset()`` without a seed
 derives it from ``self.np_random`` (so it is reproducible after one seeded reset). Every reset and
 step splits the chain, never reusing a key. The JAX environments truncate at ``max_steps``
@@ -17,7 +23,7 @@ themselves, so the registered ids need no ``TimeLimit`` wrapper.
 from __future__ import annotations
 
 import functools
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import gymnasium
@@ -62,6 +68,33 @@ def _compiled(env: Environment) -> tuple[Any, Any]:
     return jax.jit(reset), jax.jit(step)
 
 
+RawStateFn = Callable[[PyTree], jax.Array]
+"""``env_state -> raw state vector``: the state's quantities before the observation map."""
+
+
+def default_raw_state(env: Environment) -> RawStateFn | None:
+    """The raw-state accessor of a packaged family (HIV ``x``, Acrobot ``s``, navigation ``pos``).
+
+    None for other environments (their adapters then put no ``"raw_state"`` in ``info``).
+    """
+    from dpt_jax.envs import acrobot, hiv, navigation
+
+    if isinstance(env, hiv.HIV):
+        return lambda state: state.x
+    if isinstance(env, acrobot.Acrobot):
+        return lambda state: state.s
+    if isinstance(env, navigation.Navigation):
+        return lambda state: state.pos
+    return None
+
+
+def _raw_info(raw_state: RawStateFn | None, state: PyTree) -> dict[str, np.ndarray]:
+    """``{"raw_state": float32 numpy copy}``, or ``{}`` without an accessor."""
+    if raw_state is None:
+        return {}
+    return {"raw_state": np.array(raw_state(state), dtype=np.float32)}
+
+
 def _observation_space(env: Environment) -> spaces.Box:
     """Box of shape ``(obs_dim,)``; bounds from ``env.obs_high`` when the family defines them."""
     high = getattr(env, "obs_high", None)
@@ -74,12 +107,20 @@ def _observation_space(env: Environment) -> spaces.Box:
 class JaxGymEnv(gymnasium.Env):
     """One instance (``params``) of a JAX HiP-MDP family as a ``gymnasium.Env``.
 
-    ``info`` carries ``"fault"`` (a non-finite state was produced) from the JAX environment.
+    The observation is ``env``'s own (the family's observation map of its state). ``info`` carries
+    ``"raw_state"`` (from ``raw_state(env_state)``; by default :func:`default_raw_state`, omitted
+    when that is None) on reset and step, and ``"fault"`` (a non-finite state was produced) on step.
     """
 
     metadata: dict[str, Any] = {"render_modes": []}
 
-    def __init__(self, env: Environment, params: PyTree, render_mode: str | None = None):
+    def __init__(
+        self,
+        env: Environment,
+        params: PyTree,
+        render_mode: str | None = None,
+        raw_state: RawStateFn | None = None,
+    ):
         if render_mode is not None:
             raise ValueError(f"render_mode must be None (no rendering), got {render_mode!r}")
         self.render_mode = render_mode
@@ -87,6 +128,7 @@ class JaxGymEnv(gymnasium.Env):
         self.params = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)), params)
         self.observation_space = _observation_space(env)
         self.action_space = spaces.Discrete(env.num_actions)
+        self._raw_state = raw_state if raw_state is not None else default_raw_state(env)
         self._reset_fn, self._step_fn = _compiled(env)
         self._key: jax.Array | None = None
         self._state: PyTree = None
@@ -98,7 +140,7 @@ class JaxGymEnv(gymnasium.Env):
         if seed is None:
             seed = int(self.np_random.integers(0, 2**32))
         self._key, obs, self._state = self._reset_fn(key_from_seed(seed), self.params)
-        return np.asarray(obs, dtype=np.float32), {}
+        return np.asarray(obs, dtype=np.float32), _raw_info(self._raw_state, self._state)
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self._state is None:
@@ -109,7 +151,7 @@ class JaxGymEnv(gymnasium.Env):
         self._key, obs, self._state, reward, term, trunc, fault = self._step_fn(
             self._key, self._state, action, self.params
         )
-        info = {"fault": bool(fault)}
+        info = {"fault": bool(fault), **_raw_info(self._raw_state, self._state)}
         return np.asarray(obs, dtype=np.float32), float(reward), bool(term), bool(trunc), info
 
     @property
@@ -151,6 +193,10 @@ def _family(name: str) -> Environment:
 class HIVGymEnv(JaxGymEnv):
     """HIV treatment: preset patient ``instance`` (0-5), explicit ``params``, or the baseline.
 
+    Observation: the *standardized log10* of the raw state, ``(log10(x) - mean) / std`` with the
+    fixed per-component arrays of the presets file (:func:`dpt_jax.envs.hiv.observe`; NaN where a
+    count is not positive). Raw state: ``x = (T1, T2, T1*, T2*, V, E)`` in cells or virions per ml,
+    as ``info["raw_state"]``, or ``hiv.unobserve(obs)`` (up to float32 rounding). Rewards are raw.
     ``integrator`` is passed to :class:`~dpt_jax.envs.hiv.HIV` (``"etdrk4"`` or ``"rk4"``).
     """
 
@@ -165,7 +211,13 @@ class HIVGymEnv(JaxGymEnv):
 
 
 class AcrobotGymEnv(JaxGymEnv):
-    """Acrobot: preset ``instance`` (0-99), explicit ``params``, or the defaults."""
+    """Acrobot: preset ``instance`` (0-99), explicit ``params``, or the defaults.
+
+    Observation: Gymnasium Acrobot-v1's ``(cos t1, sin t1, cos t2, sin t2, dt1, dt2)``
+    (:func:`dpt_jax.envs.acrobot.observe`). Raw state: ``[t1, t2, dt1, dt2]`` (angles wrapped to
+    ``[-pi, pi]``, rad and rad/s), as ``info["raw_state"]``, or from the observation
+    ``t = arctan2(sin t, cos t)`` with the velocities as given.
+    """
 
     def __init__(
         self, instance: int | None = None, params: PyTree | None = None,
@@ -176,7 +228,11 @@ class AcrobotGymEnv(JaxGymEnv):
 
 
 class NavigationGymEnv(JaxGymEnv):
-    """2D navigation: preset ``instance`` (0: theta=0, 1: theta=1), ``params``, or theta=0."""
+    """2D navigation: preset ``instance`` (0: theta=0, 1: theta=1), ``params``, or theta=0.
+
+    Observation: the raw position ``(x, y)`` itself, unscaled; ``info["raw_state"]`` is the same
+    position (kept so that every family's adapter has it).
+    """
 
     def __init__(
         self, instance: int | None = None, params: PyTree | None = None,
@@ -222,11 +278,19 @@ class JaxVectorEnv(VectorEnv):
     ``terminated = truncated = False`` (and ``fault = False``). ``reset(seed=s)`` seeds
     sub-environment ``i`` with ``s + i`` (as ``SyncVectorEnv``), so until an episode ends each
     sub-environment matches ``JaxGymEnv(env, params_i).reset(seed=s + i)`` step for step.
+    ``info`` holds ``"fault"`` (step) and, as :class:`JaxGymEnv`, ``"raw_state"`` (reset and step,
+    shape ``(N, d)``; after an autoreset the new episode's first state), each with its ``"_"`` mask.
     """
 
     metadata: dict[str, Any] = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
 
-    def __init__(self, env: Environment, params_batch: PyTree, render_mode: str | None = None):
+    def __init__(
+        self,
+        env: Environment,
+        params_batch: PyTree,
+        render_mode: str | None = None,
+        raw_state: RawStateFn | None = None,
+    ):
         if render_mode is not None:
             raise ValueError(f"render_mode must be None (no rendering), got {render_mode!r}")
         leaves = jax.tree_util.tree_leaves(params_batch)
@@ -243,6 +307,7 @@ class JaxVectorEnv(VectorEnv):
         self.single_action_space = spaces.Discrete(env.num_actions)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self._raw_state = raw_state if raw_state is not None else default_raw_state(env)
         self._reset_fn, self._step_fn = _compiled_vector(env)
         self._keys: jax.Array | None = None
         self._state: PyTree = None
@@ -269,7 +334,7 @@ class JaxVectorEnv(VectorEnv):
         keys = jnp.stack([key_from_seed(s) for s in seeds])
         self._keys, obs, self._state = self._reset_fn(keys, self.params)
         self._autoreset = np.zeros((self.num_envs,), dtype=np.bool_)
-        return np.asarray(obs, dtype=np.float32), {}
+        return np.asarray(obs, dtype=np.float32), self._raw_infos()
 
     def step(
         self, actions: Any
@@ -289,7 +354,11 @@ class JaxVectorEnv(VectorEnv):
         )
         term, trunc = np.asarray(term), np.asarray(trunc)
         self._autoreset = term | trunc
-        info = {"fault": np.asarray(fault), "_fault": np.ones((self.num_envs,), dtype=np.bool_)}
+        info = {
+            "fault": np.asarray(fault),
+            "_fault": np.ones((self.num_envs,), dtype=np.bool_),
+            **self._raw_infos(),
+        }
         return (
             np.asarray(obs, dtype=np.float32),
             np.asarray(reward, dtype=np.float64),
@@ -297,6 +366,13 @@ class JaxVectorEnv(VectorEnv):
             trunc,
             info,
         )
+
+    def _raw_infos(self) -> dict[str, np.ndarray]:
+        """``raw_state`` of every sub-environment with its all-true mask (``{}`` without one)."""
+        info = _raw_info(self._raw_state, self._state)
+        if info:
+            info["_raw_state"] = np.ones((self.num_envs,), dtype=np.bool_)
+        return info
 
     @property
     def state(self) -> PyTree:
