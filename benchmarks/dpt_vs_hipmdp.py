@@ -12,22 +12,31 @@ What is timed, per domain, with the trained artifacts of ``python -m experiments
   instance (the methods of :mod:`dpt_jax.transfer.methods`, the domain's update schedule), the
   median over ``--repeats`` keys of the run time after compilation; ``compile_s`` apart
   (``jax.jit(fn).lower(...).compile()``).
-- ``breakdown``: the same pieces jitted and timed on their own, with the same artifacts.
+- ``breakdown``: the same pieces jitted and timed on their own, with the same artifacts, each
+  round-robin with its method's whole episode (call ``i`` of every piece and of the episode
+  before call ``i + 1`` of any), so that a change in the machine's load falls on the pieces and
+  the whole alike.
   DPT: ``latent_inference_s`` (the schedule's ``num_updates`` calls of ``methods.refit_latent``,
   the episode's own re-fit, warm started, on the first ``num_updates x update_every``
   transitions: the episode's buffer, which is sized to what the schedule can fill),
   ``acting_s`` (``pi(s, w)`` with epsilon-greedy on each of the episode's ``max_steps``
   observations, sequentially) and ``environment_s`` (the real environment stepped through the
-  same actions); ``other_s`` is the episode total minus these (buffer writes and scan
-  bookkeeping; it can be negative within noise).
+  same actions).
   HiP-MDP: one plan (``num_plans = num_updates + 1``: before the first action and after every
   update) is ``trainer.train_episodes`` on the BNN model for the simulated-episode count. Its
   pieces: ``bnn_rollouts`` (the same number of simulated episodes with the same epsilon-greedy
   Q-network acting but no learning: BNN predictions, model rewards and Q forward passes) and
   ``ddqn_updates`` (the plan's minibatch updates alone, ``episodes x ceil(T / train_every) x
   updates_per_block`` of them, on a buffer the plan filled; the trainer computes every block's
-  updates, masked when inactive, so this count is exact). Per-episode figures are one plan
-  times ``num_plans``, plus the same latent inference as DPT.
+  updates, masked when inactive, so this count is exact). The episode's pieces are
+  ``planning_s`` (one plan times ``num_plans``) and the same latent inference as DPT.
+  Pieces timed alone need not add up to the whole they belong to (outside it they lose its
+  fusion and run at other moments), so nothing is derived by subtraction unless it is
+  non-negative: each whole records ``parts_sum_s`` (the sum of its pieces), ``parts_over_total``
+  (that sum over the whole) and ``rest_s`` (the whole minus the sum: scan bookkeeping, buffer
+  writes, and for HiP-MDP acting and the environment), None where the pieces took longer than
+  the whole; the plan likewise (``plan_parts_sum_s``, ``plan_parts_over_total``,
+  ``plan_rest_s``: buffer writes and the masking of inactive updates).
 - ``scaling``: ``jax.jit(jax.vmap(episode))`` of DPT and PCA over 1, 10 and 100 new instances
   (1 and 10 with ``--quick``) drawn with ``env.sample_params`` (seeded), total and per instance.
 
@@ -196,6 +205,47 @@ def timed(fn: Callable, arg_sets: Sequence[tuple]) -> dict[str, Any]:
     return {"compile_s": compile_s, "median_s": statistics.median(runs), "runs_s": runs}
 
 
+def timed_together(entries: dict[str, tuple[Callable, Sequence[tuple]]]) -> dict[str, Any]:
+    """:func:`timed` for several functions whose times are compared, run round-robin.
+
+    Each ``fn`` is compiled for its first argument set; then call ``i`` of every entry runs
+    before call ``i + 1`` of any, so that a change in the machine's load falls on all alike.
+    Every entry needs the same number of argument sets.
+    """
+    counts = {len(sets) for _, sets in entries.values()}
+    if len(counts) != 1:
+        raise ValueError(f"entries need equally many argument sets, got {sorted(counts)}")
+    compiled = {name: compile_fn(fn, *sets[0]) for name, (fn, sets) in entries.items()}
+    runs: dict[str, list[float]] = {name: [] for name in entries}
+    for i in range(counts.pop()):
+        for name, (_, sets) in entries.items():
+            runs[name] += time_runs(compiled[name][0], [sets[i]])
+    return {
+        name: {
+            "compile_s": compiled[name][1],
+            "median_s": statistics.median(runs[name]),
+            "runs_s": runs[name],
+        }
+        for name in entries
+    }
+
+
+def account(total_s: float, parts: dict[str, float], prefix: str = "") -> dict[str, Any]:
+    """Pieces timed alone against the whole they belong to, never a negative remainder.
+
+    ``{prefix}parts_sum_s`` is the pieces' sum, ``{prefix}parts_over_total`` that sum over
+    ``total_s`` and ``{prefix}rest_s`` the whole minus the sum, or None where the pieces took
+    longer alone than inside the whole (no remainder can be derived from them then).
+    """
+    total = sum(parts.values())
+    rest = total_s - total
+    return {
+        f"{prefix}parts_sum_s": total,
+        f"{prefix}parts_over_total": total / total_s if total_s > 0 else None,
+        f"{prefix}rest_s": rest if rest >= 0 else None,
+    }
+
+
 # ---------------------------------------------------------------------------------------------
 # configuration and artifacts
 
@@ -312,17 +362,12 @@ def prepare(name: str, args: argparse.Namespace, log: Callable[[str], None]):
 # the measurements
 
 
-def time_methods(domain, art, cfg, keys, hip_keys) -> dict[str, dict[str, Any]]:
-    """Whole first episodes of DPT, HiP-MDP and PCA on the first test instance."""
-    env, params = domain.env, domain.test_instance(0)
-    fns = {
-        "DPT": methods.make_dpt(env, art, cfg),
-        "PCA": methods.make_pca(env, art, cfg),
-        "HiP-MDP": methods.make_hipmdp(env, art, cfg, domain.model_reward),
-    }
+def method_episodes(domain, art, cfg) -> dict[str, Callable]:
+    """Whole first episodes ``(key, params) -> result`` of DPT, PCA and HiP-MDP."""
     return {
-        name: timed(fn, [(k, params) for k in (hip_keys if name == "HiP-MDP" else keys)])
-        for name, fn in fns.items()
+        "DPT": methods.make_dpt(domain.env, art, cfg),
+        "PCA": methods.make_pca(domain.env, art, cfg),
+        "HiP-MDP": methods.make_hipmdp(domain.env, art, cfg, domain.model_reward),
     }
 
 
@@ -333,9 +378,11 @@ def _seen_masks(valid: jax.Array, update_every: int, blocks: int) -> jax.Array:
     return (t[None, :] < limits[:, None]) & valid[None, :]
 
 
-def breakdown(domain, art, cfg, keys, hip_keys) -> dict[str, Any]:
-    """Time the pieces of DPT's and HiP-MDP's first episode separately (see the module doc)."""
+def measure(domain, art, cfg, keys, hip_keys) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``(whole, breakdown)``: the three methods' first episodes and DPT's and HiP-MDP's pieces,
+    each method's timed round-robin with its whole episode (see the module doc)."""
     env, params = domain.env, domain.test_instance(0)
+    episodes = method_episodes(domain, art, cfg)
     T = env.max_steps
     blocks, _ = schedule_blocks(T, cfg.update_every, cfg.max_updates)
     bnn_state, pol = art.bnn_state, art.distill.policy_state
@@ -383,14 +430,23 @@ def breakdown(domain, art, cfg, keys, hip_keys) -> dict[str, Any]:
 
         return jax.lax.scan(one, (obs, state), (jax.random.split(step_key, T), actions))[1]
 
-    dpt: dict[str, Any] = {"num_updates": blocks, "infer_steps": cfg.infer_steps}
-    pieces = {}
+    dpt_entries = {"DPT": (episodes["DPT"], [(k, params) for k in keys])}
     if blocks > 0:
-        pieces["latent_inference"] = timed(infer_all, infer_sets)
-    pieces["acting"] = timed(act_all, [(k, traj.obs) for k in keys])
-    pieces["environment"] = timed(env_all, [(k, traj.action) for k in keys])
-    for name, r in pieces.items():
-        dpt[f"{name}_s"] = r["median_s"]
+        dpt_entries["latent_inference"] = (infer_all, infer_sets)
+    dpt_entries["acting"] = (act_all, [(k, traj.obs) for k in keys])
+    dpt_entries["environment"] = (env_all, [(k, traj.action) for k in keys])
+    dpt_r = timed_together(dpt_entries)
+    whole = {"DPT": dpt_r.pop("DPT"), "PCA": timed(episodes["PCA"], [(k, params) for k in keys])}
+    dpt: dict[str, Any] = {"num_updates": blocks, "infer_steps": cfg.infer_steps}
+    dpt["total_s"] = whole["DPT"]["median_s"]
+    for name in ("latent_inference", "acting", "environment"):
+        dpt[f"{name}_s"] = dpt_r[name]["median_s"] if name in dpt_r else 0.0
+    dpt.update(
+        account(
+            dpt["total_s"],
+            {n: dpt[f"{n}_s"] for n in ("latent_inference", "acting", "environment")},
+        )
+    )
 
     # HiP-MDP: one plan and its pieces.
     hcfg = cfg.hipmdp_ddqn
@@ -398,11 +454,11 @@ def breakdown(domain, art, cfg, keys, hip_keys) -> dict[str, Any]:
     trainer = ddqn.make_train(hcfg, model)
     reward_norm = jnp.mean(art.experts.reward_norm, axis=0)
     mparams = ModelParams(bnn_state=bnn_state, w=w0)
-    episodes = hcfg.num_episodes
+    episodes_per_plan = hcfg.num_episodes
     q0 = jax.jit(trainer.init)(hip_keys[0], mparams)
 
     def plan(q_state, key, mp):
-        return trainer.train_episodes(q_state, key, mp, reward_norm, episodes)[0]
+        return trainer.train_episodes(q_state, key, mp, reward_norm, episodes_per_plan)[0]
 
     def sim_rollouts(q_params, key, mp):
         pol_fn = lambda k, o: trainer.act(q_params, k, o, jnp.float32(hcfg.eps_min))  # noqa: E731
@@ -410,9 +466,10 @@ def breakdown(domain, art, cfg, keys, hip_keys) -> dict[str, Any]:
         def one(_, k):
             return None, rollout(model, pol_fn, k, mp).reward.sum()
 
-        return jax.lax.scan(one, None, jax.random.split(key, episodes))[1]
+        return jax.lax.scan(one, None, jax.random.split(key, episodes_per_plan))[1]
 
-    num_updates = episodes * -(-model.max_steps // hcfg.train_every) * hcfg.updates_per_block
+    blocks_per_episode = -(-model.max_steps // hcfg.train_every)
+    num_updates = episodes_per_plan * blocks_per_episode * hcfg.updates_per_block
 
     def updates(q_state, key):
         def one(s, k):
@@ -420,15 +477,22 @@ def breakdown(domain, art, cfg, keys, hip_keys) -> dict[str, Any]:
 
         return jax.lax.scan(one, q_state, jax.random.split(key, num_updates))[0]
 
-    plan_r = timed(plan, [(q0, k, mparams) for k in hip_keys])
     filled = jax.jit(plan)(q0, hip_keys[0], mparams)
-    roll_r = timed(sim_rollouts, [(q0.online_params, k, mparams) for k in hip_keys])
-    upd_r = timed(updates, [(filled, k) for k in hip_keys])
+    hip_r = timed_together(
+        {
+            "HiP-MDP": (episodes["HiP-MDP"], [(k, params) for k in hip_keys]),
+            "plan": (plan, [(q0, k, mparams) for k in hip_keys]),
+            "bnn_rollouts": (sim_rollouts, [(q0.online_params, k, mparams) for k in hip_keys]),
+            "ddqn_updates": (updates, [(filled, k) for k in hip_keys]),
+        }
+    )
+    whole["HiP-MDP"] = hip_r.pop("HiP-MDP")
+    plan_r, roll_r, upd_r = hip_r["plan"], hip_r["bnn_rollouts"], hip_r["ddqn_updates"]
     plans = blocks + 1
     hip = {
         "num_updates": blocks,
         "num_plans": plans,
-        "simulated_episodes_per_plan": episodes,
+        "simulated_episodes_per_plan": episodes_per_plan,
         "ddqn_updates_per_plan": num_updates,
         "plan_s_per_plan": plan_r["median_s"],
         "bnn_rollouts_s_per_plan": roll_r["median_s"],
@@ -436,17 +500,26 @@ def breakdown(domain, art, cfg, keys, hip_keys) -> dict[str, Any]:
         "planning_s": plans * plan_r["median_s"],
         "bnn_rollouts_s": plans * roll_r["median_s"],
         "ddqn_updates_s": plans * upd_r["median_s"],
-        "latent_inference_s": dpt.get("latent_inference_s", 0.0),
+        "latent_inference_s": dpt["latent_inference_s"],
+        "total_s": whole["HiP-MDP"]["median_s"],
     }
-    compile_s = {f"DPT.{n}": r["compile_s"] for n, r in pieces.items()}
-    compile_s.update(
-        {
-            "HiP-MDP.plan": plan_r["compile_s"],
-            "HiP-MDP.bnn_rollouts": roll_r["compile_s"],
-            "HiP-MDP.ddqn_updates": upd_r["compile_s"],
-        }
+    hip.update(
+        account(
+            hip["total_s"],
+            {"planning": hip["planning_s"], "latent_inference": hip["latent_inference_s"]},
+        )
     )
-    return {"DPT": dpt, "HiP-MDP": hip, "compile_s": compile_s}
+    hip.update(
+        account(
+            hip["plan_s_per_plan"],
+            {"rollouts": hip["bnn_rollouts_s_per_plan"], "ddqn": hip["ddqn_updates_s_per_plan"]},
+            prefix="plan_",
+        )
+    )
+    compile_s = {m: r["compile_s"] for m, r in whole.items()}
+    compile_s.update({f"DPT.{n}": r["compile_s"] for n, r in dpt_r.items()})
+    compile_s.update({f"HiP-MDP.{n}": r["compile_s"] for n, r in hip_r.items()})
+    return whole, {"DPT": dpt, "HiP-MDP": hip, "compile_s": compile_s}
 
 
 def scaling(domain, art, cfg, sizes: Sequence[int], repeats: int, seed: int) -> dict[str, Any]:
@@ -483,27 +556,16 @@ def run_domain(name: str, args: argparse.Namespace, log: Callable[[str], None]) 
         f"{domain.test_names[0]}: {blocks} updates every {cfg.update_every} steps, "
         f"HiP-MDP {cfg.hipmdp_ddqn.num_episodes} simulated episodes per plan"
     )
-    log("timing whole first episodes (DPT, PCA, HiP-MDP)")
-    whole = time_methods(domain, art, cfg, keys, hip_keys)
+    log("timing whole first episodes (DPT, PCA, HiP-MDP) and their pieces")
+    whole, parts = measure(domain, art, cfg, keys, hip_keys)
     log(", ".join(f"{m} {r['median_s']:.3g} s" for m, r in whole.items()))
-    log("timing the pieces")
-    parts = breakdown(domain, art, cfg, keys, hip_keys)
     log(f"timing DPT and PCA on {args.scaling} instances at once")
     scale = scaling(domain, art, cfg, args.scaling, args.repeats, args.seed)
-    compile_s = {m: r["compile_s"] for m, r in whole.items()}
-    compile_s.update(parts.pop("compile_s"))
+    compile_s = parts.pop("compile_s")
     for m, per in scale.items():
         for n, r in per.items():
             compile_s[f"scaling.{m}.{n}"] = r["compile_s"]
     dpt_s, hip_s = whole["DPT"]["median_s"], whole["HiP-MDP"]["median_s"]
-    parts["DPT"]["total_s"] = dpt_s
-    parts["DPT"]["other_s"] = dpt_s - sum(
-        parts["DPT"].get(f"{p}_s", 0.0) for p in ("latent_inference", "acting", "environment")
-    )
-    parts["HiP-MDP"]["total_s"] = hip_s
-    parts["HiP-MDP"]["other_s"] = (
-        hip_s - parts["HiP-MDP"]["planning_s"] - parts["HiP-MDP"]["latent_inference_s"]
-    )
     return {
         "DPT_s": dpt_s,
         "HiP-MDP_s": hip_s,
@@ -578,6 +640,16 @@ def check_targets(doc: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _sum_text(entry: dict[str, Any], prefix: str, rest_is: str) -> str:
+    """``SUM (P% of the whole), rest R (what)``; no rest where the pieces exceed the whole."""
+    total, share = entry[f"{prefix}parts_sum_s"], entry[f"{prefix}parts_over_total"]
+    text = f"{total:.3g}" + ("" if share is None else f" ({100 * share:.0f}% of the whole)")
+    rest = entry.get(f"{prefix}rest_s")
+    if rest is None:
+        return text + ", more than the whole: no rest derived"
+    return text + f", rest {rest:.3g} ({rest_is})"
+
+
 def format_table(doc: dict[str, Any]) -> str:
     """The printed report: Table 1 beside ours, the breakdown, scaling and compile times."""
     lines = [
@@ -600,18 +672,22 @@ def format_table(doc: dict[str, Any]) -> str:
     for d, r in doc["domains"].items():
         b = r["breakdown"]
         dp, hp = b["DPT"], b["HiP-MDP"]
-        inf = dp.get("latent_inference_s", 0.0)
         lines.append(
-            f"- {d}: DPT {dp['total_s']:.3g} = latent inference {inf:.3g}"
-            f" ({dp['num_updates']} x refit_latent)"
-            f" + acting {dp['acting_s']:.3g} + environment "
-            f"{dp['environment_s']:.3g} + other {dp['other_s']:.3g}"
+            f"- {d}: DPT {dp['total_s']:.3g}; pieces timed alone: latent inference "
+            f"{dp['latent_inference_s']:.3g} ({dp['num_updates']} x refit_latent) + acting "
+            f"{dp['acting_s']:.3g} + environment {dp['environment_s']:.3g} = "
+            + _sum_text(dp, "", "scan and buffer")
         )
         lines.append(
-            f"  HiP-MDP {hp['total_s']:.3g} = {hp['num_plans']} plans x "
-            f"{hp['plan_s_per_plan']:.3g} (BNN rollouts {hp['bnn_rollouts_s_per_plan']:.3g} + "
-            f"{hp['ddqn_updates_per_plan']} DDQN updates {hp['ddqn_updates_s_per_plan']:.3g} + "
-            f"rest) + latent inference {hp['latent_inference_s']:.3g} + other {hp['other_s']:.3g}"
+            f"  HiP-MDP {hp['total_s']:.3g}; pieces timed alone: {hp['num_plans']} plans x "
+            f"{hp['plan_s_per_plan']:.3g} = {hp['planning_s']:.3g} + latent inference "
+            f"{hp['latent_inference_s']:.3g} = " + _sum_text(hp, "", "acting, environment, buffer")
+        )
+        lines.append(
+            f"  one plan {hp['plan_s_per_plan']:.3g}; pieces timed alone: BNN rollouts "
+            f"{hp['bnn_rollouts_s_per_plan']:.3g} + {hp['ddqn_updates_per_plan']} DDQN updates "
+            f"{hp['ddqn_updates_s_per_plan']:.3g} = "
+            + _sum_text(hp, "plan_", "buffer writes, masking")
         )
     lines += ["", "Adapting to n new instances at once (vmapped): total s (per instance s)", ""]
     sizes = sorted({int(n) for r in doc["domains"].values() for n in r["scaling"]["DPT"]})

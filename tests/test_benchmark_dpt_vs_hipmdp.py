@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 
 import jax
 import numpy as np
@@ -45,6 +46,41 @@ def _tiny(quick: bool) -> TransferConfig:
     )
 
 
+def _assert_consistent(b: dict) -> None:
+    """The breakdown's sums are the sums of its pieces, its rests whole minus sum and never < 0."""
+    dpt, hip = b["DPT"], b["HiP-MDP"]
+    checks = [
+        (dpt, "", dpt["total_s"], ["latent_inference_s", "acting_s", "environment_s"]),
+        (hip, "", hip["total_s"], ["planning_s", "latent_inference_s"]),
+        (
+            hip,
+            "plan_",
+            hip["plan_s_per_plan"],
+            ["bnn_rollouts_s_per_plan", "ddqn_updates_s_per_plan"],
+        ),
+    ]
+    for entry, prefix, total, parts in checks:
+        summed = sum(entry[k] for k in parts)
+        np.testing.assert_allclose(entry[f"{prefix}parts_sum_s"], summed, rtol=1e-12)
+        np.testing.assert_allclose(entry[f"{prefix}parts_over_total"], summed / total, rtol=1e-12)
+        rest = entry[f"{prefix}rest_s"]
+        if summed <= total:
+            np.testing.assert_allclose(rest, total - summed, rtol=1e-12, atol=1e-15)
+        else:
+            assert rest is None
+    for entry in (dpt, hip):
+        assert "other_s" not in entry  # the old derived remainder, negative within noise
+        for k, v in entry.items():
+            assert v is None or v >= 0, k
+
+
+def _assert_no_negative_printed(printed: str) -> None:
+    """No number in the breakdown's lines is negative."""
+    lines = printed.split("Where the time goes")[1].split("Adapting to n")[0]
+    assert "pieces timed alone" in lines
+    assert not re.search(r"(?<![\w.])-\d", lines), lines
+
+
 class _NoTraining(StageCache):
     def run(self, name, config, compute, template):
         def refuse():
@@ -78,15 +114,11 @@ def test_quick_navigation_json_schema(tmp_path, monkeypatch, capsys):
     assert b["HiP-MDP"]["ddqn_updates_per_plan"] == 50
     for k in ("latent_inference_s", "acting_s"):
         assert b["DPT"][k] > 0, k
-    np.testing.assert_allclose(
-        b["DPT"]["other_s"],
-        b["DPT"]["total_s"]
-        - b["DPT"]["latent_inference_s"]
-        - b["DPT"]["acting_s"]
-        - b["DPT"]["environment_s"],
-        rtol=1e-6,
-    )
     np.testing.assert_allclose(b["HiP-MDP"]["planning_s"], 4 * b["HiP-MDP"]["plan_s_per_plan"])
+    _assert_consistent(b)
+    assert b["DPT"]["total_s"] == d["DPT_s"] and b["HiP-MDP"]["total_s"] == d["HiP-MDP_s"]
+    # Round-robin: every piece ran as often as its whole.
+    assert len(d["runs_s"]["DPT"]) == 1 and len(d["runs_s"]["HiP-MDP"]) == 1
     for m in ("DPT", "PCA"):
         assert set(d["scaling"][m]) == {"1", "2"}
         s2 = d["scaling"][m]["2"]
@@ -98,6 +130,7 @@ def test_quick_navigation_json_schema(tmp_path, monkeypatch, capsys):
     assert d["schedule"]["hipmdp_simulated_episodes"] == 1
     printed = capsys.readouterr().out
     assert "paper DPT" in printed and "| navigation |" in printed
+    _assert_no_negative_printed(printed)
 
     # The artifacts are where `python -m experiments.navigation --quick --out ROOT/navigation`
     # (seed 0: key(0) split in 3, the first for the batch phase) would look for them.
@@ -132,33 +165,43 @@ def test_seen_masks_match_the_episode_buffer():
     np.testing.assert_array_equal(masks, want)
 
 
-def _entry(dpt_s: float, hip_s: float, worst_compile: float, hundred_s: float) -> dict:
+def _entry(
+    dpt_s: float,
+    hip_s: float,
+    worst_compile: float,
+    hundred_s: float,
+    plan_s: float | None = None,
+    rollouts_s: float = 0.1,
+    updates_s: float = 0.2,
+) -> dict:
+    plan_s = hip_s / 11 if plan_s is None else plan_s
+    dpt = {
+        "total_s": dpt_s,
+        "num_updates": 10,
+        "latent_inference_s": 0.5 * dpt_s,
+        "acting_s": 0.1,
+        "environment_s": 0.1,
+    }
+    dpt.update(bench.account(dpt_s, {"a": 0.5 * dpt_s, "b": 0.1, "c": 0.1}))
+    hip = {
+        "total_s": hip_s,
+        "num_plans": 11,
+        "plan_s_per_plan": plan_s,
+        "planning_s": 11 * plan_s,
+        "bnn_rollouts_s_per_plan": rollouts_s,
+        "ddqn_updates_per_plan": 5,
+        "ddqn_updates_s_per_plan": updates_s,
+        "latent_inference_s": 0.5 * dpt_s,
+    }
+    hip.update(bench.account(hip_s, {"p": 11 * plan_s, "l": 0.5 * dpt_s}))
+    hip.update(bench.account(plan_s, {"r": rollouts_s, "u": updates_s}, prefix="plan_"))
     return {
         "DPT_s": dpt_s,
         "HiP-MDP_s": hip_s,
         "PCA_s": 0.01,
         "HiP-MDP_over_DPT": hip_s / dpt_s,
         "compile_s": {"DPT": 1.0, "HiP-MDP": worst_compile},
-        "breakdown": {
-            "DPT": {
-                "total_s": dpt_s,
-                "num_updates": 10,
-                "latent_inference_s": 0.5 * dpt_s,
-                "acting_s": 0.1,
-                "environment_s": 0.1,
-                "other_s": 0.0,
-            },
-            "HiP-MDP": {
-                "total_s": hip_s,
-                "num_plans": 11,
-                "plan_s_per_plan": hip_s / 11,
-                "bnn_rollouts_s_per_plan": 0.1,
-                "ddqn_updates_per_plan": 5,
-                "ddqn_updates_s_per_plan": 0.2,
-                "latent_inference_s": 0.5 * dpt_s,
-                "other_s": 0.0,
-            },
-        },
+        "breakdown": {"DPT": dpt, "HiP-MDP": hip},
         "scaling": {
             m: {"100": {"total_s": hundred_s, "per_instance_s": hundred_s / 100}}
             for m in ("DPT", "PCA")
@@ -168,8 +211,43 @@ def _entry(dpt_s: float, hip_s: float, worst_compile: float, hundred_s: float) -
     }
 
 
+def test_account_never_reports_a_negative_rest():
+    assert bench.account(2.0, {"a": 0.5, "b": 1.0}) == {
+        "parts_sum_s": 1.5,
+        "parts_over_total": 0.75,
+        "rest_s": 0.5,
+    }
+    # The issue's HiP-MDP plan: 3.11 + 0.803 timed alone against a 3.18 plan.
+    acc = bench.account(3.18, {"rollouts": 3.11, "updates": 0.803}, prefix="plan_")
+    assert acc["plan_rest_s"] is None
+    np.testing.assert_allclose(acc["plan_parts_sum_s"], 3.913)
+    np.testing.assert_allclose(acc["plan_parts_over_total"], 3.913 / 3.18)
+
+
+def test_timed_together_is_round_robin(monkeypatch):
+    calls = []
+    monkeypatch.setattr(bench, "compile_fn", lambda fn, *example: (fn, 0.25))
+
+    def fn(name):
+        return lambda i: calls.append((name, i))
+
+    out = bench.timed_together({"whole": (fn("whole"), [(0,), (1,), (2,)]),
+                                "piece": (fn("piece"), [(0,), (1,), (2,)])})  # fmt: skip
+    assert calls == [("whole", 0), ("piece", 0), ("whole", 1), ("piece", 1), ("whole", 2),
+                     ("piece", 2)]  # fmt: skip
+    assert set(out) == {"whole", "piece"}
+    assert out["piece"]["compile_s"] == 0.25 and len(out["piece"]["runs_s"]) == 3
+    assert out["piece"]["median_s"] == sorted(out["piece"]["runs_s"])[1]
+    with pytest.raises(ValueError, match="equally many"):
+        bench.timed_together({"a": (fn("a"), [(0,)]), "b": (fn("b"), [(0,), (1,)])})
+
+
 def test_report_and_targets_from_given_numbers(tmp_path, monkeypatch, capsys):
-    entries = {"hiv": _entry(1.5, 15.0, 12.0, 11.0), "navigation": _entry(2.0, 10.0, 31.0, 3.0)}
+    entries = {
+        "hiv": _entry(1.5, 15.0, 12.0, 11.0),
+        # The issue's numbers: pieces timed alone exceeding their wholes.
+        "navigation": _entry(5.0, 34.5, 31.0, 3.0, plan_s=3.18, rollouts_s=3.11, updates_s=0.803),
+    }
     monkeypatch.setattr(bench, "run_domain", lambda name, args, log: entries[name])
     out = tmp_path / "b.json"
     assert bench.main(["--domains", "hiv,navigation", "--out", str(out)]) == 0
@@ -179,7 +257,7 @@ def test_report_and_targets_from_given_numbers(tmp_path, monkeypatch, capsys):
     assert doc["targets"] == {
         "hiv.HiP-MDP_over_DPT>=8": True,
         "hiv.max_compile_s<=30": True,
-        "navigation.HiP-MDP_over_DPT>=8": False,  # 5x
+        "navigation.HiP-MDP_over_DPT>=8": False,  # 6.9x
         "navigation.max_compile_s<=30": False,  # 31 s
         "hiv.DPT_s<=2": True,
         "hiv.DPT_100_instances_s<=10": False,  # 11 s
@@ -187,3 +265,19 @@ def test_report_and_targets_from_given_numbers(tmp_path, monkeypatch, capsys):
     printed = capsys.readouterr().out
     assert "| hiv | 1.5 | 15 | 0.01 | 10.0x | 500 |" in printed
     assert "- navigation: HiP-MDP 31.0, DPT 1.0" in printed
+    _assert_no_negative_printed(printed)
+    for e in entries.values():
+        _assert_consistent(e["breakdown"])
+    assert (
+        "- hiv: DPT 1.5; pieces timed alone: latent inference 0.75 (10 x refit_latent) + "
+        "acting 0.1 + environment 0.1 = 0.95 (63% of the whole), rest 0.55 (scan and buffer)"
+        in printed
+    )
+    assert (
+        "  HiP-MDP 34.5; pieces timed alone: 11 plans x 3.18 = 35 + latent inference 2.5 = "
+        "37.5 (109% of the whole), more than the whole: no rest derived" in printed
+    )
+    assert (
+        "  one plan 3.18; pieces timed alone: BNN rollouts 3.11 + 5 DDQN updates 0.803 = "
+        "3.91 (123% of the whole), more than the whole: no rest derived" in printed
+    )
