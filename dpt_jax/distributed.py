@@ -10,6 +10,16 @@ from every result::
     mesh = make_mesh()
     xs, n = pad_and_shard((keys, params), mesh)
     out = to_host(jax.jit(jax.vmap(f))(*xs), n)      # numpy, padding dropped, on every process
+    out = to_host(map_sharded(f, mesh)(*xs), n)      # or: bitwise as jax.jit(f) item by item
+
+``jax.vmap`` runs a batched program, and XLA compiles a reduction over a batched array with
+another association of its float additions than over one item (jaxlib 0.10 on CPU: summing a
+(50, 64) minibatch over its rows, as a bias gradient does, gives other last bits in 50 of the 64
+sums once a batch axis of 2 or more is added), and the per-device batch size, which sharding
+sets, can move them again. Long chains of updates (HiP-MDP's DDQN planning) amplify such last
+bits into other actions. :func:`map_sharded` instead loops each device over its own items with
+the one-item computation, so its results are those of ``jax.jit(f)`` called item by item, bit
+for bit (``tests/test_distributed.py``), with any number of devices.
 
 Multi-host: :func:`initialize` calls :func:`jax.distributed.initialize` when coordinator settings
 are given (arguments, ``JAX_COORDINATOR_ADDRESS`` / ``JAX_NUM_PROCESSES`` / ``JAX_PROCESS_ID``, or a
@@ -22,6 +32,7 @@ devices.
 from __future__ import annotations
 
 import argparse
+import inspect
 import math
 import os
 from collections.abc import Callable, Mapping
@@ -226,6 +237,36 @@ def to_host(tree: PyTree, n: int | None = None) -> PyTree:
         return x if n is None else x[:n]
 
     return jax.tree_util.tree_map(fetch, tree)
+
+
+def _shard_map() -> tuple[Callable, dict[str, bool]]:
+    """``shard_map`` and the keyword that turns off its replication check (new and old JAX)."""
+    try:
+        from jax import shard_map as smap
+    except ImportError:  # older jax
+        from jax.experimental.shard_map import shard_map as smap
+    names = inspect.signature(smap).parameters
+    return smap, ({"check_vma": False} if "check_vma" in names else {"check_rep": False})
+
+
+def map_sharded(fn: Callable[..., PyTree], mesh: Mesh) -> Callable[..., PyTree]:
+    """Jitted ``fn`` over the leading axis of its arguments, each device looping over its shard.
+
+    The arguments' leading axis is split over ``mesh`` (a multiple of its device count, e.g.
+    from :func:`pad_and_shard`); every device runs ``jax.lax.map`` of the one-item ``fn`` over
+    its items, so no batched code is compiled and the results are those of ``jax.jit(fn)(*item)``
+    item by item, bit for bit, whatever the device count (tested for the test-phase methods on
+    two CPU devices). ``jax.jit(jax.vmap(fn))`` on
+    the same inputs agrees only up to float reassociation (see the module doc); it is faster
+    where one device holds many items and batching pays (accelerators).
+    """
+    smap, no_check = _shard_map()
+    spec = PartitionSpec(AXIS)
+
+    def local(*args: PyTree) -> PyTree:
+        return jax.lax.map(lambda item: fn(*item), args)
+
+    return jax.jit(smap(local, mesh=mesh, in_specs=spec, out_specs=spec, **no_check))
 
 
 def _is_key(x: Any) -> bool:

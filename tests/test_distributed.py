@@ -176,9 +176,124 @@ def test_sharded_equals_unsharded_on_two_cpu_devices(tmp_path):
     for name in names:
         ref, got = data[name + "|ref"], data[name + "|got"]
         assert ref.shape == got.shape, name
-        np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-6, err_msg=name)
+        if name.startswith("experts") and "q_params" not in name:
+            # The experts' transitions, returns and statistics: bitwise (same actions); only
+            # their vmapped Q-network updates round otherwise with another per-device batch.
+            np.testing.assert_array_equal(got, ref, err_msg=name)
+        else:
+            np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-6, err_msg=name)
     # the padded rollout really moved: per-instance returns differ across instances
     assert np.unique(data["rollout_obs|ref"][:, -1, 0]).size == 5
+
+
+_TEST_PHASE_TWO_DEVICES = """
+import sys
+from types import SimpleNamespace
+import jax, jax.numpy as jnp, numpy as np
+from dpt_jax import distributed as dist
+from dpt_jax.envs.core import batch_rollout
+from dpt_jax.learn import bnn, ddqn, policy
+from dpt_jax.learn.bnn import BNNConfig
+from dpt_jax.learn.ddqn import DDQNConfig
+from dpt_jax.learn.policy import PolicyConfig
+from dpt_jax.transfer import methods
+from dpt_jax.transfer.config import TransferConfig
+from dpt_jax.transfer.families import navigation_domain
+from dpt_jax.transfer.model_env import ModelEnv, ModelParams
+
+assert jax.device_count() == 2
+mesh = dist.make_mesh()
+domain = navigation_domain()
+env = domain.env
+cfg = TransferConfig(
+    bnn=BNNConfig(hidden=(8,), latent_dim=2, num_samples=2),
+    policy=PolicyConfig(hidden=(8,)),
+    update_every=5, max_updates=3, test_epsilon=0.1, infer_steps=2,
+    hipmdp_ddqn=DDQNConfig(hidden=(16,), num_episodes=1, buffer_capacity=300),
+    hipmdp_model_samples=2,
+)
+# Untrained artifacts (numerics, not quality): a BNN and pi initialized on random transitions.
+policy_fn = lambda k, obs: jax.random.randint(k, (), 0, env.num_actions)
+traj = batch_rollout(env, policy_fn, jax.random.split(jax.random.key(0), 2), domain.train_params)
+bnn_state = bnn.init(jax.random.key(1), cfg.bnn, bnn.TransitionData.from_trajectory(traj),
+                     env.num_actions, 2)
+inputs = jnp.concatenate([traj.obs.reshape(-1, 2), jnp.zeros((200, 2)) + bnn_state.latents[0]], 1)
+pol = policy.stack([policy.init(jax.random.key(2), cfg.policy, inputs, env.num_actions,
+                                latent_dim=2)])
+art = SimpleNamespace(bnn_state=bnn_state, distill=SimpleNamespace(policy_state=pol),
+                      experts=SimpleNamespace(reward_norm=jnp.asarray([[0.0, 1.0]] * 2)))
+out = {}
+leaves = lambda t: jax.tree_util.tree_leaves_with_path(jax.device_get(t))
+
+# Test phase: 3 episodes (padded to 4), item by item and map_sharded.
+n = 3
+keys = jax.random.split(jax.random.key(1), n)
+params = jax.tree_util.tree_map(lambda x: jnp.concatenate([x, x[:1]]), domain.test_params)
+placed, size = dist.pad_and_shard((keys, params), mesh)
+assert size == n and placed[0].shape == (4,)
+fns = {
+    "DPT": methods.make_dpt(domain.env, art, cfg),
+    "HiP-MDP": methods.make_hipmdp(domain.env, art, cfg, domain.model_reward),
+}
+
+# A HiP-MDP plan on the model at 3 latents, whose DDQN weights show every last bit (64 units:
+# wide enough that XLA sums a batched minibatch in another order).
+model = ModelEnv(domain.env, cfg.bnn, domain.model_reward, num_samples=2)
+trainer = ddqn.make_train(DDQNConfig(hidden=(64,), num_episodes=1, buffer_capacity=300), model)
+norm = jnp.mean(art.experts.reward_norm, axis=0)
+
+
+def plan(k, w):
+    mp = ModelParams(bnn_state=art.bnn_state, w=w)
+    return trainer.train_episodes(trainer.init(k, mp), k, mp, norm, 2)[0].online_params
+
+
+w = bnn.latent_mean(art.bnn_state) + jax.random.normal(jax.random.key(2), (n, cfg.bnn.latent_dim))
+fns["plan"] = plan
+args = {m: (keys, params) for m in ("DPT", "HiP-MDP")}
+args["plan"] = (keys, w)
+for name, fn in fns.items():
+    one = jax.jit(fn)
+    ref = [jax.device_get(one(*[jax.tree_util.tree_map(lambda x: x[i], a) for a in args[name]]))
+           for i in range(n)]
+    ref = jax.tree_util.tree_map(lambda *xs: np.stack(xs), *ref)
+    xs, _ = dist.pad_and_shard(args[name], mesh)
+    got = dist.to_host(dist.map_sharded(fn, mesh)(*xs), n)
+    for (path, x), (_, y) in zip(leaves(ref), leaves(got), strict=True):
+        out[name + jax.tree_util.keystr(path)] = (np.asarray(x), np.asarray(y))
+    if name == "plan":
+        vm = dist.to_host(jax.jit(jax.vmap(fn))(*xs), n)
+        for (path, x), (_, y) in zip(leaves(ref), leaves(vm), strict=True):
+            out["vmapped_plan" + jax.tree_util.keystr(path)] = (np.asarray(x), np.asarray(y))
+np.savez(sys.argv[0] + ".npz", **{k + "|ref": v[0] for k, v in out.items()},
+         **{k + "|got": v[1] for k, v in out.items()})
+"""
+
+
+def test_map_sharded_is_bitwise_the_unsharded_run_and_vmap_only_close(tmp_path):
+    """What holds on two CPU devices, for the README's sharding sentence.
+
+    :func:`map_sharded`: DPT and HiP-MDP episodes (3, padded to 4) and the DDQN weights after
+    a HiP-MDP plan are bitwise those of ``jax.jit(fn)`` item by item. ``jax.jit(jax.vmap(plan))``
+    on the same sharded inputs gives those weights only up to float reassociation (the ulps that
+    HiP-MDP's DDQN planning amplifies into other actions).
+    """
+    _run(_TEST_PHASE_TWO_DEVICES, tmp_path, timeout=240)
+    data = np.load(tmp_path / "worker.py.npz")
+    names = sorted({k.split("|")[0] for k in data.files})
+    groups = {g: [n for n in names if n.startswith(g)] for g in ("DPT", "HiP-MDP", "plan")}
+    assert all(groups.values()), groups
+    for name in [n for g in groups.values() for n in g]:
+        np.testing.assert_array_equal(data[name + "|got"], data[name + "|ref"], err_msg=name)
+    assert np.unique(data["HiP-MDP.action|ref"], axis=0).shape[0] > 1  # episodes differ
+    vm = [n for n in names if n.startswith("vmapped_plan")]
+    assert vm
+    for name in vm:
+        np.testing.assert_allclose(
+            data[name + "|got"], data[name + "|ref"], rtol=1e-4, atol=1e-6, err_msg=name
+        )
+    # Not vacuous: vmap's batched code really rounds otherwise (see the module doc).
+    assert any(not np.array_equal(data[n + "|got"], data[n + "|ref"]) for n in vm)
 
 
 def test_two_local_processes_agree_with_unsharded(tmp_path):
