@@ -60,6 +60,8 @@ class ExperimentSpec:
     """Test instances of the panel drawn from the prior beside the default ones (0: none)."""
     quick_panel_size: int = 0
     """The panel's size with ``--quick``."""
+    panel_runs: int = 2
+    """Test-phase runs per panel instance (a panel's spread is mostly across instances)."""
     panel_seed: int | None = None
     """The panel's fixed test seed (reported only: never used to choose settings)."""
     fixed_instances: bool = False
@@ -135,6 +137,12 @@ def build_parser(spec: ExperimentSpec) -> argparse.ArgumentParser:
         "validation set apart from the reported one",
     )
     p.add_argument(
+        "--panel-runs",
+        type=int,
+        default=None,
+        help=f"test-phase runs per panel instance (default {spec.panel_runs}, at most --runs)",
+    )
+    p.add_argument(
         "--hipmdp-episodes",
         type=int,
         default=None,
@@ -172,6 +180,8 @@ def parse_args(spec: ExperimentSpec, argv: list[str] | None) -> tuple[argparse.N
         raise CLIError(f"--seed must be >= 0, got {args.seed}")
     if args.hipmdp_episodes is not None and args.hipmdp_episodes < 1:
         raise CLIError(f"--hipmdp-episodes must be >= 1, got {args.hipmdp_episodes}")
+    if args.panel_runs is not None and args.panel_runs < 1:
+        raise CLIError(f"--panel-runs must be >= 1, got {args.panel_runs}")
     if args.panel is not None and args.panel < 0:
         raise CLIError(f"--panel must be >= 0, got {args.panel}")
     if args.test_seed is not None:
@@ -274,9 +284,12 @@ def _run_one(
     cache = StageCache(out / "artifacts", on_event=log)
     if jax.process_count() > 1:
         cache = distributed.PrimaryWritesCache(cache)
+    panel_runs = args.panel_runs
+    if panel_runs is None:
+        panel_runs = min(spec.panel_runs, config.num_runs)
     doc = pipeline.run(
-        domain, config, seed=seed, cache=cache, panel=panel, progress=progress, mesh=mesh,
-        log=log, fixed_instances=spec.fixed_instances,
+        domain, config, seed=seed, cache=cache, panel=panel, panel_runs=panel_runs,
+        progress=progress, mesh=mesh, log=log, fixed_instances=spec.fixed_instances,
     )
     doc = {
         "domain": spec.name,

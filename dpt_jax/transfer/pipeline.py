@@ -53,6 +53,7 @@ def run(
     seed: int = 0,
     cache: StageCache | None = None,
     panel: Domain | None = None,
+    panel_runs: int | None = None,
     progress: Progress = _null_progress,
     mesh: Mesh | None = None,
     log: Callable[[str], Any] = lambda msg: None,
@@ -60,6 +61,7 @@ def run(
 ) -> dict[str, Any]:
     """The whole of Algorithm 1 on ``domain`` (and ``panel``); returns the results document.
 
+    ``panel_runs``: test-phase runs per panel instance (default ``config.num_runs``).
     ``cache``: where the stages are checkpointed and resumed from (``StageCache(dir)``); None
     trains every stage and keeps nothing. ``fixed_instances``: the test instances are a fixed set
     (navigation's two classes), so the intervals resample runs only, not instances.
@@ -95,8 +97,10 @@ def run(
     }
     if panel is not None:
         log(f"panel: {panel.num_test} more test instances, every episode of a method in one call")
+        runs = config.num_runs if panel_runs is None else panel_runs
         doc["panel"] = _evaluate_set(
-            panel, art, config, cache, jax.random.fold_in(oracle_key, PANEL_STREAM),
+            panel, art, config.replace(num_runs=runs), cache,
+            jax.random.fold_in(oracle_key, PANEL_STREAM),
             jax.random.fold_in(test_key, PANEL_STREAM), seed, timed=False, progress=progress,
             mesh=mesh, log=log, resample_instances=True,
         )
@@ -185,8 +189,12 @@ def test_phase(
     """Every method's first episode on every test instance, ``keys`` ``(num_test, runs)``.
 
     ``timed``: each episode is its own call, timed after one compilation (Table 1's time column);
-    otherwise (or with ``mesh``) all episodes of a method run in one vmapped call and each gets the
-    call's time divided by the episode count.
+    with ``mesh`` too, all episodes run in one call sharded over it, each device looping over its
+    share one episode at a time (:func:`dpt_jax.distributed.map_sharded`), so the returns are bit
+    for bit the unsharded ones. Otherwise (a panel) all episodes of a method run in one vmapped
+    call, sharded over ``mesh`` when given; batched code sums in another order than one episode's,
+    so HiP-MDP's DDQN planning can turn the last bits into other actions (docs/architecture.md).
+    Episodes of the batched paths get the call's time divided by the episode count.
     """
     env = domain.env
     fns = {
@@ -202,7 +210,9 @@ def test_phase(
         if timed and mesh is None:
             timed_out = _time_episodes(fn, keys, domain, bar)
         else:
-            timed_out = _batched_episodes(jax.vmap(fn), keys, domain.test_params, mesh)
+            timed_out = _batched_episodes(
+                fn, keys, domain.test_params, mesh, one_at_a_time=timed
+            )
             bar.update(n * runs)
         results[name] = _method_entry(*timed_out)
     results["oracle"] = oracle_entry(domain, config, oracle, keys, mesh)
@@ -237,10 +247,13 @@ def _time_episodes(fn: methods.EpisodeFn, keys: jax.Array, domain: Domain, bar: 
     return compile_s, returns, seconds, rewards, faults, paths
 
 
-def _batched_episodes(vfn: Callable, keys: jax.Array, test_params: PyTree, mesh: Mesh | None,
-                      *extra: PyTree):
-    """All (instance, run) episodes of ``vfn`` (vmapped over a flat episode axis) in one call,
-    sharded over ``mesh`` when given; ``extra`` per-instance inputs are repeated like params."""
+def _batched_episodes(
+    fn: Callable, keys: jax.Array, test_params: PyTree, mesh: Mesh | None, *extra: PyTree,
+    one_at_a_time: bool = False,
+):
+    """All (instance, run) episodes of ``fn(key, params, *extra)`` in one call: vmapped, or with
+    ``one_at_a_time`` (needs ``mesh``) each device mapping over its share; sharded over ``mesh``
+    when given. ``extra`` per-instance inputs are repeated over runs like the params."""
     n, runs = keys.shape
     rep = lambda tree: jax.tree_util.tree_map(  # noqa: E731
         lambda x: np.repeat(np.asarray(x), runs, axis=0), tree
@@ -249,8 +262,9 @@ def _batched_episodes(vfn: Callable, keys: jax.Array, test_params: PyTree, mesh:
     total = n * runs
     if mesh is not None:
         args, total = distributed.pad_and_shard(args, mesh)
+    run = distributed.map_sharded(fn, mesh) if one_at_a_time else jax.jit(jax.vmap(fn))
     t0 = time.perf_counter()
-    compiled = jax.jit(vfn).lower(*args).compile()
+    compiled = run.lower(*args).compile()
     compile_s = time.perf_counter() - t0
     t = time.perf_counter()
     res = jax.block_until_ready(compiled(*args))
@@ -259,13 +273,15 @@ def _batched_episodes(vfn: Callable, keys: jax.Array, test_params: PyTree, mesh:
     T = res.reward.shape[-1]
     seconds = np.full((n, runs), elapsed / (n * runs))
     valid = np.asarray(res.valid).reshape(n, runs, T)
-    rewards = np.where(valid, np.asarray(res.reward).reshape(n, runs, T), 0.0)
+    step = np.where(valid, np.asarray(res.reward).reshape(n, runs, T), 0.0)  # as _time_episodes:
+    returns = step.sum(axis=-1)  # summed in float32, curves accumulated in float64
+    rewards = step.astype(np.float64)
     faults = np.asarray(res.fault).reshape(n, runs, T).any(axis=-1)
     first = jax.tree_util.tree_map(
         lambda x: np.asarray(x).reshape((n, runs) + x.shape[1:])[:, 0], res
     )
     paths = [_path(jax.tree_util.tree_map(lambda x, i=i: x[i], first)) for i in range(n)]
-    return compile_s, rewards.sum(axis=-1), seconds, rewards, faults, paths
+    return compile_s, returns, seconds, rewards, faults, paths
 
 
 def _path(res) -> list[list[float]] | None:
@@ -305,7 +321,7 @@ def oracle_entry(
         return methods.make_greedy(env, cfg, q_params)(key, params)
 
     c, returns, _, rewards, faults, paths = _batched_episodes(
-        jax.vmap(episode), keys, domain.test_params, mesh, oracle.q_params
+        episode, keys, domain.test_params, mesh, oracle.q_params
     )
     n, runs = keys.shape
     seconds = np.full((n, runs), float(oracle.train_seconds) / n)
