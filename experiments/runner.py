@@ -60,8 +60,9 @@ class ExperimentSpec:
     """Test instances of the panel drawn from the prior beside the default ones (0: none)."""
     quick_panel_size: int = 0
     """The panel's size with ``--quick``."""
-    panel_runs: int = 2
-    """Test-phase runs per panel instance (a panel's spread is mostly across instances)."""
+    panel_runs: int = 1
+    """Test-phase runs per panel instance: a panel's spread is across instances, and HiP-MDP's
+    episodes cost seconds each (HIV: 6 s; 20 patients x 5 runs took 13 minutes here)."""
     panel_seed: int | None = None
     """The panel's fixed test seed (reported only: never used to choose settings)."""
     fixed_instances: bool = False
