@@ -236,7 +236,9 @@ def _panel_domain(spec: ExperimentSpec, args: argparse.Namespace, quick: bool) -
         return None
     if spec.panel_seed is None:
         raise CLIError(f"--panel: the {spec.name} domain has no prior to draw a panel from")
-    return spec.build_domain(size, None, test_seed=spec.panel_seed)
+    panel = spec.build_domain(size, None, test_seed=spec.panel_seed)
+    # its own names: the default instances' "new_patient_0" is another patient
+    return dataclasses.replace(panel, test_names=tuple(f"panel_{i}" for i in range(size)))
 
 
 def run_experiment(spec: ExperimentSpec, argv: list[str] | None = None) -> dict[str, Any]:
