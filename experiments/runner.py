@@ -64,6 +64,12 @@ class ExperimentSpec:
     """The panel's fixed test seed (reported only: never used to choose settings)."""
     fixed_instances: bool = False
     """The default test instances are a fixed set (intervals resample runs, not instances)."""
+    prog: str | None = None
+    """The CLI's name in --help and usage (default ``python -m experiments.<name>``)."""
+    description: str | None = None
+    """The CLI's --help description (default: DPT vs HiP-MDP vs PCA on ``name``)."""
+    add_arguments: Callable[[argparse.ArgumentParser], None] | None = None
+    """Adds the module's own flags (parsed and ignored here; the module reads them itself)."""
 
 
 class CLIError(Exception):
@@ -78,9 +84,12 @@ class _Parser(argparse.ArgumentParser):
 def build_parser(spec: ExperimentSpec) -> argparse.ArgumentParser:
     """The command-line interface of ``python -m experiments.<domain>``."""
     p = _Parser(
-        prog=f"python -m experiments.{spec.name}",
-        description=f"DPT vs HiP-MDP vs PCA on the {spec.name} HiP-MDP (Table 1 and Figure 2).",
+        prog=spec.prog or f"python -m experiments.{spec.name}",
+        description=spec.description
+        or f"DPT vs HiP-MDP vs PCA on the {spec.name} HiP-MDP (Table 1 and Figure 2).",
     )
+    if spec.add_arguments is not None:
+        spec.add_arguments(p)
     p.add_argument(
         "--out",
         type=Path,

@@ -6,6 +6,9 @@
 - Acrobot: the first 8 presets for training; presets 8 and 9 held out for testing.
 - Navigation: the two classes theta = 0 and 1 for training and for testing.
 
+:func:`make_domain` builds a :class:`Domain` of any other family (one of your own, or a gymnax one
+from :func:`dpt_jax.envs.gymnax_family`) in one call; see docs/new_family.md.
+
 Instances are fixed by the constants below, not by the learning seed, so different ``--seed``
 values compare learning randomness on the same patients. ``num_test`` draws that many new test
 instances from the prior instead (with the domain's fixed seed, or ``test_seed``); ``instances``
@@ -19,6 +22,7 @@ not observable: a predicted displacement shorter than ``NAV_STUCK`` counts as an
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import jax
@@ -26,8 +30,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from dpt_jax.envs import acrobot, hiv, navigation
-from dpt_jax.envs.core import stack_trees
+from dpt_jax.envs.core import Environment, stack_trees
 from dpt_jax.transfer.domain import Domain
+from dpt_jax.transfer.model_env import ModelReward
+from dpt_jax.validation import check_int
 
 HIV_SAMPLE_SEED = 20180
 """Seed of the 4 extra HIV training patients."""
@@ -41,6 +47,10 @@ HIV_PANEL_SEED = 20190
 """Seed of the reported HIV panel (no setting is chosen on it; validation uses other seeds)."""
 ACROBOT_PANEL_SEED = 20191
 """Seed of the reported Acrobot panel."""
+FAMILY_TEST_SEED = 20186
+"""Seed of :func:`make_domain`'s test draws when ``test_params`` is a count (other families)."""
+FAMILY_PANEL_SEED = 20192
+"""Seed of the reported panel of other families (``python -m experiments.gymnax``)."""
 VALIDATION_TEST_SEED = 777
 """The test seed settings are chosen on (``--num-test 20 --test-seed 777``): validation only."""
 NAV_STUCK = 0.05
@@ -52,12 +62,15 @@ def _seed(test_seed: int | None, default: int) -> int:
     return default if test_seed is None else int(test_seed)
 
 
-def parse_instances(doc: Any, kind: str) -> list[dict[str, Any]]:
+def parse_instances(
+    doc: Any, kind: str, perturb: Callable[[dict[str, float]], Any] | None = None
+) -> list[dict[str, Any]]:
     """Validate a ``--test-instances`` document: a non-empty JSON list of instances.
 
-    HIV and Acrobot entries are ``{"name": str, "perturbation": {field: delta}}``; navigation
-    entries are ``{"name": str, "theta": 0 | 1}``. Raises ``ValueError`` naming the bad entry and
-    field; builds each instance's parameters, so every check the parameter classes make applies.
+    HIV and Acrobot entries (and any family's, given its ``perturb(deltas) -> params``) are
+    ``{"name": str, "perturbation": {field: delta}}``; navigation entries are ``{"name": str,
+    "theta": 0 | 1}``. Raises ``ValueError`` naming the bad entry and field; builds each instance's
+    parameters, so every check the parameter classes make applies.
     """
     if not isinstance(doc, list) or not doc:
         raise ValueError("expected a non-empty JSON list of instances")
@@ -88,12 +101,13 @@ def parse_instances(doc: Any, kind: str) -> list[dict[str, Any]]:
         pert = entry.get("perturbation", {})
         if not isinstance(pert, dict):
             raise ValueError(f"{where}: 'perturbation' must be an object of field: delta")
-        base = hiv.HIVParams() if kind == "hiv" else acrobot.AcrobotParams()
+        if perturb is None:
+            perturb = (hiv.HIVParams() if kind == "hiv" else acrobot.AcrobotParams()).perturb
         try:
             for field, value in pert.items():
                 if isinstance(value, bool) or not isinstance(value, (int, float)):
                     raise ValueError(f"perturbation of {field} must be a number, got {value!r}")
-            base.perturb(pert)
+            perturb(pert)
         except (ValueError, TypeError) as err:
             raise ValueError(f"{where}: {err}") from err
         out.append({"name": name, "perturbation": dict(pert)})
@@ -217,3 +231,104 @@ def navigation_domain(
     else:
         test, test_names = train, names
     return Domain("navigation", env, train, names, test, test_names, navigation_model_reward, False)
+
+
+# ---------------------------------------------------------------------------------------------
+# Any other family
+
+_ENV_ATTRIBUTES = ("num_actions", "obs_dim", "max_steps", "default_params", "reset", "step")
+
+
+def make_domain(
+    env: Environment,
+    train_params: Any,
+    test_params: Any,
+    *,
+    name: str | None = None,
+    model_reward: ModelReward | None = None,
+    train_names: Sequence[str] | None = None,
+    test_names: Sequence[str] | None = None,
+    test_seed: int = FAMILY_TEST_SEED,
+    normalize_rewards: bool = False,
+) -> Domain:
+    """A :class:`Domain` of any family, for :func:`dpt_jax.transfer.pipeline.run`.
+
+    Args:
+        env: the family (an :class:`~dpt_jax.envs.core.Environment`).
+        train_params: the training instances, a batch of ``env.default_params`` (leading axis),
+            or a count ``n``: the first ``n`` of ``env.presets()``.
+        test_params: the test instances, a batch, or a count ``n``: ``n`` draws of
+            ``env.sample_params`` with ``test_seed``.
+        name: the domain's name in reports and checkpoint keys (default ``env.name``).
+        model_reward: ``(obs, action, next_obs) -> (reward, terminated)`` for the HiP-MDP
+            baseline's simulated episodes (default ``env.model_reward``; a ValueError if neither).
+        train_names, test_names: one name per instance (default the preset names for a count of
+            presets, else ``train_0``, ... and ``test_0``, ...).
+        test_seed: the seed of a counted test draw.
+        normalize_rewards: the DDQNs learn from per-instance standardized rewards (as HIV's).
+    """
+    missing = [a for a in _ENV_ATTRIBUTES if not hasattr(env, a)]
+    if missing:
+        raise ValueError(
+            f"env {type(env).__name__} lacks {missing}: a family is an Environment with "
+            f"{', '.join(_ENV_ATTRIBUTES)} (dpt_jax.envs.core)"
+        )
+    name = name or getattr(env, "name", None) or type(env).__name__
+    if model_reward is None:
+        model_reward = getattr(env, "model_reward", None)  # a GymnaxFamily raises its own error
+        if model_reward is None:
+            raise ValueError(
+                f"{type(env).__name__} has no model_reward: pass make_domain(..., model_reward=fn)"
+                ", fn(obs, action, next_obs) -> (reward, terminated), the reward the HiP-MDP "
+                "baseline scores its simulated transitions with"
+            )
+    if not callable(model_reward):
+        raise ValueError(f"model_reward must be callable, got {model_reward!r}")
+
+    if isinstance(train_params, (int, np.integer)) and not isinstance(train_params, bool):
+        n = int(train_params)
+        check_int("train_params (a count of presets)", n, 1, env.num_presets)
+        train_params = jax.tree_util.tree_map(lambda x: x[:n], env.presets())
+        if train_names is None and hasattr(env, "preset_names"):
+            train_names = list(env.preset_names())[:n]
+    if isinstance(test_params, (int, np.integer)) and not isinstance(test_params, bool):
+        check_int("test_params (a count of prior draws)", test_params, 1)
+        test_params = env.sample_params(jax.random.key(test_seed), int(test_params))
+    names = {}
+    for field, params, given in (
+        ("train", train_params, train_names), ("test", test_params, test_names)
+    ):
+        n = _batch_size(env, params, f"{field}_params")
+        default = tuple(f"{field}_{i}" for i in range(n))
+        names[field] = default if given is None else tuple(given)
+        if len(set(names[field])) != len(names[field]):
+            raise ValueError(f"{field}_names must be unique, got {list(names[field])}")
+    return Domain(
+        name, env, train_params, names["train"], test_params, names["test"], model_reward,
+        normalize_rewards,
+    )
+
+
+def _batch_size(env: Environment, params: Any, where: str) -> int:
+    """The leading axis of a batch of ``env.default_params``, or a ValueError saying what is off."""
+    like = env.default_params
+    if jax.tree_util.tree_structure(params) != jax.tree_util.tree_structure(like):
+        raise ValueError(
+            f"{where} must be a batch of {type(like).__name__} (env.default_params's type) "
+            f"with a leading instance axis, got {type(params).__name__}"
+        )
+    sizes = set()
+    for leaf, one in zip(
+        jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(like), strict=True
+    ):
+        shape, single = np.shape(leaf), np.shape(one)
+        if len(shape) != len(single) + 1 or shape[1:] != single:
+            raise ValueError(
+                f"{where}: leaves must have a leading instance axis on {type(like).__name__}'s "
+                f"shapes (a single instance? stack it: dpt_jax.envs.core.stack_trees([p])), got "
+                f"shape {shape} for one of shape {single}"
+            )
+        sizes.add(shape[0])
+    if len(sizes) != 1 or 0 in sizes:
+        raise ValueError(f"{where}: every leaf needs the same number (>= 1) of instances")
+    return sizes.pop()

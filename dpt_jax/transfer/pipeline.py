@@ -82,6 +82,7 @@ def run(
     experts = expert_entries(domain, art, test_key, config)
     doc = {
         "domain": domain.name,
+        "env": domain.env.spec,  # what defines the family besides its params (gymnax: --vary)
         "seed": seed,
         "config": dataclasses.asdict(config),
         "devices": [str(d) for d in jax.devices()],

@@ -1,0 +1,223 @@
+"""DPT vs HiP-MDP vs PCA on a family the project does not ship: any gymnax environment whose
+``EnvParams`` float fields are the hidden parameters (issue 22).
+
+python -m experiments.gymnax --env CartPole-v1 --vary length=0.3,masspole=0.3 [--num-train 8]
+                             [--quick] [--out DIR] [--seed N | --seeds 0,1,2] [--runs N]
+                             [--num-test N [--test-seed S] | --test-instances FILE] [--panel N]
+                             [--no-progress] [...: every flag of the other experiments]
+
+The family is ``dpt_jax.envs.gymnax_family(env, vary)``: each field named in ``--vary`` is
+``nominal * (1 + delta)``, ``delta ~ N(0, std^2)``. Training: the family's first ``--num-train``
+presets (seeded prior draws); default test instances: ``NUM_TEST`` prior draws with
+``FAMILY_TEST_SEED``; the reported panel: ``PANEL_SIZE`` prior draws with ``FAMILY_PANEL_SEED``.
+Outputs go to ``runs/gymnax-<env>`` by default, as the other experiments' (results.json, table.md,
+figures, artifacts/). Everything after the family is :mod:`experiments.runner`'s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from typing import Any
+
+from dpt_jax.learn.bnn import BNNConfig
+from dpt_jax.learn.ddqn import DDQNConfig
+from dpt_jax.learn.policy import PolicyConfig
+from dpt_jax.transfer.config import TransferConfig
+from dpt_jax.transfer.domain import Domain
+from dpt_jax.transfer.families import (
+    FAMILY_PANEL_SEED,
+    FAMILY_TEST_SEED,
+    make_domain,
+    parse_instances,
+)
+from experiments import runner
+from experiments.runner import DAGGER, QUICK_DAGGER, CLIError, ExperimentSpec
+
+PROG = "python -m experiments.gymnax"
+NUM_TRAIN = 8
+"""Default training instances: the family's first 8 presets."""
+NUM_TEST = 3
+"""Default test instances: prior draws with ``FAMILY_TEST_SEED``."""
+PANEL_SIZE, QUICK_PANEL_SIZE = 10, 2
+"""The reported panel's size (prior draws with ``FAMILY_PANEL_SEED``), and with ``--quick``."""
+
+# Budgets for small classic-control envs (a few observations and actions, episodes of a few
+# hundred steps), set before any run of a gymnax family and not tuned on one: Acrobot's
+# (experiments/acrobot.py) with (64, 64) Q-networks instead of (128, 128), so that a default
+# CartPole run with its panel stays near 10 minutes on a 2-core CPU (about 14 with (128, 128)).
+EXPERT_DDQN = DDQNConfig(hidden=(64, 64), num_episodes=150, eps_decay=0.98, buffer_capacity=60_000)
+
+
+def config(quick: bool) -> TransferConfig:
+    """Default (or ``--quick``) budgets for a small classic-control gymnax family."""
+    if quick:
+        return TransferConfig(
+            ddqn=DDQNConfig(hidden=(64, 64), num_episodes=4, buffer_capacity=5_000),
+            bnn=BNNConfig(num_samples=10, num_alternations=2, posterior_steps=50, latent_steps=20),
+            policy=PolicyConfig(num_steps=200),
+            expert_rollout_episodes=2,
+            bnn_max_transitions=4_000,
+            update_every=20,
+            max_updates=20,
+            infer_steps=20,
+            hipmdp_ddqn=DDQNConfig(hidden=(64, 64), num_episodes=1, buffer_capacity=2_000),
+            hipmdp_model_samples=5,
+            **QUICK_DAGGER,
+        )
+    return TransferConfig(
+        ddqn=EXPERT_DDQN,
+        bnn=BNNConfig(num_alternations=40, infer_num_samples=10),
+        policy=PolicyConfig(num_steps=5000),
+        expert_rollout_episodes=20,
+        update_every=20,
+        max_updates=20,
+        hipmdp_ddqn=dataclasses.replace(EXPERT_DDQN, num_episodes=3, buffer_capacity=30_000),
+        **DAGGER,
+    )
+
+
+def add_family_arguments(p: argparse.ArgumentParser) -> None:
+    """``--env``, ``--vary`` and ``--num-train`` (also shown in the runner's --help)."""
+    g = p.add_argument_group("the family")
+    g.add_argument("--env", default=None, help="a gymnax env id, e.g. CartPole-v1 (required)")
+    g.add_argument(
+        "--vary",
+        default=None,
+        help="hidden parameters as FIELD=STD,...: EnvParams float fields and the std of their "
+        "multiplicative prior, e.g. length=0.3,masspole=0.3 (required)",
+    )
+    g.add_argument(
+        "--num-train",
+        type=int,
+        default=NUM_TRAIN,
+        help=f"training instances: the family's first N presets (default {NUM_TRAIN})",
+    )
+
+
+class _PreParser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, no usage dump, as the runner's
+        raise CLIError(message)
+
+
+def parse_vary(text: str) -> dict[str, float]:
+    """``"length=0.3,masspole=0.3"`` as ``{"length": 0.3, "masspole": 0.3}``, or a CLIError."""
+    out: dict[str, float] = {}
+    pairs = [part.strip() for part in text.split(",") if part.strip()]
+    if not pairs:
+        raise CLIError("--vary: expected FIELD=STD[,FIELD=STD...], e.g. length=0.3,masspole=0.3")
+    for pair in pairs:
+        field, sep, std = (s.strip() for s in pair.partition("="))
+        if not sep or not field:
+            raise CLIError(f"--vary: expected FIELD=STD, got {pair!r}")
+        try:
+            value = float(std)
+        except ValueError:
+            raise CLIError(f"--vary: the std of {field!r} must be a number, got {std!r}") from None
+        if field in out:
+            raise CLIError(f"--vary: {field!r} given twice")
+        out[field] = value
+    return out
+
+
+def make_spec(env_id: str, vary: dict[str, float], num_train: int = NUM_TRAIN) -> ExperimentSpec:
+    """The runner's spec for the gymnax family ``env_id`` varying ``vary``; raises CLIError."""
+    try:
+        from dpt_jax.envs.gymnax_family import NUM_PRESETS, gymnax_family
+    except ImportError as err:
+        raise CLIError(str(err)) from None
+    import gymnax
+
+    if env_id not in gymnax.registered_envs:
+        raise CLIError(f"--env: unknown gymnax env {env_id!r}; registered: "
+                       f"{sorted(gymnax.registered_envs)}")
+    pca = config(False).pca_components
+    if num_train < pca:
+        raise CLIError(f"--num-train must be >= {pca} (the PCA baseline's components), "
+                       f"got {num_train}")
+    where = f"--env {env_id} --vary {','.join(f'{k}={v:g}' for k, v in vary.items())}"
+    try:
+        env = gymnax_family(env_id, vary, presets=max(num_train, NUM_PRESETS))
+    except ValueError as err:
+        raise CLIError(f"{where}: {err}") from None
+
+    def build_domain(
+        num_test: int | None, instances: list[dict] | None, test_seed: int | None = None
+    ) -> Domain:
+        """The first ``num_train`` presets; ``NUM_TEST`` (or ``num_test``) draws, or given."""
+        if instances is not None:
+            from dpt_jax.envs.core import stack_trees
+
+            test = stack_trees([env.perturb(e["perturbation"]) for e in instances])
+            names = [e["name"] for e in instances]
+        else:
+            n = NUM_TEST if num_test is None else num_test
+            test, names = n, [f"new_{env_id}_{i}" for i in range(n)]
+        seed = FAMILY_TEST_SEED if test_seed is None else test_seed
+        return make_domain(env, num_train, test, test_names=names, test_seed=seed)
+
+    try:
+        build_domain(None, None)  # every check before any training: e.g. a missing model reward
+    except ValueError as err:
+        raise CLIError(f"{where}: {err}") from None
+    stds = ", ".join(f"{k} (std {v:g})" for k, v in env.vary.items())
+    return ExperimentSpec(
+        name=env.name,
+        build_domain=build_domain,
+        config=config,
+        paper={"unit_note": (
+            f"Family: gymnax {env_id}, hidden parameters {stds}, each nominal x (1 + delta), "
+            f"delta ~ N(0, std^2); trained on its first {num_train} presets. Not in the paper."
+        )},
+        parse_instances=lambda doc: parse_instances(doc, "gymnax", perturb=env.perturb),
+        **_cli_fields(),
+    )
+
+
+def _cli_fields() -> dict[str, Any]:
+    """The spec's fields that need no family (all --help shows)."""
+    return {
+        "panel_size": PANEL_SIZE,
+        "quick_panel_size": QUICK_PANEL_SIZE,
+        "panel_seed": FAMILY_PANEL_SEED,
+        "prog": PROG,
+        "description": "DPT vs HiP-MDP vs PCA on a gymnax environment family: the EnvParams "
+        "fields named in --vary are the hidden parameters.",
+        "add_arguments": add_family_arguments,
+    }
+
+
+def _help_only(*args: Any, **kwargs: Any) -> Any:
+    raise RuntimeError("a --help spec builds no domain")
+
+
+def spec_from_argv(argv: list[str]) -> ExperimentSpec:
+    """Read the family's flags from ``argv`` (the rest is the runner's) and build its spec."""
+    pre = _PreParser(prog=PROG, add_help=False, allow_abbrev=False)
+    add_family_arguments(pre)
+    args, rest = pre.parse_known_args(argv)
+    if {"-h", "--help"} & set(rest):  # --help needs no family: the runner prints it and exits
+        return ExperimentSpec(
+            name=f"gymnax-{args.env or 'ENV'}", build_domain=_help_only, config=config,
+            paper={}, parse_instances=_help_only, **_cli_fields(),
+        )
+    if args.env is None or args.vary is None:
+        raise CLIError("--env and --vary are required, e.g. --env CartPole-v1 "
+                       "--vary length=0.3,masspole=0.3")
+    return make_spec(args.env, parse_vary(args.vary), args.num_train)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI entry point: the family's flags, then :func:`experiments.runner.main`."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        spec = spec_from_argv(argv)
+    except CLIError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return runner.main(spec, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
