@@ -1,0 +1,254 @@
+"""Families the project does not ship: make_domain, the two examples of docs/new_family.md run end
+to end in quick mode, and the CLI ``python -m experiments.gymnax``."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dpt_jax.envs.core import index_tree
+from dpt_jax.transfer.families import FAMILY_PANEL_SEED, FAMILY_TEST_SEED, make_domain
+from dpt_jax.transfer.pipeline import METHODS
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLES = ROOT / "examples"
+HAS_GYMNAX = importlib.util.find_spec("gymnax") is not None
+NO_GYMNAX = 'gymnax is an optional extra (pip install -e ".[gymnax]")'
+ENV = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu"}
+# A quick run is mostly XLA compilation; the cheapest CPU backend optimization halves it (what is
+# asserted here is shapes, finiteness and bounds, not the numbers themselves).
+FAST_COMPILE = {**ENV, "XLA_FLAGS": "--xla_backend_optimization_level=0 "
+                "--xla_llvm_disable_expensive_passes=true " + os.environ.get("XLA_FLAGS", "")}
+
+
+def _load_example(name: str):
+    spec = importlib.util.spec_from_file_location(f"example_{name}", EXAMPLES / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+OWN = _load_example("own_family")
+
+
+# ---------------------------------------------------------------------------------------------
+# The examples, end to end (both at once: each is mostly compilation on one core)
+
+RUN_EXAMPLE = (
+    "import runpy, sys\n"
+    "from dpt_jax.artifacts import atomic_write_json\n"
+    "doc = runpy.run_path(sys.argv[1], run_name='example')['main'](True)\n"
+    "atomic_write_json(sys.argv[2], doc)\n"
+)
+
+
+def _check_doc(doc: dict, num_test: int, runs: int) -> None:
+    assert {"env", "methods", "scores", "transfer_gap", "experts", "test_instances"} <= set(doc)
+    assert set(doc["methods"]) == set(METHODS) and len(doc["test_instances"]) == num_test
+    for m in METHODS:
+        returns = np.asarray(doc["methods"][m]["returns"], dtype=float)
+        assert returns.shape == (num_test, runs) and np.all(np.isfinite(returns)), m
+        assert not any(doc["methods"][m]["faults"]), m
+    scores = doc["scores"]
+    assert {"DPT", "HiP-MDP", "PCA", "oracle"} <= set(scores["methods"])
+    for m, e in scores["methods"].items():
+        assert all(v is None or v <= 1 + 1e-9 for v in e["per_instance"]), m
+    dpt = scores["methods"]["DPT"]
+    assert dpt["mean"] is not None and np.isfinite(dpt["mean"]) and dpt["mean"] <= 1 + 1e-9
+    assert dpt["lo"] <= dpt["mean"] <= dpt["hi"]
+    assert set(scores["paired"]) == {"DPT - HiP-MDP", "DPT - PCA"}
+
+
+def test_both_examples_run_end_to_end_in_quick_mode(tmp_path):
+    names = ["own_family"] + (["gymnax_family"] if HAS_GYMNAX else [])
+    procs = {
+        name: subprocess.Popen(
+            [sys.executable, "-c", RUN_EXAMPLE, str(EXAMPLES / f"{name}.py"),
+             str(tmp_path / f"{name}.json")],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=FAST_COMPILE,
+            cwd=tmp_path,
+        )
+        for name in names
+    }
+    outputs = {name: p.communicate(timeout=600) for name, p in procs.items()}
+    for name, p in procs.items():
+        assert p.returncode == 0, (name, outputs[name][1][-3000:])
+        stdout = outputs[name][0]
+        assert re.search(r"^DPT +score -?\d\.\d{3} \[", stdout, re.M), stdout
+        assert re.search(r"^DPT - PCA +score ", stdout, re.M), stdout
+    own = json.loads((tmp_path / "own_family.json").read_text())
+    _check_doc(own, num_test=2, runs=1)
+    assert own["domain"] == "pointmass" and own["env"] == {"name": "pointmass", "dt": 0.1,
+                                                            "goal": 1.0}
+    assert own["train_instances"] == [f"train_{i}" for i in range(8)]
+    if not HAS_GYMNAX:
+        pytest.skip(f"gymnax example not run: {NO_GYMNAX}")
+    gym = json.loads((tmp_path / "gymnax_family.json").read_text())
+    _check_doc(gym, num_test=2, runs=1)
+    assert gym["domain"] == "gymnax-CartPole-v1"
+    assert gym["env"]["vary"] == {"length": 0.3, "masspole": 0.3}
+    assert gym["train_instances"] == [f"CartPole-v1_{i:03d}" for i in range(8)]
+
+
+def _user_lines(path: Path) -> int:
+    """Non-blank lines that are not comments (docstrings count)."""
+    return sum(
+        1 for line in path.read_text().splitlines()
+        if line.strip() and not line.strip().startswith("#")
+    )
+
+
+def test_the_doc_shows_each_example_and_states_its_line_count():
+    doc = (ROOT / "docs" / "new_family.md").read_text()
+    for name in ("own_family", "gymnax_family"):
+        path = EXAMPLES / f"{name}.py"
+        n = _user_lines(path)
+        assert f"`examples/{name}.py`: {n} lines" in doc, (name, n)
+        assert path.read_text().rstrip("\n") in doc, f"docs/new_family.md lacks {name}.py as it is"
+
+
+# ---------------------------------------------------------------------------------------------
+# make_domain
+
+
+def test_make_domain_counts_are_presets_and_seeded_prior_draws():
+    env = OWN.PointMass()
+    domain = make_domain(env, 5, 3)
+    assert domain.name == "pointmass"
+    assert domain.train_names == tuple(f"train_{i}" for i in range(5))
+    assert domain.test_names == ("test_0", "test_1", "test_2")
+    np.testing.assert_array_equal(domain.train_params.mass, env.presets().mass[:5])
+    drawn = env.sample_params(jax.random.key(FAMILY_TEST_SEED), 3)
+    np.testing.assert_array_equal(domain.test_params.friction, drawn.friction)
+    assert domain.model_reward == env.model_reward and not domain.normalize_rewards
+    other = make_domain(env, env.presets(), drawn, name="pm", test_names=["a", "b", "c"],
+                        model_reward=lambda o, a, n: (jnp.float32(0.0), jnp.asarray(False)))
+    assert other.name == "pm" and other.num_train == 8 and other.test_names == ("a", "b", "c")
+
+
+def test_make_domain_errors_name_what_is_missing():
+    env = OWN.PointMass()
+
+    class NoReward(OWN.PointMass):
+        model_reward = None
+
+    with pytest.raises(ValueError, match=r"NoReward has no model_reward.*model_reward=fn"):
+        make_domain(NoReward(), 8, 2)
+    with pytest.raises(ValueError, match="leading instance axis"):
+        make_domain(env, 8, env.default_params)  # one instance, not a batch
+    with pytest.raises(ValueError, match="batch of PointMassParams"):
+        make_domain(env, 8, {"mass": jnp.ones(2)})
+    with pytest.raises(ValueError, match=r"train_params \(a count of presets\).*\[1, 8\]"):
+        make_domain(env, 9, 2)
+    with pytest.raises(ValueError, match="test_names has 1 names for 2 instances"):
+        make_domain(env, 8, 2, test_names=["x"])
+    with pytest.raises(ValueError, match="must be unique"):
+        make_domain(env, 8, 2, test_names=["x", "x"])
+    with pytest.raises(ValueError, match=r"lacks \['num_actions', 'step'\]"):
+        make_domain(type("Half", (), {"obs_dim": 2, "max_steps": 5, "default_params": 0,
+                                      "reset": None})(), 1, 1, model_reward=env.model_reward)
+
+
+@pytest.mark.skipif(not HAS_GYMNAX, reason=NO_GYMNAX)
+def test_make_domain_of_a_gymnax_family_without_a_model_reward_says_how_to_give_one():
+    from dpt_jax.envs import gymnax_family
+
+    env = gymnax_family("FourRooms-misc", {"fail_prob": 0.1})
+    with pytest.raises(ValueError, match=r"FourRooms-misc has no built-in model reward.*fn"):
+        make_domain(env, 8, 2)
+
+
+# ---------------------------------------------------------------------------------------------
+# python -m experiments.gymnax
+
+
+@pytest.mark.skipif(not HAS_GYMNAX, reason=NO_GYMNAX)
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        ([], "--env and --vary are required"),
+        (["--env", "CartPole-v1"], "--env and --vary are required"),
+        (["--env", "CartPole-v0", "--vary", "length=0.3"], "--env: unknown gymnax env"),
+        (["--env", "CartPole-v1", "--vary", "mass=0.3"], "vary['mass']: unknown field"),
+        (["--env", "CartPole-v1", "--vary", "length"], "expected FIELD=STD, got 'length'"),
+        (["--env", "CartPole-v1", "--vary", "length=big"], "std of 'length' must be a number"),
+        (["--env", "CartPole-v1", "--vary", "length=0.1,length=0.2"], "'length' given twice"),
+        (["--env", "CartPole-v1", "--vary", "length=0"], "std must be finite and > 0"),
+        (["--env", "CartPole-v1", "--vary", "total_mass=0.1"], "derived"),
+        (["--env", "Pendulum-v1", "--vary", "m=0.1"], "discrete actions"),
+        (["--env", "FourRooms-misc", "--vary", "fail_prob=0.1"], "no built-in model reward"),
+        (["--env", "CartPole-v1", "--vary", "length=0.3", "--num-train", "2"], "--num-train"),
+        (["--env", "CartPole-v1", "--vary", "length=0.3", "--num-train", "x"], "invalid int"),
+        (["--env", "CartPole-v1", "--vary", "length=0.3", "--runs", "0"], "--runs must be >= 1"),
+        (["--env", "CartPole-v1", "--vary", "length=0.3", "--bogus"], "unrecognized arguments"),
+    ],
+)
+def test_cli_bad_family_is_one_line_and_status_2(args, needle, capsys):
+    from experiments import gymnax as gymnax_exp
+
+    assert gymnax_exp.main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and needle in err[0], err
+
+
+@pytest.mark.skipif(not HAS_GYMNAX, reason=NO_GYMNAX)
+def test_cli_bad_test_instances_name_the_field(tmp_path, capsys):
+    from experiments import gymnax as gymnax_exp
+
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps([{"name": "p", "perturbation": {"gravity": 0.1}}]))
+    args = ["--env", "CartPole-v1", "--vary", "length=0.3", "--test-instances", str(bad),
+            "--out", str(tmp_path / "o")]
+    assert gymnax_exp.main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "'gravity'" in err[0] and "bad.json" in err[0], err
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.skipif(not HAS_GYMNAX, reason=NO_GYMNAX)
+def test_cli_spec_instances_out_dir_and_panel():
+    from experiments import gymnax as gymnax_exp
+    from experiments.runner import build_parser
+
+    spec = gymnax_exp.spec_from_argv(["--env", "CartPole-v1", "--vary", "length=0.3,masspole=0.3"])
+    args = build_parser(spec).parse_args(["--env", "CartPole-v1", "--vary", "x", "--quick"])
+    assert args.out == Path("runs/gymnax-CartPole-v1") and args.quick
+    domain = spec.build_domain(None, None)
+    assert domain.name == "gymnax-CartPole-v1" and domain.num_train == 8 and domain.num_test == 3
+    assert domain.train_names[0] == "CartPole-v1_000"
+    panel = spec.build_domain(spec.panel_size, None, test_seed=spec.panel_seed)
+    assert (spec.panel_size, spec.quick_panel_size, spec.panel_seed) == (10, 2, FAMILY_PANEL_SEED)
+    assert panel.num_test == 10 and panel.train_names == domain.train_names
+    assert float(index_tree(panel.test_params, 0).length) != float(domain.test_params.length[0])
+    given = spec.build_domain(None, [{"name": "long", "perturbation": {"length": 0.5}}])
+    assert given.test_names == ("long",)
+    np.testing.assert_allclose(given.test_params.length, [0.75], rtol=1e-6)
+    np.testing.assert_allclose(given.test_params.polemass_length, [0.075], rtol=1e-6)
+    assert spec.config(False).ddqn.num_episodes == 150 and spec.config(True).ddqn.num_episodes == 4
+
+
+@pytest.mark.skipif(not HAS_GYMNAX, reason=NO_GYMNAX)
+def test_cli_help_and_errors_as_a_program():
+    run = lambda *a: subprocess.run(  # noqa: E731
+        [sys.executable, "-m", "experiments.gymnax", *a], capture_output=True, text=True,
+        env=ENV, cwd=ROOT, timeout=300,
+    )
+    helped = run("--help")
+    assert helped.returncode == 0, helped.stderr
+    for flag in ("--env", "--vary", "--num-train", "--quick", "--out", "--seeds", "--panel",
+                 "--num-test", "--test-seed", "--no-progress"):
+        assert flag in helped.stdout
+    assert helped.stdout.startswith("usage: python -m experiments.gymnax")
+    bad = run("--env", "CartPole-v1", "--vary", "mass=0.3")
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1 and "'mass'" in bad.stderr
