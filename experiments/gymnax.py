@@ -45,8 +45,10 @@ PANEL_SIZE, QUICK_PANEL_SIZE = 10, 2
 
 # Budgets for small classic-control envs (a few observations and actions, episodes of a few
 # hundred steps), set before any run of a gymnax family and not tuned on one: Acrobot's
-# (experiments/acrobot.py) with (64, 64) Q-networks instead of (128, 128), so that a default
-# CartPole run with its panel stays near 10 minutes on a 2-core CPU (about 14 with (128, 128)).
+# (experiments/acrobot.py) with (64, 64) Q-networks instead of (128, 128), for time. Measured
+# once (docs/results.md#cartpole-family-gymnax): the default CartPole run with its panel took
+# 17 minutes on the shared 2-core CPU, 10 of them HiP-MDP's episodes, and its experts never
+# learned, since 150 episodes that end when the pole falls are only ~2,000 transitions.
 EXPERT_DDQN = DDQNConfig(hidden=(64, 64), num_episodes=150, eps_decay=0.98, buffer_capacity=60_000)
 
 
