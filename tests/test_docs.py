@@ -29,11 +29,12 @@ def test_readme_library_snippet_runs_and_prints():
 
 
 def _commands() -> list[str]:
-    """Every ``python -m MODULE`` and ``python path.py`` the README names, once each."""
+    """Every ``python -m MODULE`` and ``python path.py`` the README names, once each; the
+    examples take no options but ``--quick`` and run end to end in tests/test_new_family.py."""
     found = re.findall(r"python (-m [\w.]+|[\w/]+\.py)", README)
     out: list[str] = []
     for cmd in found:
-        if cmd not in out and cmd != "-m pytest":
+        if cmd not in out and cmd != "-m pytest" and not cmd.startswith("examples/"):
             out.append(cmd)
     return out
 
