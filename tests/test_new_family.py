@@ -69,6 +69,9 @@ def _check_doc(doc: dict, num_test: int, runs: int) -> None:
     assert set(scores["paired"]) == {"DPT - HiP-MDP", "DPT - PCA"}
 
 
+# About two minutes of compiling: outside the default suite, which must stay under 10 minutes;
+# run with `python -m pytest -m slow tests/test_new_family.py`.
+@pytest.mark.slow
 def test_both_examples_run_end_to_end_in_quick_mode(tmp_path):
     names = ["own_family"] + (["gymnax_family"] if HAS_GYMNAX else [])
     procs = {
