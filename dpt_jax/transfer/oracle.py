@@ -73,14 +73,8 @@ def oracle_key_fields(config: TransferConfig) -> dict[str, Any]:
     }
 
 
-def greedy_returns(
-    domain: Domain, config: ddqn.DDQNConfig, q_params: PyTree, params: PyTree, keys: jax.Array
-) -> tuple[jax.Array, jax.Array]:
-    """Greedy returns and fault flags of every network on every instance.
-
-    ``q_params`` leading axis m (networks), ``params`` leading axis n (instances), ``keys``
-    ``(n, episodes)``; returns ``(n, m, episodes)`` arrays.
-    """
+def _greedy_episode(domain: Domain, config: ddqn.DDQNConfig):
+    """``(key, params, q_params) -> (return, any_fault)`` of one greedy episode."""
     env = domain.env
     trainer = ddqn.make_train(config, env)
 
@@ -89,6 +83,18 @@ def greedy_returns(
         traj = rollout(env, pol, key, p)
         return traj.episode_return, traj.any_fault
 
+    return episode
+
+
+def greedy_returns(
+    domain: Domain, config: ddqn.DDQNConfig, q_params: PyTree, params: PyTree, keys: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """Greedy returns and fault flags of every network on every instance.
+
+    ``q_params`` leading axis m (networks), ``params`` leading axis n (instances), ``keys``
+    ``(n, episodes)``; returns ``(n, m, episodes)`` arrays.
+    """
+    episode = _greedy_episode(domain, config)
     per_net = lambda ks, p, qp: jax.vmap(lambda k: episode(k, p, qp))(ks)  # noqa: E731
     per_instance = lambda ks, p: jax.vmap(lambda qp: per_net(ks, p, qp))(q_params)  # noqa: E731
     return jax.jit(jax.vmap(per_instance))(keys, params)
@@ -98,14 +104,7 @@ def paired_greedy_returns(
     domain: Domain, config: ddqn.DDQNConfig, q_params: PyTree, params: PyTree, keys: jax.Array
 ) -> tuple[jax.Array, jax.Array]:
     """Network ``i`` on instance ``i``: greedy returns and faults, ``(n, episodes)`` each."""
-    env = domain.env
-    trainer = ddqn.make_train(config, env)
-
-    def episode(key, p, qp):
-        pol = lambda k, obs: trainer.act(qp, k, obs, jnp.asarray(0.0))  # noqa: E731
-        traj = rollout(env, pol, key, p)
-        return traj.episode_return, traj.any_fault
-
+    episode = _greedy_episode(domain, config)
     per_pair = lambda ks, p, qp: jax.vmap(lambda k: episode(k, p, qp))(ks)  # noqa: E731
     return jax.jit(jax.vmap(per_pair))(keys, params, q_params)
 
