@@ -13,7 +13,12 @@ from dpt_jax.learn.bnn import BNNConfig
 from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.learn.policy import PolicyConfig
 from dpt_jax.transfer.config import TransferConfig
-from dpt_jax.transfer.families import ACROBOT_PANEL_SEED, acrobot_domain, parse_instances
+from dpt_jax.transfer.families import (
+    ACROBOT_NUM_TRAIN,
+    ACROBOT_PANEL_SEED,
+    acrobot_domain,
+    parse_instances,
+)
 from experiments.runner import DAGGER, QUICK_DAGGER, ExperimentSpec, main
 
 PAPER = {"returns": {"PCA": "-42.7", "HiP-MDP": "-30.8", "DPT": "-27.7"}}
@@ -68,6 +73,7 @@ SPEC = ExperimentSpec(
     parse_instances=lambda doc: parse_instances(doc, "acrobot"),
     panel_size=20,
     quick_panel_size=2,
+    num_train=ACROBOT_NUM_TRAIN,
     panel_seed=ACROBOT_PANEL_SEED,
 )
 

@@ -1,6 +1,6 @@
 """HIV treatment: DPT vs HiP-MDP vs PCA on new patients (Table 1's HIV columns, Figure 2).
 
-python -m experiments.hiv [--quick] [--out DIR] [--seed N] [--runs N]
+python -m experiments.hiv [--quick] [--out DIR] [--seed N] [--runs N] [--num-train N]
                           [--num-test N | --test-instances FILE]
 """
 
@@ -13,7 +13,12 @@ from dpt_jax.learn.bnn import BNNConfig
 from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.learn.policy import PolicyConfig
 from dpt_jax.transfer.config import TransferConfig
-from dpt_jax.transfer.families import HIV_PANEL_SEED, hiv_domain, parse_instances
+from dpt_jax.transfer.families import (
+    HIV_NUM_TRAIN,
+    HIV_PANEL_SEED,
+    hiv_domain,
+    parse_instances,
+)
 from experiments.runner import DAGGER, QUICK_DAGGER, ExperimentSpec, main
 
 PAPER = {
@@ -118,6 +123,7 @@ SPEC = ExperimentSpec(
     parse_instances=lambda doc: parse_instances(doc, "hiv"),
     panel_size=20,
     quick_panel_size=2,
+    num_train=HIV_NUM_TRAIN,
     panel_seed=HIV_PANEL_SEED,
 )
 

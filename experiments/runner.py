@@ -73,6 +73,9 @@ class ExperimentSpec:
     """The CLI's --help description (default: DPT vs HiP-MDP vs PCA on ``name``)."""
     add_arguments: Callable[[argparse.ArgumentParser], None] | None = None
     """Adds the module's own flags (parsed and ignored here; the module reads them itself)."""
+    num_train: int | None = None
+    """The default training batch size; set where ``build_domain`` takes ``num_train`` and
+    ``prior`` (HIV, Acrobot), which enables ``--num-train`` and ``--presets-only``."""
 
 
 class CLIError(Exception):
@@ -158,6 +161,20 @@ def build_parser(spec: ExperimentSpec) -> argparse.ArgumentParser:
         default=None,
         help="simulated BNN episodes per HiP-MDP plan (default: the domain's, 10; the paper: 500)",
     )
+    if spec.num_train is not None:
+        p.add_argument(
+            "--num-train",
+            type=int,
+            default=None,
+            help=f"training instances (default {spec.num_train}, the paper's): the presets in "
+            "order, then seeded draws from the prior; budgets counted over the batch grow with "
+            "it (TransferConfig.for_batch)",
+        )
+        p.add_argument(
+            "--presets-only",
+            action="store_true",
+            help="train on presets only: an error if --num-train asks for more",
+        )
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     p.add_argument(
         "--shard",
@@ -199,6 +216,8 @@ def parse_args(spec: ExperimentSpec, argv: list[str] | None) -> tuple[argparse.N
             raise CLIError("--test-seed needs --num-test (it seeds that draw)")
         if args.test_seed < 0:
             raise CLIError(f"--test-seed must be >= 0, got {args.test_seed}")
+    if getattr(args, "num_train", None) is not None and args.num_train < 1:
+        raise CLIError(f"--num-train must be >= 1, got {args.num_train}")
     instances = None
     if args.test_instances is not None:
         path = args.test_instances
@@ -235,6 +254,34 @@ def versions(extra: tuple[str, ...] = ()) -> dict[str, str]:
     return out
 
 
+def num_train(spec: ExperimentSpec, args: argparse.Namespace) -> int | None:
+    """The training batch size asked for (None for a domain without ``--num-train``)."""
+    if spec.num_train is None:
+        return None
+    return spec.num_train if args.num_train is None else args.num_train
+
+
+def build_domain(
+    spec: ExperimentSpec, args: argparse.Namespace, num_test: int | None, instances: Any,
+    test_seed: int | None = None,
+) -> Domain:
+    """``spec.build_domain`` with the CLI's training batch (``--num-train``, ``--presets-only``)."""
+    if spec.num_train is None:
+        return spec.build_domain(num_test, instances, test_seed=test_seed)
+    return spec.build_domain(
+        num_test, instances, test_seed=test_seed, num_train=num_train(spec, args),
+        prior=not args.presets_only,
+    )
+
+
+def config_for(spec: ExperimentSpec, quick: bool, batch: int | None) -> TransferConfig:
+    """The domain's budgets (``--quick`` or default) for a training batch of ``batch``."""
+    config = spec.config(quick)
+    if batch is None:
+        return config
+    return config.for_batch(batch, spec.num_train)
+
+
 def _panel_domain(spec: ExperimentSpec, args: argparse.Namespace, quick: bool) -> Domain | None:
     """The panel of test instances drawn from the prior with the domain's fixed panel seed."""
     size = args.panel
@@ -245,7 +292,7 @@ def _panel_domain(spec: ExperimentSpec, args: argparse.Namespace, quick: bool) -
         return None
     if spec.panel_seed is None:
         raise CLIError(f"--panel: the {spec.name} domain has no prior to draw a panel from")
-    panel = spec.build_domain(size, None, test_seed=spec.panel_seed)
+    panel = build_domain(spec, args, size, None, test_seed=spec.panel_seed)
     # its own names: the default instances' "new_patient_0" is another patient
     return dataclasses.replace(panel, test_names=tuple(f"panel_{i}" for i in range(size)))
 
@@ -258,6 +305,11 @@ def run_experiment(spec: ExperimentSpec, argv: list[str] | None = None) -> dict[
         distributed.initialize(args.coordinator, args.num_processes, args.process_id)
     except (ValueError, RuntimeError) as err:
         raise CLIError(str(err)) from err
+    if spec.num_train is not None:
+        try:  # --presets-only past the presets: the family's one-line error, before any training
+            build_domain(spec, args, 1, None)
+        except ValueError as err:
+            raise CLIError(f"--num-train: {err}") from err
     if args.seeds is None:
         return _run_one(spec, args, instances, args.seed, args.out)
     from experiments import aggregate
@@ -279,7 +331,7 @@ def _run_one(
     """One seed's pipeline into ``out``."""
     mesh = distributed.make_mesh() if args.shard or jax.process_count() > 1 else None
     primary = distributed.is_primary()
-    config = spec.config(args.quick)
+    config = config_for(spec, args.quick, num_train(spec, args))
     if args.runs is not None:
         config = config.replace(num_runs=args.runs)
     elif args.quick:
@@ -287,7 +339,7 @@ def _run_one(
     if args.hipmdp_episodes is not None:
         hip = dataclasses.replace(config.hipmdp_ddqn, num_episodes=args.hipmdp_episodes)
         config = config.replace(hipmdp_ddqn=hip)
-    domain = spec.build_domain(args.num_test, instances, test_seed=args.test_seed)
+    domain = build_domain(spec, args, args.num_test, instances, test_seed=args.test_seed)
     panel = _panel_domain(spec, args, args.quick)
     if primary:
         out.mkdir(parents=True, exist_ok=True)

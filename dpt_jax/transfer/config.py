@@ -54,6 +54,10 @@ class TransferConfig:
     """HiP-MDP baseline: its DDQN; ``num_episodes`` simulated BNN episodes after each w_b update."""
     hipmdp_model_samples: int = 10
     """HiP-MDP baseline: sampled networks averaged per simulated transition."""
+    select_horizon: int = 20
+    """DPT-select (an option): model steps scoring each candidate policy latent (0: the
+    episode's length; 20 scored as 200 on HIV validation patients at a tenth of the cost,
+    docs/results.md#scaling-the-batch)."""
     num_runs: int = 5
     """Test phase: independent runs (keys) per test instance."""
     oracle_episodes: int = 0
@@ -81,6 +85,7 @@ class TransferConfig:
         if not isinstance(self.infer_multistart, bool):
             raise ValueError(f"infer_multistart must be a bool, got {self.infer_multistart!r}")
         check_int("hipmdp_model_samples", self.hipmdp_model_samples, 1)
+        check_int("select_horizon", self.select_horizon, 0)
         check_int("num_runs", self.num_runs, 1)
         check_int("oracle_episodes", self.oracle_episodes, 0)
         starts = self.oracle_starts
@@ -95,6 +100,29 @@ class TransferConfig:
             )
         object.__setattr__(self, "oracle_starts", tuple(starts))
         check_int("oracle_snapshot_episodes", self.oracle_snapshot_episodes, 0)
+
+    def for_batch(self, num_train: int, reference: int) -> TransferConfig:
+        """These budgets for a batch of ``num_train`` instances, set for ``reference`` of them.
+
+        The rule (docs/results.md#scaling-the-batch): budgets counted per training instance
+        (expert, rollout and relabelling episodes, the latents' steps) stay as they are, so they
+        grow with the batch by themselves; budgets counted over the whole batch, the BNN's
+        transition cap and the distilled policies' gradient steps (``policy.num_steps``,
+        ``dagger_steps``), are multiplied by ``num_train / reference`` past ``reference``, so
+        every instance keeps its share of the model's data and of the policy's passes over its
+        rows. The BNN's posterior steps stay fixed (its cost; the transitions of similar
+        instances overlap). Below ``reference`` nothing changes.
+        """
+        check_int("num_train", num_train, 1)
+        check_int("reference", reference, 1)
+        if num_train <= reference:
+            return self
+        grow = lambda v: int(round(v * num_train / reference))  # noqa: E731
+        return self.replace(
+            bnn_max_transitions=grow(self.bnn_max_transitions),
+            policy=dataclasses.replace(self.policy, num_steps=grow(self.policy.num_steps)),
+            dagger_steps=grow(self.dagger_steps),
+        )
 
     def replace(self, **changes) -> TransferConfig:
         """A copy with ``changes`` applied (validated again)."""

@@ -1,9 +1,11 @@
 """The three HiP-MDP domains of the paper as :class:`Domain` objects, with their default instances.
 
-- HIV: 10 training patients (the 6 presets and 4 seeded draws from the prior), 2 new test patients
+- HIV: 10 training patients (the 6 presets and 4 seeded draws from the prior; ``num_train`` sets
+  another count, see :func:`training_batch`), 2 new test patients
   (seeded draws, as the paper's 2). Rewards are standardized per patient inside the DDQN learner
   (the original code's random-policy statistics); reported returns stay raw.
-- Acrobot: the first 8 presets for training; presets 8 and 9 held out for testing.
+- Acrobot: the first 8 presets for training (``num_train``: fewer, or more drawn from the prior);
+  presets 8 and 9 held out for testing.
 - Navigation: the two classes theta = 0 and 1 for training and for testing.
 
 :func:`make_domain` builds a :class:`Domain` of any other family (one of your own, or a gymnax one
@@ -36,7 +38,15 @@ from dpt_jax.transfer.model_env import ModelReward
 from dpt_jax.validation import check_int
 
 HIV_SAMPLE_SEED = 20180
-"""Seed of the 4 extra HIV training patients."""
+"""Seed of the HIV training patients drawn from the prior (the default batch's 4 and more)."""
+HIV_NUM_TRAIN = 10
+"""The paper's HIV batch: the 6 presets and 4 draws from the prior."""
+HIV_DEFAULT_DRAWS = 4
+"""Draws of the default batch, made in one call (``sample_params(key(HIV_SAMPLE_SEED), 4)``)."""
+ACROBOT_SAMPLE_SEED = 20184
+"""Seed of the Acrobot training instances drawn from the prior past the training presets."""
+ACROBOT_NUM_TRAIN = 8
+"""The default Acrobot batch: presets 0-7 (presets 8 and 9 are its default test instances)."""
 HIV_TEST_SEED = 20181
 """Seed of the HIV test patients."""
 ACROBOT_TEST_SEED = 20182
@@ -135,16 +145,76 @@ def hiv_model_reward(obs: jax.Array, action: jax.Array, next_obs: jax.Array):
     return hiv.reward(hiv.unobserve(next_obs), action), jnp.asarray(False)
 
 
+def prior_draws(env: Any, seed: int, count: int, first_block: int = 0) -> Any:
+    """``count`` training instances drawn from ``env``'s prior, nested across counts.
+
+    Draws ``0 .. first_block - 1`` come from one call, ``env.sample_params(key(seed),
+    first_block)`` (HIV's default 4, kept as they were); draw ``j >= first_block`` is
+    ``env.sample_params(fold_in(key(seed), j), 1)``. So a batch of ``n`` draws is a prefix of any
+    larger one: a bigger ``--num-train`` adds instances and never swaps the earlier ones.
+    """
+    key = jax.random.key(seed)
+    rows = []
+    if first_block and count:
+        block = env.sample_params(key, first_block)
+        rows += [jax.tree_util.tree_map(lambda x, i=i: x[i], block) for i in range(first_block)]
+    rows += [
+        jax.tree_util.tree_map(lambda x: x[0], env.sample_params(jax.random.fold_in(key, j), 1))
+        for j in range(first_block, count)
+    ]
+    return _stack(rows[:count])
+
+
+def training_batch(
+    env: Any,
+    num_train: int,
+    presets: Any,
+    preset_names: Sequence[str],
+    seed: int,
+    *,
+    first_block: int = 0,
+    prior: bool = True,
+    what: str = "",
+) -> tuple[Any, tuple[str, ...]]:
+    """The first ``num_train`` of ``presets``, then draws from the prior (``sampled_j``).
+
+    ``prior=False`` refuses a ``num_train`` beyond the presets (a ValueError naming both).
+    """
+    check_int("num_train", num_train, 1)
+    available = len(preset_names)
+    if num_train > available and not prior:
+        raise ValueError(
+            f"num_train={num_train} exceeds the {available} {what}training presets and prior "
+            "draws are off; allow them (drop --presets-only) or ask for at most "
+            f"{available}"
+        )
+    take = min(num_train, available)
+    train = jax.tree_util.tree_map(lambda x: x[:take], presets)
+    names = tuple(preset_names[:take])
+    extra = num_train - take
+    if extra:
+        draws = prior_draws(env, seed, extra, min(first_block, extra))
+        train = _cat(train, draws)
+        names += tuple(f"sampled_{j}" for j in range(extra))
+    return train, names
+
+
 def hiv_domain(
     num_test: int | None = None,
     instances: list[dict] | None = None,
     test_seed: int | None = None,
+    *,
+    num_train: int = HIV_NUM_TRAIN,
+    prior: bool = True,
 ) -> Domain:
-    """10 training patients; 2 test patients (or ``num_test`` drawn with ``test_seed``, or given)"""
+    """``num_train`` training patients (default 10: the 6 presets and 4 draws from the prior;
+    fewer than 6 takes the first presets); 2 test patients (or ``num_test`` drawn with
+    ``test_seed``, or given). ``prior=False``: presets only (a ValueError past 6)."""
     env = hiv.HIV()
-    extra = env.sample_params(jax.random.key(HIV_SAMPLE_SEED), 4)
-    train = _cat(env.presets(), extra)
-    train_names = tuple(env.preset_names()) + tuple(f"sampled_{i}" for i in range(4))
+    train, train_names = training_batch(
+        env, num_train, env.presets(), env.preset_names(), HIV_SAMPLE_SEED,
+        first_block=HIV_DEFAULT_DRAWS, prior=prior, what="HIV ",
+    )
     if instances is not None:
         test = _stack([hiv.HIVParams().perturb(e["perturbation"]) for e in instances])
         test_names = tuple(e["name"] for e in instances)
@@ -172,12 +242,21 @@ def acrobot_domain(
     num_test: int | None = None,
     instances: list[dict] | None = None,
     test_seed: int | None = None,
+    *,
+    num_train: int = ACROBOT_NUM_TRAIN,
+    prior: bool = True,
 ) -> Domain:
-    """The first 8 presets for training; presets 8 and 9 (or ``num_test`` draws) for testing."""
+    """``num_train`` training instances (default the first 8 presets; past them, draws from the
+    prior); presets 8 and 9 (or ``num_test`` draws) for testing, never trained on.
+    ``prior=False``: presets only (a ValueError past 8)."""
     env = acrobot.Acrobot()
     presets = env.presets()
     names = env.preset_names()
-    train = jax.tree_util.tree_map(lambda x: x[:8], presets)
+    usable = jax.tree_util.tree_map(lambda x: x[:ACROBOT_NUM_TRAIN], presets)
+    train, train_names = training_batch(
+        env, num_train, usable, names[:ACROBOT_NUM_TRAIN], ACROBOT_SAMPLE_SEED, prior=prior,
+        what="Acrobot (presets 8 and 9 are its test instances) ",
+    )
     if instances is not None:
         test = _stack([acrobot.AcrobotParams().perturb(e["perturbation"]) for e in instances])
         test_names = tuple(e["name"] for e in instances)
@@ -188,7 +267,7 @@ def acrobot_domain(
         test = jax.tree_util.tree_map(lambda x: x[8:10], presets)
         test_names = tuple(names[8:10])
     return Domain(
-        "acrobot", env, train, tuple(names[:8]), test, test_names, acrobot_model_reward, False
+        "acrobot", env, train, train_names, test, test_names, acrobot_model_reward, False
     )
 
 

@@ -42,6 +42,8 @@ METHODS = ("DPT", "HiP-MDP", "PCA", "oracle", "random")
 """Every policy of the test phase, in results.json's order."""
 SCORED = ("DPT", "HiP-MDP", "PCA")
 """The transfer methods that are scored and compared."""
+OPTIONS = ("DPT-select",)
+"""Methods :func:`test_phase` runs only when asked (``include``): not the paper's."""
 PANEL_STREAM = 1
 """``fold_in`` index of the panel's oracle and test keys (the default instances use the keys)."""
 
@@ -134,19 +136,7 @@ def _evaluate_set(
 ) -> dict[str, Any]:
     """Oracle, test phase, transfer gap and scores on ``domain``'s test instances."""
     log(f"oracle: DDQN on each of {domain.num_test} test instance(s)")
-    oracle = cache.run(
-        "oracle",
-        {
-            "domain": domain.name,
-            "env": domain.env.spec,
-            "test_params": domain.test_params,
-            "seed": seed,
-            "experts": np.asarray(art.experts.episode_returns),  # which experts it may start from
-            **oracle_key_fields(config),
-        },
-        lambda: train_oracle(domain, oracle_key, config, art.experts.q_params, progress, mesh),
-        lambda: oracle_template(domain, config),
-    )
+    oracle = cached_oracle(domain, art, config, cache, oracle_key, seed, progress, mesh)
     runs = config.num_runs
     keys = jax.random.split(test_key, domain.num_test * runs).reshape(domain.num_test, runs)
     results = test_phase(
@@ -172,6 +162,33 @@ def _evaluate_set(
     }
 
 
+def cached_oracle(
+    domain: Domain,
+    art: BatchArtifacts,
+    config: TransferConfig,
+    cache: StageCache,
+    key: jax.Array,
+    seed: int,
+    progress: Progress = _null_progress,
+    mesh: Mesh | None = None,
+) -> OracleStage:
+    """The oracle on ``domain``'s test instances, warm-started from ``art``'s experts (trained,
+    or loaded from ``cache``: keyed by the test instances, the seed and the experts)."""
+    return cache.run(
+        "oracle",
+        {
+            "domain": domain.name,
+            "env": domain.env.spec,
+            "test_params": domain.test_params,
+            "seed": seed,
+            "experts": np.asarray(art.experts.episode_returns),  # which experts it may start from
+            **oracle_key_fields(config),
+        },
+        lambda: train_oracle(domain, key, config, art.experts.q_params, progress, mesh),
+        lambda: oracle_template(domain, config),
+    )
+
+
 # ---------------------------------------------------------------------------------------------
 # Test phase
 
@@ -186,8 +203,12 @@ def test_phase(
     timed: bool = True,
     progress: Progress = _null_progress,
     mesh: Mesh | None = None,
+    include: tuple[str, ...] = METHODS,
 ) -> dict[str, dict[str, Any]]:
     """Every method's first episode on every test instance, ``keys`` ``(num_test, runs)``.
+
+    ``include``: the methods to run (default all of :data:`METHODS`; :data:`OPTIONS` too when
+    named), returned in that order.
 
     ``timed``: each episode is its own call, timed after one compilation (Table 1's time column);
     with ``mesh`` too, all episodes run in one call sharded over it, each device looping over its
@@ -198,14 +219,21 @@ def test_phase(
     Episodes of the batched paths get the call's time divided by the episode count.
     """
     env = domain.env
-    fns = {
-        "DPT": methods.make_dpt(env, art, config),
-        "PCA": methods.make_pca(env, art, config),
-        "random": methods.make_random(env),
-        "HiP-MDP": methods.make_hipmdp(env, art, config, domain.model_reward),
+    unknown = set(include) - set(METHODS) - set(OPTIONS)
+    if unknown:
+        raise ValueError(
+            f"include: unknown method(s) {sorted(unknown)}; expected {METHODS + OPTIONS}"
+        )
+    makers = {
+        "DPT": lambda: methods.make_dpt(env, art, config),
+        "DPT-select": lambda: methods.make_dpt_select(env, art, config, domain.model_reward),
+        "PCA": lambda: methods.make_pca(env, art, config),
+        "random": lambda: methods.make_random(env),
+        "HiP-MDP": lambda: methods.make_hipmdp(env, art, config, domain.model_reward),
     }
+    fns = {m: make() for m, make in makers.items() if m in include}
     n, runs = keys.shape
-    bar = progress(len(METHODS) * n * runs, f"test phase: {n} instance(s) x {runs} run(s)")
+    bar = progress(len(include) * n * runs, f"test phase: {n} instance(s) x {runs} run(s)")
     results: dict[str, dict[str, Any]] = {}
     for name, fn in fns.items():
         if timed and mesh is None:
@@ -216,10 +244,11 @@ def test_phase(
             )
             bar.update(n * runs)
         results[name] = _method_entry(*timed_out)
-    results["oracle"] = oracle_entry(domain, config, oracle, keys, mesh)
-    bar.update(n * runs)
+    if "oracle" in include:
+        results["oracle"] = oracle_entry(domain, config, oracle, keys, mesh)
+        bar.update(n * runs)
     bar.close()
-    return {m: results[m] for m in METHODS}
+    return {m: results[m] for m in METHODS + OPTIONS if m in include}
 
 
 def _time_episodes(fn: methods.EpisodeFn, keys: jax.Array, domain: Domain, bar: Any):
@@ -512,8 +541,10 @@ def _scalar(x: Any) -> Any:
 __all__ = [
     "METHODS",
     "NoCache",
+    "OPTIONS",
     "SCORED",
     "best_constant",
+    "cached_oracle",
     "expert_entries",
     "gap_entry",
     "instance_docs",

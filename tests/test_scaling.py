@@ -1,0 +1,238 @@
+"""The training batch's size: --num-train, the budget rule, and a quick scaling study end to end."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from dpt_jax.artifacts import config_key
+from dpt_jax.envs import acrobot, hiv
+from dpt_jax.transfer import training
+from dpt_jax.transfer.config import TransferConfig
+from dpt_jax.transfer.families import (
+    ACROBOT_SAMPLE_SEED,
+    HIV_SAMPLE_SEED,
+    acrobot_domain,
+    hiv_domain,
+)
+from experiments import hiv as hiv_exp
+from experiments import scaling
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _rows(params) -> np.ndarray:
+    """(instances, fields) of a batch of parameters."""
+    return np.stack([np.asarray(x) for x in jax.tree_util.tree_leaves(params)], axis=1)
+
+
+def test_hiv_default_batch_is_the_papers_ten():
+    env = hiv.HIV()
+    draws = env.sample_params(jax.random.key(HIV_SAMPLE_SEED), 4)
+    expected = np.concatenate([_rows(env.presets()), _rows(draws)])
+    domain = hiv_domain()
+    np.testing.assert_array_equal(_rows(domain.train_params), expected)
+    assert domain.train_names == (*env.preset_names(), "sampled_0", "sampled_1", "sampled_2",
+                                  "sampled_3")
+
+
+def test_hiv_batches_are_nested_and_named_apart():
+    small, big = hiv_domain(num_train=12), hiv_domain(num_train=30)
+    np.testing.assert_array_equal(_rows(big.train_params)[:12], _rows(small.train_params))
+    assert big.train_names[:12] == small.train_names
+    assert len(set(big.train_names)) == 30
+    assert len(np.unique(_rows(big.train_params), axis=0)) == 30  # every draw a new patient
+    three = hiv_domain(num_train=3)
+    assert three.train_names == tuple(hiv.HIV().preset_names()[:3])
+    # the test patients never depend on the batch
+    np.testing.assert_array_equal(_rows(small.test_params), _rows(hiv_domain().test_params))
+
+
+def test_acrobot_batches_skip_the_test_presets():
+    env = acrobot.Acrobot()
+    presets = _rows(env.presets())
+    default = acrobot_domain()
+    np.testing.assert_array_equal(_rows(default.train_params), presets[:8])
+    ten = acrobot_domain(num_train=10)
+    rows = _rows(ten.train_params)
+    np.testing.assert_array_equal(rows[:8], presets[:8])
+    for test_row in presets[8:10]:  # presets 8 and 9 are the test instances
+        assert not np.any(np.all(rows == test_row, axis=1))
+    first = env.sample_params(jax.random.fold_in(jax.random.key(ACROBOT_SAMPLE_SEED), 0), 1)
+    np.testing.assert_array_equal(rows[8], _rows(first)[0])
+    assert ten.train_names[8:] == ("sampled_0", "sampled_1")
+    np.testing.assert_array_equal(_rows(acrobot_domain(num_train=5).train_params), presets[:5])
+
+
+@pytest.mark.parametrize(
+    ("build", "n", "match"),
+    [
+        (hiv_domain, 0, "num_train must be"),
+        (acrobot_domain, -3, "num_train must be"),
+    ],
+)
+def test_num_train_below_one_is_refused(build, n, match):
+    with pytest.raises(ValueError, match=match):
+        build(num_train=n)
+
+
+def test_presets_only_refuses_more_than_exist():
+    with pytest.raises(ValueError, match="exceeds the 8 Acrobot"):
+        acrobot_domain(num_train=9, prior=False)
+    with pytest.raises(ValueError, match="exceeds the 6 HIV"):
+        hiv_domain(num_train=7, prior=False)
+    assert acrobot_domain(num_train=8, prior=False).num_train == 8
+
+
+class _Recorder:
+    """A cache that records the experts stage's key, then stops the batch phase."""
+
+    class Stop(Exception):
+        pass
+
+    def __init__(self):
+        self.keys = []
+
+    def run(self, name, config, compute, template):
+        self.keys.append((name, config_key(config)))
+        raise self.Stop
+
+
+def test_checkpoint_keys_differ_per_batch_size():
+    config = hiv_exp.config(quick=True)
+    keys = []
+    for n in (6, 10, 11):
+        rec = _Recorder()
+        with pytest.raises(_Recorder.Stop):
+            training.train_batch(hiv_domain(num_train=n), jax.random.key(0), config, rec)
+        keys.append(rec.keys[0])
+    assert all(name == "experts" for name, _ in keys)
+    assert len({k for _, k in keys}) == 3
+
+
+def test_budget_rule_grows_whole_batch_budgets_only():
+    base = hiv_exp.config(quick=False)
+    assert base.for_batch(10, 10) is base
+    assert base.for_batch(4, 10) is base  # never shrinks
+    big = base.for_batch(40, 10)
+    assert big.bnn_max_transitions == 4 * base.bnn_max_transitions
+    assert big.policy.num_steps == 4 * base.policy.num_steps
+    assert big.dagger_steps == 4 * base.dagger_steps
+    # per-instance budgets already grow with the batch
+    for field in ("expert_rollout_episodes", "dagger_episodes", "ddqn", "num_runs"):
+        assert getattr(big, field) == getattr(base, field), field
+    assert big.bnn == base.bnn
+    assert dataclasses.replace(big.policy, num_steps=5000) == base.policy
+    with pytest.raises(ValueError, match="num_train must be"):
+        base.for_batch(0, 10)
+    assert TransferConfig().for_batch(15, 10).policy.num_steps == 7500
+
+
+def _cli(module: str, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", module, *args], capture_output=True, text=True, cwd=ROOT,
+        timeout=1200,
+    )
+
+
+@pytest.mark.parametrize(
+    ("module", "args", "message"),
+    [
+        ("experiments.hiv", ["--num-train", "0"], "--num-train must be >= 1, got 0"),
+        ("experiments.acrobot", ["--num-train", "9", "--presets-only"], "exceeds the 8 Acrobot"),
+        ("experiments.navigation", ["--num-train", "3"], "unrecognized arguments"),
+        ("experiments.scaling", ["--num-train", "0,10"], "expected distinct counts >= 1"),
+        ("experiments.scaling", ["--num-train", "10,10"], "expected distinct counts >= 1"),
+        ("experiments.scaling", ["--domain", "navigation", "--num-train", "2"], "invalid choice"),
+    ],
+)
+def test_cli_rejects_bad_batch_sizes_in_one_line(module, args, message):
+    proc = _cli(module, *args)
+    assert proc.returncode == 2, proc.stderr
+    assert message in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
+@pytest.mark.slow
+def test_quick_scaling_study_end_to_end(tmp_path):
+    out = tmp_path / "scaling"
+    argv = ["--domain", "hiv", "--quick", "--num-train", "3,6", "--num-test", "2", "--with-select",
+            "--out", str(out), "--no-progress"]
+    proc = _cli("experiments.scaling", *argv)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    doc = json.loads((out / "scaling.json").read_text())
+    assert doc["num_train"] == [3, 6] and doc["seeds"] == [0]
+    assert doc["panel"] == {"num_test": 2, "test_seed": 20190, "role": "reported", "runs": 1}
+    assert [row["num_train"] for row in doc["rows"]] == [3, 6]
+    for row in doc["rows"]:
+        for name in ("DPT", "PCA", "DPT-select", "best_expert", "pi_at_best_latent", "oracle"):
+            entry = row["scores"][name]
+            if entry["mean"] is not None:
+                assert entry["lo"] <= entry["mean"] <= entry["hi"] <= 1.0 + 1e-9, (name, entry)
+        cost = row["cost"]["0"] if "0" in row["cost"] else row["cost"][0]
+        assert set(cost["stage_s"]) == set(scaling.STAGES)
+        assert all(v > 0 for v in cost["stage_s"].values())
+        assert cost["peak_rss_mb"] > 100
+        assert {"DPT - PCA", "DPT-select - DPT"} <= set(row["paired"])
+    for n in (3, 6):
+        point = json.loads((out / "points" / f"N{n}_seed0.json").read_text())
+        assert len(point["train_instances"]) == n
+        assert np.asarray(point["held_returns"]).shape == (2, n + 1, 1)
+        assert np.asarray(point["expert_returns"]).shape == (2, n, 1)
+    table = (out / "scaling.md").read_text()
+    assert "| 3 |" in table and "| 6 |" in table and "peak memory" in table
+    assert (out / "scaling_num_train.png").stat().st_size > 10_000
+    # a second run reuses every stage and point: the same document
+    again = _cli("experiments.scaling", *argv)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "loaded checkpoint" in again.stdout
+    redo = json.loads((out / "scaling.json").read_text())
+    assert redo["rows"] == json.loads(json.dumps(doc["rows"]))
+
+
+def test_dpt_select_model_returns_match_a_plain_loop():
+    """DPT-select's scan of pi in the BNN model, per candidate latent, against a Python loop."""
+    from dpt_jax.learn import bnn, policy
+    from dpt_jax.transfer import methods
+    from dpt_jax.transfer.families import hiv_model_reward
+
+    rng = np.random.default_rng(0)
+    d, actions, n_inst = 6, 3, 4
+    data = bnn.TransitionData(
+        obs=jax.numpy.asarray(rng.normal(size=(64, d)), jax.numpy.float32),
+        action=jax.numpy.asarray(rng.integers(0, actions, 64), jax.numpy.int32),
+        next_obs=jax.numpy.asarray(rng.normal(size=(64, d)), jax.numpy.float32),
+        instance=jax.numpy.asarray(rng.integers(0, n_inst, 64), jax.numpy.int32),
+        valid=jax.numpy.ones(64, bool),
+    )
+    cfg = bnn.BNNConfig(hidden=(8,), latent_dim=2, init_latent_std=1.0)
+    state = bnn.init(jax.random.key(1), cfg, data, actions, n_inst)
+    inputs = jax.numpy.asarray(rng.normal(size=(32, d + 2)), jax.numpy.float32)
+    members = policy.stack([policy.init(jax.random.key(2), policy.PolicyConfig(hidden=(8,)),
+                                        inputs, actions, latent_dim=2)])
+    noise = bnn.sample_noise(jax.random.key(3), state.posterior, 5)
+    weights = bnn.weights_from_noise(cfg, state.posterior, noise)
+    obs0 = data.obs[0]
+    w_dyn = state.latents[0]
+    got = methods.model_returns(state, members, hiv_model_reward, weights, obs0, w_dyn,
+                                state.latents, 7)
+    for c in range(n_inst):
+        obs, ret = obs0, 0.0
+        for _ in range(7):
+            a = policy.ensemble_act(members, obs, state.latents[c])
+            out = bnn.forward(weights, bnn.make_inputs(state, obs, a, w_dyn))
+            nxt = obs + np.mean(np.asarray(out * state.delta_std + state.delta_mean), axis=0)
+            r, term = hiv_model_reward(obs, a, nxt)
+            ret += float(r)
+            obs = nxt
+            if bool(term):
+                break
+        np.testing.assert_allclose(float(got[c]), ret, rtol=2e-4)
