@@ -15,7 +15,8 @@ fine-tuned from the best expert of the largest batch (first seed), and shared ac
 Scores are against the best known policy *of the whole study* (the best mean return on the
 instance of any policy evaluated at any N and seed), so points at different N share one yardstick.
 Outputs in ``--out``: ``scaling.json``, ``scaling.md``, ``scaling_num_train.png``; per point
-``points/N{n}_seed{s}.json`` (reused when present) and ``cost/N{n}_seed{s}.json``.
+``points/N{n}_seed{s}.json`` (reused when present). Each batch phase's cost record is
+``ARTIFACTS/cost/N{n}_seed{s}.json``, beside its checkpoints.
 """
 
 from __future__ import annotations
@@ -272,7 +273,7 @@ class TimedCache:
 
 
 def _batch_worker(study: Study, n: int, seed: int, errors: Any) -> None:
-    """Child process: the batch phase of (n, seed); writes ``cost/N{n}_seed{seed}.json``."""
+    """Child process: the batch phase of (n, seed); writes its cost record (:func:`cost_path`)."""
     import jax
 
     from dpt_jax.transfer.training import train_batch
@@ -294,13 +295,19 @@ def _batch_worker(study: Study, n: int, seed: int, errors: Any) -> None:
         sys.exit(3)
 
 
+def cost_path(study: Study, n: int, seed: int) -> Path:
+    """The batch phase's cost record, beside its checkpoints (shared by studies that share
+    ``--artifacts``, e.g. a validation and a reported panel)."""
+    return study.artifacts / "cost" / f"N{n}_seed{seed}.json"
+
+
 def _write_cost(
     study: Study, n: int, seed: int, seconds: dict[str, float | None], total: float,
     peak_mb: float, cpu_s: float,
 ) -> None:
     """Merge this process's stage seconds into the point's cost file (loaded stages keep the
     seconds of the run that trained them)."""
-    path = study.out / "cost" / f"N{n}_seed{seed}.json"
+    path = cost_path(study, n, seed)
     old = json.loads(path.read_text()) if path.exists() else {}
     stages = dict(old.get("stage_s", {}))
     fresh = {k: v for k, v in seconds.items() if v is not None}
@@ -311,7 +318,10 @@ def _write_cost(
         "num_train": n,
         "seed": seed,
         "stage_s": {s: stages.get(s) for s in STAGES},
-        "batch_phase_s": sum(v for v in stages.values() if v is not None),
+        "batch_phase_s": (
+            None if any(stages.get(st) is None for st in STAGES)
+            else sum(stages[st] for st in STAGES)
+        ),
         "process_s": total,
         "process_cpu_s": cpu_s if fresh.keys() >= set(STAGES) else None,
         "peak_rss_mb": max(peak_mb, old.get("peak_rss_mb", 0.0)),
@@ -336,7 +346,7 @@ def run_batch_phase(study: Study, n: int, seed: int) -> dict[str, Any]:
         if message.startswith("NumericalFault"):
             raise NumericalFault(f"N={n} seed={seed}: {message}")
         raise RuntimeError(f"the batch phase of N={n} seed={seed} failed: {message}")
-    return json.loads((study.out / "cost" / f"N{n}_seed{seed}.json").read_text())
+    return json.loads(cost_path(study, n, seed).read_text())
 
 
 # ---------------------------------------------------------------------------------------------
@@ -618,8 +628,8 @@ def write_table(path: Path, doc: dict[str, Any]) -> None:
         )
     lines += [
         "",
-        "Cost of the batch phase per N (mean over seeds of the runs that trained it; peak "
-        "resident memory of its process, max over seeds):",
+        "Cost of the batch phase per N (each stage: the mean over seeds of the runs that trained "
+        "it; the batch phase: their sum; peak resident memory of its process, max over seeds):",
         "",
         "| N | experts | BNN | distill | PCA | batch phase | peak memory |",
         "|---|---|---|---|---|---|---|",
@@ -631,7 +641,7 @@ def write_table(path: Path, doc: dict[str, Any]) -> None:
             st: mean([c["stage_s"][st] for c in costs if c["stage_s"].get(st) is not None])
             for st in STAGES
         }
-        total = mean([c["batch_phase_s"] for c in costs])
+        total = None if None in stage.values() else sum(stage.values())  # resumed runs too
         peak = max(c["peak_rss_mb"] for c in costs)
         lines.append(
             f"| {row['num_train']} | " + " | ".join(_fmt_s(stage[st]) for st in STAGES)
@@ -715,7 +725,7 @@ def run_study(study: Study) -> dict[str, Any]:
     for seed in study.seeds:
         for n in study.num_train:
             if study.available_only:
-                path = study.out / "cost" / f"N{n}_seed{seed}.json"
+                path = cost_path(study, n, seed)
                 if path.exists():
                     costs[(n, seed)] = json.loads(path.read_text())
                 continue

@@ -145,20 +145,32 @@ def _cli(module: str, *args: str) -> subprocess.CompletedProcess:
 @pytest.mark.parametrize(
     ("module", "args", "message"),
     [
-        ("experiments.hiv", ["--num-train", "0"], "--num-train must be >= 1, got 0"),
-        ("experiments.acrobot", ["--num-train", "9", "--presets-only"], "exceeds the 8 Acrobot"),
-        ("experiments.navigation", ["--num-train", "3"], "unrecognized arguments"),
-        ("experiments.scaling", ["--num-train", "0,10"], "expected distinct counts >= 1"),
-        ("experiments.scaling", ["--num-train", "10,10"], "expected distinct counts >= 1"),
-        ("experiments.scaling", ["--domain", "navigation", "--num-train", "2"], "invalid choice"),
+        ("hiv", ["--num-train", "0"], "--num-train must be >= 1, got 0"),
+        ("acrobot", ["--num-train", "9", "--presets-only"], "exceeds the 8 Acrobot"),
+        ("navigation", ["--num-train", "3"], "unrecognized arguments"),
+        ("scaling", ["--num-train", "0,10"], "expected distinct counts >= 1"),
+        ("scaling", ["--num-train", "10,10"], "expected distinct counts >= 1"),
+        ("scaling", ["--domain", "navigation", "--num-train", "2"], "invalid choice"),
+        ("scaling", ["--num-train", "10,20", "--oracle-num-train", "30"], "must be one of"),
+        ("scaling", ["--num-train", "10", "--runs", "0"], "--runs must be >= 1"),
     ],
 )
-def test_cli_rejects_bad_batch_sizes_in_one_line(module, args, message):
-    proc = _cli(module, *args)
-    assert proc.returncode == 2, proc.stderr
-    assert message in proc.stderr
-    assert "Traceback" not in proc.stderr
-    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+def test_cli_rejects_bad_batch_sizes_in_one_line(module, args, message, capsys, tmp_path):
+    """In process (the CLIs' main functions): exit status 2 and one line, before any training."""
+    import importlib
+
+    from experiments import runner
+
+    args = [*args, "--out", str(tmp_path / "out")]
+    if module == "scaling":
+        status = scaling.main(args)
+    else:
+        status = runner.main(importlib.import_module(f"experiments.{module}").SPEC, args)
+    err = capsys.readouterr().err
+    assert status == 2, err
+    assert message in err
+    assert len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "out" / "artifacts").exists()
 
 
 @pytest.mark.slow
