@@ -384,20 +384,31 @@ def _run_one(
     return doc
 
 
-def main(spec: ExperimentSpec, argv: list[str] | None = None) -> int:
-    """CLI entry point: returns the exit status (user errors: one line on stderr, status 2)."""
+def exit_status(
+    run: Callable[[], Any],
+    interrupted: str = "interrupted; finished stages are checkpointed and will be reused",
+    artifact_prefix: str = "artifact error",
+    more: tuple[type[BaseException], ...] = (),
+) -> int:
+    """Run a CLI's work and map its errors to one stderr line and an exit status: user errors 2,
+    numerical faults 3, artifact errors (and ``more``) 4, an interrupt 130."""
     try:
-        run_experiment(spec, argv)
+        run()
     except CLIError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     except NumericalFault as err:
         print(f"numerical fault: {err}", file=sys.stderr)
         return 3
-    except ArtifactError as err:
-        print(f"artifact error: {err}", file=sys.stderr)
+    except (ArtifactError, *more) as err:
+        print(f"{artifact_prefix}: {err}", file=sys.stderr)
         return 4
     except KeyboardInterrupt:
-        print("interrupted; finished stages are checkpointed and will be reused", file=sys.stderr)
+        print(interrupted, file=sys.stderr)
         return 130
     return 0
+
+
+def main(spec: ExperimentSpec, argv: list[str] | None = None) -> int:
+    """CLI entry point: returns the exit status (user errors: one line on stderr, status 2)."""
+    return exit_status(lambda: run_experiment(spec, argv))

@@ -38,7 +38,15 @@ from dpt_jax.artifacts import ArtifactError, StageCache, atomic_write_json
 from dpt_jax.transfer import scores
 from dpt_jax.transfer.families import VALIDATION_TEST_SEED
 from dpt_jax.transfer.training import NumericalFault
-from experiments.runner import CLIError, ExperimentSpec, _progress_factory, _seed_list, versions
+from experiments.runner import (
+    CLIError,
+    ExperimentSpec,
+    _Parser,
+    _progress_factory,
+    _seed_list,
+    exit_status,
+    versions,
+)
 
 DOMAINS = ("hiv", "acrobot")
 """Domains with a prior to grow the batch from."""
@@ -48,11 +56,6 @@ DEFAULT_NUM_TEST = 20
 """Panel size by default (2 with --quick)."""
 DEFAULT_RUNS = 1
 """Test-phase runs per panel instance: the spread is across instances (see ExperimentSpec)."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one line, no usage dump
-        raise CLIError(message)
 
 
 def _count_list(text: str) -> list[int]:
@@ -461,6 +464,12 @@ def _policy_means(point: dict[str, Any]) -> dict[str, np.ndarray]:
     return means
 
 
+def _row_max(x: np.ndarray) -> np.ndarray:
+    """Per row, the largest finite entry (NaN where a row has none)."""
+    finite = np.isfinite(x)
+    return np.where(finite.any(axis=1), np.where(finite, x, -np.inf).max(axis=1), np.nan)
+
+
 def summarize(study: Study, points: list[dict[str, Any]], costs: dict) -> dict[str, Any]:
     """scaling.json's document: per N, scores with intervals, paired differences, diagnostics."""
     methods = _methods(study)
@@ -470,9 +479,7 @@ def summarize(study: Study, points: list[dict[str, Any]], costs: dict) -> dict[s
         for v in _policy_means(p).values():
             columns.append(v.reshape(v.shape[0], -1))
     stacked = np.concatenate(columns, axis=1)
-    with np.errstate(all="ignore"):
-        r_best = np.where(np.isfinite(stacked).any(axis=1), np.nanmax(
-            np.where(np.isfinite(stacked), stacked, -np.inf), axis=1), np.nan)
+    r_best = _row_max(stacked)
     r_random = np.mean(
         [np.mean(np.asarray(p["methods"]["random"]["returns"], float), axis=-1) for p in points],
         axis=0,
@@ -499,10 +506,7 @@ def summarize(study: Study, points: list[dict[str, Any]], costs: dict) -> dict[s
                 m = _policy_means(p)[field]
                 if field == "held":
                     m = m[:, :-1]  # the training latents (the last column is their mean)
-                with np.errstate(all="ignore"):
-                    best = np.where(np.isfinite(m).any(axis=1), np.nanmax(
-                        np.where(np.isfinite(m), m, -np.inf), axis=1), np.nan)
-                vals.append(scores.normalize(best[:, None], r_random, r_best))
+                vals.append(scores.normalize(_row_max(m)[:, None], r_random, r_best))
             diag[name] = np.stack(vals)  # (seeds, instances, 1)
         oracle = np.stack([
             scores.normalize(_masked(p["methods"]["oracle"]["returns"],
@@ -781,22 +785,12 @@ def _point_key(study: Study, n: int, seed: int) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     """CLI entry point: user errors print one line and exit 2."""
-    try:
-        run_study(parse_args(argv))
-    except CLIError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    except NumericalFault as err:
-        print(f"numerical fault: {err}", file=sys.stderr)
-        return 3
-    except (ArtifactError, RuntimeError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 4
-    except KeyboardInterrupt:
-        print("interrupted; finished stages and points are kept and will be reused",
-              file=sys.stderr)
-        return 130
-    return 0
+    return exit_status(
+        lambda: run_study(parse_args(argv)),
+        "interrupted; finished stages and points are kept and will be reused",
+        artifact_prefix="error",
+        more=(RuntimeError,),  # a failed batch-phase process
+    )
 
 
 if __name__ == "__main__":
