@@ -47,7 +47,7 @@ def bench_bnn(quick: bool) -> dict:
     state = bnn.init(k_init, config, data, NUM_ACTIONS, NUM_INSTANCES)
 
     def fit_chunk(k, s, d):
-        return bnn._fit_jit(k, config, s, d, chunk)
+        return bnn.fit(k, config, s, d, chunk)
 
     fit_compile, fit_run = compile_and_time(jax.jit(fit_chunk), k_fit, state, data, repeats=repeats)
 
