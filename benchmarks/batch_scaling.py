@@ -18,14 +18,14 @@ Prints a table and writes JSON (default ``runs/benchmarks/batch_scaling.json``).
 from __future__ import annotations
 
 import argparse
-import platform
 from pathlib import Path
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 
-from benchmarks.timing import compile_and_time
+from benchmarks import learners_bnn
+from benchmarks.timing import compile_and_time, machine_info
 from dpt_jax.artifacts import atomic_write_json
 from dpt_jax.learn import bnn, ddqn
 from dpt_jax.transfer import families
@@ -57,26 +57,12 @@ def bench_experts(num_train: int, episodes: int, repeats: int, quick: bool) -> d
     }
 
 
-def _synthetic_data(key: jax.Array, num_train: int, obs_dim: int, num_actions: int):
-    n = num_train * TRANSITIONS_PER_INSTANCE
-    k_obs, k_act, k_next = jax.random.split(key, 3)
-    obs = jax.random.normal(k_obs, (n, obs_dim))
-    return bnn.TransitionData(
-        obs=obs,
-        action=jax.random.randint(k_act, (n,), 0, num_actions),
-        next_obs=obs + 0.1 * jax.random.normal(k_next, (n, obs_dim)),
-        instance=jnp.repeat(jnp.arange(num_train, dtype=jnp.int32), TRANSITIONS_PER_INSTANCE),
-        valid=jnp.ones(n, bool),
-    )
-
-
 def bench_bnn(num_train: int, repeats: int, quick: bool) -> dict[str, Any]:
     """Compile and run seconds of one alternation of the HIV BNN fit on ``num_train`` instances."""
     config = hiv_experiment.config(quick).bnn
-    env = families.hiv_domain(num_train=1).env
     k_data, k_init, k_fit = jax.random.split(jax.random.key(1), 3)
-    data = _synthetic_data(k_data, num_train, env.obs_dim, env.num_actions)
-    state = bnn.init(k_init, config, data, env.num_actions, num_train)
+    data = learners_bnn.synthetic_transitions(k_data, num_train, TRANSITIONS_PER_INSTANCE)
+    state = bnn.init(k_init, config, data, learners_bnn.NUM_ACTIONS, num_train)
     fit = lambda k, s, d: bnn.fit(k, config, s, d, 1)  # noqa: E731
     compile_s, run_s = compile_and_time(fit, k_fit, state, data, repeats=repeats)
     return {"num_train": num_train, "compile_s": compile_s, "s_per_alternation": run_s}
@@ -103,7 +89,7 @@ def run(sizes: tuple[int, ...], episodes: int, quick: bool) -> dict[str, Any]:
         "experts": experts,
         "bnn": bnn_rows,
         "device": str(jax.devices()[0]),
-        "machine": {"platform": platform.platform(), "cpu_count": jax.local_device_count("cpu")},
+        "machine": machine_info(),
         "versions": versions(),
     }
 

@@ -18,8 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import time
 from pathlib import Path
 from typing import Any
@@ -28,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks.timing import machine_info
 from dpt_jax.envs import acrobot, hiv
 from dpt_jax.envs.core import Environment
 from experiments.runner import versions
@@ -189,13 +188,7 @@ def run(quick: bool, sizes: tuple[int, ...] = (1, 100, 1000)) -> dict[str, Any]:
         "benchmark": "envs",
         "quick": quick,
         "results": results,
-        "machine": {
-            "platform": platform.platform(),
-            "processor": platform.processor(),
-            "cpu_count": os.cpu_count(),
-            "jax_backend": jax.default_backend(),
-            "jax_devices": [str(d) for d in jax.devices()],
-        },
+        "machine": machine_info(),
         "versions": versions(extra=("scipy",)),
         "settings": {
             "sizes": list(sizes),

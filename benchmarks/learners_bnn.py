@@ -21,17 +21,24 @@ from dpt_jax.learn import bnn
 OBS_DIM, NUM_ACTIONS, NUM_INSTANCES, STEPS = 6, 4, 10, 200
 
 
-def _data(key: jax.Array, episodes: int) -> bnn.TransitionData:
-    n = NUM_INSTANCES * episodes * STEPS
+def synthetic_transitions(
+    key: jax.Array, num_instances: int, per_instance: int
+) -> bnn.TransitionData:
+    """``per_instance`` random HIV-sized transitions (obs_dim 6, 4 actions) of each instance."""
+    n = num_instances * per_instance
     k_obs, k_act, k_next = jax.random.split(key, 3)
     obs = jax.random.normal(k_obs, (n, OBS_DIM))
     return bnn.TransitionData(
         obs=obs,
         action=jax.random.randint(k_act, (n,), 0, NUM_ACTIONS),
         next_obs=obs + 0.1 * jax.random.normal(k_next, (n, OBS_DIM)),
-        instance=jnp.repeat(jnp.arange(NUM_INSTANCES, dtype=jnp.int32), n // NUM_INSTANCES),
+        instance=jnp.repeat(jnp.arange(num_instances, dtype=jnp.int32), per_instance),
         valid=jnp.ones(n, bool),
     )
+
+
+def _data(key: jax.Array, episodes: int) -> bnn.TransitionData:
+    return synthetic_transitions(key, NUM_INSTANCES, episodes * STEPS)
 
 
 def bench_bnn(quick: bool) -> dict:
