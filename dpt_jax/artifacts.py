@@ -8,17 +8,20 @@ A checkpoint is two files written atomically (temporary file, ``fsync``, ``os.re
 
 ``load`` re-hashes the msgpack bytes and refuses (``ArtifactError``) a file whose checksum, key or
 structure does not match, so a half-written or corrupted file is never loaded silently.
-:class:`StageCache` builds on it: a pipeline stage runs once per configuration and is skipped on a
-later run whose configuration (including upstream stages' keys) is unchanged.
+:class:`StageCache` builds on it: a pipeline stage runs once per identity (its configuration, the
+domain fields it reads, its random key, its upstream stages' keys and its format version:
+:mod:`dpt_jax.transfer.stages`) and is reused by a later run whose identity is unchanged.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import datetime
 import hashlib
 import json
 import os
 import secrets
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -102,6 +105,7 @@ def save(path: Path, tree: PyTree, config: Any) -> None:
         "sha256": hashlib.sha256(data).hexdigest(),
         "config": _jsonable(config),
         "dpt_jax_version": __version__,
+        "written": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
     }
     # Data first, metadata last: metadata present means the data it describes is complete.
     atomic_write_bytes(path.with_suffix(".msgpack"), data)
@@ -144,58 +148,139 @@ def load(path: Path, template: PyTree, config: Any) -> PyTree:
     return restored
 
 
-class StageCache:
-    """Run pipeline stages once per configuration, checkpointed under ``directory``.
+MODES = ("compute", "load", "probe")
+"""What :class:`StageCache` does with a stage that has no valid checkpoint: compute it (and
+save it), or raise :class:`MissingStage` (``load``: the caller needs trained stages; ``probe``:
+the caller asks whether they exist and never computes)."""
 
-    ``cache.run(name, config, compute, template)`` returns the stage's pytree: loaded from
-    ``directory/NAME-KEY.msgpack`` when a valid checkpoint for ``config`` exists, otherwise computed
-    by ``compute()`` and saved. A corrupted checkpoint is reported through ``on_event`` and
-    recomputed, never loaded. ``template()`` gives the output's structure for deserializing
-    (arrays or ``jax.ShapeDtypeStruct`` leaves, e.g. from ``jax.eval_shape`` of an init function);
-    a stored tree whose shapes differ from it is refused and recomputed.
+
+class MissingStage(ArtifactError):
+    """A stage has no valid checkpoint and the cache may not compute it."""
+
+    def __init__(self, name: str, path: Path | None):
+        self.name = name
+        super().__init__(f"stage {name!r} has no valid checkpoint ({path})")
+
+
+@dataclasses.dataclass(frozen=True)
+class StageRecord:
+    """What :class:`StageCache` did for one stage (passed to its ``on_stage`` hook)."""
+
+    name: str
+    """The stage's name."""
+    key: str
+    """The stage's key (the SHA-256 of its identity)."""
+    status: str
+    """``loaded`` or ``computed``."""
+    seconds: float
+    """Wall seconds of the load, or of the computation and its save."""
+    meta: dict[str, Any]
+    """The checkpoint's metadata (format, dpt_jax version, date written); {} without a file."""
+
+
+class StageCache:
+    """Run pipeline stages once per identity, checkpointed under ``directory``.
+
+    ``cache.run(name, identity, compute, template)`` returns the stage's pytree: loaded from
+    ``directory/NAME-KEY.msgpack`` when a valid checkpoint for ``identity`` exists (its key is a
+    hash of ``identity``: see :mod:`dpt_jax.transfer.stages`), otherwise (``mode="compute"``)
+    computed by ``compute()`` and saved, or (``mode`` ``"load"`` or ``"probe"``) refused with
+    :class:`MissingStage`. A corrupted checkpoint is reported through ``on_event`` and never
+    loaded. ``template()`` gives the output's structure for deserializing (arrays or
+    ``jax.ShapeDtypeStruct`` leaves, e.g. from ``jax.eval_shape`` of an init function); a stored
+    tree whose shapes differ from it is refused. ``on_stage(record)`` is called after every
+    stage with a :class:`StageRecord`. ``directory=None`` keeps nothing: every stage computes.
     """
 
-    def __init__(self, directory: Path, on_event: Callable[[str], None] | None = None):
-        self.directory = Path(directory)
+    def __init__(
+        self,
+        directory: Path | None,
+        mode: str = "compute",
+        on_event: Callable[[str], None] | None = None,
+        on_stage: Callable[[StageRecord], None] | None = None,
+    ):
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        if directory is None and mode != "compute":
+            raise ValueError(f"mode {mode!r} needs a directory")
+        self.directory = None if directory is None else Path(directory)
+        self.mode = mode
         self.on_event = on_event or (lambda msg: None)
+        self.on_stage = on_stage or (lambda record: None)
 
-    def path(self, name: str, config: Any) -> Path:
-        """Checkpoint path (without suffix) of stage ``name`` under ``config``."""
-        return self.directory / f"{name}-{config_key(config)[:16]}"
-
-    def has(self, name: str, config: Any) -> bool:
-        """True when a complete checkpoint for ``(name, config)`` exists (not yet verified)."""
-        p = self.path(name, config)
-        return p.with_suffix(".json").exists() and p.with_suffix(".msgpack").exists()
-
-    def try_load(self, name: str, config: Any, template: Callable[[], PyTree]) -> PyTree | None:
-        """The valid checkpoint of ``(name, config)``, else None (absent, or corrupt: reported)."""
-        if not self.has(name, config):
+    def path(self, name: str, identity: Any) -> Path | None:
+        """Checkpoint path (without suffix) of stage ``name`` with ``identity``."""
+        if self.directory is None:
             return None
-        p = self.path(name, config)
+        return self.directory / f"{name}-{config_key(identity)[:16]}"
+
+    def has(self, name: str, identity: Any) -> bool:
+        """True when a complete checkpoint for ``(name, identity)`` exists (not yet verified)."""
+        p = self.path(name, identity)
+        return p is not None and p.with_suffix(".json").exists() and (
+            p.with_suffix(".msgpack").exists()
+        )
+
+    def try_load(self, name: str, identity: Any, template: Callable[[], PyTree]) -> PyTree | None:
+        """The valid checkpoint of ``(name, identity)``, else None (absent, or corrupt:
+        reported)."""
+        if not self.has(name, identity):
+            return None
+        p = self.path(name, identity)
         try:
-            out = load(p, template(), config)
+            out = load(p, template(), identity)
         except ArtifactError as err:
-            self.on_event(f"{name}: {err}; retraining")
+            self.on_event(f"{name}: {err}; not used")
             return None
-        self.on_event(f"{name}: loaded checkpoint {p.name}")
+        self.on_event(f"{name}: reused checkpoint {p.name} ({describe(read_meta(p))})")
         return out
 
-    def store(self, name: str, config: Any, tree: PyTree) -> None:
-        """Checkpoint ``tree`` as stage ``name`` under ``config``."""
-        save(self.path(name, config), tree, config)
+    def store(self, name: str, identity: Any, tree: PyTree) -> None:
+        """Checkpoint ``tree`` as stage ``name`` with ``identity`` (nothing without a
+        directory)."""
+        p = self.path(name, identity)
+        if p is not None:
+            save(p, tree, identity)
 
     def run(
         self,
         name: str,
-        config: Any,
+        identity: Any,
         compute: Callable[[], PyTree],
         template: Callable[[], PyTree],
     ) -> PyTree:
-        """Load stage ``name`` for ``config`` if checkpointed and valid, else compute and save."""
-        out = self.try_load(name, config, template)
+        """Load stage ``name`` for ``identity`` if checkpointed and valid, else (mode
+        ``compute``) compute and save it, else raise :class:`MissingStage`."""
+        start = time.perf_counter()
+        out = self.try_load(name, identity, template)
         if out is not None:
-            return out
-        out = compute()
-        self.store(name, config, out)
+            status = "loaded"
+        elif self.mode != "compute":
+            raise MissingStage(name, self.path(name, identity))
+        else:
+            out = compute()
+            self.store(name, identity, out)
+            status = "computed"
+        p = self.path(name, identity)
+        meta = read_meta(p) if p is not None and p.with_suffix(".json").exists() else {}
+        self.on_stage(StageRecord(
+            name, config_key(identity), status, time.perf_counter() - start, meta
+        ))
         return out
+
+
+def read_meta(path: Path) -> dict[str, Any]:
+    """The metadata of the checkpoint at ``path`` (without suffix); {} if unreadable."""
+    try:
+        return json.loads(Path(path).with_suffix(".json").read_text())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+        return {}
+
+
+def describe(meta: dict[str, Any]) -> str:
+    """``format F, dpt_jax V, written DATE`` of a checkpoint's metadata."""
+    fmt = meta.get("config", {}).get("format") if isinstance(meta.get("config"), dict) else None
+    return (
+        f"format {fmt if fmt is not None else '?'}, dpt_jax {meta.get('dpt_jax_version', '?')}, "
+        f"written {meta.get('written', '?')}"
+    )

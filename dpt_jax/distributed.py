@@ -32,6 +32,7 @@ devices.
 from __future__ import annotations
 
 import argparse
+import functools
 import inspect
 import math
 import os
@@ -249,8 +250,15 @@ def _shard_map() -> tuple[Callable, dict[str, bool]]:
     return smap, ({"check_vma": False} if "check_vma" in names else {"check_rep": False})
 
 
-def map_sharded(fn: Callable[..., PyTree], mesh: Mesh) -> Callable[..., PyTree]:
+@functools.lru_cache(maxsize=64)
+def map_sharded(
+    fn: Callable[..., PyTree], mesh: Mesh, num_shared: int = 0
+) -> Callable[..., PyTree]:
     """Jitted ``fn`` over the leading axis of its arguments, each device looping over its shard.
+
+    The first ``num_shared`` arguments are not mapped: every item gets them whole (replicated
+    on every device), e.g. the trained artifacts of a test-phase episode. Built once per
+    ``(fn, mesh, num_shared)``.
 
     The arguments' leading axis is split over ``mesh`` (a multiple of its device count, e.g.
     from :func:`pad_and_shard`); every device runs ``jax.lax.map`` of the one-item ``fn`` over
@@ -264,9 +272,14 @@ def map_sharded(fn: Callable[..., PyTree], mesh: Mesh) -> Callable[..., PyTree]:
     spec = PartitionSpec(AXIS)
 
     def local(*args: PyTree) -> PyTree:
-        return jax.lax.map(lambda item: fn(*item), args)
+        shared, mapped = args[:num_shared], args[num_shared:]
+        return jax.lax.map(lambda item: fn(*shared, *item), mapped)
 
-    return jax.jit(smap(local, mesh=mesh, in_specs=spec, out_specs=spec, **no_check))
+    def run(*args: PyTree) -> PyTree:
+        specs = (PartitionSpec(),) * num_shared + (spec,) * (len(args) - num_shared)
+        return smap(local, mesh=mesh, in_specs=specs, out_specs=spec, **no_check)(*args)
+
+    return jax.jit(run)
 
 
 def _is_key(x: Any) -> bool:

@@ -8,22 +8,25 @@ import sys
 import numpy as np
 
 from dpt_jax.envs import gymnax_family
+from dpt_jax.transfer.evaluate import score
 from dpt_jax.transfer.families import make_domain
-from dpt_jax.transfer.pipeline import run
-from experiments.gymnax import config  # the budgets of python -m experiments.gymnax
+from dpt_jax.transfer.pipeline import RunResult, run
+from experiments.gymnax import CONFIG  # the budgets of python -m experiments.gymnax
 
 
-def main(quick: bool) -> dict:
-    """Algorithm 1 on the CartPole family; prints and returns the results document."""
+def main(quick: bool) -> RunResult:
+    """Algorithm 1 on the CartPole family; prints the scores and returns the run."""
     env = gymnax_family("CartPole-v1", {"length": 0.3, "masspole": 0.3})  # field: prior std
     domain = make_domain(env, 8, 2 if quick else 3)  # the first 8 presets; prior draws to test on
-    doc = run(domain, config(quick).replace(num_runs=1 if quick else 5), seed=0)
-    for method, entry in doc["methods"].items():
-        print(f"{method:8} mean first-episode return {np.mean(entry['returns']):8.2f}")
-    for name, e in {**doc["scores"]["methods"], **doc["scores"]["paired"]}.items():
-        score = "-" if e["mean"] is None else f"{e['mean']:.3f} [{e['lo']:.3f}, {e['hi']:.3f}]"
-        print(f"{name:14} score {score}")
-    return doc
+    config = CONFIG.quick().replace(**{"eval.num_runs": 1}) if quick else CONFIG
+    out = run(domain, config, seed=0)
+    for method, res in out.default.methods.items():
+        print(f"{method:8} mean first-episode return {np.mean(res.returns):8.2f}")
+    scores = score(domain, out.default)
+    for name, e in {**scores["methods"], **scores["paired"]}.items():
+        value = "-" if e["mean"] is None else f"{e['mean']:.3f} [{e['lo']:.3f}, {e['hi']:.3f}]"
+        print(f"{name:14} score {value}")
+    return out
 
 
 if __name__ == "__main__":

@@ -14,9 +14,10 @@ from dpt_jax.envs.core import Environment
 from dpt_jax.learn.bnn import BNNConfig
 from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.learn.policy import PolicyConfig
-from dpt_jax.transfer.config import TransferConfig
+from dpt_jax.transfer.config import BatchConfig, EvalConfig, TransferConfig
+from dpt_jax.transfer.evaluate import score
 from dpt_jax.transfer.families import make_domain
-from dpt_jax.transfer.pipeline import run
+from dpt_jax.transfer.pipeline import RunResult, run
 
 GOAL, DT = 1.0, 0.1  # the goal position; seconds per decision
 
@@ -68,35 +69,35 @@ class PointMass(Environment):
         return -jnp.abs(next_obs[0] - GOAL), jnp.asarray(False)
 
 
-def config(quick: bool) -> TransferConfig:
-    """Budgets of both phases; ``quick``: a smoke test (a minute or two, mostly compiling)."""
-    n = 1 if quick else 10  # scales every budget
-    return TransferConfig(
-        ddqn=DDQNConfig(hidden=(64, 64), num_episodes=20 * n, eps_decay=0.98),
-        bnn=BNNConfig(num_samples=10, num_alternations=2 * n, latent_dim=2),
-        policy=PolicyConfig(num_steps=300 * n),
-        expert_rollout_episodes=2 * n,
-        dagger_rounds=0 if quick else 3,  # relabelling rounds (DAgger) after the first fit
-        update_every=5,
-        max_updates=10,
-        infer_steps=20,
-        hipmdp_ddqn=DDQNConfig(hidden=(64, 64), num_episodes=n, buffer_capacity=2_000),
-        hipmdp_model_samples=5,
-        num_runs=1 if quick else 5,
-    )
+CONFIG = TransferConfig(
+    batch=BatchConfig(
+        ddqn=DDQNConfig(hidden=(64, 64), num_episodes=200, eps_decay=0.98),
+        bnn=BNNConfig(num_samples=10, num_alternations=20, latent_dim=2),
+        policy=PolicyConfig(num_steps=3000),
+        expert_rollout_episodes=20,
+        dagger_rounds=3,  # relabelling rounds (DAgger) after the first fit
+    ),
+    eval=EvalConfig(
+        update_every=5, max_updates=10, infer_steps=20, hipmdp_model_samples=5,
+        hipmdp_ddqn=DDQNConfig(hidden=(64, 64), num_episodes=10, buffer_capacity=2_000),
+    ),
+)
+"""Budgets of both phases (``CONFIG.quick()``: every budget capped, a smoke test of a minute)."""
 
 
-def main(quick: bool) -> dict:
-    """Algorithm 1 on the point-mass family; prints and returns the results document."""
+def main(quick: bool) -> RunResult:
+    """Algorithm 1 on the point-mass family; prints the scores and returns the run."""
     env = PointMass()
     domain = make_domain(env, 8, 2 if quick else 10)  # the 8 presets; prior draws to test on
-    doc = run(domain, config(quick), seed=0)  # cache=StageCache(dir) checkpoints and resumes
-    for method, entry in doc["methods"].items():
-        print(f"{method:8} mean first-episode return {np.mean(entry['returns']):8.2f}")
-    for name, e in {**doc["scores"]["methods"], **doc["scores"]["paired"]}.items():
-        score = "-" if e["mean"] is None else f"{e['mean']:.3f} [{e['lo']:.3f}, {e['hi']:.3f}]"
-        print(f"{name:14} score {score}")
-    return doc
+    config = CONFIG.quick().replace(**{"eval.num_runs": 1}) if quick else CONFIG
+    out = run(domain, config, seed=0)  # cache=StageCache(dir) checkpoints and resumes
+    for method, res in out.default.methods.items():
+        print(f"{method:8} mean first-episode return {np.mean(res.returns):8.2f}")
+    scores = score(domain, out.default)
+    for name, e in {**scores["methods"], **scores["paired"]}.items():
+        value = "-" if e["mean"] is None else f"{e['mean']:.3f} [{e['lo']:.3f}, {e['hi']:.3f}]"
+        print(f"{name:14} score {value}")
+    return out  # out.artifacts: the trained pi(s, w), BNN and experts
 
 
 if __name__ == "__main__":

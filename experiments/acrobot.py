@@ -12,14 +12,14 @@ import sys
 from dpt_jax.learn.bnn import BNNConfig
 from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.learn.policy import PolicyConfig
-from dpt_jax.transfer.config import TransferConfig
+from dpt_jax.transfer.config import BatchConfig, EvalConfig, OracleConfig, TransferConfig
 from dpt_jax.transfer.families import (
     ACROBOT_NUM_TRAIN,
     ACROBOT_PANEL_SEED,
     acrobot_domain,
     parse_instances,
 )
-from experiments.runner import DAGGER, QUICK_DAGGER, ExperimentSpec, main
+from experiments.runner import DAGGER_ROUNDS, ExperimentSpec, main
 
 PAPER = {"returns": {"PCA": "-42.7", "HiP-MDP": "-30.8", "DPT": "-27.7"}}
 
@@ -31,44 +31,46 @@ EXPERT_DDQN = DDQNConfig(
 )
 
 
-def config(quick: bool) -> TransferConfig:
-    """Default (or ``--quick``) budgets for Acrobot."""
-    if quick:
-        return TransferConfig(
-            ddqn=DDQNConfig(hidden=(64, 64), num_episodes=4, buffer_capacity=5_000),
-            bnn=BNNConfig(num_samples=10, num_alternations=2, posterior_steps=50, latent_steps=20),
-            policy=PolicyConfig(num_steps=200),
-            expert_rollout_episodes=2,
-            bnn_max_transitions=4_000,
-            update_every=20,
-            max_updates=20,
-            infer_steps=20,
-            hipmdp_ddqn=DDQNConfig(hidden=(64, 64), num_episodes=1, buffer_capacity=2_000),
-            hipmdp_model_samples=5,
-            oracle_starts=("expert",),
-            oracle_snapshot_episodes=1,
-            **QUICK_DAGGER,
-        )
-    return TransferConfig(
+CONFIG = TransferConfig(
+    batch=BatchConfig(
         ddqn=EXPERT_DDQN,
-        bnn=BNNConfig(num_alternations=40, infer_num_samples=10),
+        bnn=BNNConfig(num_alternations=40),
         policy=PolicyConfig(num_steps=5000),
         expert_rollout_episodes=20,
+        dagger_rounds=DAGGER_ROUNDS,
+    ),
+    eval=EvalConfig(
         update_every=20,
         max_updates=20,
+        infer_num_samples=10,
         hipmdp_ddqn=dataclasses.replace(EXPERT_DDQN, num_episodes=3, buffer_capacity=30_000),
-        # Oracle as HIV's (docs/results.md#oracle-study); 5 scoring episodes, since episodes
-        # here start from random states.
-        oracle_starts=("expert",),
-        oracle_snapshot_episodes=5,
-        **DAGGER,
-    )
+    ),
+    # Oracle as HIV's (docs/results.md#oracle-study); 5 scoring episodes, since episodes
+    # here start from random states.
+    oracle=OracleConfig(starts=("expert",), snapshot_episodes=5),
+)
+"""Acrobot's default budgets (``--quick``: ``CONFIG.quick()``)."""
+
+QUICK_CONFIG = TransferConfig(
+    batch=BatchConfig(
+        ddqn=DDQNConfig(hidden=(64, 64), num_episodes=4, buffer_capacity=5_000),
+        bnn=BNNConfig(num_samples=10, num_alternations=2, posterior_steps=50, latent_steps=20),
+        policy=PolicyConfig(num_steps=200), expert_rollout_episodes=2,
+        bnn_max_transitions=4_000, dagger_rounds=1, dagger_episodes=2, dagger_steps=100,
+    ),
+    eval=EvalConfig(
+        update_every=20, max_updates=20, infer_steps=20, num_runs=2, hipmdp_model_samples=5,
+        hipmdp_ddqn=DDQNConfig(hidden=(64, 64), num_episodes=1, buffer_capacity=2_000),
+    ),
+    oracle=OracleConfig(starts=("expert",), snapshot_episodes=1),
+)
 
 
 SPEC = ExperimentSpec(
     name="acrobot",
     build_domain=acrobot_domain,
-    config=config,
+    config=CONFIG,
+    quick_config=QUICK_CONFIG,
     paper=PAPER,
     parse_instances=lambda doc: parse_instances(doc, "acrobot"),
     panel_size=20,

@@ -22,7 +22,7 @@ import numpy as np
 
 from dpt_jax.artifacts import atomic_write_bytes, atomic_write_json
 from dpt_jax.transfer import scores
-from dpt_jax.transfer.pipeline import SCORED
+from dpt_jax.transfer.evaluate import SCORED
 
 PARTS = ("default", "panel")
 """The test sets of a run: its default instances and, where it has one, its panel."""

@@ -24,7 +24,7 @@ from typing import Any
 from dpt_jax.learn.bnn import BNNConfig
 from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.learn.policy import PolicyConfig
-from dpt_jax.transfer.config import TransferConfig
+from dpt_jax.transfer.config import BatchConfig, EvalConfig, TransferConfig
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.families import (
     FAMILY_PANEL_SEED,
@@ -32,8 +32,9 @@ from dpt_jax.transfer.families import (
     make_domain,
     parse_instances,
 )
-from experiments import runner
-from experiments.runner import DAGGER, QUICK_DAGGER, CLIError, ExperimentSpec
+from experiments import cli, runner
+from experiments.cli import CLIError
+from experiments.runner import DAGGER_ROUNDS, ExperimentSpec
 
 PROG = "python -m experiments.gymnax"
 NUM_TRAIN = 8
@@ -52,32 +53,35 @@ PANEL_SIZE, QUICK_PANEL_SIZE = 10, 2
 EXPERT_DDQN = DDQNConfig(hidden=(64, 64), num_episodes=150, eps_decay=0.98, buffer_capacity=60_000)
 
 
-def config(quick: bool) -> TransferConfig:
-    """Default (or ``--quick``) budgets for a small classic-control gymnax family."""
-    if quick:
-        return TransferConfig(
-            ddqn=DDQNConfig(hidden=(64, 64), num_episodes=4, buffer_capacity=5_000),
-            bnn=BNNConfig(num_samples=10, num_alternations=2, posterior_steps=50, latent_steps=20),
-            policy=PolicyConfig(num_steps=200),
-            expert_rollout_episodes=2,
-            bnn_max_transitions=4_000,
-            update_every=20,
-            max_updates=20,
-            infer_steps=20,
-            hipmdp_ddqn=DDQNConfig(hidden=(64, 64), num_episodes=1, buffer_capacity=2_000),
-            hipmdp_model_samples=5,
-            **QUICK_DAGGER,
-        )
-    return TransferConfig(
+CONFIG = TransferConfig(
+    batch=BatchConfig(
         ddqn=EXPERT_DDQN,
-        bnn=BNNConfig(num_alternations=40, infer_num_samples=10),
+        bnn=BNNConfig(num_alternations=40),
         policy=PolicyConfig(num_steps=5000),
         expert_rollout_episodes=20,
+        dagger_rounds=DAGGER_ROUNDS,
+    ),
+    eval=EvalConfig(
         update_every=20,
         max_updates=20,
+        infer_num_samples=10,
         hipmdp_ddqn=dataclasses.replace(EXPERT_DDQN, num_episodes=3, buffer_capacity=30_000),
-        **DAGGER,
-    )
+    ),
+)
+"""A small classic-control gymnax family's default budgets (``--quick``: ``CONFIG.quick()``)."""
+
+QUICK_CONFIG = TransferConfig(
+    batch=BatchConfig(
+        ddqn=DDQNConfig(hidden=(64, 64), num_episodes=4, buffer_capacity=5_000),
+        bnn=BNNConfig(num_samples=10, num_alternations=2, posterior_steps=50, latent_steps=20),
+        policy=PolicyConfig(num_steps=200), expert_rollout_episodes=2,
+        bnn_max_transitions=4_000, dagger_rounds=1, dagger_episodes=2, dagger_steps=100,
+    ),
+    eval=EvalConfig(
+        update_every=20, max_updates=20, infer_steps=20, num_runs=2, hipmdp_model_samples=5,
+        hipmdp_ddqn=DDQNConfig(hidden=(64, 64), num_episodes=1, buffer_capacity=2_000),
+    ),
+)
 
 
 def add_family_arguments(p: argparse.ArgumentParser) -> None:
@@ -96,11 +100,6 @@ def add_family_arguments(p: argparse.ArgumentParser) -> None:
         default=NUM_TRAIN,
         help=f"training instances: the family's first N presets (default {NUM_TRAIN})",
     )
-
-
-class _PreParser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one line, no usage dump, as the runner's
-        raise CLIError(message)
 
 
 def parse_vary(text: str) -> dict[str, float]:
@@ -126,7 +125,7 @@ def parse_vary(text: str) -> dict[str, float]:
 def make_spec(env_id: str, vary: dict[str, float], num_train: int = NUM_TRAIN) -> ExperimentSpec:
     """The runner's spec for the gymnax family ``env_id`` varying ``vary``; raises CLIError."""
     try:
-        from dpt_jax.envs.gymnax_family import NUM_PRESETS, gymnax_family
+        from dpt_jax.envs.gymnax_adapter import NUM_PRESETS, gymnax_family
     except ImportError as err:
         raise CLIError(str(err)) from None
     import gymnax
@@ -134,7 +133,7 @@ def make_spec(env_id: str, vary: dict[str, float], num_train: int = NUM_TRAIN) -
     if env_id not in gymnax.registered_envs:
         raise CLIError(f"--env: unknown gymnax env {env_id!r}; registered: "
                        f"{sorted(gymnax.registered_envs)}")
-    pca = config(False).pca_components
+    pca = CONFIG.batch.pca_components
     if num_train < pca:
         raise CLIError(f"--num-train must be >= {pca} (the PCA baseline's components), "
                        f"got {num_train}")
@@ -167,7 +166,8 @@ def make_spec(env_id: str, vary: dict[str, float], num_train: int = NUM_TRAIN) -
     return ExperimentSpec(
         name=env.name,
         build_domain=build_domain,
-        config=config,
+        config=CONFIG,
+        quick_config=QUICK_CONFIG,
         paper={"unit_note": (
             f"Family: gymnax {env_id}, hidden parameters {stds}, each nominal x (1 + delta), "
             f"delta ~ N(0, std^2); trained on its first {num_train} presets. Not in the paper."
@@ -196,12 +196,12 @@ def _help_only(*args: Any, **kwargs: Any) -> Any:
 
 def spec_from_argv(argv: list[str]) -> ExperimentSpec:
     """Read the family's flags from ``argv`` (the rest is the runner's) and build its spec."""
-    pre = _PreParser(prog=PROG, add_help=False, allow_abbrev=False)
+    pre = cli.Parser(prog=PROG, add_help=False, allow_abbrev=False)
     add_family_arguments(pre)
     args, rest = pre.parse_known_args(argv)
     if {"-h", "--help"} & set(rest):  # --help needs no family: the runner prints it and exits
         return ExperimentSpec(
-            name=f"gymnax-{args.env or 'ENV'}", build_domain=_help_only, config=config,
+            name=f"gymnax-{args.env or 'ENV'}", build_domain=_help_only, config=CONFIG,
             paper={}, parse_instances=_help_only, **_cli_fields(),
         )
     if args.env is None or args.vary is None:

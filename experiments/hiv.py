@@ -12,14 +12,14 @@ import sys
 from dpt_jax.learn.bnn import BNNConfig
 from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.learn.policy import PolicyConfig
-from dpt_jax.transfer.config import TransferConfig
+from dpt_jax.transfer.config import BatchConfig, EvalConfig, OracleConfig, TransferConfig
 from dpt_jax.transfer.families import (
     HIV_NUM_TRAIN,
     HIV_PANEL_SEED,
     hiv_domain,
     parse_instances,
 )
-from experiments.runner import DAGGER, QUICK_DAGGER, ExperimentSpec, main
+from experiments.runner import DAGGER_ROUNDS, ExperimentSpec, main
 
 PAPER = {
     "returns": {"PCA": "100.8 / 207.8", "HiP-MDP": "726.7 / 580.0", "DPT": "1425.0 / 562.2"},
@@ -51,47 +51,10 @@ LATENT_NOISE = 1.0
 DISTILL_MEMBERS = 3
 
 
-def config(quick: bool) -> TransferConfig:
-    """Default (or ``--quick``) budgets for HIV."""
-    if quick:
-        return TransferConfig(
-            ddqn=DDQNConfig(
-                hidden=(64, 64),
-                num_episodes=6,
-                normalize_rewards=True,
-                reward_transform="symlog",
-                buffer_capacity=5_000,
-            ),
-            bnn=BNNConfig(
-                alpha=0.45,
-                batch_size=100,
-                num_samples=10,
-                num_alternations=2,
-                posterior_steps=50,
-                latent_steps=20,
-            ),
-            policy=PolicyConfig(num_steps=200),
-            distill_members=2,
-            expert_rollout_episodes=2,
-            bnn_max_transitions=4_000,
-            update_every=5,
-            max_updates=10,
-            infer_steps=20,
-            hipmdp_ddqn=DDQNConfig(
-                hidden=(64, 64),
-                num_episodes=1,
-                normalize_rewards=True,
-                reward_transform="symlog",
-                buffer_capacity=2_000,
-            ),
-            hipmdp_model_samples=5,
-            oracle_starts=("expert",),
-            oracle_snapshot_episodes=1,
-            **QUICK_DAGGER,
-        )
-    return TransferConfig(
+CONFIG = TransferConfig(
+    batch=BatchConfig(
         ddqn=EXPERT_DDQN,
-        bnn=BNNConfig(alpha=0.45, batch_size=100, num_alternations=40, infer_num_samples=10),
+        bnn=BNNConfig(alpha=0.45, batch_size=100, num_alternations=40),
         policy=PolicyConfig(num_steps=5000, latent_noise=LATENT_NOISE),
         distill_members=DISTILL_MEMBERS,
         # A patient's greedy episodes are identical: exploring ones (labels greedy) show pi more
@@ -99,6 +62,9 @@ def config(quick: bool) -> TransferConfig:
         expert_rollout_episodes=20,
         expert_rollout_epsilon=0.1,
         bnn_max_transitions=20_000,
+        dagger_rounds=DAGGER_ROUNDS,
+    ),
+    eval=EvalConfig(
         # 10 re-fits of w_b, one every 2 transitions: chosen on the 20 validation patients over
         # pipeline seeds 0-4 (docs/results.md#hiv-re-fit-schedule).
         update_every=2,
@@ -106,19 +72,40 @@ def config(quick: bool) -> TransferConfig:
         # 50 Adam steps per w_b re-fit: the same DPT scores as 100 at half the cost
         # (docs/results.md#hiv-re-fit-steps).
         infer_steps=50,
+        infer_num_samples=10,
         hipmdp_ddqn=dataclasses.replace(EXPERT_DDQN, num_episodes=10, buffer_capacity=20_000),
-        # Oracle: fine-tuned from the best training expert on the patient, best greedy chunk kept
-        # (16 of 20 validation patients within 5% of R_best; docs/results.md#oracle-study).
-        oracle_starts=("expert",),
-        oracle_snapshot_episodes=1,
-        **DAGGER,
-    )
+    ),
+    # Oracle: fine-tuned from the best training expert on the patient, best greedy chunk kept
+    # (16 of 20 validation patients within 5% of R_best; docs/results.md#oracle-study).
+    oracle=OracleConfig(starts=("expert",), snapshot_episodes=1),
+)
+"""HIV's default budgets (``--quick``: ``CONFIG.quick()``)."""
+
+_QDDQN = DDQNConfig(
+    hidden=(64, 64), num_episodes=6, normalize_rewards=True, reward_transform="symlog",
+    buffer_capacity=5_000,
+)
+QUICK_CONFIG = TransferConfig(
+    batch=BatchConfig(
+        ddqn=_QDDQN,
+        bnn=BNNConfig(alpha=0.45, batch_size=100, num_samples=10, num_alternations=2,
+                      posterior_steps=50, latent_steps=20),
+        policy=PolicyConfig(num_steps=200), distill_members=2, expert_rollout_episodes=2,
+        bnn_max_transitions=4_000, dagger_rounds=1, dagger_episodes=2, dagger_steps=100,
+    ),
+    eval=EvalConfig(
+        update_every=5, max_updates=10, infer_steps=20, num_runs=2, hipmdp_model_samples=5,
+        hipmdp_ddqn=dataclasses.replace(_QDDQN, num_episodes=1, buffer_capacity=2_000),
+    ),
+    oracle=OracleConfig(starts=("expert",), snapshot_episodes=1),
+)
 
 
 SPEC = ExperimentSpec(
     name="hiv",
     build_domain=hiv_domain,
-    config=config,
+    config=CONFIG,
+    quick_config=QUICK_CONFIG,
     paper=PAPER,
     parse_instances=lambda doc: parse_instances(doc, "hiv"),
     panel_size=20,

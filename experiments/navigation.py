@@ -12,10 +12,10 @@ import sys
 from dpt_jax.learn.bnn import BNNConfig
 from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.learn.policy import PolicyConfig
-from dpt_jax.transfer.config import TransferConfig
+from dpt_jax.transfer.config import BatchConfig, EvalConfig, OracleConfig, TransferConfig
 from dpt_jax.transfer.families import navigation_domain, parse_instances
 from experiments import report
-from experiments.runner import DAGGER, QUICK_DAGGER, ExperimentSpec, main
+from experiments.runner import DAGGER_ROUNDS, ExperimentSpec, main
 
 PAPER = {"returns": {"PCA": "317.9", "HiP-MDP": "809.9", "DPT": "891.9"}}
 
@@ -31,63 +31,57 @@ EXPERT_DDQN = DDQNConfig(
 LATENT_NOISE = 0.5
 
 
-def config(quick: bool) -> TransferConfig:
-    """Default (or ``--quick``) budgets for 2D navigation."""
-    if quick:
-        return TransferConfig(
-            ddqn=DDQNConfig(hidden=(64, 64), num_episodes=10, buffer_capacity=5_000),
-            bnn=BNNConfig(
-                hidden=(25, 25, 25),
-                learning_rate=5e-5,
-                latent_dim=3,
-                num_samples=10,
-                num_alternations=2,
-                posterior_steps=50,
-                latent_steps=20,
-            ),
-            policy=PolicyConfig(num_steps=200),
-            expert_rollout_episodes=2,
-            bnn_max_transitions=2_000,
-            update_every=5,
-            max_updates=20,
-            test_epsilon=0.15,
-            infer_steps=20,
-            hipmdp_ddqn=DDQNConfig(hidden=(64, 64), num_episodes=2, buffer_capacity=2_000),
-            hipmdp_model_samples=5,
-            oracle_starts=("expert",),
-            oracle_snapshot_episodes=1,
-            **QUICK_DAGGER,
-        )
-    return TransferConfig(
+# The paper's test-phase exploration; the relabelling episodes act as the transfer episodes do.
+TEST_EPSILON = 0.15
+
+CONFIG = TransferConfig(
+    batch=BatchConfig(
         ddqn=EXPERT_DDQN,
-        bnn=BNNConfig(
-            hidden=(25, 25, 25),
-            learning_rate=5e-5,
-            latent_dim=3,
-            num_alternations=40,
-            infer_num_samples=10,
-        ),
+        bnn=BNNConfig(hidden=(25, 25, 25), learning_rate=5e-5, latent_dim=3, num_alternations=40),
         policy=PolicyConfig(num_steps=5000, latent_noise=LATENT_NOISE),
+        dagger_rounds=DAGGER_ROUNDS,
+        dagger_epsilon=TEST_EPSILON,
+    ),
+    eval=EvalConfig(
         update_every=5,
         max_updates=20,
-        test_epsilon=0.15,
+        epsilon=TEST_EPSILON,
+        infer_num_samples=10,
         hipmdp_ddqn=dataclasses.replace(EXPERT_DDQN, num_episodes=10, buffer_capacity=20_000),
-        # Oracle as HIV's (docs/results.md#oracle-study); 5 scoring episodes, since episodes
-        # here start from random states.
-        oracle_starts=("expert",),
-        oracle_snapshot_episodes=5,
-        **DAGGER,
-    )
+    ),
+    # Oracle as HIV's (docs/results.md#oracle-study); 5 scoring episodes, since episodes
+    # here start from random states.
+    oracle=OracleConfig(starts=("expert",), snapshot_episodes=5),
+)
+"""Navigation's default budgets (``--quick``: ``CONFIG.quick()``)."""
+
+QUICK_CONFIG = TransferConfig(
+    batch=BatchConfig(
+        ddqn=DDQNConfig(hidden=(64, 64), num_episodes=10, buffer_capacity=5_000),
+        bnn=BNNConfig(hidden=(25, 25, 25), learning_rate=5e-5, latent_dim=3, num_samples=10,
+                      num_alternations=2, posterior_steps=50, latent_steps=20),
+        policy=PolicyConfig(num_steps=200), expert_rollout_episodes=2,
+        bnn_max_transitions=2_000, dagger_rounds=1, dagger_episodes=2, dagger_steps=100,
+        dagger_epsilon=TEST_EPSILON,
+    ),
+    eval=EvalConfig(
+        update_every=5, max_updates=20, epsilon=TEST_EPSILON, infer_steps=20, num_runs=2,
+        hipmdp_model_samples=5,
+        hipmdp_ddqn=DDQNConfig(hidden=(64, 64), num_episodes=2, buffer_capacity=2_000),
+    ),
+    oracle=OracleConfig(starts=("expert",), snapshot_episodes=1),
+)
 
 
 SPEC = ExperimentSpec(
     name="navigation",
     build_domain=navigation_domain,
-    config=config,
+    config=CONFIG,
+    quick_config=QUICK_CONFIG,
     paper=PAPER,
     parse_instances=lambda doc: parse_instances(doc, "navigation"),
     fixed_instances=True,
-    extra_figures=lambda out, domain, art, doc: report.write_paths(out, doc),
+    extra_figures=report.write_paths,
 )
 
 if __name__ == "__main__":

@@ -12,8 +12,8 @@ import pytest
 from dpt_jax.envs import navigation
 from dpt_jax.envs.core import Trajectory, index_tree
 from dpt_jax.learn import ddqn, policy
-from dpt_jax.transfer import training
-from dpt_jax.transfer.config import TransferConfig
+from dpt_jax.transfer import distill as training
+from dpt_jax.transfer.config import BatchConfig
 from dpt_jax.transfer.families import navigation_domain
 
 
@@ -108,10 +108,13 @@ def test_relabelling_rounds_teach_the_states_cloning_never_saw():
 
 
 def test_dagger_config_validation_and_defaults():
-    assert TransferConfig().dagger_rounds == 0  # the paper's plain behaviour cloning
-    for field, bad in (("dagger_rounds", -1), ("dagger_episodes", 0), ("dagger_steps", 0)):
-        with pytest.raises(ValueError, match=field):
-            TransferConfig(**{field: bad})
+    assert BatchConfig().dagger_rounds == 0  # the paper's plain behaviour cloning
+    for field, bad in (
+        ("dagger_rounds", -1), ("dagger_episodes", 0), ("dagger_steps", 0),
+        ("dagger_epsilon", 1.5),
+    ):
+        with pytest.raises(ValueError, match=f"batch.{field}"):
+            BatchConfig(**{field: bad})
 
 
 def test_ensemble_member_zero_is_the_single_distillation_and_members_differ():
@@ -136,5 +139,5 @@ def test_ensemble_member_zero_is_the_single_distillation_and_members_differ():
     template = training.policy_template(cfg, env, latent_dim=1, members=3)
     shapes = lambda tree: jax.tree_util.tree_map(lambda x: tuple(x.shape), tree)  # noqa: E731
     assert shapes(template) == shapes(members)
-    with pytest.raises(ValueError, match="distill_members"):
-        TransferConfig(distill_members=0)
+    with pytest.raises(ValueError, match="batch.distill_members"):
+        BatchConfig(distill_members=0)

@@ -12,10 +12,13 @@ import pytest
 
 from dpt_jax.envs.core import index_tree, rollout, stack_trees
 from dpt_jax.learn import ddqn, policy
-from dpt_jax.transfer import diagnostics, methods, pipeline
-from dpt_jax.transfer.config import TransferConfig
+from dpt_jax.transfer import diagnostics, methods
+from dpt_jax.transfer.evaluate import EvalResults, MethodResults, score
 from dpt_jax.transfer.families import navigation_domain
 from dpt_jax.transfer.pipeline import best_constant
+from experiments.document import gap_entry
+
+EPSILON = 0.15
 
 
 def _fake_artifacts(env, n_train: int, latent_dim: int, ddqn_cfg: ddqn.DDQNConfig):
@@ -43,21 +46,20 @@ def _navigation_setup():
     """Navigation with fake artifacts and a config that explores like its test phase."""
     domain = navigation_domain()
     ddqn_cfg = ddqn.DDQNConfig(hidden=(8,))
-    cfg = TransferConfig(ddqn=ddqn_cfg, test_epsilon=0.15)
-    return domain, domain.env, cfg, _fake_artifacts(domain.env, domain.num_train, 3, ddqn_cfg)
+    return domain, domain.env, ddqn_cfg, _fake_artifacts(domain.env, domain.num_train, 3, ddqn_cfg)
 
 
 def test_transfer_gap_matches_plain_loops():
     domain, env, cfg, art = _navigation_setup()
     runs = 2
     keys = jax.random.split(jax.random.key(5), domain.num_test * runs).reshape(-1, runs)
-    gap = diagnostics.transfer_gap(domain, art, cfg, keys)
+    gap = diagnostics.transfer_gap(domain, art, EPSILON, cfg, keys)
     n = domain.num_train
     assert gap.held_returns.shape == (domain.num_test, n + 1, runs)
     assert gap.expert_returns.shape == (domain.num_test, n, runs)
 
-    act = methods.distilled_act(env, cfg, art.distill.policy_state)
-    trainer = ddqn.make_train(cfg.ddqn, env)
+    act = methods.distilled_act(env, EPSILON, art.distill.policy_state)
+    trainer = ddqn.make_train(cfg, env)
     # One episode at a time (jitted once each, the latent or network an argument).
     held_one = jax.jit(
         lambda k, p, w: rollout(env, lambda kk, o: act(w, kk, o), k, p).episode_return
@@ -84,17 +86,17 @@ def test_transfer_gap_matches_plain_loops():
     assert len(np.unique(np.asarray(gap.held_returns)[:, :, 0])) > 1
 
     with pytest.raises(ValueError, match="keys must have shape"):
-        diagnostics.transfer_gap(domain, art, cfg, keys[:1])
+        diagnostics.transfer_gap(domain, art, EPSILON, cfg, keys[:1])
 
 
 def test_distillation_fidelity_matches_plain_loops():
     domain, env, cfg, art = _navigation_setup()
     episodes = 3
     keys = jax.random.split(jax.random.key(7), domain.num_train * episodes).reshape(-1, episodes)
-    fid = diagnostics.distillation_fidelity(domain, art, cfg, keys)
+    fid = diagnostics.distillation_fidelity(domain, art, EPSILON, keys)
     assert fid.own_returns.shape == fid.mean_returns.shape == (domain.num_train, episodes)
 
-    act = methods.distilled_act(env, cfg, art.distill.policy_state)
+    act = methods.distilled_act(env, EPSILON, art.distill.policy_state)
     held_one = jax.jit(
         lambda k, p, w: rollout(env, lambda kk, o: act(w, kk, o), k, p).episode_return
     )
@@ -111,16 +113,18 @@ def test_distillation_fidelity_matches_plain_loops():
     assert not np.allclose(fid.own_returns, fid.mean_returns)
 
     with pytest.raises(ValueError, match="keys must have shape"):
-        diagnostics.distillation_fidelity(domain, art, cfg, keys[:1])
+        diagnostics.distillation_fidelity(domain, art, EPSILON, keys[:1])
 
 
 def test_gap_entry_scores_against_r_best_nulls_and_summary():
     domain = types.SimpleNamespace(train_names=("a", "b"), test_names=("x", "y", "z"))
 
     def returns(*per_instance):
-        return {"returns": [[v, v] for v in per_instance], "faults": [False] * 3}
+        r = np.asarray([[v, v] for v in per_instance])
+        return MethodResults(r, np.zeros_like(r), r[..., None], np.zeros(r.shape, bool), 0.0,
+                             (None,) * 3)
 
-    results = {
+    methods_results = {
         "random": returns(0.0, 10.0, 0.0),
         "oracle": returns(100.0, 4.0, 10.0),  # y: oracle worse than random; an expert is not
         "DPT": returns(50.0, 7.0, 5.0),
@@ -136,10 +140,11 @@ def test_gap_entry_scores_against_r_best_nulls_and_summary():
         held_returns=held, held_faults=held_faults,
         expert_returns=expert, expert_faults=np.zeros(expert.shape, bool),
     )
-    sc = pipeline.score_results(domain, results, gap)
+    results = EvalResults(methods=methods_results, gap=gap, oracle=None, keys=None)
+    sc = score(domain, results)
     assert sc["r_best"] == [100.0, 100.0, 100.0]  # expert "a" everywhere, not the weak oracle
     assert sc["best_policy"][1] == "expert a" and sc["undefined"] == []
-    entry = pipeline.gap_entry(domain, gap, results, sc)
+    entry = gap_entry(domain, gap, results, sc)
     assert entry["held_latents"] == ["a", "b", "mean"]
     assert entry["held_scores"][0] == pytest.approx([0.8, 0.2, 0.4])
     assert entry["held_scores"][1] == pytest.approx([70 / 90, 10 / 90, 30 / 90])

@@ -125,7 +125,8 @@ from dpt_jax.envs import acrobot
 from dpt_jax.envs.core import batch_rollout, stack_trees
 from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.transfer.domain import Domain
-from dpt_jax.transfer.training import train_experts
+from dpt_jax.transfer.experts import train_dqns
+from dpt_jax.transfer.keys import expert_keys
 
 assert jax.device_count() == 2
 mesh = dist.make_mesh()
@@ -147,7 +148,7 @@ got = dist.to_host(res, n)
 for name in ("obs", "reward", "next_obs", "valid", "fault", "action"):
     out["rollout_" + name] = (np.asarray(getattr(ref, name)), getattr(got, name))
 
-# train_experts on 3 probe instances (padded to 4), reward normalization on
+# train_dqns on 3 probe instances (padded to 4), reward normalization on
 probes = stack_trees([pe.one_step_action_reward((1.0, 0.0, -1.0)), pe.two_step_chain(1.0),
                       pe.action_chain()])
 names = ("a", "b", "c")
@@ -155,14 +156,14 @@ dom = Domain("probe", pe.TabularProbe(), probes, names, probes, names, None,
              normalize_rewards=True)
 cfg = DDQNConfig(hidden=(8,), num_episodes=12, batch_size=4, learning_starts=2, train_every=1,
                  updates_per_block=2, buffer_capacity=64)
-a = jax.device_get(train_experts(dom, jax.random.key(0), probes, cfg, 30))
-b = jax.device_get(train_experts(dom, jax.random.key(0), probes, cfg, 30, mesh=mesh))
+a = jax.device_get(train_dqns(dom, expert_keys(jax.random.key(0)), probes, cfg))
+b = jax.device_get(train_dqns(dom, expert_keys(jax.random.key(0)), probes, cfg, mesh=mesh))
 for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(a), jax.tree_util.tree_leaves(b),
                         strict=True):
     name = jax.tree_util.keystr(path)
     if "train_seconds" not in name:
         out["experts" + name] = (np.asarray(x), np.asarray(y))
-assert float(np.max(np.abs(a.episode_returns))) > 0  # the probes pay something: not vacuous
+assert float(np.max(np.abs(a[0].episode_returns))) > 0  # the probes pay something
 np.savez(sys.argv[0] + ".npz", **{k + "|ref": v[0] for k, v in out.items()},
          **{k + "|got": v[1] for k, v in out.items()})
 """
@@ -188,8 +189,8 @@ def test_sharded_equals_unsharded_on_two_cpu_devices(tmp_path):
 
 _TEST_PHASE_TWO_DEVICES = """
 import sys
-from types import SimpleNamespace
 import jax, jax.numpy as jnp, numpy as np
+from flax import struct
 from dpt_jax import distributed as dist
 from dpt_jax.envs.core import batch_rollout
 from dpt_jax.learn import bnn, ddqn, policy
@@ -197,7 +198,7 @@ from dpt_jax.learn.bnn import BNNConfig
 from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.learn.policy import PolicyConfig
 from dpt_jax.transfer import methods
-from dpt_jax.transfer.config import TransferConfig
+from dpt_jax.transfer.config import EvalConfig
 from dpt_jax.transfer.families import navigation_domain
 from dpt_jax.transfer.model_env import ModelEnv, ModelParams
 
@@ -205,23 +206,37 @@ assert jax.device_count() == 2
 mesh = dist.make_mesh()
 domain = navigation_domain()
 env = domain.env
-cfg = TransferConfig(
-    bnn=BNNConfig(hidden=(8,), latent_dim=2, num_samples=2),
-    policy=PolicyConfig(hidden=(8,)),
-    update_every=5, max_updates=3, test_epsilon=0.1, infer_steps=2,
+bnn_cfg, pol_cfg = BNNConfig(hidden=(8,), latent_dim=2, num_samples=2), PolicyConfig(hidden=(8,))
+cfg = EvalConfig(
+    update_every=5, max_updates=3, epsilon=0.1, infer_steps=2,
     hipmdp_ddqn=DDQNConfig(hidden=(16,), num_episodes=1, buffer_capacity=300),
     hipmdp_model_samples=2,
 )
 # Untrained artifacts (numerics, not quality): a BNN and pi initialized on random transitions.
 policy_fn = lambda k, obs: jax.random.randint(k, (), 0, env.num_actions)
 traj = batch_rollout(env, policy_fn, jax.random.split(jax.random.key(0), 2), domain.train_params)
-bnn_state = bnn.init(jax.random.key(1), cfg.bnn, bnn.TransitionData.from_trajectory(traj),
+bnn_state = bnn.init(jax.random.key(1), bnn_cfg, bnn.TransitionData.from_trajectory(traj),
                      env.num_actions, 2)
 inputs = jnp.concatenate([traj.obs.reshape(-1, 2), jnp.zeros((200, 2)) + bnn_state.latents[0]], 1)
-pol = policy.stack([policy.init(jax.random.key(2), cfg.policy, inputs, env.num_actions,
+pol = policy.stack([policy.init(jax.random.key(2), pol_cfg, inputs, env.num_actions,
                                 latent_dim=2)])
-art = SimpleNamespace(bnn_state=bnn_state, distill=SimpleNamespace(policy_state=pol),
-                      experts=SimpleNamespace(reward_norm=jnp.asarray([[0.0, 1.0]] * 2)))
+
+
+@struct.dataclass
+class Part:
+    policy_state: object = None
+    reward_norm: object = None
+
+
+@struct.dataclass
+class Art:  # the fields of BatchArtifacts the methods read, as a pytree argument
+    bnn_state: object
+    distill: Part
+    experts: Part
+
+
+art = Art(bnn_state=bnn_state, distill=Part(policy_state=pol),
+          experts=Part(reward_norm=jnp.asarray([[0.0, 1.0]] * 2)))
 out = {}
 leaves = lambda t: jax.tree_util.tree_leaves_with_path(jax.device_get(t))
 
@@ -231,14 +246,14 @@ keys = jax.random.split(jax.random.key(1), n)
 params = jax.tree_util.tree_map(lambda x: jnp.concatenate([x, x[:1]]), domain.test_params)
 placed, size = dist.pad_and_shard((keys, params), mesh)
 assert size == n and placed[0].shape == (4,)
-fns = {
-    "DPT": methods.make_dpt(domain.env, art, cfg),
-    "HiP-MDP": methods.make_hipmdp(domain.env, art, cfg, domain.model_reward),
+fns = {  # the artifacts are the episodes' first argument, shared by every item
+    "DPT": methods.dpt(domain.env, cfg, bnn_cfg),
+    "HiP-MDP": methods.hipmdp(domain.env, cfg, bnn_cfg, domain.model_reward),
 }
 
 # A HiP-MDP plan on the model at 3 latents, whose DDQN weights show every last bit (64 units:
 # wide enough that XLA sums a batched minibatch in another order).
-model = ModelEnv(domain.env, cfg.bnn, domain.model_reward, num_samples=2)
+model = ModelEnv(domain.env, bnn_cfg, domain.model_reward, num_samples=2)
 trainer = ddqn.make_train(DDQNConfig(hidden=(64,), num_episodes=1, buffer_capacity=300), model)
 norm = jnp.mean(art.experts.reward_norm, axis=0)
 
@@ -248,17 +263,19 @@ def plan(k, w):
     return trainer.train_episodes(trainer.init(k, mp), k, mp, norm, 2)[0].online_params
 
 
-w = bnn.latent_mean(art.bnn_state) + jax.random.normal(jax.random.key(2), (n, cfg.bnn.latent_dim))
+w = bnn.latent_mean(art.bnn_state) + jax.random.normal(jax.random.key(2), (n, bnn_cfg.latent_dim))
 fns["plan"] = plan
 args = {m: (keys, params) for m in ("DPT", "HiP-MDP")}
 args["plan"] = (keys, w)
 for name, fn in fns.items():
+    shared = () if name == "plan" else (art,)
     one = jax.jit(fn)
-    ref = [jax.device_get(one(*[jax.tree_util.tree_map(lambda x: x[i], a) for a in args[name]]))
+    ref = [jax.device_get(one(*shared, *[jax.tree_util.tree_map(lambda x: x[i], a)
+                                         for a in args[name]]))
            for i in range(n)]
     ref = jax.tree_util.tree_map(lambda *xs: np.stack(xs), *ref)
     xs, _ = dist.pad_and_shard(args[name], mesh)
-    got = dist.to_host(dist.map_sharded(fn, mesh)(*xs), n)
+    got = dist.to_host(dist.map_sharded(fn, mesh, num_shared=len(shared))(*shared, *xs), n)
     for (path, x), (_, y) in zip(leaves(ref), leaves(got), strict=True):
         out[name + jax.tree_util.keystr(path)] = (np.asarray(x), np.asarray(y))
     if name == "plan":

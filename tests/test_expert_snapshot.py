@@ -1,4 +1,4 @@
-"""Keeping each expert's best greedy snapshot (``TransferConfig.expert_snapshot_episodes``)."""
+"""Keeping each expert's best greedy snapshot (``BatchConfig.expert_snapshot_episodes``)."""
 
 from __future__ import annotations
 
@@ -10,9 +10,10 @@ import pytest
 
 from dpt_jax.envs.core import index_tree, rollout, stack_trees
 from dpt_jax.learn.ddqn import DDQNConfig, make_train
-from dpt_jax.transfer import training
-from dpt_jax.transfer.config import TransferConfig
+from dpt_jax.transfer import experts as training
+from dpt_jax.transfer.config import BatchConfig
 from dpt_jax.transfer.domain import Domain
+from dpt_jax.transfer.keys import expert_keys
 
 CONFIG = DDQNConfig(
     hidden=(8,), num_episodes=50, batch_size=4, learning_starts=2, train_every=1,
@@ -69,9 +70,10 @@ def probe_experts():
     probes = stack_trees([pe.action_chain(), pe.one_step_action_reward((1.0, 0.0, -1.0))])
     names = ("chain", "bandit")
     dom = Domain("probe", ENV, probes, names, probes, names, None, normalize_rewards=False)
-    run = lambda snap: training.train_experts(  # noqa: E731
-        dom, jax.random.key(0), probes, CONFIG, 30, snapshot_episodes=snap
-    )
+    keys = expert_keys(jax.random.key(0))
+    run = lambda snap: training.train_dqns(  # noqa: E731
+        dom, keys, probes, CONFIG, snapshot_episodes=snap
+    )[0]
     return probes, run(0), run(1)
 
 
@@ -86,6 +88,6 @@ def test_snapshot_leaves_training_unchanged_and_never_keeps_a_worse_network(prob
 
 
 def test_snapshot_setting_is_validated_and_off_by_default():
-    with pytest.raises(ValueError, match="expert_snapshot_episodes"):
-        TransferConfig(expert_snapshot_episodes=-1)
-    assert TransferConfig().expert_snapshot_episodes == 0  # the paper: the last network
+    with pytest.raises(ValueError, match="batch.expert_snapshot_episodes"):
+        BatchConfig(expert_snapshot_episodes=-1)
+    assert BatchConfig().expert_snapshot_episodes == 0  # the paper: the last network

@@ -21,7 +21,7 @@ import numpy as np  # noqa: E402
 
 from dpt_jax.envs import gymnax_family  # noqa: E402
 from dpt_jax.envs.core import batch_rollout, index_tree, rollout  # noqa: E402
-from dpt_jax.envs.gymnax_family import MIN_DELTA, PRESET_SEED, GymnaxFamily  # noqa: E402
+from dpt_jax.envs.gymnax_adapter import MIN_DELTA, PRESET_SEED, GymnaxFamily  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -108,12 +108,12 @@ def test_importing_dpt_jax_does_not_import_gymnax_and_a_missing_gymnax_says_how_
     assert 'ERR' in out.stdout and 'pip install -e ".[gymnax]"' in out.stdout
 
 
-def test_reexport_is_the_function_and_the_module_also_calls_through():
+def test_reexport_is_the_function():
     import dpt_jax.envs
-    import dpt_jax.envs.gymnax_family as module
+    from dpt_jax.envs.gymnax_adapter import gymnax_family
 
+    assert dpt_jax.envs.gymnax_family is gymnax_family
     assert isinstance(dpt_jax.envs.gymnax_family("MountainCar-v0", {"force": 0.1}), GymnaxFamily)
-    assert isinstance(module("MountainCar-v0", {"force": 0.1}), GymnaxFamily)
 
 
 def test_sizes_and_nominal_match_gymnax():

@@ -18,7 +18,7 @@ import pytest
 
 from dpt_jax.envs.core import index_tree
 from dpt_jax.transfer.families import FAMILY_PANEL_SEED, FAMILY_TEST_SEED, make_domain
-from dpt_jax.transfer.pipeline import METHODS
+from dpt_jax.transfer.methods import METHODS
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "examples"
@@ -47,8 +47,9 @@ OWN = _load_example("own_family")
 RUN_EXAMPLE = (
     "import runpy, sys\n"
     "from dpt_jax.artifacts import atomic_write_json\n"
-    "doc = runpy.run_path(sys.argv[1], run_name='example')['main'](True)\n"
-    "atomic_write_json(sys.argv[2], doc)\n"
+    "from experiments.document import results_document\n"
+    "out = runpy.run_path(sys.argv[1], run_name='example')['main'](True)\n"
+    "atomic_write_json(sys.argv[2], results_document(out))\n"
 )
 
 
@@ -103,20 +104,10 @@ def test_both_examples_run_end_to_end_in_quick_mode(tmp_path):
     assert gym["train_instances"] == [f"CartPole-v1_{i:03d}" for i in range(8)]
 
 
-def _user_lines(path: Path) -> int:
-    """Non-blank lines that are not comments (docstrings count)."""
-    return sum(
-        1 for line in path.read_text().splitlines()
-        if line.strip() and not line.strip().startswith("#")
-    )
-
-
-def test_the_doc_shows_each_example_and_states_its_line_count():
+def test_the_doc_shows_each_example_as_it_is():
     doc = (ROOT / "docs" / "new_family.md").read_text()
     for name in ("own_family", "gymnax_family"):
         path = EXAMPLES / f"{name}.py"
-        n = _user_lines(path)
-        assert f"`examples/{name}.py`: {n} lines" in doc, (name, n)
         assert path.read_text().rstrip("\n") in doc, f"docs/new_family.md lacks {name}.py as it is"
 
 

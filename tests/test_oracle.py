@@ -10,9 +10,10 @@ import pytest
 from dpt_jax.envs.core import index_tree, stack_trees
 from dpt_jax.learn import ddqn
 from dpt_jax.transfer import oracle as oracle_mod
-from dpt_jax.transfer.config import TransferConfig
+from dpt_jax.transfer.config import BatchConfig, OracleConfig, TransferConfig
 from dpt_jax.transfer.families import navigation_domain
-from dpt_jax.transfer.methods import make_greedy
+from dpt_jax.transfer.keys import oracle_keys
+from dpt_jax.transfer.methods import greedy
 
 DDQN = ddqn.DDQNConfig(hidden=(8,), num_episodes=2, buffer_capacity=500, learning_starts=10)
 
@@ -24,7 +25,7 @@ def _experts(env, n: int):
 
 
 def _greedy(domain, q, i, key):
-    res = make_greedy(domain.env, DDQN, q)(key, domain.test_instance(i))
+    res = greedy(domain.env, DDQN)(q, key, domain.test_instance(i))
     return float(np.where(np.asarray(res.valid), np.asarray(res.reward), 0.0).sum())
 
 
@@ -32,15 +33,16 @@ def test_expert_start_is_the_best_expert_and_never_lost():
     domain = navigation_domain()
     experts = _experts(domain.env, 5)  # five random networks as the "experts"
     cfg = TransferConfig(
-        ddqn=DDQN, oracle_starts=("fresh", "expert"), oracle_snapshot_episodes=1
+        batch=BatchConfig(ddqn=DDQN),
+        oracle=OracleConfig(starts=("fresh", "expert"), snapshot_episodes=1),
     )
-    stage = oracle_mod.train_oracle(domain, jax.random.key(0), cfg, experts)
+    stage = oracle_mod.train_oracle(domain, cfg, jax.random.key(0), experts)
+    keys = oracle_keys(jax.random.key(0))
     n = domain.num_test
     assert np.asarray(stage.seed_index).shape == (n,)
     # The warm start was the best expert on each instance, scored on the instance itself.
-    _, warm_key, _ = jax.random.split(jax.random.key(0), 3)
-    keys = jax.random.split(warm_key, n).reshape(n, 1)
-    ret, flt = oracle_mod.greedy_returns(domain, DDQN, experts, domain.test_params, keys)
+    warm = jax.random.split(keys.warm, n).reshape(n, 1)
+    ret, flt = oracle_mod.greedy_returns(domain, DDQN, experts, domain.test_params, warm)
     best = np.argmax(np.where(np.asarray(flt).any(-1), -np.inf, np.asarray(ret).mean(-1)), 1)
     for i in range(n):
         best_expert_return = float(np.asarray(ret)[i, best[i]].mean())
@@ -48,8 +50,7 @@ def test_expert_start_is_the_best_expert_and_never_lost():
         assert float(stage.score[i]) >= best_expert_return - 1e-3
         kept = index_tree(stage.q_params, i)
         # The reported score is the kept network's greedy return on its selection episode.
-        _, _, select_key = jax.random.split(jax.random.key(0), 3)
-        sel = jax.random.split(select_key, n)[i]
+        sel = jax.random.split(keys.select, n)[i]
         assert _greedy(domain, kept, i, sel) == pytest.approx(float(stage.score[i]), abs=1e-3)
         expected = -1 if int(stage.seed_index[i]) == 0 else int(best[i])
         assert int(stage.warm_start_expert[i]) == expected
@@ -57,19 +58,19 @@ def test_expert_start_is_the_best_expert_and_never_lost():
 
 def test_fresh_start_matches_train_experts_and_template():
     domain = navigation_domain()
-    cfg = TransferConfig(ddqn=DDQN)
-    stage = oracle_mod.train_oracle(domain, jax.random.key(3), cfg)
+    cfg = TransferConfig(batch=BatchConfig(ddqn=DDQN))
+    stage = oracle_mod.train_oracle(domain, cfg, jax.random.key(3))
     assert np.asarray(stage.warm_start_expert).tolist() == [-1] * domain.num_test
     assert np.asarray(stage.seed_index).tolist() == [0] * domain.num_test
     shapes = jax.tree_util.tree_map(lambda x: x.shape, oracle_mod.oracle_template(domain, cfg))
     assert shapes == jax.tree_util.tree_map(lambda x: np.asarray(x).shape, stage)
     with pytest.raises(ValueError, match="needs the training experts"):
         oracle_mod.train_oracle(
-            domain, jax.random.key(3), cfg.replace(oracle_starts=("expert",))
+            domain, cfg.replace(**{"oracle.starts": ("expert",)}), jax.random.key(3)
         )
 
 
 @pytest.mark.parametrize("starts", [(), ("fresh", "warm"), "fresh"])
 def test_oracle_starts_validation(starts):
-    with pytest.raises(ValueError, match="oracle_starts"):
-        TransferConfig(oracle_starts=starts)
+    with pytest.raises(ValueError, match="oracle.starts"):
+        OracleConfig(starts=starts)

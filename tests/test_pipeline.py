@@ -16,14 +16,16 @@ import pytest
 
 from dpt_jax.envs.core import batch_rollout
 from dpt_jax.learn import bnn
-from dpt_jax.transfer import methods, training
-from dpt_jax.transfer.config import TransferConfig
+from dpt_jax.transfer import batch as training
+from dpt_jax.transfer import batch_data, methods
+from dpt_jax.transfer.config import EvalConfig, TransferConfig
 from dpt_jax.transfer.episode import SeenTransitions
 from dpt_jax.transfer.families import navigation_domain, parse_instances
 from experiments import acrobot as acrobot_exp
 from experiments import hiv as hiv_exp
 from experiments import navigation as nav_exp
-from experiments.runner import METHODS, run_experiment
+from dpt_jax.transfer.methods import METHODS
+from experiments.runner import run_experiment
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -90,7 +92,7 @@ def test_navigation_quick_end_to_end_and_resume(tmp_path, monkeypatch, capsys):
 
     doc = run_experiment(nav_exp.SPEC, argv)
     log = capsys.readouterr().out
-    assert "experts: loaded checkpoint" in log
+    assert "experts: reused checkpoint" in log and "format 3" in log
     _check_results(doc, "navigation", 2, 1)
     for name in ("results.json", "table.md", "figure2_cumulative_reward.png", "figure1_paths.png"):
         assert (out / name).stat().st_size > 0
@@ -104,14 +106,14 @@ def test_navigation_quick_end_to_end_and_resume(tmp_path, monkeypatch, capsys):
     bnn_meta.write_bytes(bytes(raw))
     again = run_experiment(nav_exp.SPEC, argv)
     log = capsys.readouterr().out
-    assert "bnn: checkpoint" in log and "retraining" in log
+    assert "bnn: checkpoint" in log and "not used" in log
     assert again["methods"]["DPT"]["returns"] == doc["methods"]["DPT"]["returns"]
     assert again["methods"]["oracle"]["returns"] == doc["methods"]["oracle"]["returns"]
 
     # Seeds in one command: seed 0 is this run (reused from its checkpoints), seed 1 is new.
     agg = run_experiment(nav_exp.SPEC, [*argv[:2], str(tmp_path), *argv[3:], "--seeds", "0,1"])
     log = capsys.readouterr().out
-    assert "experts: loaded checkpoint" in log.split("seed 1 (2 of 2)")[0]
+    assert "experts: reused checkpoint" in log.split("seed 1 (2 of 2)")[0]
     other = json.loads((tmp_path / "seed_1" / "results.json").read_text())
     assert other["seed"] == 1
     assert other["methods"]["random"]["returns"] != doc["methods"]["random"]["returns"]
@@ -167,15 +169,15 @@ def _cli(module: str, *args: str) -> subprocess.CompletedProcess:
 @pytest.mark.parametrize(
     "args,needle",
     [
-        (["--runs", "0"], "--runs must be >= 1"),
+        (["--runs", "0"], "argument --runs: must be >= 1, got 0"),
         (["--bogus"], "unrecognized arguments: --bogus"),
         (["--seed", "x"], "invalid int value"),
         (["--num-test", "2", "--test-instances", "f.json"], "not allowed with"),
         (["--test-seed", "3"], "--test-seed needs --num-test"),
-        (["--num-test", "2", "--test-seed", "-1"], "--test-seed must be >= 0"),
-        (["--panel", "-1"], "--panel must be >= 0"),
+        (["--num-test", "2", "--test-seed", "-1"], "argument --test-seed: must be >= 0"),
+        (["--panel", "-1"], "argument --panel: must be >= 0"),
         (["--panel", "3"], "no prior to draw a panel from"),
-        (["--seeds", "1,1"], "distinct seeds"),
+        (["--seeds", "1,1"], "distinct integers >= 0"),
         (["--seeds", "0,x"], "comma-separated integers"),
     ],
 )
@@ -248,7 +250,7 @@ def test_dpt_latent_inference_finds_the_right_class():
     params = jax.tree_util.tree_map(lambda x: jnp.repeat(x, episodes, axis=0), domain.train_params)
     traj = batch_rollout(env, random_policy, jax.random.split(key, 2 * episodes), params)
     traj = jax.tree_util.tree_map(lambda x: x.reshape((2, episodes) + x.shape[1:]), traj)
-    data = training.subsample_transitions(jax.random.key(1), traj, 3000)
+    data = batch_data.subsample_transitions(jax.random.key(1), traj, 3000)
     cfg = bnn.BNNConfig(
         hidden=(32, 32),
         latent_dim=2,
@@ -296,19 +298,24 @@ def test_dpt_latent_inference_finds_the_right_class():
         seen = SeenTransitions(
             obs=roll.obs[0], action=roll.action[0], next_obs=roll.next_obs[0], valid=roll.valid[0]
         )
-        tcfg = TransferConfig(bnn=cfg, infer_steps=200)
         for flag, ref in ((True, wb_ms), (False, wb)):
             got = methods.refit_latent(
-                jax.random.key(3), tcfg.replace(infer_multistart=flag), state, seen,
-                bnn.latent_mean(state),
+                jax.random.key(3), EvalConfig(infer_steps=200, infer_multistart=flag), cfg,
+                state, seen, bnn.latent_mean(state),
             )
             np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-5, atol=1e-6)
 
 
 def test_transfer_config_validation():
-    with pytest.raises(ValueError, match="update_every"):
-        TransferConfig(update_every=0)
-    with pytest.raises(ValueError, match="test_epsilon"):
-        TransferConfig(test_epsilon=1.5)
-    cfg = TransferConfig().replace(num_runs=3)
-    assert dataclasses.asdict(cfg)["num_runs"] == 3
+    with pytest.raises(ValueError, match="eval.update_every"):
+        EvalConfig(update_every=0)
+    with pytest.raises(ValueError, match=r"eval.epsilon.*\[0.0, 1.0\]"):
+        EvalConfig(epsilon=1.5)
+    with pytest.raises(ValueError, match="eval.infer_num_samples"):
+        TransferConfig().replace(**{"eval.infer_num_samples": 0})
+    with pytest.raises(ValueError, match="unknown config group"):
+        TransferConfig().replace(**{"evals.num_runs": 3})
+    with pytest.raises(ValueError, match="eval must be a EvalConfig"):
+        TransferConfig(eval=3)
+    cfg = TransferConfig().replace(**{"eval.num_runs": 3})
+    assert dataclasses.asdict(cfg)["eval"]["num_runs"] == 3

@@ -9,12 +9,12 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-_LAZY = dict.fromkeys(("gymnax_family", "GymnaxFamily"), "dpt_jax.envs.gymnax_family")
+_LAZY = dict.fromkeys(("gymnax_family", "GymnaxFamily"), "dpt_jax.envs.gymnax_adapter")
 
 
 def __getattr__(name: str) -> Any:
     if name not in _LAZY:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
     value = getattr(importlib.import_module(_LAZY[name]), name)
-    globals()[name] = value  # the import bound the submodule here; the function takes its place
+    globals()[name] = value
     return value

@@ -100,11 +100,12 @@ PARAM_NAMES = (
 VARIED = ("lambda1", "lambda2", "k1", "k2", "f", "m1", "m2", "lambdaE", "bE", "Kb", "dE", "Kd")
 """The constants that differ between patients (the family's hidden parameters)."""
 
-UNHEALTHY = jnp.asarray([163573.0, 5.0, 11945.0, 46.0, 63919.0, 24.0], dtype=jnp.float32)
-"""The unhealthy steady state (start of every episode)."""
-HEALTHY = jnp.asarray([967839.0, 621.0, 76.0, 6.0, 415.0, 353108.0], dtype=jnp.float32)
+UNHEALTHY = np.asarray([163573.0, 5.0, 11945.0, 46.0, 63919.0, 24.0], dtype=np.float32)
+"""The unhealthy steady state (start of every episode). Constants are numpy: importing the
+package touches no device (JAX's distributed runtime must start first)."""
+HEALTHY = np.asarray([967839.0, 621.0, 76.0, 6.0, 415.0, 353108.0], dtype=np.float32)
 """The healthy steady state."""
-ACTIONS = jnp.asarray([[0.0, 0.0], [0.7, 0.0], [0.0, 0.3], [0.7, 0.3]], dtype=jnp.float32)
+ACTIONS = np.asarray([[0.0, 0.0], [0.7, 0.0], [0.0, 0.3], [0.7, 0.3]], dtype=np.float32)
 """``(eps1, eps2)`` of each action, Ernst's order."""
 
 
@@ -222,7 +223,7 @@ def _t2_loss(r: dict[str, Any], y: tuple[jax.Array, ...]) -> dict[int, jax.Array
 
 def _one_decision(params: HIVParams, x: jax.Array, action: jax.Array, solve) -> jax.Array:
     """``solve(rates, y0)`` over one decision, on the tuple of the six components of ``x``."""
-    eps = ACTIONS[action]
+    eps = jnp.asarray(ACTIONS)[action]
     rates = _rates(params, eps[0], eps[1])
     x = jnp.asarray(x, jnp.float32)
     return jnp.stack(solve(rates, tuple(x[i] for i in range(6))))
@@ -252,7 +253,7 @@ def integrate_rk4(params: HIVParams, x: jax.Array, action: jax.Array) -> jax.Arr
 
 def reward(x_next: jax.Array, action: jax.Array) -> jax.Array:
     """Raw reward of reaching ``x_next``: ``-(0.1 V + 2e4 eps1^2 + 2e3 eps2^2 - 1e3 E)``."""
-    eps = ACTIONS[action]
+    eps = jnp.asarray(ACTIONS)[action]
     v, e = x_next[..., 4], x_next[..., 5]
     return -(0.1 * v + 20000.0 * eps[..., 0] ** 2 + 2000.0 * eps[..., 1] ** 2 - 1000.0 * e)
 
@@ -337,7 +338,8 @@ class HIV(Environment):
     def reset(self, key: jax.Array, params: HIVParams) -> tuple[jax.Array, HIVState]:
         """Start at :data:`UNHEALTHY`; ``key`` and ``params`` are unused (deterministic start)."""
         del key, params
-        return observe(UNHEALTHY), HIVState(x=UNHEALTHY, time=jnp.asarray(0, jnp.int32))
+        x0 = jnp.asarray(UNHEALTHY)
+        return observe(x0), HIVState(x=x0, time=jnp.asarray(0, jnp.int32))
 
     def step(
         self, key: jax.Array, state: HIVState, action: jax.Array, params: HIVParams

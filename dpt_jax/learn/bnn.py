@@ -83,10 +83,6 @@ class BNNConfig:
     """Initial latents are init_latent_std * N(0, 1)."""
     init_log_noise_var: float = 0.0
     """Initial log of the output noise variance (standardized target units)."""
-    infer_num_samples: int | None = None
-    """K of infer_latent (fixed samples for all its steps); None uses num_samples."""
-    infer_learning_rate: float | None = None
-    """Adam step size of infer_latent; None uses latent_learning_rate."""
     posterior_steps: int = 100
     """Posterior minibatch steps per alternation (latents fixed)."""
     latent_steps: int = 50
@@ -110,10 +106,6 @@ class BNNConfig:
         check_range("init_mean_std", self.init_mean_std, 0.0)
         check_range("init_latent_std", self.init_latent_std, 0.0)
         check_range("init_log_noise_var", self.init_log_noise_var, -20.0, 20.0)
-        if self.infer_num_samples is not None:
-            check_int("infer_num_samples", self.infer_num_samples, 1)
-        if self.infer_learning_rate is not None:
-            check_range("infer_learning_rate", self.infer_learning_rate, 0.0, low_inclusive=False)
         check_int("posterior_steps", self.posterior_steps, 0)
         check_int("latent_steps", self.latent_steps, 0)
         check_int("num_alternations", self.num_alternations, 1)
@@ -579,8 +571,10 @@ def infer_latent(
     num_steps: int,
     num_samples: int | None = None,
     candidates: jax.Array | None = None,
+    learning_rate: float | None = None,
 ) -> jax.Array:
-    """Fit one ``w_b`` to ``M`` transitions (posterior fixed) by full-batch Adam from ``w0``.
+    """Fit one ``w_b`` to ``M`` transitions (posterior fixed) by full-batch Adam from ``w0``
+    (step size ``learning_rate``, else ``config.latent_learning_rate``).
 
     With ``candidates`` (``(C, latent_dim)``, e.g. the training latents), the fit starts from
     whichever of ``w0`` and the candidates has the lowest objective (a multi-start for this
@@ -589,12 +583,12 @@ def infer_latent(
 
     ``obs``/``next_obs`` ``(M, d)``, ``action`` ``(M,)``, ``valid`` ``(M,)``: fixed shapes, so one
     compile serves any number of real rows. The K weight samples (``num_samples``, else
-    ``config.infer_num_samples``, else ``config.num_samples``) are drawn once per call and kept
+    ``config.num_samples``) are drawn once per call and kept
     for all steps (a deterministic objective, and the (obs, action) part of the first layer is
     computed once); the objective is the data term of the energy with ``N/|B| = 1``. With no
     valid row the result is ``w0``. Several instances: :func:`infer_latents` (or ``jax.vmap``).
     """
-    k = num_samples or config.infer_num_samples or config.num_samples
+    k = num_samples or config.num_samples
     noise = sample_noise(key, state.posterior, k)
     flat_w = flat_weights(config, state.posterior, noise)
     weights = _unflat_samples(state.posterior.mean, flat_w)
@@ -617,7 +611,7 @@ def infer_latent(
         rows = (jax.nn.logsumexp(a * (ll - lf[:, None]), axis=0) - math.log(k)) / a
         return -jnp.sum(rows * mask)
 
-    opt = optax.adam(config.infer_learning_rate or config.latent_learning_rate)
+    opt = optax.adam(learning_rate or config.latent_learning_rate)
 
     def step(carry, _):
         w, opt_state = carry

@@ -26,6 +26,48 @@ from flax import struct
 from dpt_jax.validation import check_int
 
 
+@struct.dataclass
+class TransitionSums:
+    """Running sums of state changes, from which :func:`features_from_sums` gives psi: sums add
+    over chunks of transitions, so psi of a long batch needs no copy of the batch."""
+
+    counts: jax.Array
+    """(A,) valid rows per action."""
+    sums: jax.Array
+    """(A, d) summed ``next_obs - obs`` per action."""
+    total: jax.Array
+    """() valid rows."""
+    overall: jax.Array
+    """(d,) summed ``next_obs - obs`` over all valid rows."""
+
+    def __add__(self, other: TransitionSums) -> TransitionSums:
+        return jax.tree_util.tree_map(jnp.add, self, other)
+
+
+def transition_sums(
+    obs: jax.Array, action: jax.Array, next_obs: jax.Array, valid: jax.Array, num_actions: int
+) -> TransitionSums:
+    """The :class:`TransitionSums` of the valid rows (any leading shape, flattened)."""
+    obs = jnp.asarray(obs, jnp.float32)
+    d = obs.shape[-1]
+    delta = (jnp.asarray(next_obs, jnp.float32) - obs).reshape(-1, d)
+    mask = jnp.asarray(valid, bool).reshape(-1).astype(jnp.float32)
+    onehot = jax.nn.one_hot(jnp.asarray(action).reshape(-1), num_actions, dtype=jnp.float32)
+    weights = onehot * mask[:, None]  # (N, A)
+    return TransitionSums(
+        counts=weights.sum(0), sums=weights.T @ delta, total=mask.sum(), overall=mask @ delta
+    )
+
+
+def features_from_sums(s: TransitionSums) -> jax.Array:
+    """psi from :class:`TransitionSums` (see :func:`transition_features`)."""
+    num_actions, d = s.sums.shape
+    overall = jnp.where(s.total > 0, s.overall / jnp.maximum(s.total, 1.0), 0.0)  # (d,)
+    per_action = s.sums / jnp.maximum(s.counts, 1.0)[:, None]
+    psi = jnp.where((s.counts > 0)[:, None], per_action, overall[None, :])
+    return psi.reshape(num_actions * d)
+
+
 @functools.partial(jax.jit, static_argnames=("num_actions",))
 def transition_features(
     obs: jax.Array,
@@ -43,19 +85,7 @@ def transition_features(
     Fill: an action with no valid row gets the mean change over all valid rows; with no valid row at
     all every block is zeros. Fixed shapes and a mask, so it jits once and vmaps over instances.
     """
-    obs = jnp.asarray(obs, jnp.float32)
-    d = obs.shape[-1]
-    delta = (jnp.asarray(next_obs, jnp.float32) - obs).reshape(-1, d)
-    mask = jnp.asarray(valid, bool).reshape(-1).astype(jnp.float32)
-    onehot = jax.nn.one_hot(jnp.asarray(action).reshape(-1), num_actions, dtype=jnp.float32)
-    weights = onehot * mask[:, None]  # (N, A)
-    counts = weights.sum(0)  # (A,)
-    sums = weights.T @ delta  # (A, d)
-    total = mask.sum()
-    overall = jnp.where(total > 0, (mask @ delta) / jnp.maximum(total, 1.0), 0.0)  # (d,)
-    per_action = sums / jnp.maximum(counts, 1.0)[:, None]
-    psi = jnp.where((counts > 0)[:, None], per_action, overall[None, :])
-    return psi.reshape(num_actions * d)
+    return features_from_sums(transition_sums(obs, action, next_obs, valid, num_actions))
 
 
 @struct.dataclass

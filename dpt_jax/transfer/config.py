@@ -1,8 +1,11 @@
-"""Configuration of Algorithm 1: the batch training phase and the test-phase schedule."""
+"""Configuration of Algorithm 1, one sub-config per phase: the batch phase, the test phase and the
+oracle. Each checkpointed stage is keyed on the sub-config it reads (:mod:`dpt_jax.transfer.stages`),
+so a test-phase setting never retrains the batch phase."""
 
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 from dpt_jax.learn.bnn import BNNConfig
 from dpt_jax.learn.ddqn import DDQNConfig
@@ -10,19 +13,24 @@ from dpt_jax.learn.policy import PolicyConfig
 from dpt_jax.validation import check_int, check_range
 
 
+def _check_bool(name: str, value: Any) -> None:
+    if not isinstance(value, bool):
+        raise ValueError(f"{name} must be a bool, got {value!r}")
+
+
 @dataclasses.dataclass(frozen=True)
-class TransferConfig:
-    """Everything Algorithm 1 needs besides the domain: learners, budgets and schedules."""
+class BatchConfig:
+    """The batch phase: the experts, the BNN, the distilled policies and the PCA baseline."""
 
     ddqn: DDQNConfig = DDQNConfig()
-    """Per-instance expert DDQNs of the batch phase (and the oracle, with the same budget)."""
+    """Per-instance expert DDQNs (and the oracle's, with its own episode budget)."""
     bnn: BNNConfig = BNNConfig()
     """The BB-alpha BNN transition model with latent embeddings."""
     policy: PolicyConfig = PolicyConfig()
     """The distilled policies pi(s, w) and pi_PCA(s, w_PCA)."""
     expert_snapshot_episodes: int = 0
-    """Greedy episodes scoring each expert's (and the oracle's) network after every chunk of
-    training; the best-scoring chunk's network is kept (0: the last one, as in the paper)."""
+    """Greedy episodes scoring each expert's network after every chunk of training; the
+    best-scoring chunk's network is kept (0: the last one, as in the paper)."""
     expert_rollout_episodes: int = 50
     """Greedy expert episodes per training instance used for distillation."""
     expert_rollout_epsilon: float = 0.0
@@ -36,70 +44,186 @@ class TransferConfig:
     """Episodes of the distilled policy per training instance in each relabelling round."""
     dagger_steps: int = 2500
     """Gradient steps of the refit on all rows after each relabelling round."""
+    dagger_epsilon: float = 0.0
+    """Exploration of the relabelling episodes (the experiments use the test phase's epsilon:
+    the episodes then visit the states a transfer episode visits)."""
     bnn_max_transitions: int = 20_000
     """Cap on the transitions of D used to fit the BNN (a seeded uniform subsample)."""
     pca_components: int = 3
     """Dimension of the PCA embedding."""
+
+    def __post_init__(self) -> None:
+        check_int("batch.expert_snapshot_episodes", self.expert_snapshot_episodes, 0)
+        check_int("batch.expert_rollout_episodes", self.expert_rollout_episodes, 1)
+        check_range("batch.expert_rollout_epsilon", self.expert_rollout_epsilon, 0.0, 1.0)
+        check_int("batch.distill_members", self.distill_members, 1)
+        check_int("batch.dagger_rounds", self.dagger_rounds, 0)
+        check_int("batch.dagger_episodes", self.dagger_episodes, 1)
+        check_int("batch.dagger_steps", self.dagger_steps, 1)
+        check_range("batch.dagger_epsilon", self.dagger_epsilon, 0.0, 1.0)
+        check_int("batch.bnn_max_transitions", self.bnn_max_transitions, 1)
+        check_int("batch.pca_components", self.pca_components, 1)
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    """The test phase: how every method meets a new instance in its first episode."""
+
     update_every: int = 5
-    """Test phase: transitions between two re-fits of w_b."""
+    """Transitions between two re-fits of w_b."""
     max_updates: int = 10
-    """Test phase: number of w_b re-fits in the first episode (then w_b stays fixed)."""
-    test_epsilon: float = 0.0
-    """Test phase: exploration rate of DPT, HiP-MDP and PCA while acting."""
+    """Number of w_b re-fits in the first episode (then w_b stays fixed)."""
+    epsilon: float = 0.0
+    """Exploration rate of DPT, HiP-MDP and PCA while acting."""
     infer_steps: int = 100
-    """Gradient steps of each w_b re-fit (posterior fixed)."""
+    """Adam steps of each w_b re-fit (posterior fixed)."""
     infer_multistart: bool = True
     """Start each w_b re-fit from the best-fitting of the current w_b and the training w_n."""
+    infer_num_samples: int | None = None
+    """Sampled networks of each w_b re-fit, fixed for its steps (None: the BNN's num_samples)."""
+    infer_learning_rate: float | None = None
+    """Adam step size of each w_b re-fit (None: the BNN's latent_learning_rate)."""
     hipmdp_ddqn: DDQNConfig = DDQNConfig(num_episodes=50)
     """HiP-MDP baseline: its DDQN; ``num_episodes`` simulated BNN episodes after each w_b update."""
     hipmdp_model_samples: int = 10
-    """HiP-MDP baseline: sampled networks averaged per simulated transition."""
+    """HiP-MDP baseline (and DPT-select): sampled networks averaged per simulated transition."""
     select_horizon: int = 20
     """DPT-select (an option): model steps scoring each candidate policy latent (0: the
     episode's length; 20 scored as 200 on HIV validation patients at a tenth of the cost,
     docs/results.md#scaling-the-batch)."""
     num_runs: int = 5
-    """Test phase: independent runs (keys) per test instance."""
-    oracle_episodes: int = 0
-    """Oracle: DDQN episodes on each test instance (0: the experts' ``ddqn.num_episodes``)."""
-    oracle_starts: tuple[str, ...] = ("fresh",)
-    """Oracle: one DDQN per entry on each test instance, each from a fresh network ("fresh") or
-    from the training expert that does best on the instance ("expert"); the best is kept."""
-    oracle_snapshot_episodes: int = 0
-    """Oracle: greedy episodes scoring its network after every chunk; the best kept (0: last)."""
+    """Independent runs (keys) per test instance."""
 
     def __post_init__(self) -> None:
-        check_int("expert_snapshot_episodes", self.expert_snapshot_episodes, 0)
-        check_int("expert_rollout_episodes", self.expert_rollout_episodes, 1)
-        check_range("expert_rollout_epsilon", self.expert_rollout_epsilon, 0.0, 1.0)
-        check_int("distill_members", self.distill_members, 1)
-        check_int("dagger_rounds", self.dagger_rounds, 0)
-        check_int("dagger_episodes", self.dagger_episodes, 1)
-        check_int("dagger_steps", self.dagger_steps, 1)
-        check_int("bnn_max_transitions", self.bnn_max_transitions, 1)
-        check_int("pca_components", self.pca_components, 1)
-        check_int("update_every", self.update_every, 1)
-        check_int("max_updates", self.max_updates, 0)
-        check_range("test_epsilon", self.test_epsilon, 0.0, 1.0)
-        check_int("infer_steps", self.infer_steps, 1)
-        if not isinstance(self.infer_multistart, bool):
-            raise ValueError(f"infer_multistart must be a bool, got {self.infer_multistart!r}")
-        check_int("hipmdp_model_samples", self.hipmdp_model_samples, 1)
-        check_int("select_horizon", self.select_horizon, 0)
-        check_int("num_runs", self.num_runs, 1)
-        check_int("oracle_episodes", self.oracle_episodes, 0)
-        starts = self.oracle_starts
+        check_int("eval.update_every", self.update_every, 1)
+        check_int("eval.max_updates", self.max_updates, 0)
+        check_range("eval.epsilon", self.epsilon, 0.0, 1.0)
+        check_int("eval.infer_steps", self.infer_steps, 1)
+        _check_bool("eval.infer_multistart", self.infer_multistart)
+        if self.infer_num_samples is not None:
+            check_int("eval.infer_num_samples", self.infer_num_samples, 1)
+        if self.infer_learning_rate is not None:
+            check_range(
+                "eval.infer_learning_rate", self.infer_learning_rate, 0.0, low_inclusive=False
+            )
+        check_int("eval.hipmdp_model_samples", self.hipmdp_model_samples, 1)
+        check_int("eval.select_horizon", self.select_horizon, 0)
+        check_int("eval.num_runs", self.num_runs, 1)
+
+
+ORACLE_STARTS = ("fresh", "expert")
+
+
+@dataclasses.dataclass(frozen=True)
+class OracleConfig:
+    """The oracle: a DDQN trained on each test instance itself (see dpt_jax.transfer.oracle)."""
+
+    episodes: int = 0
+    """DDQN episodes on each test instance (0: the experts' ``batch.ddqn.num_episodes``)."""
+    starts: tuple[str, ...] = ("fresh",)
+    """One DDQN per entry on each test instance, each from a fresh network ("fresh") or from the
+    training expert that does best on the instance ("expert"); the best is kept."""
+    snapshot_episodes: int = 0
+    """Greedy episodes scoring its network after every chunk; the best kept (0: the last)."""
+
+    def __post_init__(self) -> None:
+        check_int("oracle.episodes", self.episodes, 0)
+        starts = self.starts
         if (
             not isinstance(starts, (tuple, list))
             or not starts
-            or any(s not in ("fresh", "expert") for s in starts)
+            or any(s not in ORACLE_STARTS for s in starts)
         ):
             raise ValueError(
-                "oracle_starts must be a non-empty tuple of 'fresh' or 'expert', got "
-                f"{starts!r}"
+                f"oracle.starts must be a non-empty tuple of {ORACLE_STARTS}, got {starts!r}"
             )
-        object.__setattr__(self, "oracle_starts", tuple(starts))
-        check_int("oracle_snapshot_episodes", self.oracle_snapshot_episodes, 0)
+        object.__setattr__(self, "starts", tuple(starts))
+        check_int("oracle.snapshot_episodes", self.snapshot_episodes, 0)
+
+    def ddqn(self, experts: DDQNConfig) -> DDQNConfig:
+        """The oracle's DDQN: the experts' ``experts`` with this episode budget."""
+        if self.episodes:
+            return dataclasses.replace(experts, num_episodes=self.episodes)
+        return experts
+
+
+# --quick: every budget capped at these values, everything else the domain's own (see quick()).
+QUICK_CAPS = {
+    "ddqn.num_episodes": 6,
+    "ddqn.buffer_capacity": 5_000,
+    "ddqn.hidden": 64,
+    "bnn.num_samples": 10,
+    "bnn.num_alternations": 2,
+    "bnn.posterior_steps": 50,
+    "bnn.latent_steps": 20,
+    "policy.num_steps": 200,
+    "expert_rollout_episodes": 2,
+    "expert_snapshot_episodes": 1,
+    "distill_members": 2,
+    "dagger_rounds": 1,
+    "dagger_episodes": 2,
+    "dagger_steps": 100,
+    "bnn_max_transitions": 4_000,
+    "infer_steps": 20,
+    "infer_num_samples": 10,
+    "hipmdp_ddqn.num_episodes": 1,
+    "hipmdp_ddqn.buffer_capacity": 2_000,
+    "hipmdp_ddqn.hidden": 64,
+    "hipmdp_model_samples": 5,
+    "select_horizon": 20,
+    "num_runs": 2,
+    "oracle.episodes": 6,
+    "oracle.snapshot_episodes": 1,
+}
+"""The caps of :meth:`TransferConfig.quick`: a smoke test of every code path in minutes."""
+
+
+def _cap_ddqn(cfg: DDQNConfig, prefix: str) -> DDQNConfig:
+    cap = lambda name: QUICK_CAPS[f"{prefix}.{name}"]  # noqa: E731
+    return dataclasses.replace(
+        cfg,
+        num_episodes=min(cfg.num_episodes, cap("num_episodes")),
+        buffer_capacity=min(cfg.buffer_capacity, cap("buffer_capacity")),
+        hidden=tuple(min(h, cap("hidden")) for h in cfg.hidden),
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class TransferConfig:
+    """Everything Algorithm 1 needs besides the domain: the batch phase, the test phase, the
+    oracle."""
+
+    batch: BatchConfig = BatchConfig()
+    """The batch phase (experts, BNN, distillation, PCA)."""
+    eval: EvalConfig = EvalConfig()
+    """The test phase on new instances."""
+    oracle: OracleConfig = OracleConfig()
+    """The oracle on each test instance (a reference of the score)."""
+
+    def __post_init__(self) -> None:
+        for name, kind in (("batch", BatchConfig), ("eval", EvalConfig), ("oracle", OracleConfig)):
+            if not isinstance(getattr(self, name), kind):
+                raise ValueError(f"{name} must be a {kind.__name__}, got {getattr(self, name)!r}")
+
+    def replace(self, **changes: Any) -> TransferConfig:
+        """A copy with ``changes`` applied: ``batch=...``, or dotted sub-fields as keywords
+        ``{"eval.num_runs": 3}`` (validated again)."""
+        groups: dict[str, dict[str, Any]] = {}
+        top: dict[str, Any] = {}
+        for name, value in changes.items():
+            group, dot, field = name.partition(".")
+            if dot:
+                groups.setdefault(group, {})[field] = value
+            else:
+                top[name] = value
+        out = dataclasses.replace(self, **top)
+        for group, fields in groups.items():
+            if group not in ("batch", "eval", "oracle"):
+                raise ValueError(f"unknown config group {group!r} in {sorted(fields)}")
+            out = dataclasses.replace(
+                out, **{group: dataclasses.replace(getattr(out, group), **fields)}
+            )
+        return out
 
     def for_batch(self, num_train: int, reference: int) -> TransferConfig:
         """These budgets for a batch of ``num_train`` instances, set for ``reference`` of them.
@@ -118,12 +242,50 @@ class TransferConfig:
         if num_train <= reference:
             return self
         grow = lambda v: int(round(v * num_train / reference))  # noqa: E731
-        return self.replace(
-            bnn_max_transitions=grow(self.bnn_max_transitions),
-            policy=dataclasses.replace(self.policy, num_steps=grow(self.policy.num_steps)),
-            dagger_steps=grow(self.dagger_steps),
-        )
+        b = self.batch
+        return self.replace(batch=dataclasses.replace(
+            b,
+            bnn_max_transitions=grow(b.bnn_max_transitions),
+            policy=dataclasses.replace(b.policy, num_steps=grow(b.policy.num_steps)),
+            dagger_steps=grow(b.dagger_steps),
+        ))
 
-    def replace(self, **changes) -> TransferConfig:
-        """A copy with ``changes`` applied (validated again)."""
-        return dataclasses.replace(self, **changes)
+    def quick(self) -> TransferConfig:
+        """The ``--quick`` budgets derived from these: every budget capped at its
+        :data:`QUICK_CAPS` value, every other setting (learning rates, epsilons, the re-fit
+        schedule, the oracle's starts) kept, so a quick run takes every code path of the full
+        one in minutes. Its scores mean nothing."""
+        cap = QUICK_CAPS
+        b, e, o = self.batch, self.eval, self.oracle
+        batch = dataclasses.replace(
+            b,
+            ddqn=_cap_ddqn(b.ddqn, "ddqn"),
+            bnn=dataclasses.replace(b.bnn, **{
+                f: min(getattr(b.bnn, f), cap[f"bnn.{f}"])
+                for f in ("num_samples", "num_alternations", "posterior_steps", "latent_steps")
+            }),
+            policy=dataclasses.replace(
+                b.policy, num_steps=min(b.policy.num_steps, cap["policy.num_steps"])
+            ),
+            **{f: min(getattr(b, f), cap[f]) for f in (
+                "expert_rollout_episodes", "expert_snapshot_episodes", "distill_members",
+                "dagger_rounds", "dagger_episodes", "dagger_steps", "bnn_max_transitions",
+            )},
+        )
+        samples = e.infer_num_samples
+        test = dataclasses.replace(
+            e,
+            infer_steps=min(e.infer_steps, cap["infer_steps"]),
+            infer_num_samples=None if samples is None else min(samples, cap["infer_num_samples"]),
+            hipmdp_ddqn=_cap_ddqn(e.hipmdp_ddqn, "hipmdp_ddqn"),
+            hipmdp_model_samples=min(e.hipmdp_model_samples, cap["hipmdp_model_samples"]),
+            select_horizon=min(e.select_horizon or cap["select_horizon"], cap["select_horizon"]),
+            num_runs=min(e.num_runs, cap["num_runs"]),
+        )
+        episodes = o.episodes or b.ddqn.num_episodes
+        oracle = dataclasses.replace(
+            o,
+            episodes=min(episodes, cap["oracle.episodes"]),
+            snapshot_episodes=min(o.snapshot_episodes, cap["oracle.snapshot_episodes"]),
+        )
+        return TransferConfig(batch=batch, eval=test, oracle=oracle)

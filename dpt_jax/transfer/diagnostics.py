@@ -19,17 +19,17 @@ latent do there)? If it does, a gap on a test instance is one of generalization,
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from dpt_jax.envs.core import rollout
-from dpt_jax.learn import bnn
-from dpt_jax.transfer.config import TransferConfig
+from dpt_jax.envs.core import Environment, rollout
+from dpt_jax.learn import bnn, ddqn, policy
+from dpt_jax.transfer.batch import BatchArtifacts
 from dpt_jax.transfer.domain import Domain
-from dpt_jax.transfer.methods import distilled_act, make_greedy
-from dpt_jax.transfer.training import BatchArtifacts
+from dpt_jax.transfer.methods import distilled_act, greedy
 
 
 class TransferGap(NamedTuple):
@@ -65,56 +65,69 @@ def held_latents(art: BatchArtifacts) -> jax.Array:
 
 
 def transfer_gap(
-    domain: Domain, art: BatchArtifacts, cfg: TransferConfig, keys: jax.Array
+    domain: Domain, art: BatchArtifacts, epsilon: float, ddqn_cfg: ddqn.DDQNConfig,
+    keys: jax.Array,
 ) -> TransferGap:
-    """Both references on every test instance; ``keys`` (num_test, runs), e.g. the test phase's."""
+    """Both references on every test instance; ``keys`` (num_test, runs), e.g. the test phase's.
+    pi acts ``epsilon``-greedily, as the methods act; the experts (``ddqn_cfg``) greedily."""
     keys = _check_keys(keys, domain.num_test, "runs")
-    env = domain.env
-    held = _held_episode(domain, art, cfg)
-
-    def expert(key, params, q_params):  # acting as the oracle acts
-        res = make_greedy(env, cfg.ddqn, q_params)(key, params)
-        return res.episode_return, jnp.any(res.fault)
-
-    def per_instance(run_keys, params, ws, q_params):
-        over_runs = lambda f, x: jax.vmap(lambda k: f(k, params, x))(run_keys)  # noqa: E731
-        h = jax.vmap(lambda w: over_runs(held, w))(ws)
-        e = jax.vmap(lambda qp: over_runs(expert, qp))(q_params)
-        return h, e
-
-    (hr, hf), (er, ef) = jax.jit(jax.vmap(per_instance, in_axes=(0, 0, None, None)))(
-        keys, domain.test_params, held_latents(art), art.experts.q_params
+    (hr, hf), (er, ef) = _gap_fn(domain.env, epsilon, ddqn_cfg)(
+        art.distill.policy_state, held_latents(art), art.experts.q_params, keys,
+        domain.test_params,
     )
     return TransferGap(held_returns=hr, held_faults=hf, expert_returns=er, expert_faults=ef)
 
 
+@functools.lru_cache(maxsize=32)
+def _gap_fn(env: Environment, epsilon: float, ddqn_cfg: ddqn.DDQNConfig):
+    held = _held_episode(env, epsilon)
+    expert_episode = greedy(env, ddqn_cfg)
+
+    def expert(key, params, q_params):  # acting as the oracle acts
+        res = expert_episode(q_params, key, params)
+        return res.episode_return, jnp.any(res.fault)
+
+    def per_instance(members, ws, q_params, run_keys, params):
+        over_runs = lambda f, x: jax.vmap(lambda k: f(k, params, x))(run_keys)  # noqa: E731
+        h = jax.vmap(lambda w: over_runs(lambda k, p, x: held(members, k, p, x), w))(ws)
+        e = jax.vmap(lambda qp: over_runs(expert, qp))(q_params)
+        return h, e
+
+    return jax.jit(jax.vmap(per_instance, in_axes=(None, None, None, 0, 0)))
+
+
 def distillation_fidelity(
-    domain: Domain, art: BatchArtifacts, cfg: TransferConfig, keys: jax.Array
+    domain: Domain, art: BatchArtifacts, epsilon: float, keys: jax.Array
 ) -> DistillFidelity:
     """pi at each training instance's own latent, and at the mean latent, acting in that instance
     as DPT acts; ``keys`` (num_train, episodes). Compare with the experts' greedy returns."""
     keys = _check_keys(keys, domain.num_train, "episodes")
-    held = _held_episode(domain, art, cfg)
-    w_mean = bnn.latent_mean(art.bnn_state)
-
-    def per_instance(episode_keys, params, w_own):
-        over = lambda w: jax.vmap(lambda k: held(k, params, w))(episode_keys)  # noqa: E731
-        return over(w_own), over(w_mean)
-
-    (own_r, own_f), (mean_r, mean_f) = jax.jit(jax.vmap(per_instance))(
-        keys, domain.train_params, art.bnn_state.latents
+    (own_r, own_f), (mean_r, mean_f) = _fidelity_fn(domain.env, epsilon)(
+        art.distill.policy_state, bnn.latent_mean(art.bnn_state), keys, domain.train_params,
+        art.bnn_state.latents,
     )
     return DistillFidelity(
         own_returns=own_r, own_faults=own_f, mean_returns=mean_r, mean_faults=mean_f
     )
 
 
-def _held_episode(domain: Domain, art: BatchArtifacts, cfg: TransferConfig):
-    """``(key, params, w) -> (return, any_fault)``: one episode of pi held at latent ``w``."""
-    act = distilled_act(domain.env, cfg, art.distill.policy_state)
+@functools.lru_cache(maxsize=32)
+def _fidelity_fn(env: Environment, epsilon: float):
+    held = _held_episode(env, epsilon)
 
-    def held(key, params, w):
-        traj = rollout(domain.env, lambda k, obs: act(w, k, obs), key, params)
+    def per_instance(members, w_mean, episode_keys, params, w_own):
+        over = lambda w: jax.vmap(lambda k: held(members, k, params, w))(episode_keys)  # noqa: E731
+        return over(w_own), over(w_mean)
+
+    return jax.jit(jax.vmap(per_instance, in_axes=(None, None, 0, 0, 0)))
+
+
+def _held_episode(env: Environment, epsilon: float):
+    """``(members, key, params, w) -> (return, any_fault)``: pi held at latent ``w``."""
+
+    def held(members: policy.PolicyState, key, params, w):
+        act = distilled_act(env, epsilon, members)
+        traj = rollout(env, lambda k, obs: act(w, k, obs), key, params)
         return traj.episode_return, traj.any_fault
 
     return held

@@ -24,6 +24,7 @@ not observable: a predicted displacement shorter than ``NAV_STUCK`` counts as an
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -65,6 +66,13 @@ VALIDATION_TEST_SEED = 777
 """The test seed settings are chosen on (``--num-test 20 --test-seed 777``): validation only."""
 NAV_STUCK = 0.05
 """Navigation model reward: a predicted move shorter than this counts as invalid (-5)."""
+
+
+@functools.lru_cache(maxsize=None)
+def _env(kind: type) -> Environment:
+    """One environment object per family: every domain built from it (seeds, batch sizes,
+    panels) shares it, so the jitted test-phase methods keyed by it compile once."""
+    return kind()
 
 
 def _seed(test_seed: int | None, default: int) -> int:
@@ -210,7 +218,7 @@ def hiv_domain(
     """``num_train`` training patients (default 10: the 6 presets and 4 draws from the prior;
     fewer than 6 takes the first presets); 2 test patients (or ``num_test`` drawn with
     ``test_seed``, or given). ``prior=False``: presets only (a ValueError past 6)."""
-    env = hiv.HIV()
+    env = _env(hiv.HIV)
     train, train_names = training_batch(
         env, num_train, env.presets(), env.preset_names(), HIV_SAMPLE_SEED,
         first_block=HIV_DEFAULT_DRAWS, prior=prior, what="HIV ",
@@ -249,7 +257,7 @@ def acrobot_domain(
     """``num_train`` training instances (default the first 8 presets; past them, draws from the
     prior); presets 8 and 9 (or ``num_test`` draws) for testing, never trained on.
     ``prior=False``: presets only (a ValueError past 8)."""
-    env = acrobot.Acrobot()
+    env = _env(acrobot.Acrobot)
     presets = env.presets()
     names = env.preset_names()
     usable = jax.tree_util.tree_map(lambda x: x[:ACROBOT_NUM_TRAIN], presets)
@@ -295,7 +303,7 @@ def navigation_domain(
     test_seed: int | None = None,
 ) -> Domain:
     """Both classes for training and, by default, for testing."""
-    env = navigation.Navigation()
+    env = _env(navigation.Navigation)
     train = env.presets()
     names = tuple(env.preset_names())
     if instances is not None:

@@ -1,8 +1,12 @@
-"""Test-phase methods on a new instance's first episode: DPT, HiP-MDP, PCA, oracle and random.
+"""Test-phase methods on a new instance's first episode: DPT, HiP-MDP, PCA, the oracle, random.
 
-Each ``make_*`` returns a pure function ``episode(key, params) -> EpisodeResult`` for one new
-instance (vmappable over keys and instances; jit it once and call it for every run). All adaptive
-methods share the schedule of :func:`dpt_jax.transfer.episode.adaptive_episode`.
+Each method is a pure function ``episode(artifacts, key, params) -> EpisodeResult`` of the batch
+phase's :class:`~dpt_jax.transfer.batch.BatchArtifacts` (or, for the oracle, its networks), a
+key and one new instance's parameters. The trained weights are an argument, not constants of the
+compiled program, so :func:`episode_fn` builds each method once per (method, environment,
+settings) and its jitted forms (:func:`jitted`, :func:`vmapped`) compile once per shape and
+serve every seed, batch size and panel. All adaptive methods share the schedule of
+:func:`dpt_jax.transfer.episode.adaptive_episode`.
 
 - DPT: ``w_b`` starts at the mean of the training ``w_n``; act with ``pi(s, w_b)``; every
   ``update_every`` transitions re-fit ``w_b`` (posterior fixed), starting from the current ``w_b``
@@ -14,13 +18,14 @@ methods share the schedule of :func:`dpt_jax.transfer.episode.adaptive_episode`.
   (warm-started, ``hipmdp_ddqn.num_episodes`` simulated BNN episodes) and act with it greedily.
 - PCA: after each block, ``psi_b`` from the transitions so far, ``w_PCA = project(psi_b)``; act with
   ``pi_PCA(s, w_PCA)``; starts at the mean training ``w_PCA``.
-- Oracle: a DDQN trained on the test instance itself with the batch budget (see
-  :func:`dpt_jax.transfer.training.train_experts`), acting greedily.
+- Oracle (``greedy``): a DDQN trained on the test instance itself, acting greedily; its
+  artifacts are its Q-network.
 - Random: uniform actions.
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -29,13 +34,18 @@ import jax.numpy as jnp
 
 from dpt_jax.envs.core import Environment, rollout
 from dpt_jax.learn import bnn, ddqn, pca, policy
-from dpt_jax.transfer.config import TransferConfig
+from dpt_jax.transfer.batch import BatchArtifacts
+from dpt_jax.transfer.config import EvalConfig
 from dpt_jax.transfer.episode import EpisodeResult, adaptive_episode, epsilon_greedy
 from dpt_jax.transfer.model_env import ModelEnv, ModelParams, ModelReward
-from dpt_jax.transfer.training import BatchArtifacts
 
 PyTree = Any
-EpisodeFn = Callable[[jax.Array, PyTree], EpisodeResult]
+EpisodeFn = Callable[[PyTree, jax.Array, PyTree], EpisodeResult]
+"""``episode(artifacts, key, params) -> EpisodeResult``."""
+METHODS = ("DPT", "HiP-MDP", "PCA", "oracle", "random")
+"""Every policy of the test phase, in results.json's order."""
+OPTIONS = ("DPT-select",)
+"""Methods run only when asked: not the paper's."""
 
 
 def _from_trajectory(traj) -> EpisodeResult:
@@ -48,42 +58,45 @@ def _from_trajectory(traj) -> EpisodeResult:
     )
 
 
-def refit_latent(key, cfg: TransferConfig, bnn_state, seen, w) -> jax.Array:
+def refit_latent(
+    key: jax.Array, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig, bnn_state: bnn.BNNState, seen, w
+) -> jax.Array:
     """One test-phase w_b re-fit on the transitions seen so far (posterior fixed), warm-started at
     ``w`` (or, with ``cfg.infer_multistart``, from the best of it and the training latents)."""
     return bnn.infer_latent(
-        key, cfg.bnn, bnn_state, seen.obs, seen.action, seen.next_obs, seen.valid, w,
-        cfg.infer_steps, candidates=bnn_state.latents if cfg.infer_multistart else None,
+        key, bnn_cfg, bnn_state, seen.obs, seen.action, seen.next_obs, seen.valid, w,
+        cfg.infer_steps, num_samples=cfg.infer_num_samples,
+        candidates=bnn_state.latents if cfg.infer_multistart else None,
+        learning_rate=cfg.infer_learning_rate,
     )
 
 
-def distilled_act(env: Environment, cfg: TransferConfig, members: policy.PolicyState):
+def distilled_act(env: Environment, epsilon: float, members: policy.PolicyState):
     """``act(w, key, obs)``: the distilled members' greedy action at ``w``, epsilon-greedy."""
 
     def act(w, key, obs):
         greedy = policy.ensemble_act(members, obs, w)
-        return epsilon_greedy(key, greedy, cfg.test_epsilon, env.num_actions)
+        return epsilon_greedy(key, greedy, epsilon, env.num_actions)
 
     return act
 
 
-def make_dpt(env: Environment, art: BatchArtifacts, cfg: TransferConfig) -> EpisodeFn:
+def dpt(env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig) -> EpisodeFn:
     """DPT: act with the distilled ``pi(s, w_b)``, re-fitting ``w_b`` on schedule."""
-    bnn_state, pol = art.bnn_state, art.distill.policy_state
 
-    act = distilled_act(env, cfg, pol)
+    def dpt_episode(art: BatchArtifacts, key, params):
+        act = distilled_act(env, cfg.epsilon, art.distill.policy_state)
 
-    def adapt(w, key, seen):
-        return refit_latent(key, cfg, bnn_state, seen, w)
+        def adapt(w, k, seen):
+            return refit_latent(k, cfg, bnn_cfg, art.bnn_state, seen, w)
 
-    def episode(key, params):
-        w0 = bnn.latent_mean(bnn_state)
+        w0 = bnn.latent_mean(art.bnn_state)
         result, _ = adaptive_episode(
             env, key, params, w0, act, adapt, cfg.update_every, cfg.max_updates
         )
         return result
 
-    return episode
+    return dpt_episode
 
 
 def model_returns(
@@ -123,8 +136,8 @@ def model_returns(
     return jax.vmap(one)(candidates)
 
 
-def make_dpt_select(
-    env: Environment, art: BatchArtifacts, cfg: TransferConfig, model_reward: ModelReward
+def dpt_select(
+    env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig, model_reward: ModelReward
 ) -> EpisodeFn:
     """DPT-select: DPT's ``w_b`` re-fits, but pi acts at the latent with the best model return.
 
@@ -136,87 +149,90 @@ def make_dpt_select(
     need not give the best policy latent (docs/results.md#scaling-the-batch). Not the paper's
     method: a named option beside DPT.
     """
-    bnn_state, pol = art.bnn_state, art.distill.policy_state
-    act = lambda astate, key, obs: distilled_act(env, cfg, pol)(astate[1], key, obs)  # noqa: E731
     horizon = cfg.select_horizon or env.max_steps
     k = cfg.hipmdp_model_samples
 
-    def adapt(astate, key, seen):
-        w_fit, _ = astate
-        fit_key, model_key = jax.random.split(key)
-        w_fit = refit_latent(fit_key, cfg, bnn_state, seen, w_fit)
-        noise = bnn.sample_noise(model_key, bnn_state.posterior, k)
-        weights = bnn.weights_from_noise(cfg.bnn, bnn_state.posterior, noise)
-        rows = jnp.arange(seen.valid.shape[0])
-        last = jnp.max(jnp.where(seen.valid, rows, 0))  # the newest transition: its next_obs
-        candidates = jnp.concatenate([w_fit[None], bnn_state.latents], axis=0)
-        returns = model_returns(
-            bnn_state, pol, model_reward, weights, seen.next_obs[last], w_fit, candidates,
-            horizon,
-        )
-        return w_fit, candidates[jnp.argmax(returns)]
+    def dpt_select_episode(art: BatchArtifacts, key, params):
+        bnn_state, pol = art.bnn_state, art.distill.policy_state
+        pol_act = distilled_act(env, cfg.epsilon, pol)
+        act = lambda astate, kk, obs: pol_act(astate[1], kk, obs)  # noqa: E731
 
-    def episode(key, params):
+        def adapt(astate, kk, seen):
+            w_fit, _ = astate
+            fit_key, model_key = jax.random.split(kk)
+            w_fit = refit_latent(fit_key, cfg, bnn_cfg, bnn_state, seen, w_fit)
+            noise = bnn.sample_noise(model_key, bnn_state.posterior, k)
+            weights = bnn.weights_from_noise(bnn_cfg, bnn_state.posterior, noise)
+            rows = jnp.arange(seen.valid.shape[0])
+            last = jnp.max(jnp.where(seen.valid, rows, 0))  # the newest transition: its next_obs
+            candidates = jnp.concatenate([w_fit[None], bnn_state.latents], axis=0)
+            returns = model_returns(
+                bnn_state, pol, model_reward, weights, seen.next_obs[last], w_fit, candidates,
+                horizon,
+            )
+            return w_fit, candidates[jnp.argmax(returns)]
+
         w0 = bnn.latent_mean(bnn_state)
         result, _ = adaptive_episode(
             env, key, params, (w0, w0), act, adapt, cfg.update_every, cfg.max_updates
         )
         return result
 
-    return episode
+    return dpt_select_episode
 
 
-def make_pca(env: Environment, art: BatchArtifacts, cfg: TransferConfig) -> EpisodeFn:
+def pca_method(env: Environment, cfg: EvalConfig) -> EpisodeFn:
     """PCA baseline: ``w_PCA`` from the mean state change per action seen so far."""
-    emb, pol = art.pca.embedding, art.pca.policy_state
 
-    act = distilled_act(env, cfg, pol)
+    def pca_episode(art: BatchArtifacts, key, params):
+        emb = art.pca.embedding
+        act = distilled_act(env, cfg.epsilon, art.pca.policy_state)
 
-    def adapt(w, key, seen):
-        psi = pca.transition_features(
-            seen.obs, seen.action, seen.next_obs, seen.valid, env.num_actions
-        )
-        return pca.project(emb, psi)
+        def adapt(w, k, seen):
+            psi = pca.transition_features(
+                seen.obs, seen.action, seen.next_obs, seen.valid, env.num_actions
+            )
+            return pca.project(emb, psi)
 
-    def episode(key, params):
         w0 = jnp.mean(art.pca.latents, axis=0)
         result, _ = adaptive_episode(
             env, key, params, w0, act, adapt, cfg.update_every, cfg.max_updates
         )
         return result
 
-    return episode
+    return pca_episode
 
 
-def make_hipmdp(
-    env: Environment, art: BatchArtifacts, cfg: TransferConfig, model_reward: ModelReward
+def hipmdp(
+    env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig, model_reward: ModelReward
 ) -> EpisodeFn:
     """HiP-MDP baseline: re-train a DDQN on BNN rollouts after every ``w_b`` update."""
-    bnn_state = art.bnn_state
-    model = ModelEnv(env, cfg.bnn, model_reward, num_samples=cfg.hipmdp_model_samples)
+    model = ModelEnv(env, bnn_cfg, model_reward, num_samples=cfg.hipmdp_model_samples)
     trainer = ddqn.make_train(cfg.hipmdp_ddqn, model)
-    # Rewards on the model are standardized like the experts' (mean of the training instances).
-    reward_norm = jnp.mean(art.experts.reward_norm, axis=0)
     sim_episodes = cfg.hipmdp_ddqn.num_episodes
 
-    def plan(q_state, key, w):
-        q_state, _, _ = trainer.train_episodes(
-            q_state, key, ModelParams(bnn_state=bnn_state, w=w), reward_norm, sim_episodes
-        )
-        return q_state
+    def hipmdp_episode(art: BatchArtifacts, key, params):
+        bnn_state = art.bnn_state
+        # Rewards on the model are standardized like the experts' (mean of the training ones).
+        reward_norm = jnp.mean(art.experts.reward_norm, axis=0)
 
-    def act(astate, key, obs):
-        _, q_state = astate
-        greedy = trainer.act(q_state.online_params, key, obs, jnp.asarray(0.0))
-        return epsilon_greedy(key, greedy, cfg.test_epsilon, env.num_actions)
+        def plan(q_state, k, w):
+            q_state, _, _ = trainer.train_episodes(
+                q_state, k, ModelParams(bnn_state=bnn_state, w=w), reward_norm, sim_episodes
+            )
+            return q_state
 
-    def adapt(astate, key, seen):
-        w, q_state = astate
-        infer_key, plan_key = jax.random.split(key)
-        w = refit_latent(infer_key, cfg, bnn_state, seen, w)
-        return w, plan(q_state, plan_key, w)
+        def act(astate, k, obs):
+            _, q_state = astate
+            greedy = trainer.act(q_state.online_params, k, obs, jnp.asarray(0.0))
+            return epsilon_greedy(k, greedy, cfg.epsilon, env.num_actions)
 
-    def episode(key, params):
+        def adapt(astate, k, seen):
+            w, q_state = astate
+            infer_key, plan_key = jax.random.split(k)
+            w = refit_latent(infer_key, cfg, bnn_cfg, bnn_state, seen, w)
+            return w, plan(q_state, plan_key, w)
+
         init_key, plan_key, run_key = jax.random.split(key, 3)
         w0 = bnn.latent_mean(bnn_state)
         q_state = trainer.init(init_key, ModelParams(bnn_state=bnn_state, w=w0))
@@ -226,36 +242,75 @@ def make_hipmdp(
         )
         return result
 
-    return episode
+    return hipmdp_episode
 
 
-def make_greedy(env: Environment, config: ddqn.DDQNConfig, q_params: PyTree) -> EpisodeFn:
-    """A fixed greedy DDQN (the oracle, with ``q_params`` trained on the test instance)."""
+def greedy(env: Environment, config: ddqn.DDQNConfig) -> EpisodeFn:
+    """A fixed greedy DDQN whose artifacts are its Q-network (the oracle, the experts)."""
     trainer = ddqn.make_train(config, env)
 
-    def episode(key, params):
+    def greedy_episode(q_params, key, params):
         pol = lambda k, obs: trainer.act(q_params, k, obs, jnp.asarray(0.0))  # noqa: E731
         return _from_trajectory(rollout(env, pol, key, params))
 
-    return episode
+    return greedy_episode
 
 
-def make_random(env: Environment) -> EpisodeFn:
-    """Uniformly random actions."""
+def random_method(env: Environment) -> EpisodeFn:
+    """Uniformly random actions (its artifacts are ignored)."""
 
-    def episode(key, params):
+    def random_episode(art, key, params):
+        del art
         pol = lambda k, obs: jax.random.randint(k, (), 0, env.num_actions)  # noqa: E731
         return _from_trajectory(rollout(env, pol, key, params))
 
-    return episode
+    return random_episode
 
 
-def make_constant(env: Environment, action: int | jax.Array) -> EpisodeFn:
-    """Always the same action (for the best-constant-policy reference); ``action`` may be traced,
-    so one compiled call can vmap over every action."""
+def constant(env: Environment) -> EpisodeFn:
+    """Always the same action, its artifacts (an int, which may be traced: one compiled call
+    can vmap over every action), for the best-constant-policy reference."""
 
-    def episode(key, params):
+    def constant_episode(action, key, params):
         pol = lambda k, obs: jnp.asarray(action, jnp.int32)  # noqa: E731
         return _from_trajectory(rollout(env, pol, key, params))
 
-    return episode
+    return constant_episode
+
+
+@functools.lru_cache(maxsize=128)
+def episode_fn(
+    method: str,
+    env: Environment,
+    cfg: EvalConfig,
+    bnn_cfg: bnn.BNNConfig,
+    ddqn_cfg: ddqn.DDQNConfig,
+    model_reward: ModelReward,
+) -> EpisodeFn:
+    """The episode function of ``method``, built once per (method, environment, settings): the
+    same object serves every seed, batch and panel, so its jitted forms compile once per shape.
+    ``ddqn_cfg`` is the oracle's (its networks' shape)."""
+    builders = {
+        "DPT": lambda: dpt(env, cfg, bnn_cfg),
+        "DPT-select": lambda: dpt_select(env, cfg, bnn_cfg, model_reward),
+        "HiP-MDP": lambda: hipmdp(env, cfg, bnn_cfg, model_reward),
+        "PCA": lambda: pca_method(env, cfg),
+        "oracle": lambda: greedy(env, ddqn_cfg),
+        "random": lambda: random_method(env),
+    }
+    if method not in builders:
+        raise ValueError(f"unknown method {method!r}; expected one of {METHODS + OPTIONS}")
+    return builders[method]()
+
+
+@functools.lru_cache(maxsize=256)
+def jitted(fn: EpisodeFn) -> Callable:
+    """``jax.jit(fn)``, one object per episode function (its compilations are reused)."""
+    return jax.jit(fn)
+
+
+@functools.lru_cache(maxsize=256)
+def vmapped(fn: EpisodeFn, shared_artifacts: bool = True) -> Callable:
+    """``jax.jit(jax.vmap(fn))`` over keys and instances; the artifacts shared by every episode
+    (``shared_artifacts``) or one per episode."""
+    return jax.jit(jax.vmap(fn, in_axes=(None if shared_artifacts else 0, 0, 0)))

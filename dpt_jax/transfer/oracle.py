@@ -1,23 +1,22 @@
 """The oracle: the best DDQN policy we can find on a test instance with access to its true dynamics.
 
 It is the upper reference of the oracle-ratio score and one of the candidates of ``R_best``
-(:mod:`dpt_jax.transfer.scores`), so it should be strong. Two levers, each a
-:class:`~dpt_jax.transfer.config.TransferConfig` field:
+(:mod:`dpt_jax.transfer.scores`), so it should be strong. Two levers, each a field of
+:class:`~dpt_jax.transfer.config.OracleConfig`:
 
-- ``oracle_starts``: several DDQNs per instance (vmapped together), each from a fresh network
+- ``starts``: several DDQNs per instance (vmapped together), each from a fresh network
   (``"fresh"``) or from the training expert whose greedy policy does best on the instance
   (``"expert"``, scored on the true instance, as the oracle may), fine-tuned there; the one whose
   greedy policy scores best on the instance is kept;
-- ``oracle_snapshot_episodes``: the greedy network is scored after every chunk of training (and at
+- ``snapshot_episodes``: the greedy network is scored after every chunk of training (and at
   the start) and the best one kept, since a DDQN's greedy policy can collapse late in training.
 
-``oracle_episodes`` sets the training budget (0: the experts' ``ddqn.num_episodes``). The choice
+``episodes`` sets the training budget (0: the experts' ``ddqn.num_episodes``). The choice
 of defaults and what each lever buys are measured in docs/results.md (oracle study).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from typing import Any
 
@@ -31,12 +30,9 @@ from dpt_jax.envs.core import rollout
 from dpt_jax.learn import ddqn
 from dpt_jax.transfer.config import TransferConfig
 from dpt_jax.transfer.domain import Domain
-from dpt_jax.transfer.training import (
-    Progress,
-    _null_progress,
-    expert_stage_template,
-    train_experts,
-)
+from dpt_jax.transfer.experts import dqn_template, init_networks, train_dqns
+from dpt_jax.transfer.keys import expert_keys, oracle_keys
+from dpt_jax.transfer.progress import Progress, null_progress
 
 PyTree = Any
 
@@ -55,22 +51,6 @@ class OracleStage:
     """(num_test,) int32: index of the training expert the kept DDQN started from (-1: fresh)."""
     train_seconds: jax.Array
     """() wall seconds of all the oracle's DDQN training (warm-start scoring included)."""
-
-
-def oracle_ddqn(config: TransferConfig) -> ddqn.DDQNConfig:
-    """The oracle's DDQN configuration: the experts' with the oracle's episode budget."""
-    if config.oracle_episodes:
-        return dataclasses.replace(config.ddqn, num_episodes=config.oracle_episodes)
-    return config.ddqn
-
-
-def oracle_key_fields(config: TransferConfig) -> dict[str, Any]:
-    """The settings an oracle checkpoint depends on (besides domain, instances and seed)."""
-    return {
-        "ddqn": oracle_ddqn(config),
-        "starts": list(config.oracle_starts),
-        "snapshot_episodes": config.oracle_snapshot_episodes,
-    }
 
 
 def _greedy_episode(domain: Domain, config: ddqn.DDQNConfig):
@@ -118,22 +98,24 @@ def _scores(returns: jax.Array, faults: jax.Array) -> np.ndarray:
 
 def train_oracle(
     domain: Domain,
-    key: jax.Array,
     config: TransferConfig,
+    key: jax.Array,
     expert_q_params: PyTree | None = None,
-    progress: Progress = _null_progress,
+    progress: Progress = null_progress,
     mesh: Mesh | None = None,
 ) -> OracleStage:
-    """Train the oracle on every test instance of ``domain`` (all in one vmapped call).
+    """Train the oracle on every test instance of ``domain`` (all in one vmapped call), with
+    ``config.oracle`` and the experts' DDQN settings ``config.batch.ddqn``.
 
     ``expert_q_params`` (leading axis num_train) are the batch phase's experts; needed when
-    ``config.oracle_starts`` has an ``"expert"`` entry.
+    ``config.oracle.starts`` has an ``"expert"`` entry.
     """
-    starts = config.oracle_starts
+    starts = config.oracle.starts
     n, seeds = domain.num_test, len(starts)
-    cfg = oracle_ddqn(config)
-    select_episodes = max(1, config.oracle_snapshot_episodes)
-    train_key, warm_key, select_key = jax.random.split(key, 3)
+    cfg = config.oracle.ddqn(config.batch.ddqn)
+    select_episodes = max(1, config.oracle.snapshot_episodes)
+    okeys = oracle_keys(key)
+    train_key, warm_key, select_key = okeys.train, okeys.warm, okeys.select
     started = time.perf_counter()
     params = jax.tree_util.tree_map(lambda x: jnp.repeat(x, seeds, axis=0), domain.test_params)
     start_expert = np.full((n, seeds), -1, np.int32)
@@ -142,11 +124,13 @@ def train_oracle(
         if expert_q_params is None:
             raise ValueError("oracle_starts 'expert' needs the training experts' q_params")
         keys = jax.random.split(warm_key, n * select_episodes).reshape(n, select_episodes)
-        ret, flt = greedy_returns(domain, config.ddqn, expert_q_params, domain.test_params, keys)
+        ret, flt = greedy_returns(
+            domain, config.batch.ddqn, expert_q_params, domain.test_params, keys
+        )
         best = np.argmax(_scores(ret, flt), axis=1).astype(np.int32)
         start_expert[:, [i for i, s in enumerate(starts) if s == "expert"]] = best[:, None]
         # fresh entries are overwritten by their own fresh network: take it from a fresh init
-        fresh = train_experts_init(domain, train_key, params, cfg)
+        fresh = init_networks(domain, expert_keys(train_key), params, cfg)
         pick = jnp.asarray(start_expert.reshape(-1))
         init = jax.tree_util.tree_map(
             lambda e, f: jnp.where(
@@ -155,9 +139,9 @@ def train_oracle(
             expert_q_params,
             fresh,
         )
-    stage = train_experts(
-        domain, train_key, params, cfg, 1, progress, f"oracle x{seeds}" if seeds > 1 else "oracle",
-        mesh, config.oracle_snapshot_episodes, init,
+    stage, _ = train_dqns(
+        domain, expert_keys(train_key), params, cfg, progress,
+        f"oracle x{seeds}" if seeds > 1 else "oracle", mesh, config.oracle.snapshot_episodes, init,
     )
     # choose among seeds on fresh greedy episodes of the true instance (every seed the same keys)
     keys = jax.random.split(select_key, n * select_episodes).reshape(n, select_episodes)
@@ -177,20 +161,10 @@ def train_oracle(
     )
 
 
-def train_experts_init(
-    domain: Domain, key: jax.Array, params: PyTree, config: ddqn.DDQNConfig
-) -> PyTree:
-    """The fresh online networks :func:`train_experts` would start from with ``key``."""
-    init_key = jax.random.split(key, 4)[1]  # train_experts' (norm, init, train, sub) split
-    n = jax.tree_util.tree_leaves(params)[0].shape[0]
-    trainer = ddqn.make_train(config, domain.env)
-    return jax.jit(jax.vmap(trainer.init))(jax.random.split(init_key, n), params).online_params
-
-
 def oracle_template(domain: Domain, config: TransferConfig) -> OracleStage:
     """The structure of :func:`train_oracle`'s output, computed without training."""
     n = domain.num_test
-    q = expert_stage_template(domain, domain.test_params, oracle_ddqn(config), 1).q_params
+    q = dqn_template(domain, domain.test_params, config.oracle.ddqn(config.batch.ddqn)).q_params
     sds = jax.ShapeDtypeStruct
     return OracleStage(
         q_params=q,

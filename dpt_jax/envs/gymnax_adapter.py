@@ -34,8 +34,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import sys
-import types
 from collections.abc import Callable, Mapping, Sequence
 from importlib import metadata
 from typing import Any
@@ -519,14 +517,3 @@ def gymnax_family(
         name=name,
         env_kwargs=env_kwargs,
     )
-
-
-class _CallableModule(types.ModuleType):
-    """Importing this module rebinds ``dpt_jax.envs.gymnax_family`` from the function to the
-    module, so the module calls through: ``dpt_jax.envs.gymnax_family(...)`` works either way."""
-
-    def __call__(self, *args: Any, **kwargs: Any) -> GymnaxFamily:
-        return gymnax_family(*args, **kwargs)
-
-
-sys.modules[__name__].__class__ = _CallableModule

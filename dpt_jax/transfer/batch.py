@@ -1,0 +1,316 @@
+"""The batch training phase of Algorithm 1, stage by stage, each stage checkpointed.
+
+1. ``experts``: one Double DQN per training instance, all trained at once (``vmap``), epsilon-greedy
+   down to ``eps_min``. Their transitions are the batch D; their greedy networks are the experts
+   (the last ones, or with ``expert_snapshot_episodes`` the best-scoring of every chunk's).
+2. ``bnn``: the BB-alpha BNN and the latents ``w_n`` fitted on (a capped subsample of) D.
+3. ``distill``: each expert rolled for ``expert_rollout_episodes`` episodes in its instance
+   (greedy, or epsilon-greedy with greedy labels when ``expert_rollout_epsilon > 0``); one policy
+   ``pi(s, w)`` distilled from all of them with ``w = w_n`` (``distill_members`` networks, each
+   fitted with its own key, acting on their mean log-probabilities).
+4. ``pca``: ``psi_n`` from all of D, the PCA basis, and ``pi_PCA(s, w_PCA)`` from the same rollouts.
+
+Each stage's checkpoint is keyed by its identity (:mod:`dpt_jax.transfer.stages`): a changed
+setting retrains exactly the stages that read it; a killed run resumes after its last finished
+stage (:class:`dpt_jax.artifacts.StageCache`).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+from jax.sharding import Mesh
+
+from dpt_jax.artifacts import StageCache
+from dpt_jax.envs.core import Trajectory
+from dpt_jax.learn import bnn, pca, policy
+from dpt_jax.transfer import batch_data, distill
+from dpt_jax.transfer.config import BatchConfig
+from dpt_jax.transfer.domain import Domain
+from dpt_jax.transfer.experts import (
+    DQNResult,
+    dqn_template,
+    snapshot_key,
+    train_dqns,
+)
+from dpt_jax.transfer.keys import BatchKeys, batch_keys, expert_keys
+from dpt_jax.transfer.progress import Progress, null_progress
+from dpt_jax.transfer.stages import batch_identities
+
+PyTree = Any
+BNN_CHUNK_ALTERNATIONS = 5
+GREEDY_EVAL_EPISODES = 10
+"""Episodes of each expert's greedy return when the distillation rollouts explore."""
+
+
+class NumericalFault(RuntimeError):
+    """A simulation produced a non-finite or non-physical state where none may be ignored."""
+
+
+@struct.dataclass
+class ExpertStage:
+    """Stage 1's output: the experts and what the later stages need of the batch D."""
+
+    q_params: PyTree
+    episode_returns: jax.Array
+    reward_norm: jax.Array
+    bnn_data: bnn.TransitionData
+    psi: jax.Array
+    faults: jax.Array
+    train_seconds: jax.Array
+
+
+@struct.dataclass
+class DistillStage:
+    """Stage 3's output."""
+
+    policy_state: policy.PolicyState
+    """The distilled members, stacked (leading axis ``distill_members``; see policy.stack)."""
+    greedy_returns: jax.Array
+    accuracy: jax.Array
+
+
+@struct.dataclass
+class PCAStage:
+    """Stage 4's output."""
+
+    embedding: pca.PCAEmbedding
+    latents: jax.Array
+    policy_state: policy.PolicyState
+    """The distilled members of pi_PCA, stacked like :attr:`DistillStage.policy_state`."""
+    accuracy: jax.Array
+
+
+@struct.dataclass
+class BatchArtifacts:
+    """Everything the test phase needs from the batch phase: a pytree of arrays, passed to the
+    test-phase methods as an argument (:mod:`dpt_jax.transfer.methods`)."""
+
+    experts: ExpertStage
+    bnn_state: bnn.BNNState
+    distill: DistillStage
+    pca: PCAStage
+
+
+def train_experts(
+    domain: Domain,
+    key: jax.Array,
+    config: BatchConfig,
+    progress: Progress = null_progress,
+    mesh: Mesh | None = None,
+) -> ExpertStage:
+    """Stage 1: the experts on ``domain``'s training instances, ``psi_n`` and the BNN's rows."""
+    keys = expert_keys(key)
+    snapshots = config.expert_snapshot_episodes
+    result, traj = train_dqns(
+        domain, keys, domain.train_params, config.ddqn, progress, mesh=mesh,
+        snapshot_episodes=snapshots,
+    )
+    data_key = snapshot_key(keys)[0] if snapshots else keys.subsample
+    return _expert_stage(result, traj, domain, data_key, config.bnn_max_transitions)
+
+
+def _expert_stage(
+    result: DQNResult, traj: Trajectory, domain: Domain, key: jax.Array, cap: int
+) -> ExpertStage:
+    return ExpertStage(
+        q_params=result.q_params,
+        episode_returns=result.episode_returns,
+        reward_norm=result.reward_norm,
+        bnn_data=batch_data.subsample_transitions(key, traj, cap),
+        psi=batch_data.transition_features(traj, domain.env.num_actions),
+        faults=result.faults,
+        train_seconds=result.train_seconds,
+    )
+
+
+def fit_model(
+    key: jax.Array,
+    config: bnn.BNNConfig,
+    data: bnn.TransitionData,
+    num_actions: int,
+    num_instances: int,
+    progress: Progress = null_progress,
+) -> bnn.BNNState:
+    """Stage 2: fit the BNN and the latents on ``data`` for ``config.num_alternations``."""
+    init_key, fit_key = jax.random.split(key)
+    state = bnn.init(init_key, config, data, num_actions, num_instances)
+    total = config.num_alternations
+    chunk = min(BNN_CHUNK_ALTERNATIONS, total)
+    bar = progress(total, "BNN + latents: alternations")
+    done = 0
+    for chunk_key in jax.random.split(fit_key, -(-total // chunk)):
+        size = min(chunk, total - done)
+        # one call per alternation (the bar advances), keys as one call for the whole chunk
+        for alt_key in jax.random.split(chunk_key, size):
+            state, _ = bnn.fit_alternations(alt_key[None], config, state, data)
+            bar.update(1)
+        done += size
+    bar.close()
+    return state
+
+
+def train_batch(
+    domain: Domain,
+    config: BatchConfig,
+    key: jax.Array | BatchKeys,
+    cache: StageCache | None = None,
+    progress: Progress = null_progress,
+    mesh: Mesh | None = None,
+) -> BatchArtifacts:
+    """Run (or resume from ``cache``) the four batch-phase stages for ``domain``.
+
+    ``key``: the batch phase's key (``keys.stage_keys(seed).batch`` in the pipeline), or its
+    stage keys. ``cache``: where the stages are checkpointed (default: nothing kept). The experts
+    are sharded over ``mesh`` when given.
+    """
+    keys = key if isinstance(key, BatchKeys) else batch_keys(key)
+    cache = StageCache(None) if cache is None else cache
+    ids = batch_identities(domain, config, keys)
+    env, n = domain.env, domain.num_train
+    experts = cache.run(
+        "experts", ids.experts,
+        lambda: train_experts(domain, keys.experts, config, progress, mesh),
+        lambda: expert_template(domain, config),
+    )
+    check_faults("batch training", experts.faults, domain.train_names)
+    bnn_state = cache.run(
+        "bnn", ids.bnn,
+        lambda: fit_model(keys.bnn, config.bnn, experts.bnn_data, env.num_actions, n, progress),
+        lambda: jax.eval_shape(
+            lambda: bnn.init(keys.bnn, config.bnn, experts.bnn_data, env.num_actions, n)
+        ),
+    )
+    rollouts_memo: dict[str, Trajectory] = {}
+
+    def rollouts() -> Trajectory:
+        if "r" not in rollouts_memo:
+            rollouts_memo["r"] = distill.expert_rollouts(
+                domain, keys.rollouts, experts.q_params, config.ddqn,
+                config.expert_rollout_episodes, config.expert_rollout_epsilon,
+            )
+        return rollouts_memo["r"]
+
+    def relabelling(latents: jax.Array) -> distill.Relabelling | None:
+        if config.dagger_rounds == 0:
+            return None
+        run = distill.make_student_rollouts(
+            domain, latents, experts.q_params, config.ddqn, config.dagger_episodes,
+            config.dagger_epsilon,
+        )
+        return distill.Relabelling(run, config.dagger_rounds, config.dagger_steps)
+
+    def run_distill() -> DistillStage:
+        r = rollouts()
+        state, acc = distill.distill_ensemble(
+            keys.distill, config.policy, r, bnn_state.latents, env.num_actions,
+            config.distill_members, progress, relabelling=relabelling(bnn_state.latents),
+        )
+        greedy = r
+        if config.expert_rollout_epsilon > 0:
+            greedy = distill.expert_rollouts(
+                domain, keys.rollouts, experts.q_params, config.ddqn,
+                min(config.expert_rollout_episodes, GREEDY_EVAL_EPISODES),
+            )
+        return DistillStage(
+            policy_state=state,
+            greedy_returns=jnp.mean(greedy.episode_return, axis=1),
+            accuracy=acc,
+        )
+
+    distill_stage = cache.run(
+        "distill", ids.distill, run_distill,
+        lambda: DistillStage(
+            policy_state=distill.policy_template(
+                config.policy, env, bnn_state.latents.shape[1], config.distill_members
+            ),
+            greedy_returns=_sds((n,)),
+            accuracy=_sds(()),
+        ),
+    )
+
+    def run_pca() -> PCAStage:
+        k = pca_template(config, env, experts.psi).latents.shape[1]
+        emb = pca.fit_pca(experts.psi, k)
+        latents = pca.project(emb, experts.psi)
+        state, acc = distill.distill_ensemble(
+            keys.pca, config.policy, rollouts(), latents, env.num_actions,
+            config.distill_members, progress, "distill pi_PCA(s, w_PCA)", relabelling(latents),
+        )
+        return PCAStage(embedding=emb, latents=latents, policy_state=state, accuracy=acc)
+
+    pca_stage = cache.run(
+        "pca", ids.pca, run_pca, lambda: pca_template(config, env, experts.psi)
+    )
+    return BatchArtifacts(
+        experts=experts, bnn_state=bnn_state, distill=distill_stage, pca=pca_stage
+    )
+
+
+def _sds(shape: tuple[int, ...], dtype: Any = jnp.float32) -> jax.ShapeDtypeStruct:
+    return jax.ShapeDtypeStruct(shape, dtype)
+
+
+def expert_template(domain: Domain, config: BatchConfig) -> ExpertStage:
+    """The structure and shapes of :func:`train_experts`' output, computed without training."""
+    dqn = dqn_template(domain, domain.train_params, config.ddqn)
+    n, d = domain.num_train, domain.env.obs_dim
+    return ExpertStage(
+        q_params=dqn.q_params,
+        episode_returns=dqn.episode_returns,
+        reward_norm=dqn.reward_norm,
+        bnn_data=batch_data.data_template(n, d, config.bnn_max_transitions),
+        psi=_sds((n, domain.env.num_actions * d)),
+        faults=dqn.faults,
+        train_seconds=dqn.train_seconds,
+    )
+
+
+def pca_template(config: BatchConfig, env: Any, psi: jax.Array) -> PCAStage:
+    """The structure of :func:`train_batch`'s PCA stage."""
+    n, dim = psi.shape
+    k = min(config.pca_components, max(1, n - 1), dim)
+    return PCAStage(
+        embedding=pca.PCAEmbedding(
+            mean=_sds((dim,)), components=_sds((dim, k)), singular_values=_sds((k,))
+        ),
+        latents=_sds((n, k)),
+        policy_state=distill.policy_template(config.policy, env, k, config.distill_members),
+        accuracy=_sds(()),
+    )
+
+
+def artifacts_template(domain: Domain, config: BatchConfig) -> BatchArtifacts:
+    """The structure of :func:`train_batch`'s output, computed without training."""
+    experts = expert_template(domain, config)
+    n, env = domain.num_train, domain.env
+    data = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), experts.bnn_data)
+    key = jax.random.key(0)
+    bnn_state = jax.eval_shape(lambda: bnn.init(key, config.bnn, data, env.num_actions, n))
+    return BatchArtifacts(
+        experts=experts,
+        bnn_state=bnn_state,
+        distill=DistillStage(
+            policy_state=distill.policy_template(
+                config.policy, env, config.bnn.latent_dim, config.distill_members
+            ),
+            greedy_returns=_sds((n,)),
+            accuracy=_sds(()),
+        ),
+        pca=pca_template(config, env, _sds((n, env.num_actions * env.obs_dim))),
+    )
+
+
+def check_faults(stage: str, faults: jax.Array, names: tuple[str, ...]) -> None:
+    """Raise :class:`NumericalFault` naming the instances with faulted transitions."""
+    bad = [f"{name} ({int(c)})" for name, c in zip(names, np.asarray(faults), strict=True) if c > 0]
+    if bad:
+        raise NumericalFault(
+            f"{stage}: the simulator produced non-finite or non-physical states on "
+            + ", ".join(bad)
+            + "; these transitions were excluded from learning but the run is not trustworthy"
+        )

@@ -1,0 +1,316 @@
+"""The test phase on one test set: the oracle, every method's first episodes, and the references
+that say where a transfer falls short. Results are typed arrays (:class:`EvalResults`); turning
+them into documents, tables and figures is the caller's (``experiments.document``).
+
+    results = evaluate(test_set, artifacts, config, keys.stage_keys(seed).default)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+
+from dpt_jax import distributed
+from dpt_jax.artifacts import StageCache
+from dpt_jax.transfer import diagnostics, methods, scores
+from dpt_jax.transfer.batch import BatchArtifacts
+from dpt_jax.transfer.config import TransferConfig
+from dpt_jax.transfer.domain import Domain
+from dpt_jax.transfer.keys import EvalKeys, run_keys
+from dpt_jax.transfer.oracle import OracleStage, oracle_template, train_oracle
+from dpt_jax.transfer.progress import Progress, null_progress
+from dpt_jax.transfer.stages import batch_identities, oracle_identity
+
+PyTree = Any
+
+
+@dataclasses.dataclass(frozen=True)
+class MethodResults:
+    """One method's first episodes on every (test instance, run)."""
+
+    returns: np.ndarray
+    """(n, runs) raw returns (NaN-free unless an episode faulted: see ``faults``)."""
+    compute_s: np.ndarray
+    """(n, runs) seconds per episode (batched calls: the call's time over its episodes)."""
+    rewards: np.ndarray
+    """(n, runs, T) per-step rewards (0 after the episode ended)."""
+    faults: np.ndarray
+    """(n, runs) True where the episode hit a numerical fault."""
+    compile_s: float
+    """Seconds compiling the method's episode for this call (0: compiled before)."""
+    paths: tuple[np.ndarray | None, ...]
+    """Per instance, the first run's visited observations for 2-D observations, else None."""
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalResults:
+    """The test phase on one test set."""
+
+    methods: dict[str, MethodResults]
+    """By method name, in :data:`dpt_jax.transfer.methods.METHODS` order."""
+    gap: diagnostics.TransferGap
+    """pi held at each training latent and each training expert (numpy arrays)."""
+    oracle: OracleStage
+    """The oracle's networks and how they were chosen."""
+    keys: np.ndarray
+    """(n, runs) raw data of the test phase's episode keys."""
+
+
+def cached_oracle(
+    domain: Domain,
+    art: BatchArtifacts,
+    config: TransferConfig,
+    key: jax.Array,
+    batch_key: Any,
+    cache: StageCache,
+    progress: Progress = null_progress,
+    mesh: Mesh | None = None,
+) -> OracleStage:
+    """The oracle on ``domain``'s test instances (trained, or loaded from ``cache``), warm-started
+    from ``art``'s experts; ``batch_key`` the batch phase's key (its experts' identity)."""
+    from dpt_jax.transfer.keys import BatchKeys, batch_keys
+
+    bkeys = batch_key if isinstance(batch_key, BatchKeys) else batch_keys(batch_key)
+    experts = batch_identities(domain, config.batch, bkeys).experts
+    return cache.run(
+        "oracle",
+        oracle_identity(domain, config.batch, config.oracle, key, experts),
+        lambda: train_oracle(domain, config, key, art.experts.q_params, progress, mesh),
+        lambda: oracle_template(domain, config),
+    )
+
+
+def evaluate(
+    test_set: Domain,
+    artifacts: BatchArtifacts,
+    config: TransferConfig,
+    keys: EvalKeys,
+    *,
+    batch_key: Any,
+    cache: StageCache | None = None,
+    timed: bool = True,
+    progress: Progress = null_progress,
+    mesh: Mesh | None = None,
+    include: tuple[str, ...] = methods.METHODS,
+    log: Callable[[str], Any] = lambda msg: None,
+) -> EvalResults:
+    """The oracle, every method of ``include`` and the diagnostics on ``test_set``'s instances.
+
+    ``config.eval.num_runs`` runs per instance; ``keys`` the test set's
+    (:func:`dpt_jax.transfer.keys.stage_keys`); ``batch_key`` the batch phase's key (the oracle's
+    checkpoint identity names the experts it starts from). ``timed`` and ``mesh``: see
+    :func:`test_phase`.
+    """
+    cache = StageCache(None) if cache is None else cache
+    log(f"oracle: DDQN on each of {test_set.num_test} test instance(s)")
+    oracle = cached_oracle(
+        test_set, artifacts, config, keys.oracle, batch_key, cache, progress, mesh
+    )
+    episode_keys = run_keys(keys.test, test_set.num_test, config.eval.num_runs)
+    results = test_phase(
+        test_set, artifacts, config, oracle, episode_keys, timed=timed, progress=progress,
+        mesh=mesh, include=include,
+    )
+    log("diagnostics: pi(s, w) held at each training latent; each training expert")
+    gap = diagnostics.transfer_gap(
+        test_set, artifacts, config.eval.epsilon, config.batch.ddqn, episode_keys
+    )
+    return EvalResults(
+        methods=results,
+        gap=diagnostics.TransferGap(*(np.asarray(x) for x in gap)),
+        oracle=jax.device_get(oracle),
+        keys=np.asarray(jax.random.key_data(episode_keys)),
+    )
+
+
+def test_phase(
+    domain: Domain,
+    art: BatchArtifacts,
+    config: TransferConfig,
+    oracle: OracleStage,
+    keys: jax.Array,
+    *,
+    timed: bool = True,
+    progress: Progress = null_progress,
+    mesh: Mesh | None = None,
+    include: tuple[str, ...] = methods.METHODS,
+) -> dict[str, MethodResults]:
+    """Every method's first episode on every test instance, ``keys`` ``(num_test, runs)``.
+
+    ``include``: the methods to run (default all of :data:`~dpt_jax.transfer.methods.METHODS`;
+    :data:`~dpt_jax.transfer.methods.OPTIONS` too when named), returned in that order.
+
+    ``timed``: each episode is its own call, timed after one compilation (Table 1's time column);
+    with ``mesh`` too, all episodes run in one call sharded over it, each device looping over its
+    share one episode at a time (:func:`dpt_jax.distributed.map_sharded`), so the returns are bit
+    for bit the unsharded ones. Otherwise (a panel) all episodes of a method run in one vmapped
+    call, sharded over ``mesh`` when given; batched code sums in another order than one episode's,
+    so HiP-MDP's DDQN planning can turn the last bits into other actions (docs/architecture.md).
+    Episodes of the batched paths get the call's time divided by the episode count. The oracle's
+    compute_s is its training time per test instance.
+    """
+    known = methods.METHODS + methods.OPTIONS
+    unknown = set(include) - set(known)
+    if unknown:
+        raise ValueError(f"include: unknown method(s) {sorted(unknown)}; expected {known}")
+    oracle_ddqn = config.oracle.ddqn(config.batch.ddqn)
+    n, runs = keys.shape
+    bar = progress(len(include) * n * runs, f"test phase: {n} instance(s) x {runs} run(s)")
+    results: dict[str, MethodResults] = {}
+    for name in (m for m in known if m in include):
+        fn = methods.episode_fn(
+            name, domain.env, config.eval, config.batch.bnn, oracle_ddqn, domain.model_reward
+        )
+        if name == "oracle":  # one network per instance: its artifacts are batched too
+            out = _batched_episodes(fn, oracle.q_params, keys, domain.test_params, mesh,
+                                    shared=False)
+            seconds = np.full((n, runs), float(oracle.train_seconds) / n)
+            out = dataclasses.replace(out, compute_s=seconds)
+            bar.update(n * runs)
+        elif timed and mesh is None:
+            out = _time_episodes(fn, art, keys, domain, bar)
+        else:
+            out = _batched_episodes(fn, art, keys, domain.test_params, mesh, one_at_a_time=timed)
+            bar.update(n * runs)
+        results[name] = out
+    bar.close()
+    return results
+
+
+_COMPILED: dict[tuple, Any] = {}
+
+
+def compiled(fn: Callable, *args: PyTree) -> tuple[Any, float]:
+    """``fn`` (a jitted function) compiled for the shapes of ``args``, and the seconds it took
+    (0.0 when an earlier call compiled it: the cache is keyed by ``fn`` and the arguments'
+    abstract shapes, so every seed and panel of one shape reuses one executable)."""
+    sig = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype), args)
+    flat, tree = jax.tree_util.tree_flatten(sig)
+    sharding = tuple(  # sharded (mesh) inputs compile apart; host and device arrays do not
+        str(x.sharding) for x in jax.tree_util.tree_leaves(args)
+        if isinstance(getattr(x, "sharding", None), NamedSharding)
+    )
+    cache_key = (fn, tree, tuple((s.shape, str(s.dtype)) for s in flat), sharding)
+    if cache_key in _COMPILED:
+        return _COMPILED[cache_key], 0.0
+    t0 = time.perf_counter()
+    exe = fn.lower(*args).compile()
+    _COMPILED[cache_key] = exe
+    return exe, time.perf_counter() - t0
+
+
+def _time_episodes(
+    fn: methods.EpisodeFn, art: PyTree, keys: jax.Array, domain: Domain, bar: Any
+) -> MethodResults:
+    """Compile once, then time each (instance, run) episode on its own."""
+    exe, compile_s = compiled(methods.jitted(fn), art, keys[0, 0], domain.test_instance(0))
+    n, runs = keys.shape
+    T = domain.env.max_steps
+    returns, seconds = np.zeros((n, runs)), np.zeros((n, runs))
+    rewards, faults = np.zeros((n, runs, T)), np.zeros((n, runs), bool)
+    paths = []
+    for i in range(n):
+        params = domain.test_instance(i)
+        for r in range(runs):
+            t = time.perf_counter()
+            res = jax.block_until_ready(exe(art, keys[i, r], params))
+            seconds[i, r] = time.perf_counter() - t
+            step_rewards = np.where(np.asarray(res.valid), np.asarray(res.reward), 0.0)
+            rewards[i, r], returns[i, r] = step_rewards, step_rewards.sum()
+            faults[i, r] = bool(np.any(np.asarray(res.fault)))
+            if r == 0:
+                paths.append(_path(res))
+            bar.update(1)
+    return MethodResults(returns, seconds, rewards, faults, compile_s, tuple(paths))
+
+
+def _batched_episodes(
+    fn: methods.EpisodeFn, art: PyTree, keys: jax.Array, test_params: PyTree, mesh: Mesh | None,
+    *, one_at_a_time: bool = False, shared: bool = True,
+) -> MethodResults:
+    """All (instance, run) episodes of ``fn(art, key, params)`` in one call: vmapped, or with
+    ``one_at_a_time`` (needs ``mesh``) each device mapping over its share; sharded over ``mesh``
+    when given. ``shared``: ``art`` serves every episode; else it has a leading instance axis
+    and is repeated over runs like the params."""
+    n, runs = keys.shape
+    rep = lambda tree: jax.tree_util.tree_map(  # noqa: E731
+        lambda x: np.repeat(np.asarray(x), runs, axis=0), tree
+    )
+    per_episode = (keys.reshape(n * runs), rep(test_params))
+    if not shared:
+        per_episode = (rep(art), *per_episode)
+    total = n * runs
+    if mesh is not None:
+        per_episode, total = distributed.pad_and_shard(per_episode, mesh)
+    args = (art, *per_episode) if shared else per_episode
+    if one_at_a_time:
+        run = distributed.map_sharded(fn, mesh, num_shared=1 if shared else 0)
+    else:
+        run = methods.vmapped(fn, shared)
+    exe, compile_s = compiled(run, *args)
+    t = time.perf_counter()
+    res = jax.block_until_ready(exe(*args))
+    elapsed = time.perf_counter() - t
+    res = distributed.to_host(res, total) if mesh is not None else jax.device_get(res)
+    T = res.reward.shape[-1]
+    seconds = np.full((n, runs), elapsed / (n * runs))
+    valid = np.asarray(res.valid).reshape(n, runs, T)
+    step = np.where(valid, np.asarray(res.reward).reshape(n, runs, T), 0.0)  # as _time_episodes:
+    returns = step.sum(axis=-1)  # summed in float32, curves accumulated in float64
+    rewards = step.astype(np.float64)
+    faults = np.asarray(res.fault).reshape(n, runs, T).any(axis=-1)
+    first = jax.tree_util.tree_map(
+        lambda x: np.asarray(x).reshape((n, runs) + x.shape[1:])[:, 0], res
+    )
+    paths = tuple(_path(jax.tree_util.tree_map(lambda x, i=i: x[i], first)) for i in range(n))
+    return MethodResults(returns, seconds, rewards, faults, compile_s, paths)
+
+
+def _path(res) -> np.ndarray | None:
+    """The visited observations of one episode, kept only for 2-D observations (navigation)."""
+    obs = np.asarray(res.obs)
+    if obs.shape[-1] > 2:
+        return None
+    return obs[np.asarray(res.valid)]
+
+
+SCORED = ("DPT", "HiP-MDP", "PCA")
+"""The transfer methods that are scored and compared."""
+
+
+def _reference_candidates(train_names: tuple[str, ...], gap: diagnostics.TransferGap):
+    """The diagnostics' policies as ``R_best`` candidates: ``(returns, faults)`` by name."""
+    returns, faults = {}, {}
+    for j, name in enumerate([*train_names, "mean"]):
+        returns[f"pi at {name}"] = gap.held_returns[:, j]
+        faults[f"pi at {name}"] = gap.held_faults[:, j]
+    for j, name in enumerate(train_names):
+        returns[f"expert {name}"] = gap.expert_returns[:, j]
+        faults[f"expert {name}"] = gap.expert_faults[:, j]
+    return returns, faults
+
+
+def score(
+    test_set: Domain, results: EvalResults, *, resample_instances: bool = True, seed: int = 0
+) -> dict[str, Any]:
+    """Scores of one test set's results against the best known policy
+    (:func:`dpt_jax.transfer.scores.score_panel`: per-instance scores, means with bootstrap
+    intervals, paired differences, the oracle-ratio score; NaN-free, None where undefined).
+    ``resample_instances=False`` for a fixed set of instances (intervals over runs only)."""
+    ref, ref_faults = _reference_candidates(test_set.train_names, results.gap)
+    names = [m for m in methods.METHODS if m in results.methods]
+    returns = {m: np.asarray(results.methods[m].returns, dtype=float) for m in names}
+    faults = {
+        m: np.broadcast_to(results.methods[m].faults.any(axis=1)[:, None], returns[m].shape)
+        for m in names
+    }
+    return scores.score_panel(
+        returns, ref, {**faults, **ref_faults}, methods=SCORED, names=test_set.test_names,
+        resample_instances=resample_instances, seed=seed,
+    )

@@ -1,0 +1,220 @@
+"""Per-instance Double DQNs trained all at once (``vmap``): the batch phase's experts and the
+oracle on the test instances.
+
+:func:`train_dqns` trains one DDQN per instance in chunks of episodes (the Python loop is only for
+the progress bar and the snapshots); it returns the networks and the whole trajectory of the
+training, which stays on the device (:mod:`dpt_jax.transfer.batch_data` reduces it to what the
+later stages need).
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+from jax.sharding import Mesh
+
+from dpt_jax import distributed
+from dpt_jax.envs.core import Trajectory, rollout
+from dpt_jax.learn import ddqn
+from dpt_jax.learn.reward_stats import random_policy_reward_stats
+from dpt_jax.transfer.domain import Domain
+from dpt_jax.transfer.keys import ExpertKeys
+from dpt_jax.transfer.progress import Progress, null_progress
+
+PyTree = Any
+CHUNK_EPISODES = 25
+"""Episodes per jitted call (one progress-bar step, one snapshot)."""
+
+
+@struct.dataclass
+class DQNResult:
+    """One DDQN per instance: the kept networks and how training went."""
+
+    q_params: PyTree
+    """Greedy Q-networks, leading axis n (the last, or the best-scoring snapshot)."""
+    episode_returns: jax.Array
+    """(n, episodes) training returns (epsilon-greedy)."""
+    reward_norm: jax.Array
+    """(n, 2) the (mu, sigma) the learner standardized rewards with ((0, 1) when unused)."""
+    faults: jax.Array
+    """(n,) int32 transitions with a numerical fault."""
+    train_seconds: jax.Array
+    """() wall seconds of the training loop."""
+
+
+def reward_normalization(
+    domain: Domain, key: jax.Array, params: PyTree, mesh: Mesh | None = None
+) -> jax.Array:
+    """Per-instance (mu, sigma) of the random policy's step reward, or (0, 1) when unused.
+
+    With ``mesh`` the instances are sharded over its devices (:mod:`dpt_jax.distributed`).
+    """
+    n = jax.tree_util.tree_leaves(params)[0].shape[0]
+    if not domain.normalize_rewards:
+        return jnp.tile(jnp.asarray([0.0, 1.0], jnp.float32), (n, 1))
+    keys = jax.random.split(key, n)
+    stats = jax.jit(jax.vmap(lambda k, p: random_policy_reward_stats(domain.env, k, p)))
+    if mesh is None:
+        return stats(keys, params)
+    placed, _ = distributed.pad_and_shard((keys, params), mesh)
+    return jnp.asarray(distributed.to_host(stats(*placed), n))
+
+
+def init_networks(
+    domain: Domain, keys: ExpertKeys, params: PyTree, config: ddqn.DDQNConfig
+) -> PyTree:
+    """The fresh online networks :func:`train_dqns` starts from with ``keys``."""
+    n = jax.tree_util.tree_leaves(params)[0].shape[0]
+    trainer = ddqn.make_train(config, domain.env)
+    return jax.jit(jax.vmap(trainer.init))(jax.random.split(keys.init, n), params).online_params
+
+
+def snapshot_key(keys: ExpertKeys) -> tuple[jax.Array, jax.Array]:
+    """``(subsample, snapshot)``: with snapshots on, the scoring episodes' key is split from
+    the subsample key (the subsample then uses the first half)."""
+    sub, snap = jax.random.split(keys.subsample)
+    return sub, snap
+
+
+def train_dqns(
+    domain: Domain,
+    keys: ExpertKeys,
+    params: PyTree,
+    config: ddqn.DDQNConfig,
+    progress: Progress = null_progress,
+    desc: str = "experts",
+    mesh: Mesh | None = None,
+    snapshot_episodes: int = 0,
+    init_q_params: PyTree | None = None,
+) -> tuple[DQNResult, Trajectory]:
+    """Train one DDQN per instance in ``params`` (vmapped), in chunks of episodes.
+
+    Returns the result and the training trajectory, leaves ``(n, episodes, T, ...)`` on the
+    device (without padding).
+
+    With ``snapshot_episodes > 0``, each instance's online network is scored after every chunk by
+    its mean greedy return over that many episodes (a non-finite or faulted episode scores
+    ``-inf``) and the best-scoring network is kept (ties go to the later chunk); otherwise the
+    last one. A DDQN's greedy policy can collapse between chunks late in training.
+
+    With ``init_q_params`` (leading axis n) each DDQN starts from those networks (online and
+    target) instead of a fresh initialization; with snapshots on, the starting network is scored
+    too, so the kept network is never worse than the start on its scoring episodes.
+
+    With ``mesh`` the instance axis of keys, params and learner states is padded and sharded over
+    its devices (:mod:`dpt_jax.distributed`); the results are the unsharded ones, padding dropped.
+    """
+    env = domain.env
+    n = jax.tree_util.tree_leaves(params)[0].shape[0]
+    reward_norm = reward_normalization(domain, keys.reward_norm, params, mesh)
+    if mesh is None:
+        place, fetch = (lambda tree: tree), (lambda tree: tree)
+    else:
+        place = lambda tree: distributed.pad_and_shard(tree, mesh)[0]  # noqa: E731
+        fetch = lambda tree: distributed.to_host(tree, n)  # noqa: E731
+    run_params, run_norm = place((params, reward_norm))
+    trainer = ddqn.make_train(config, env)
+    state = jax.jit(jax.vmap(trainer.init))(place(jax.random.split(keys.init, n)), run_params)
+    if init_q_params is not None:
+        warm = place(jax.tree_util.tree_map(jnp.asarray, init_q_params))
+        state = state.replace(online_params=warm, target_params=warm)
+    chunk = min(CHUNK_EPISODES, config.num_episodes)
+    num_chunks = -(-config.num_episodes // chunk)
+    if snapshot_episodes:
+        keep_best = _snapshot_keeper(env, trainer, snapshot_episodes)
+        eval_key = snapshot_key(keys)[1]
+        eval_keys = jax.random.split(eval_key, num_chunks)
+        best_params = state.online_params
+        best_score = place(jnp.full((n,), -jnp.inf, jnp.float32))
+        if init_q_params is not None:  # a fresh branch of the key: the chunks' keys are unchanged
+            best_params, best_score = keep_best(
+                best_params, best_score, state.online_params,
+                place(jax.random.split(jax.random.fold_in(eval_key, num_chunks), n)), run_params,
+            )
+    bar = progress(config.num_episodes, f"{desc}: DDQN x{n}")
+    returns, trajs = [], []
+    start = time.perf_counter()
+    done = 0
+    for i, chunk_key in enumerate(jax.random.split(keys.train, num_chunks)):
+        size = min(chunk, config.num_episodes - done)
+        state, chunk_returns, chunk_traj = _train_chunk(config, env, size)(
+            state, place(jax.random.split(chunk_key, n)), run_params, run_norm
+        )
+        if snapshot_episodes:
+            best_params, best_score = keep_best(
+                best_params, best_score, state.online_params,
+                place(jax.random.split(eval_keys[i], n)), run_params,
+            )
+        returns.append(np.asarray(fetch(chunk_returns)))
+        trajs.append(chunk_traj)
+        done += size
+        bar.update(size)
+    bar.close()
+    seconds = time.perf_counter() - start
+    traj = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=1), *trajs)
+    if mesh is not None:
+        traj = jax.tree_util.tree_map(jnp.asarray, fetch(traj))
+    faults = jnp.sum(traj.fault & traj.valid, axis=(1, 2))
+    q_params = best_params if snapshot_episodes else state.online_params
+    if mesh is not None:
+        q_params = jax.tree_util.tree_map(jnp.asarray, fetch(q_params))
+    result = DQNResult(
+        q_params=q_params,
+        episode_returns=jnp.asarray(np.concatenate(returns, axis=1)),
+        reward_norm=reward_norm,
+        faults=faults.astype(jnp.int32),
+        train_seconds=jnp.asarray(seconds, jnp.float32),
+    )
+    return result, traj
+
+
+@functools.lru_cache(maxsize=64)
+def _train_chunk(config: ddqn.DDQNConfig, env: Any, episodes: int) -> Callable:
+    """The jitted, vmapped ``train_episodes`` of ``episodes`` episodes, built once per
+    (configuration, environment, size): later seeds and batches reuse its compilations."""
+    trainer = ddqn.make_train(config, env)
+    return jax.jit(jax.vmap(lambda s, k, p, r: trainer.train_episodes(s, k, p, r, episodes)))
+
+
+def _snapshot_keeper(env: Any, trainer: ddqn.DDQNTrainer, episodes: int):
+    """Jitted ``(best, best_score, online, keys, params) -> (best, best_score)``, per instance."""
+
+    def score(q_params, key, p):
+        greedy = lambda k, obs: trainer.act(q_params, k, obs, jnp.asarray(0.0))  # noqa: E731
+        traj = jax.vmap(lambda k: rollout(env, greedy, k, p))(jax.random.split(key, episodes))
+        ret = jnp.mean(traj.episode_return)
+        ok = jnp.isfinite(ret) & ~jnp.any(traj.any_fault)
+        return jnp.where(ok, ret, -jnp.inf)
+
+    def keep(best, best_score, online, keys, params):
+        scores = jax.vmap(score)(online, keys, params)
+        better = scores >= best_score
+        pick = lambda o, b: jnp.where(better.reshape((-1,) + (1,) * (o.ndim - 1)), o, b)  # noqa: E731
+        return jax.tree_util.tree_map(pick, online, best), jnp.maximum(scores, best_score)
+
+    return jax.jit(keep)
+
+
+def dqn_template(
+    domain: Domain, params: PyTree, config: ddqn.DDQNConfig
+) -> DQNResult:
+    """The structure and shapes of :func:`train_dqns`' result, computed without training."""
+    n = jax.tree_util.tree_leaves(params)[0].shape[0]
+    trainer = ddqn.make_train(config, domain.env)
+    keys = jax.random.split(jax.random.key(0), n)
+    q_params = jax.eval_shape(jax.vmap(trainer.init), keys, params).online_params
+    sds = jax.ShapeDtypeStruct
+    return DQNResult(
+        q_params=q_params,
+        episode_returns=sds((n, config.num_episodes), jnp.float32),
+        reward_norm=sds((n, 2), jnp.float32),
+        faults=sds((n,), jnp.int32),
+        train_seconds=sds((), jnp.float32),
+    )

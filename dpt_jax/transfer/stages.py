@@ -1,0 +1,114 @@
+"""The identity of every checkpointed stage: what its cache key is a hash of.
+
+A stage's identity holds its format version, the settings it reads (a frozen part of the
+:class:`~dpt_jax.transfer.config.TransferConfig`), the :class:`~dpt_jax.transfer.domain.Domain`
+fields it reads, its random key, and its upstream stages' keys. Identities are computed from the
+configuration and the keys alone, before anything trains, so a study can ask which stages a
+configuration would reuse (``StageCache.has``) and a test can check that changing a field
+retrains exactly the stages that read it.
+
+Bump a stage's entry of :data:`FORMAT` whenever what it computes changes for the same identity
+(a fixed bug, a new training step): every checkpoint of the old format is then retrained.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import numpy as np
+from flax import struct
+
+from dpt_jax.artifacts import config_key
+from dpt_jax.transfer.config import BatchConfig, OracleConfig
+from dpt_jax.transfer.domain import Domain
+from dpt_jax.transfer.keys import BatchKeys
+
+FORMAT = {"experts": 3, "bnn": 3, "distill": 3, "pca": 3, "oracle": 3}
+"""Cache format version of each stage (3: the nested configuration and named keys)."""
+BATCH_STAGES = ("experts", "bnn", "distill", "pca")
+"""The batch phase's stages, in training order."""
+
+EXPERT_FIELDS = ("ddqn", "expert_snapshot_episodes", "bnn_max_transitions")
+"""What the experts' stage reads of :class:`BatchConfig` (the cap subsamples D for the BNN)."""
+ROLLOUT_FIELDS = (
+    "policy", "expert_rollout_episodes", "expert_rollout_epsilon", "distill_members",
+    "dagger_rounds", "dagger_episodes", "dagger_steps", "dagger_epsilon",
+)
+"""What both distillations (pi and pi_PCA) read of :class:`BatchConfig`."""
+
+
+def key_data(key: jax.Array) -> list[int]:
+    """A random key's raw bits, for an identity."""
+    return np.asarray(jax.random.key_data(key)).tolist()
+
+
+def _fields(config: Any, names: tuple[str, ...]) -> dict[str, Any]:
+    return {n: getattr(config, n) for n in names}
+
+
+def _identity(name: str, **parts: Any) -> dict[str, Any]:
+    return {"stage": name, "format": FORMAT[name], **parts}
+
+
+@struct.dataclass
+class BatchIdentities:
+    """The identities of the four batch-phase stages of one (domain, config, key)."""
+
+    experts: dict = struct.field(pytree_node=False)
+    bnn: dict = struct.field(pytree_node=False)
+    distill: dict = struct.field(pytree_node=False)
+    pca: dict = struct.field(pytree_node=False)
+
+    def keys(self) -> dict[str, str]:
+        """Each stage's cache key."""
+        return {s: config_key(getattr(self, s)) for s in BATCH_STAGES}
+
+
+def batch_identities(domain: Domain, config: BatchConfig, keys: BatchKeys) -> BatchIdentities:
+    """The batch-phase stages' identities (see the module docstring)."""
+    experts = _identity(
+        "experts",
+        config=_fields(config, EXPERT_FIELDS),
+        domain={
+            "env": domain.env.spec,
+            "train_params": domain.train_params,
+            "normalize_rewards": domain.normalize_rewards,
+        },
+        key=key_data(keys.experts),
+    )
+    upstream = {"experts": config_key(experts)}
+    bnn = _identity("bnn", config={"bnn": config.bnn}, key=key_data(keys.bnn), upstream=upstream)
+    rollouts = _fields(config, ROLLOUT_FIELDS)
+    distill = _identity(
+        "distill",
+        config=rollouts,
+        key={"rollouts": key_data(keys.rollouts), "distill": key_data(keys.distill)},
+        upstream={**upstream, "bnn": config_key(bnn)},
+    )
+    pca = _identity(
+        "pca",
+        config={**rollouts, "pca_components": config.pca_components},
+        key={"rollouts": key_data(keys.rollouts), "pca": key_data(keys.pca)},
+        upstream=upstream,
+    )
+    return BatchIdentities(experts=experts, bnn=bnn, distill=distill, pca=pca)
+
+
+def oracle_identity(
+    domain: Domain, batch: BatchConfig, oracle: OracleConfig, key: jax.Array, experts: dict
+) -> dict[str, Any]:
+    """The oracle's identity on ``domain``'s test instances; it reads the experts' stage
+    (``experts``, its identity) only when it may start from an expert."""
+    upstream = {"experts": config_key(experts)} if "expert" in oracle.starts else {}
+    return _identity(
+        "oracle",
+        config={"oracle": oracle, "ddqn": oracle.ddqn(batch.ddqn)},
+        domain={
+            "env": domain.env.spec,
+            "test_params": domain.test_params,
+            "normalize_rewards": domain.normalize_rewards,
+        },
+        key=key_data(key),
+        upstream=upstream,
+    )

@@ -1,0 +1,158 @@
+"""Stage cache keys that cannot go stale: every setting and domain field retrains exactly the stages
+that read it, and a checkpoint of another format is not reused."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from dpt_jax.artifacts import MissingStage, StageCache, config_key
+from dpt_jax.transfer import stages
+from dpt_jax.transfer.config import OracleConfig, TransferConfig
+from dpt_jax.transfer.families import hiv_domain, navigation_domain
+from dpt_jax.transfer.keys import stage_keys
+
+ALL = {"experts", "bnn", "distill", "pca", "oracle"}
+DISTILLED = {"distill", "pca"}
+# What each setting is read by, written out by hand (not derived from stages.py).
+EXPECTED = {
+    "batch.ddqn.": ALL,
+    "batch.bnn.": {"bnn", "distill"},
+    "batch.policy.": DISTILLED,
+    "batch.expert_snapshot_episodes": ALL,
+    "batch.bnn_max_transitions": ALL,
+    "batch.expert_rollout_episodes": DISTILLED,
+    "batch.expert_rollout_epsilon": DISTILLED,
+    "batch.distill_members": DISTILLED,
+    "batch.dagger_rounds": DISTILLED,
+    "batch.dagger_episodes": DISTILLED,
+    "batch.dagger_steps": DISTILLED,
+    "batch.dagger_epsilon": DISTILLED,
+    "batch.pca_components": {"pca"},
+    "eval.": set(),
+    "oracle.": {"oracle"},
+}
+BASE = TransferConfig(oracle=OracleConfig(starts=("expert",)))  # the oracle reads the experts
+CHOICES = {"loss": ("huber", "mse"), "reward_transform": ("none", "symlog")}
+
+
+def _changed(name: str, value):
+    """Another valid value of a setting."""
+    if name in CHOICES:
+        return next(c for c in CHOICES[name] if c != value)
+    if name == "starts":
+        return ("fresh", "expert")
+    if isinstance(value, bool):
+        return not value
+    if isinstance(value, int):
+        return value + 1
+    if isinstance(value, float):
+        return 0.5 if value in (0.0, 1.0) else value * 0.9
+    if isinstance(value, tuple):
+        return (*value, 7)
+    if value is None:
+        return 3
+    raise AssertionError(f"no change rule for {name}={value!r}")
+
+
+def _leaves(obj, prefix=""):
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            yield from _leaves(value, f"{prefix}{f.name}.")
+        else:
+            yield f"{prefix}{f.name}", value
+
+
+def _set(config, path: str, value):
+    head, _, rest = path.partition(".")
+    if not rest:
+        return dataclasses.replace(config, **{head: value})
+    return dataclasses.replace(config, **{head: _set(getattr(config, head), rest, value)})
+
+
+def _keys(domain, config, seed=0) -> dict[str, str]:
+    k = stage_keys(seed)
+    ids = stages.batch_identities(domain, config.batch, k.batch)
+    oracle = stages.oracle_identity(domain, config.batch, config.oracle, k.default.oracle,
+                                    ids.experts)
+    return {**ids.keys(), "oracle": config_key(oracle)}
+
+
+def _retrained(before: dict, after: dict) -> set[str]:
+    return {s for s in before if before[s] != after[s]}
+
+
+def _expected(path: str) -> set[str]:
+    matches = [k for k in EXPECTED if path == k or (k.endswith(".") and path.startswith(k))]
+    assert len(matches) == 1, f"{path}: say in EXPECTED which stages read it"
+    return EXPECTED[matches[0]]
+
+
+def test_every_setting_retrains_exactly_the_stages_that_read_it():
+    domain = navigation_domain()
+    base = _keys(domain, BASE)
+    leaves = list(_leaves(BASE))
+    assert len(leaves) > 60  # every leaf of the nested config, not a sample
+    for path, value in leaves:
+        changed = _set(BASE, path, _changed(path.rsplit(".", 1)[-1], value))
+        assert _retrained(base, _keys(domain, changed)) == _expected(path), path
+
+
+def test_every_domain_field_and_the_seed_retrain_what_read_them():
+    domain = hiv_domain()
+    base = _keys(domain, BASE)
+    other_train = jax.tree_util.tree_map(lambda x: x * 1.01, domain.train_params)
+    other_test = jax.tree_util.tree_map(lambda x: x * 1.01, domain.test_params)
+    cases = {
+        "train_params": (dataclasses.replace(domain, train_params=other_train), ALL),
+        "test_params": (dataclasses.replace(domain, test_params=other_test), {"oracle"}),
+        "normalize_rewards": (dataclasses.replace(domain, normalize_rewards=False), ALL),
+        "env": (dataclasses.replace(domain, env=type(domain.env)(integrator="rk4")), ALL),
+        "name": (dataclasses.replace(domain, name="renamed"), set()),  # a label only
+    }
+    for field, (other, expected) in cases.items():
+        assert _retrained(base, _keys(other, BASE)) == expected, field
+    assert _retrained(base, _keys(domain, BASE, seed=1)) == ALL
+    # With fresh starts only the oracle reads no expert: the batch does not key it.
+    fresh = BASE.replace(**{"oracle.starts": ("fresh",)})
+    snap = fresh.replace(**{"batch.expert_snapshot_episodes": 2})
+    assert "oracle" not in _retrained(_keys(domain, fresh), _keys(domain, snap))
+
+
+def test_another_format_version_is_retrained_and_the_log_names_the_reused(tmp_path, monkeypatch):
+    events: list[str] = []
+    records = []
+    cache = StageCache(tmp_path, on_event=events.append, on_stage=records.append)
+    identity = {"stage": "experts", "format": stages.FORMAT["experts"], "x": 1}
+    tree = {"w": np.arange(3.0)}
+    calls = []
+
+    def compute():
+        calls.append(1)
+        return tree
+
+    cache.run("experts", identity, compute, lambda: tree)
+    again = cache.run("experts", identity, compute, lambda: tree)
+    assert len(calls) == 1 and np.array_equal(again["w"], tree["w"])
+    assert [r.status for r in records] == ["computed", "loaded"]
+    meta = json.loads(cache.path("experts", identity).with_suffix(".json").read_text())
+    assert "written" in meta and meta["dpt_jax_version"]
+    assert any("reused checkpoint" in e and f"format {identity['format']}" in e
+               and meta["written"] in e for e in events)
+    # A stage whose format was bumped has another key: trained again, the old file unused.
+    bumped = {**identity, "format": identity["format"] + 1}
+    cache.run("experts", bumped, compute, lambda: tree)
+    assert len(calls) == 2
+    # load and probe modes never compute.
+    for mode in ("load", "probe"):
+        with pytest.raises(MissingStage, match="experts"):
+            StageCache(tmp_path, mode=mode).run("experts", {**identity, "x": 2}, compute,
+                                                lambda: tree)
+    assert len(calls) == 2
+    with pytest.raises(ValueError, match="mode"):
+        StageCache(tmp_path, mode="sometimes")
