@@ -5,7 +5,7 @@
 
 * Experts: ``episodes`` training episodes of the default HIV expert DDQN
   (``experiments.hiv.EXPERT_DDQN``) on the first N patients of ``hiv_domain(num_train=N)``, all N
-  in one vmapped call, as in ``dpt_jax.transfer.training.train_experts``.
+  in one vmapped call, as in ``dpt_jax.transfer.batch.train_experts``.
 * BNN: one alternation of the default HIV BNN fit (posterior steps on minibatches of the whole
   batch, then latent steps on every instance's own minibatches) on synthetic data of 2,000
   transitions per instance, the budget rule's cap (``TransferConfig.for_batch``).
@@ -17,30 +17,36 @@ Prints a table and writes JSON (default ``runs/benchmarks/batch_scaling.json``).
 
 from __future__ import annotations
 
-import argparse
+import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 
-from benchmarks import learners_bnn
-from benchmarks.timing import compile_and_time, machine_info
-from dpt_jax.artifacts import atomic_write_json
+from benchmarks import learners_bnn, timing
 from dpt_jax.learn import bnn, ddqn
 from dpt_jax.transfer import families
+from dpt_jax.transfer.config import BatchConfig
+from experiments import cli
 from experiments import hiv as hiv_experiment
-from experiments.runner import versions
+from experiments.runner import config_for, versions
 
 DEFAULT_OUT = Path("runs/benchmarks/batch_scaling.json")
 TRANSITIONS_PER_INSTANCE = 2_000
 """The BNN's transition cap per training instance under the budget rule."""
 
 
+def hiv_batch(quick: bool) -> BatchConfig:
+    """HIV's batch-phase settings (``--quick``: the quick budgets')."""
+    return config_for(hiv_experiment.SPEC, quick, None).batch
+
+
 def bench_experts(num_train: int, episodes: int, repeats: int, quick: bool) -> dict[str, Any]:
     """Compile and run seconds of ``episodes`` vmapped expert episodes on ``num_train`` patients."""
     domain = families.hiv_domain(num_train=num_train)
-    config = hiv_experiment.config(quick).ddqn
+    config = hiv_batch(quick).ddqn
     trainer = ddqn.make_train(config, domain.env)
     k_init, k_run = jax.random.split(jax.random.key(0))
     params = domain.train_params
@@ -48,7 +54,7 @@ def bench_experts(num_train: int, episodes: int, repeats: int, quick: bool) -> d
     norm = jnp.tile(jnp.asarray([0.0, 1.0], jnp.float32), (num_train, 1))
     keys = jax.random.split(k_run, num_train)
     run = jax.vmap(lambda s, k, p, r: trainer.train_episodes(s, k, p, r, episodes))
-    compile_s, run_s = compile_and_time(run, state, keys, params, norm, repeats=repeats)
+    compile_s, run_s = timing.compile_and_time(run, state, keys, params, norm, repeats=repeats)
     return {
         "num_train": num_train,
         "compile_s": compile_s,
@@ -59,12 +65,12 @@ def bench_experts(num_train: int, episodes: int, repeats: int, quick: bool) -> d
 
 def bench_bnn(num_train: int, repeats: int, quick: bool) -> dict[str, Any]:
     """Compile and run seconds of one alternation of the HIV BNN fit on ``num_train`` instances."""
-    config = hiv_experiment.config(quick).bnn
+    config = hiv_batch(quick).bnn
     k_data, k_init, k_fit = jax.random.split(jax.random.key(1), 3)
     data = learners_bnn.synthetic_transitions(k_data, num_train, TRANSITIONS_PER_INSTANCE)
     state = bnn.init(k_init, config, data, learners_bnn.NUM_ACTIONS, num_train)
     fit = lambda k, s, d: bnn.fit(k, config, s, d, 1)  # noqa: E731
-    compile_s, run_s = compile_and_time(fit, k_fit, state, data, repeats=repeats)
+    compile_s, run_s = timing.compile_and_time(fit, k_fit, state, data, repeats=repeats)
     return {"num_train": num_train, "compile_s": compile_s, "s_per_alternation": run_s}
 
 
@@ -89,49 +95,40 @@ def run(sizes: tuple[int, ...], episodes: int, quick: bool) -> dict[str, Any]:
         "experts": experts,
         "bnn": bnn_rows,
         "device": str(jax.devices()[0]),
-        "machine": machine_info(),
+        "machine": timing.machine_info(),
         "versions": versions(),
     }
 
 
 def format_table(doc: dict[str, Any]) -> str:
-    lines = [
+    """The printed table: one row per batch size."""
+    rows = [
+        f"{e['num_train']:>4}  {e['run_s']:>13.2f}  {e['ms_per_instance_episode']:>10.1f}  "
+        f"{e['per_instance_vs_first']:>8.2f}  {b['s_per_alternation']:>9.3f}  "
+        f"{b['per_instance_vs_first']:>8.2f}  {e['compile_s']:>11.1f}, {b['compile_s']:.1f}"
+        for e, b in zip(doc["experts"], doc["bnn"], strict=True)
+    ]
+    return "\n".join([
         f"experts: {doc['episodes']} vmapped DDQN episodes | BNN: one alternation, "
         f"{doc['transitions_per_instance']} transitions per instance",
         f"{'N':>4}  {'experts run s':>13}  {'ms/inst-ep':>10}  {'vs first':>8}  "
         f"{'BNN s/alt':>9}  {'vs first':>8}  {'compile s (experts, BNN)':>24}",
-    ]
-    for e, b in zip(doc["experts"], doc["bnn"], strict=True):
-        lines.append(
-            f"{e['num_train']:>4}  {e['run_s']:>13.2f}  {e['ms_per_instance_episode']:>10.1f}  "
-            f"{e['per_instance_vs_first']:>8.2f}  {b['s_per_alternation']:>9.3f}  "
-            f"{b['per_instance_vs_first']:>8.2f}  "
-            f"{e['compile_s']:>11.1f}, {b['compile_s']:.1f}"
-        )
-    return "\n".join(lines)
+        *rows,
+    ])
 
 
-def main(argv: list[str] | None = None) -> dict[str, Any]:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--num-train", default="10,20,40,80", help="comma-separated batch sizes")
-    parser.add_argument("--episodes", type=int, default=4, help="expert episodes timed (>= 1)")
-    parser.add_argument("--quick", action="store_true", help="the --quick budgets, one repeat")
-    parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="JSON output file")
-    args = parser.parse_args(argv)
-    try:
-        sizes = tuple(int(s) for s in args.num_train.split(","))
-    except ValueError:
-        parser.error(f"--num-train must be comma-separated integers, got {args.num_train!r}")
-    if not sizes or min(sizes) < 1:
-        parser.error(f"--num-train must be integers >= 1, got {args.num_train!r}")
-    if args.episodes < 1:
-        parser.error(f"--episodes must be >= 1, got {args.episodes}")
-    doc = run(sizes, args.episodes, args.quick)
-    print(format_table(doc))
-    atomic_write_json(args.out, doc)
-    print(f"wrote {args.out}")
-    return doc
+def main(argv: Sequence[str] | None = None) -> int:
+    """CLI entry point: 0, or 2 with one line on stderr for a user error."""
+    p = timing.parser("python -m benchmarks.batch_scaling", __doc__.splitlines()[0], DEFAULT_OUT,
+                      "the --quick budgets, one repeat")
+    p.add_argument("--num-train", type=cli.int_list(1), default=[10, 20, 40, 80],
+                   help="comma-separated batch sizes")
+    p.add_argument("--episodes", type=cli.int_at_least(1), default=4,
+                   help="expert episodes timed")
+    return timing.command(
+        p, argv, lambda a: run(tuple(a.num_train), a.episodes, a.quick), format_table
+    )
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

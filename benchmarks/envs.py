@@ -9,16 +9,16 @@
 * Acrobot: the same for :class:`dpt_jax.envs.acrobot.Acrobot` against Gymnasium's numpy
   ``Acrobot-v1`` (unwrapped) stepping.
 
-Compile time (first call minus a steady-state call of the same shape) is reported apart from run
-time; every timed call ends with ``block_until_ready``. Prints a table and writes JSON (default
-``runs/benchmarks/envs.json``).
+Compile time (``lower().compile()``) is reported apart from run time, the median of the repeats
+(:mod:`benchmarks.timing`); every timed call ends with ``block_until_ready``. Prints a table and
+writes JSON (default ``runs/benchmarks/envs.json``).
 """
 
 from __future__ import annotations
 
-import argparse
-import json
+import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -26,16 +26,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.timing import machine_info
+from benchmarks import timing
 from dpt_jax.envs import acrobot, hiv
 from dpt_jax.envs.core import Environment
+from experiments import cli
 from experiments.runner import versions
 
 DEFAULT_OUT = Path("runs/benchmarks/envs.json")
 
 
 def _jax_chunk(env: Environment, num_steps: int):
-    """Jitted ``(keys, params) -> total reward``: ``num_steps`` random decisions per instance."""
+    """``(keys, params) -> total reward``: ``num_steps`` random decisions per instance."""
 
     def one(key, params):
         reset_key, key = jax.random.split(key)
@@ -57,7 +58,7 @@ def _jax_chunk(env: Environment, num_steps: int):
         )
         return total
 
-    return jax.jit(jax.vmap(one))
+    return jax.vmap(one)
 
 
 def _batch_params(env: Environment, n: int) -> Any:
@@ -66,24 +67,15 @@ def _batch_params(env: Environment, n: int) -> Any:
 
 def bench_jax(env: Environment, n: int, num_steps: int, repeats: int) -> dict[str, float]:
     """Decisions/s of ``n`` vmapped instances, and compile seconds."""
-    fn = _jax_chunk(env, num_steps)
     params = _batch_params(env, n)
-    keys = jax.random.split(jax.random.key(1), n)
-    t0 = time.perf_counter()
-    fn(keys, params).block_until_ready()
-    first = time.perf_counter() - t0
-    best = float("inf")
-    for r in range(repeats):
-        keys = jax.random.split(jax.random.key(2 + r), n)
-        t0 = time.perf_counter()
-        fn(keys, params).block_until_ready()
-        best = min(best, time.perf_counter() - t0)
+    sets = [(jax.random.split(jax.random.key(2 + r), n), params) for r in range(repeats)]
+    r = timing.timed(_jax_chunk(env, num_steps), sets)
     return {
         "instances": n,
         "decisions_per_call": n * num_steps,
-        "run_s": best,
-        "compile_s": max(first - best, 0.0),
-        "decisions_per_s": n * num_steps / best,
+        "run_s": r["median_s"],
+        "compile_s": r["compile_s"],
+        "decisions_per_s": n * num_steps / r["median_s"],
     }
 
 
@@ -188,7 +180,7 @@ def run(quick: bool, sizes: tuple[int, ...] = (1, 100, 1000)) -> dict[str, Any]:
         "benchmark": "envs",
         "quick": quick,
         "results": results,
-        "machine": machine_info(),
+        "machine": timing.machine_info(),
         "versions": versions(extra=("scipy",)),
         "settings": {
             "sizes": list(sizes),
@@ -217,26 +209,14 @@ def format_table(doc: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> dict[str, Any]:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="seconds-long smoke run")
-    parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="JSON output file")
-    parser.add_argument(
-        "--sizes", default="1,100,1000", help="comma-separated numbers of vmapped instances"
-    )
-    args = parser.parse_args(argv)
-    sizes = tuple(int(s) for s in args.sizes.split(","))
-    if not sizes or min(sizes) < 1:
-        parser.error(f"--sizes must be positive integers, got {args.sizes!r}")
-    doc = run(args.quick, sizes)
-    print(format_table(doc))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_suffix(args.out.suffix + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=2))
-    tmp.replace(args.out)
-    print(f"wrote {args.out}")
-    return doc
+def main(argv: Sequence[str] | None = None) -> int:
+    """CLI entry point: 0, or 2 with one line on stderr for a user error."""
+    p = timing.parser("python -m benchmarks.envs", __doc__.splitlines()[0], DEFAULT_OUT,
+                      "seconds-long smoke run")
+    p.add_argument("--sizes", type=cli.int_list(1), default=[1, 100, 1000],
+                   help="comma-separated numbers of vmapped instances")
+    return timing.command(p, argv, lambda a: run(a.quick, tuple(a.sizes)), format_table)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

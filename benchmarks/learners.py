@@ -8,16 +8,16 @@ Prints one table per section and saves everything as JSON (default
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import platform
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import jax
 
-from dpt_jax.artifacts import atomic_write_json
+from benchmarks import timing
 
 SECTIONS = (
     ("ddqn", "benchmarks.learners_ddqn", "bench_ddqn"),
@@ -46,33 +46,38 @@ def run(quick: bool) -> dict[str, Any]:
     return out
 
 
-def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--quick", action="store_true", help="fewer updates and repeats")
-    p.add_argument("--out", type=Path, default=Path("runs") / "benchmarks" / "learners.json")
-    args = p.parse_args(argv)
-    sections = run(args.quick)
-    for name, result in sections.items():
-        print(f"\n## {name}")
+def format_sections(doc: dict[str, Any]) -> str:
+    """Each section's rows as a table, or its fields one a line."""
+    out = []
+    for name, result in doc["sections"].items():
+        out.append(f"\n## {name}")
         rows = result.get("rows") if isinstance(result, dict) else None
         if isinstance(rows, list) and rows and all(isinstance(r, dict) for r in rows):
-            print(_table(rows))
+            out.append(_table(rows))
         elif isinstance(result, dict):
-            for key, value in result.items():
-                print(f"{key:>28}  {value}")
+            out += [f"{key:>28}  {value}" for key, value in result.items()]
         else:
-            print(result)
-    doc = {
-        "quick": args.quick,
+            out.append(str(result))
+    return "\n".join(out)
+
+
+def document(quick: bool) -> dict[str, Any]:
+    """Every section and where it ran: the JSON document."""
+    return {
+        "quick": quick,
         "device": str(jax.devices()[0]),
         "python": platform.python_version(),
         "jax": jax.__version__,
-        "sections": sections,
+        "sections": run(quick),
     }
-    atomic_write_json(args.out, doc)
-    print(f"\nsaved {args.out}")
-    return doc
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """CLI entry point: 0, or 2 with one line on stderr for a user error."""
+    p = timing.parser("python -m benchmarks.learners", __doc__.splitlines()[0],
+                      Path("runs") / "benchmarks" / "learners.json", "fewer updates and repeats")
+    return timing.command(p, argv, lambda a: document(a.quick), format_sections)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -1,5 +1,5 @@
-"""``python -m benchmarks.batch_scaling``: its per-instance ratio, its CLI errors, and (slow) a
-quick run that writes the documented JSON schema."""
+"""``python -m benchmarks.batch_scaling``: its per-instance ratio, the HIV budgets it times, its CLI
+errors, and (slow) a quick run that writes the documented JSON schema."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import json
 import pytest
 
 from benchmarks import batch_scaling
+from experiments import hiv
 
 
 def test_per_instance_ratio_is_against_the_smallest_batch():
@@ -16,21 +17,28 @@ def test_per_instance_ratio_is_against_the_smallest_batch():
     assert [r["per_instance_vs_first"] for r in rows] == pytest.approx([1.0, 1.0, 1.5])
 
 
+def test_times_the_hiv_experiments_budgets():
+    assert batch_scaling.hiv_batch(False).ddqn == hiv.EXPERT_DDQN
+    assert batch_scaling.hiv_batch(False).bnn.num_alternations == 40
+    quick = batch_scaling.hiv_batch(True)
+    assert quick.ddqn.num_episodes < hiv.EXPERT_DDQN.num_episodes
+    assert quick.bnn.num_alternations < 40
+
+
 @pytest.mark.parametrize(
     "argv", [["--num-train", "0,10"], ["--num-train", "ten"], ["--episodes", "0"]]
 )
 def test_bad_arguments_exit_with_one_line(argv, capsys):
-    with pytest.raises(SystemExit) as err:
-        batch_scaling.main(argv)
-    assert err.value.code == 2
-    message = capsys.readouterr().err.strip().splitlines()[-1]
-    assert "must be" in message and "Traceback" not in message
+    assert batch_scaling.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: argument {argv[0]}") and err.count("\n") == 1
 
 
 @pytest.mark.slow
 def test_quick_run_writes_schema(tmp_path, capsys):
     out = tmp_path / "sub" / "batch_scaling.json"
-    batch_scaling.main(["--quick", "--num-train", "1,2", "--episodes", "1", "--out", str(out)])
+    argv = ["--quick", "--num-train", "1,2", "--episodes", "1", "--out", str(out)]
+    assert batch_scaling.main(argv) == 0
     doc = json.loads(out.read_text())
     assert doc["benchmark"] == "batch_scaling" and doc["quick"] is True
     for section in ("experts", "bnn"):
