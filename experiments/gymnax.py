@@ -70,18 +70,6 @@ CONFIG = TransferConfig(
 )
 """A small classic-control gymnax family's default budgets (``--quick``: ``CONFIG.quick()``)."""
 
-QUICK_CONFIG = TransferConfig(
-    batch=BatchConfig(
-        ddqn=DDQNConfig(hidden=(64, 64), num_episodes=4, buffer_capacity=5_000),
-        bnn=BNNConfig(num_samples=10, num_alternations=2, posterior_steps=50, latent_steps=20),
-        policy=PolicyConfig(num_steps=200), expert_rollout_episodes=2,
-        bnn_max_transitions=4_000, dagger_rounds=1, dagger_episodes=2, dagger_steps=100,
-    ),
-    eval=EvalConfig(
-        update_every=20, max_updates=20, infer_steps=20, num_runs=2, hipmdp_model_samples=5,
-        hipmdp_ddqn=DDQNConfig(hidden=(64, 64), num_episodes=1, buffer_capacity=2_000),
-    ),
-)
 
 
 def add_family_arguments(p: argparse.ArgumentParser) -> None:
@@ -167,8 +155,7 @@ def make_spec(env_id: str, vary: dict[str, float], num_train: int = NUM_TRAIN) -
         name=env.name,
         build_domain=build_domain,
         config=CONFIG,
-        quick_config=QUICK_CONFIG,
-        paper={"unit_note": (
+            paper={"unit_note": (
             f"Family: gymnax {env_id}, hidden parameters {stds}, each nominal x (1 + delta), "
             f"delta ~ N(0, std^2); trained on its first {num_train} presets. Not in the paper."
         )},

@@ -81,31 +81,12 @@ CONFIG = TransferConfig(
 )
 """HIV's default budgets (``--quick``: ``CONFIG.quick()``)."""
 
-_QDDQN = DDQNConfig(
-    hidden=(64, 64), num_episodes=6, normalize_rewards=True, reward_transform="symlog",
-    buffer_capacity=5_000,
-)
-QUICK_CONFIG = TransferConfig(
-    batch=BatchConfig(
-        ddqn=_QDDQN,
-        bnn=BNNConfig(alpha=0.45, batch_size=100, num_samples=10, num_alternations=2,
-                      posterior_steps=50, latent_steps=20),
-        policy=PolicyConfig(num_steps=200), distill_members=2, expert_rollout_episodes=2,
-        bnn_max_transitions=4_000, dagger_rounds=1, dagger_episodes=2, dagger_steps=100,
-    ),
-    eval=EvalConfig(
-        update_every=5, max_updates=10, infer_steps=20, num_runs=2, hipmdp_model_samples=5,
-        hipmdp_ddqn=dataclasses.replace(_QDDQN, num_episodes=1, buffer_capacity=2_000),
-    ),
-    oracle=OracleConfig(starts=("expert",), snapshot_episodes=1),
-)
 
 
 SPEC = ExperimentSpec(
     name="hiv",
     build_domain=hiv_domain,
     config=CONFIG,
-    quick_config=QUICK_CONFIG,
     paper=PAPER,
     parse_instances=lambda doc: parse_instances(doc, "hiv"),
     panel_size=20,

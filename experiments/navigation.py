@@ -55,29 +55,12 @@ CONFIG = TransferConfig(
 )
 """Navigation's default budgets (``--quick``: ``CONFIG.quick()``)."""
 
-QUICK_CONFIG = TransferConfig(
-    batch=BatchConfig(
-        ddqn=DDQNConfig(hidden=(64, 64), num_episodes=10, buffer_capacity=5_000),
-        bnn=BNNConfig(hidden=(25, 25, 25), learning_rate=5e-5, latent_dim=3, num_samples=10,
-                      num_alternations=2, posterior_steps=50, latent_steps=20),
-        policy=PolicyConfig(num_steps=200), expert_rollout_episodes=2,
-        bnn_max_transitions=2_000, dagger_rounds=1, dagger_episodes=2, dagger_steps=100,
-        dagger_epsilon=TEST_EPSILON,
-    ),
-    eval=EvalConfig(
-        update_every=5, max_updates=20, epsilon=TEST_EPSILON, infer_steps=20, num_runs=2,
-        hipmdp_model_samples=5,
-        hipmdp_ddqn=DDQNConfig(hidden=(64, 64), num_episodes=2, buffer_capacity=2_000),
-    ),
-    oracle=OracleConfig(starts=("expert",), snapshot_episodes=1),
-)
 
 
 SPEC = ExperimentSpec(
     name="navigation",
     build_domain=navigation_domain,
     config=CONFIG,
-    quick_config=QUICK_CONFIG,
     paper=PAPER,
     parse_instances=lambda doc: parse_instances(doc, "navigation"),
     fixed_instances=True,

@@ -72,8 +72,6 @@ class ExperimentSpec:
     """The CLI's --help description (default: DPT vs HiP-MDP vs PCA on ``name``)."""
     add_arguments: Callable[[argparse.ArgumentParser], None] | None = None
     """Adds the module's own flags (parsed and ignored here; the module reads them itself)."""
-    quick_config: TransferConfig | None = None
-    """TEMPORARY: the hand-written --quick budgets, until the refactor's numbers are checked."""
     num_train: int | None = None
     """The default training batch size; set where ``build_domain`` takes ``num_train`` and
     ``prior`` (HIV, Acrobot), which enables ``--num-train`` and ``--presets-only``."""
@@ -188,7 +186,7 @@ def config_for(
 ) -> TransferConfig:
     """The domain's budgets (``--quick``: derived by ``TransferConfig.quick``) for a training
     batch of ``batch``, with the CLI's test-phase overrides."""
-    config = (spec.quick_config or spec.config.quick()) if quick else spec.config
+    config = spec.config.quick() if quick else spec.config
     if batch is not None:
         config = config.for_batch(batch, spec.num_train)
     if runs is not None:

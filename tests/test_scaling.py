@@ -14,7 +14,7 @@ import pytest
 
 from dpt_jax.artifacts import config_key
 from dpt_jax.envs import acrobot, hiv
-from dpt_jax.transfer import training
+from dpt_jax.transfer import batch
 from dpt_jax.transfer.config import TransferConfig
 from dpt_jax.transfer.families import (
     ACROBOT_SAMPLE_SEED,
@@ -22,8 +22,11 @@ from dpt_jax.transfer.families import (
     acrobot_domain,
     hiv_domain,
 )
+from dpt_jax.transfer.keys import stage_keys
+from dpt_jax.transfer.stages import BATCH_STAGES
 from experiments import hiv as hiv_exp
-from experiments import scaling
+from experiments import runner
+from experiments.scaling import driver
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -106,33 +109,65 @@ class _Recorder:
 
 
 def test_checkpoint_keys_differ_per_batch_size():
-    config = hiv_exp.config(quick=True)
+    config = runner.config_for(hiv_exp.SPEC, True, None).batch
     keys = []
     for n in (6, 10, 11):
         rec = _Recorder()
         with pytest.raises(_Recorder.Stop):
-            training.train_batch(hiv_domain(num_train=n), jax.random.key(0), config, rec)
+            batch.train_batch(hiv_domain(num_train=n), config, stage_keys(0).batch, rec)
         keys.append(rec.keys[0])
     assert all(name == "experts" for name, _ in keys)
     assert len({k for _, k in keys}) == 3
 
 
 def test_budget_rule_grows_whole_batch_budgets_only():
-    base = hiv_exp.config(quick=False)
+    base = hiv_exp.SPEC.config
     assert base.for_batch(10, 10) is base
     assert base.for_batch(4, 10) is base  # never shrinks
     big = base.for_batch(40, 10)
-    assert big.bnn_max_transitions == 4 * base.bnn_max_transitions
-    assert big.policy.num_steps == 4 * base.policy.num_steps
-    assert big.dagger_steps == 4 * base.dagger_steps
+    assert big.batch.bnn_max_transitions == 4 * base.batch.bnn_max_transitions
+    assert big.batch.policy.num_steps == 4 * base.batch.policy.num_steps
+    assert big.batch.dagger_steps == 4 * base.batch.dagger_steps
     # per-instance budgets already grow with the batch
-    for field in ("expert_rollout_episodes", "dagger_episodes", "ddqn", "num_runs"):
-        assert getattr(big, field) == getattr(base, field), field
-    assert big.bnn == base.bnn
-    assert dataclasses.replace(big.policy, num_steps=5000) == base.policy
+    for field in ("expert_rollout_episodes", "dagger_episodes", "ddqn", "bnn"):
+        assert getattr(big.batch, field) == getattr(base.batch, field), field
+    assert big.eval == base.eval and big.oracle == base.oracle
+    assert dataclasses.replace(big.batch.policy, num_steps=5000) == base.batch.policy
     with pytest.raises(ValueError, match="num_train must be"):
         base.for_batch(0, 10)
-    assert TransferConfig().for_batch(15, 10).policy.num_steps == 7500
+    assert TransferConfig().for_batch(15, 10).batch.policy.num_steps == 7500
+
+
+def test_fixed_policy_steps_keep_the_paper_batchs_distillation():
+    study = _study(fixed_policy_steps=True)
+    base, grown = runner.config_for(hiv_exp.SPEC, False, None), study.config(40)
+    assert grown.batch.policy == base.batch.policy
+    assert grown.batch.dagger_steps == base.batch.dagger_steps
+    assert grown.batch.bnn_max_transitions == 4 * base.batch.bnn_max_transitions
+    assert grown.eval.num_runs == 1
+
+
+def _study(**changes):
+    from experiments.scaling.study import parse_args
+
+    argv = ["--num-train", "10,40", "--out", "unused"]
+    study = parse_args(argv)
+    return dataclasses.replace(study, **changes)
+
+
+def test_point_keys_follow_the_batch_stages_they_load(tmp_path):
+    """A stored point is re-evaluated when a stage it loads would be another checkpoint."""
+    from experiments.scaling.evaluation import point_key
+
+    study = _study()
+    key = point_key(study, 40, 0, "oracle")
+    assert key == point_key(study, 40, 0, "oracle")
+    fixed = point_key(dataclasses.replace(study, fixed_policy_steps=True), 40, 0, "oracle")
+    assert fixed["stages"]["experts"] == key["stages"]["experts"]
+    assert fixed["stages"]["distill"] != key["stages"]["distill"]
+    assert point_key(study, 40, 1, "oracle")["stages"] != key["stages"]
+    assert point_key(dataclasses.replace(study, runs=2), 40, 0, "oracle")["eval"] != key["eval"]
+    assert json.loads(json.dumps(key)) == key  # stored as JSON, compared after reading it back
 
 
 def _cli(module: str, *args: str) -> subprocess.CompletedProcess:
@@ -145,25 +180,25 @@ def _cli(module: str, *args: str) -> subprocess.CompletedProcess:
 @pytest.mark.parametrize(
     ("module", "args", "message"),
     [
-        ("hiv", ["--num-train", "0"], "--num-train must be >= 1, got 0"),
+        ("hiv", ["--num-train", "0"], "--num-train: must be >= 1, got 0"),
         ("acrobot", ["--num-train", "9", "--presets-only"], "exceeds the 8 Acrobot"),
         ("navigation", ["--num-train", "3"], "unrecognized arguments"),
-        ("scaling", ["--num-train", "0,10"], "expected distinct counts >= 1"),
-        ("scaling", ["--num-train", "10,10"], "expected distinct counts >= 1"),
+        ("scaling", ["--num-train", "0,10"], "expected distinct integers >= 1"),
+        ("scaling", ["--num-train", "10,10"], "expected distinct integers >= 1"),
+        ("scaling", ["--num-train", "3,4", "--batch-only", "--available-only"], "exclude each"),
+        ("scaling", ["--num-train", "7", "--domain", "acrobot", "--seed", "-1"], ">= 0, got -1"),
         ("scaling", ["--domain", "navigation", "--num-train", "2"], "invalid choice"),
         ("scaling", ["--num-train", "10,20", "--oracle-num-train", "30"], "must be one of"),
-        ("scaling", ["--num-train", "10", "--runs", "0"], "--runs must be >= 1"),
+        ("scaling", ["--num-train", "10", "--runs", "0"], "--runs: must be >= 1"),
     ],
 )
 def test_cli_rejects_bad_batch_sizes_in_one_line(module, args, message, capsys, tmp_path):
     """In process (the CLIs' main functions): exit status 2 and one line, before any training."""
     import importlib
 
-    from experiments import runner
-
     args = [*args, "--out", str(tmp_path / "out")]
     if module == "scaling":
-        status = scaling.main(args)
+        status = driver.main(args)
     else:
         status = runner.main(importlib.import_module(f"experiments.{module}").SPEC, args)
     err = capsys.readouterr().err
@@ -190,7 +225,7 @@ def test_quick_scaling_study_end_to_end(tmp_path):
             if entry["mean"] is not None:
                 assert entry["lo"] <= entry["mean"] <= entry["hi"] <= 1.0 + 1e-9, (name, entry)
         cost = row["cost"]["0"] if "0" in row["cost"] else row["cost"][0]
-        assert set(cost["stage_s"]) == set(scaling.STAGES)
+        assert set(cost["stage_s"]) == set(BATCH_STAGES)
         assert all(v > 0 for v in cost["stage_s"].values())
         assert cost["peak_rss_mb"] > 100
         assert {"DPT - PCA", "DPT-select - DPT"} <= set(row["paired"])
@@ -205,7 +240,7 @@ def test_quick_scaling_study_end_to_end(tmp_path):
     # a second run reuses every stage and point: the same document
     again = _cli("experiments.scaling", *argv)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert "loaded checkpoint" in again.stdout
+    assert "reused checkpoint" in again.stdout and "panel: N=" not in again.stdout
     redo = json.loads((out / "scaling.json").read_text())
     assert redo["rows"] == json.loads(json.dumps(doc["rows"]))
 
