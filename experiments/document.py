@@ -15,7 +15,6 @@ from dpt_jax.transfer import scores
 from dpt_jax.transfer.diagnostics import TransferGap
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.evaluate import EvalResults, MethodResults, score
-from dpt_jax.transfer.methods import METHODS
 from dpt_jax.transfer.pipeline import ExpertChecks, RunResult, best_constant
 
 UNITS = "raw environment returns (sum of per-step rewards of the first episode)"

@@ -21,10 +21,8 @@ import dataclasses
 import sys
 from typing import Any
 
-from dpt_jax.learn.bnn import BNNConfig
 from dpt_jax.learn.ddqn import DDQNConfig
-from dpt_jax.learn.policy import PolicyConfig
-from dpt_jax.transfer.config import BatchConfig, EvalConfig, TransferConfig
+from dpt_jax.transfer.config import OracleConfig
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.families import (
     FAMILY_PANEL_SEED,
@@ -32,9 +30,9 @@ from dpt_jax.transfer.families import (
     make_domain,
     parse_instances,
 )
-from experiments import cli, runner
+from experiments import acrobot, cli, runner
 from experiments.cli import CLIError
-from experiments.runner import DAGGER_ROUNDS, ExperimentSpec
+from experiments.runner import ExperimentSpec
 
 PROG = "python -m experiments.gymnax"
 NUM_TRAIN = 8
@@ -53,20 +51,9 @@ PANEL_SIZE, QUICK_PANEL_SIZE = 10, 2
 EXPERT_DDQN = DDQNConfig(hidden=(64, 64), num_episodes=150, eps_decay=0.98, buffer_capacity=60_000)
 
 
-CONFIG = TransferConfig(
-    batch=BatchConfig(
-        ddqn=EXPERT_DDQN,
-        bnn=BNNConfig(num_alternations=40),
-        policy=PolicyConfig(num_steps=5000),
-        expert_rollout_episodes=20,
-        dagger_rounds=DAGGER_ROUNDS,
-    ),
-    eval=EvalConfig(
-        update_every=20,
-        max_updates=20,
-        infer_num_samples=10,
-        hipmdp_ddqn=dataclasses.replace(EXPERT_DDQN, num_episodes=3, buffer_capacity=30_000),
-    ),
+CONFIG = acrobot.CONFIG.replace(
+    **{"batch.ddqn": EXPERT_DDQN, "eval.hipmdp_ddqn": dataclasses.replace(
+        EXPERT_DDQN, num_episodes=3, buffer_capacity=30_000), "oracle": OracleConfig()}
 )
 """A small classic-control gymnax family's default budgets (``--quick``: ``CONFIG.quick()``)."""
 
@@ -155,7 +142,7 @@ def make_spec(env_id: str, vary: dict[str, float], num_train: int = NUM_TRAIN) -
         name=env.name,
         build_domain=build_domain,
         config=CONFIG,
-            paper={"unit_note": (
+        paper={"unit_note": (
             f"Family: gymnax {env_id}, hidden parameters {stds}, each nominal x (1 + delta), "
             f"delta ~ N(0, std^2); trained on its first {num_train} presets. Not in the paper."
         )},

@@ -6,20 +6,17 @@ python -m experiments.hiv [--quick] [--out DIR] [--seed N] [--runs N] [--num-tra
 
 from __future__ import annotations
 
-import dataclasses
 import sys
 
 from dpt_jax.learn.bnn import BNNConfig
 from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.learn.policy import PolicyConfig
-from dpt_jax.transfer.config import BatchConfig, EvalConfig, OracleConfig, TransferConfig
 from dpt_jax.transfer.families import (
     HIV_NUM_TRAIN,
     HIV_PANEL_SEED,
     hiv_domain,
-    parse_instances,
 )
-from experiments.runner import DAGGER_ROUNDS, ExperimentSpec, main
+from experiments.runner import ExperimentSpec, experiment_config, main
 
 PAPER = {
     "returns": {"PCA": "100.8 / 207.8", "HiP-MDP": "726.7 / 580.0", "DPT": "1425.0 / 562.2"},
@@ -51,9 +48,13 @@ LATENT_NOISE = 1.0
 DISTILL_MEMBERS = 3
 
 
-CONFIG = TransferConfig(
-    batch=BatchConfig(
-        ddqn=EXPERT_DDQN,
+CONFIG = experiment_config(
+    EXPERT_DDQN,
+    hipmdp=(10, 20_000),
+    # Oracle: fine-tuned from the best training expert on the patient, best greedy chunk kept
+    # (16 of 20 validation patients within 5% of R_best; docs/results.md#oracle-study).
+    oracle_snapshots=1,
+    batch=dict(
         bnn=BNNConfig(alpha=0.45, batch_size=100, num_alternations=40),
         policy=PolicyConfig(num_steps=5000, latent_noise=LATENT_NOISE),
         distill_members=DISTILL_MEMBERS,
@@ -62,37 +63,17 @@ CONFIG = TransferConfig(
         expert_rollout_episodes=20,
         expert_rollout_epsilon=0.1,
         bnn_max_transitions=20_000,
-        dagger_rounds=DAGGER_ROUNDS,
     ),
-    eval=EvalConfig(
-        # 10 re-fits of w_b, one every 2 transitions: chosen on the 20 validation patients over
-        # pipeline seeds 0-4 (docs/results.md#hiv-re-fit-schedule).
-        update_every=2,
-        max_updates=10,
-        # 50 Adam steps per w_b re-fit: the same DPT scores as 100 at half the cost
-        # (docs/results.md#hiv-re-fit-steps).
-        infer_steps=50,
-        infer_num_samples=10,
-        hipmdp_ddqn=dataclasses.replace(EXPERT_DDQN, num_episodes=10, buffer_capacity=20_000),
-    ),
-    # Oracle: fine-tuned from the best training expert on the patient, best greedy chunk kept
-    # (16 of 20 validation patients within 5% of R_best; docs/results.md#oracle-study).
-    oracle=OracleConfig(starts=("expert",), snapshot_episodes=1),
+    # 10 re-fits of w_b, one every 2 transitions: chosen on the 20 validation patients over
+    # pipeline seeds 0-4 (docs/results.md#hiv-re-fit-schedule); 50 Adam steps per re-fit: the
+    # same DPT scores as 100 at half the cost (docs/results.md#hiv-re-fit-steps).
+    test=dict(update_every=2, max_updates=10, infer_steps=50),
 )
 """HIV's default budgets (``--quick``: ``CONFIG.quick()``)."""
 
 
-
 SPEC = ExperimentSpec(
-    name="hiv",
-    build_domain=hiv_domain,
-    config=CONFIG,
-    paper=PAPER,
-    parse_instances=lambda doc: parse_instances(doc, "hiv"),
-    panel_size=20,
-    quick_panel_size=2,
-    num_train=HIV_NUM_TRAIN,
-    panel_seed=HIV_PANEL_SEED,
+    "hiv", hiv_domain, CONFIG, PAPER, num_train=HIV_NUM_TRAIN, panel_seed=HIV_PANEL_SEED
 )
 
 if __name__ == "__main__":

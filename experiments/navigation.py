@@ -6,16 +6,14 @@ python -m experiments.navigation [--quick] [--out DIR] [--seed N] [--runs N]
 
 from __future__ import annotations
 
-import dataclasses
 import sys
 
 from dpt_jax.learn.bnn import BNNConfig
 from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.learn.policy import PolicyConfig
-from dpt_jax.transfer.config import BatchConfig, EvalConfig, OracleConfig, TransferConfig
-from dpt_jax.transfer.families import navigation_domain, parse_instances
+from dpt_jax.transfer.families import navigation_domain
 from experiments import report
-from experiments.runner import DAGGER_ROUNDS, ExperimentSpec, main
+from experiments.runner import ExperimentSpec, experiment_config, main
 
 PAPER = {"returns": {"PCA": "317.9", "HiP-MDP": "809.9", "DPT": "891.9"}}
 
@@ -34,37 +32,23 @@ LATENT_NOISE = 0.5
 # The paper's test-phase exploration; the relabelling episodes act as the transfer episodes do.
 TEST_EPSILON = 0.15
 
-CONFIG = TransferConfig(
-    batch=BatchConfig(
-        ddqn=EXPERT_DDQN,
+CONFIG = experiment_config(
+    EXPERT_DDQN,
+    hipmdp=(10, 20_000),
+    oracle_snapshots=5,  # as HIV's oracle, with 5 scoring episodes: episodes start at random
+    batch=dict(
         bnn=BNNConfig(hidden=(25, 25, 25), learning_rate=5e-5, latent_dim=3, num_alternations=40),
         policy=PolicyConfig(num_steps=5000, latent_noise=LATENT_NOISE),
-        dagger_rounds=DAGGER_ROUNDS,
         dagger_epsilon=TEST_EPSILON,
     ),
-    eval=EvalConfig(
-        update_every=5,
-        max_updates=20,
-        epsilon=TEST_EPSILON,
-        infer_num_samples=10,
-        hipmdp_ddqn=dataclasses.replace(EXPERT_DDQN, num_episodes=10, buffer_capacity=20_000),
-    ),
-    # Oracle as HIV's (docs/results.md#oracle-study); 5 scoring episodes, since episodes
-    # here start from random states.
-    oracle=OracleConfig(starts=("expert",), snapshot_episodes=5),
+    test=dict(update_every=5, max_updates=20, epsilon=TEST_EPSILON),
 )
 """Navigation's default budgets (``--quick``: ``CONFIG.quick()``)."""
 
 
-
 SPEC = ExperimentSpec(
-    name="navigation",
-    build_domain=navigation_domain,
-    config=CONFIG,
-    paper=PAPER,
-    parse_instances=lambda doc: parse_instances(doc, "navigation"),
-    fixed_instances=True,
-    extra_figures=report.write_paths,
+    "navigation", navigation_domain, CONFIG, PAPER,
+    fixed_instances=True, extra_figures=report.write_paths,
 )
 
 if __name__ == "__main__":

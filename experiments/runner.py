@@ -24,9 +24,11 @@ import jax
 
 from dpt_jax import distributed
 from dpt_jax.artifacts import StageCache, atomic_write_json, config_key
+from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.transfer import pipeline
-from dpt_jax.transfer.config import TransferConfig
+from dpt_jax.transfer.config import BatchConfig, EvalConfig, OracleConfig, TransferConfig
 from dpt_jax.transfer.domain import Domain
+from dpt_jax.transfer.families import parse_instances
 from dpt_jax.transfer.methods import METHODS
 from experiments import cli
 from experiments.cli import CLIError
@@ -36,6 +38,8 @@ PyTree = Any
 # Three DAgger rounds in every domain: cloning never shows pi(s, w) the states a transfer episode
 # reaches; chosen on HIV validation patients (docs/results.md#relabelling-dagger-rounds).
 DAGGER_ROUNDS = 3
+INFER_NUM_SAMPLES = 10
+"""Sampled networks per w_b re-fit in every domain (fixed for its steps)."""
 REPORT_FILES = ("results.json", "table.md")
 
 
@@ -51,13 +55,15 @@ class ExperimentSpec:
     """The default budgets; ``--quick`` derives its own from them (``TransferConfig.quick``)."""
     paper: dict[str, Any]
     """The paper's Table 1 figures for this domain, for the report ({} for a family not in it)."""
-    parse_instances: Callable[[Any], list[dict]]
-    """Validate a --test-instances JSON document; raises ValueError naming the bad entry."""
+    parse_instances: Callable[[Any], list[dict]] | None = None
+    """Validate a --test-instances JSON document; raises ValueError naming the bad entry
+    (default: ``families.parse_instances(doc, name)``)."""
     extra_figures: Callable[..., list[str]] | None = None
     """Optional ``(out_dir, results document) -> [png names]`` for domain figures."""
-    panel_size: int = 0
-    """Test instances of the panel drawn from the prior beside the default ones (0: none)."""
-    quick_panel_size: int = 0
+    panel_size: int = 20
+    """Test instances of the panel drawn from the prior beside the default ones (with a
+    ``panel_seed``; 0: none)."""
+    quick_panel_size: int = 2
     """The panel's size with ``--quick``."""
     panel_runs: int = 1
     """Test-phase runs per panel instance: a panel's spread is across instances, and HiP-MDP's
@@ -75,6 +81,28 @@ class ExperimentSpec:
     num_train: int | None = None
     """The default training batch size; set where ``build_domain`` takes ``num_train`` and
     ``prior`` (HIV, Acrobot), which enables ``--num-train`` and ``--presets-only``."""
+
+
+def experiment_config(
+    expert: DDQNConfig, *, hipmdp: tuple[int, int], oracle_snapshots: int | None,
+    batch: dict[str, Any], test: dict[str, Any],
+) -> TransferConfig:
+    """A domain's default budgets around the choices every experiment shares: its experts'
+    ``expert`` DDQN, :data:`DAGGER_ROUNDS` relabelling rounds, :data:`INFER_NUM_SAMPLES` per
+    re-fit, HiP-MDP planning with the experts' DDQN for ``hipmdp = (episodes per plan, buffer)``,
+    and an oracle fine-tuned from the best expert with ``oracle_snapshots`` scoring episodes per
+    chunk (docs/results.md#oracle-study; None: the default fresh oracle). ``batch`` and ``test``
+    are the domain's own fields of ``BatchConfig`` and ``EvalConfig``."""
+    episodes, buffer = hipmdp
+    planner = dataclasses.replace(expert, num_episodes=episodes, buffer_capacity=buffer)
+    oracle = OracleConfig()
+    if oracle_snapshots is not None:
+        oracle = OracleConfig(starts=("expert",), snapshot_episodes=oracle_snapshots)
+    return TransferConfig(
+        batch=BatchConfig(ddqn=expert, dagger_rounds=DAGGER_ROUNDS, **batch),
+        eval=EvalConfig(infer_num_samples=INFER_NUM_SAMPLES, hipmdp_ddqn=planner, **test),
+        oracle=oracle,
+    )
 
 
 def build_parser(spec: ExperimentSpec) -> argparse.ArgumentParser:
@@ -96,8 +124,9 @@ def build_parser(spec: ExperimentSpec) -> argparse.ArgumentParser:
     p.add_argument(
         "--panel", type=cli.int_at_least(0), default=None,
         help="size of the reported panel drawn from the prior with the domain's fixed panel "
-        f"seed (default {spec.panel_size} beside the default test instances, "
-        f"{spec.quick_panel_size} with --quick; 0: none)",
+        + (f"seed (default {spec.panel_size} beside the default test instances, "
+           f"{spec.quick_panel_size} with --quick; 0: none)" if spec.panel_seed is not None
+           else "seed (this domain has none)"),
     )
     p.add_argument(
         "--panel-runs", type=cli.int_at_least(1), default=None,
@@ -142,8 +171,9 @@ def parse_args(spec: ExperimentSpec, argv: list[str] | None) -> tuple[argparse.N
             raise CLIError(f"--test-instances: {path} does not exist") from err
         except (json.JSONDecodeError, UnicodeDecodeError) as err:
             raise CLIError(f"--test-instances: {path} is not valid JSON ({err})") from err
+        parse = spec.parse_instances or (lambda d: parse_instances(d, spec.name))
         try:
-            instances = spec.parse_instances(doc)
+            instances = parse(doc)
         except ValueError as err:
             raise CLIError(f"--test-instances: {path}: {err}") from err
     return args, instances
@@ -200,6 +230,8 @@ def config_for(
 def panel_domain(spec: ExperimentSpec, args: argparse.Namespace) -> Domain | None:
     """The panel of test instances drawn from the prior with the domain's fixed panel seed."""
     size = args.panel
+    if size is None and spec.panel_seed is None:
+        return None  # a family without a prior to draw a panel from
     if size is None:  # default: only beside the default test instances
         default_set = args.num_test is None and args.test_instances is None
         size = (spec.quick_panel_size if args.quick else spec.panel_size) if default_set else 0

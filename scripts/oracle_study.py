@@ -18,25 +18,26 @@ import sys
 import time
 from pathlib import Path
 
-import jax
 import numpy as np
 
 from dpt_jax.artifacts import StageCache, atomic_write_bytes, atomic_write_json
-from dpt_jax.transfer import diagnostics, pipeline
+from dpt_jax.transfer import diagnostics
+from dpt_jax.transfer.batch import train_batch
+from dpt_jax.transfer.evaluate import EvalResults, MethodResults, score, test_phase
+from dpt_jax.transfer.keys import run_keys, stage_keys
 from dpt_jax.transfer.oracle import train_oracle
-from dpt_jax.transfer.training import train_batch
 
 VARIANTS = {
-    "fresh": {},
-    "snapshot": {"oracle_snapshot_episodes": 1},
-    "warm": {"oracle_starts": ("expert",), "oracle_snapshot_episodes": 1},
-    "mixed": {"oracle_starts": ("fresh", "expert"), "oracle_snapshot_episodes": 1},
-    "snapshot3": {"oracle_starts": ("fresh",) * 3, "oracle_snapshot_episodes": 1},
+    "fresh": {"oracle.starts": ("fresh",), "oracle.snapshot_episodes": 0},
+    "snapshot": {"oracle.starts": ("fresh",), "oracle.snapshot_episodes": 1},
+    "warm": {"oracle.starts": ("expert",), "oracle.snapshot_episodes": 1},
+    "mixed": {"oracle.starts": ("fresh", "expert"), "oracle.snapshot_episodes": 1},
+    "snapshot3": {"oracle.starts": ("fresh",) * 3, "oracle.snapshot_episodes": 1},
     "warm400": {
-        "oracle_starts": ("expert",), "oracle_snapshot_episodes": 1, "oracle_episodes": 400
+        "oracle.starts": ("expert",), "oracle.snapshot_episodes": 1, "oracle.episodes": 400
     },
 }
-"""Oracle settings tried (TransferConfig fields); HIV's greedy episodes are deterministic, so one
+"""Oracle settings tried (OracleConfig fields); HIV's greedy episodes are deterministic, so one
 scoring episode is exact there."""
 
 
@@ -60,12 +61,13 @@ def main(argv: list[str] | None = None) -> int:
         from experiments.hiv import SPEC
     else:
         from experiments.acrobot import SPEC
-    config = SPEC.config(False).replace(num_runs=args.runs)
+    config = SPEC.config.replace(**{"eval.num_runs": args.runs})
     domain = SPEC.build_domain(args.num_test, None, test_seed=args.test_seed)
     cache = StageCache(args.src / "artifacts", on_event=print)
-    batch_key, oracle_key, test_key = jax.random.split(jax.random.key(args.seed), 3)
-    art = train_batch(domain, batch_key, config, cache)
-    keys = jax.random.split(test_key, domain.num_test * args.runs).reshape(domain.num_test, -1)
+    stage = stage_keys(args.seed)
+    oracle_key = stage.default.oracle
+    art = train_batch(domain, config.batch, stage.batch, cache)
+    keys = run_keys(stage.default.test, domain.num_test, args.runs)
     base = {"name": "none"}
     t0 = time.perf_counter()
     # the methods and the references, once (the oracle row is replaced per variant below); kept
@@ -74,14 +76,21 @@ def main(argv: list[str] | None = None) -> int:
     setting = [args.domain, args.num_test, args.test_seed, args.runs, args.seed, str(args.src)]
     if saved.exists() and json.loads(saved.read_text())["setting"] == setting:
         doc = json.loads(saved.read_text())
-        results = doc["results"]
+        results = {m: MethodResults(**{k: np.asarray(v) if isinstance(v, list) else v
+                                       for k, v in r.items()}) for m, r in doc["results"].items()}
         gap = diagnostics.TransferGap(**{k: np.asarray(v) for k, v in doc["gap"].items()})
     else:
-        first = train_oracle(domain, oracle_key, config.replace(oracle_episodes=1), None)
-        results = pipeline.test_phase(domain, art, config, first, keys, timed=False)
-        gap = diagnostics.transfer_gap(domain, art, config, keys)
+        first = train_oracle(domain, config.replace(**{"oracle.episodes": 1,
+                                                       "oracle.starts": ("fresh",)}), oracle_key)
+        results = test_phase(domain, art, config, first, keys, timed=False,
+                             include=("DPT", "HiP-MDP", "PCA", "random"))
+        gap = diagnostics.TransferGap(*(np.asarray(x) for x in diagnostics.transfer_gap(
+            domain, art, config.eval.epsilon, config.batch.ddqn, keys)))
         atomic_write_json(saved, {
-            "setting": setting, "results": results,
+            "setting": setting,
+            "results": {m: {"returns": r.returns, "compute_s": r.compute_s, "rewards": r.rewards,
+                            "faults": r.faults, "compile_s": r.compile_s, "paths": r.paths}
+                        for m, r in results.items()},
             "gap": {k: np.asarray(v).tolist() for k, v in gap._asdict().items()},
         })
     base["test_phase_s"] = time.perf_counter() - t0
@@ -89,10 +98,11 @@ def main(argv: list[str] | None = None) -> int:
     for name in names:
         cfg = config.replace(**VARIANTS[name])
         t = time.perf_counter()
-        oracle = train_oracle(domain, oracle_key, cfg, art.experts.q_params)
+        oracle = train_oracle(domain, cfg, oracle_key, art.experts.q_params)
         train_s = time.perf_counter() - t
-        results["oracle"] = pipeline.oracle_entry(domain, cfg, oracle, keys)
-        sc = pipeline.score_results(domain, results, gap)
+        results["oracle"] = test_phase(domain, art, cfg, oracle, keys, include=("oracle",))[
+            "oracle"]
+        sc = score(domain, EvalResults(methods=results, gap=gap, oracle=oracle, keys=None))
         ratio = np.asarray(
             [np.nan if v is None else v for v in sc["methods"]["oracle"]["per_instance"]]
         )

@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
 
@@ -67,3 +69,16 @@ def test_every_command_the_readme_names_answers_help():
     )
     assert proc.returncode == 0, (proc.stdout[-2000:], proc.stderr[-3000:])
     assert proc.stdout.count("ok ") == len(commands), proc.stdout
+
+
+@pytest.mark.slow  # a whole quick navigation pipeline: about two minutes of compiling
+def test_readme_pipeline_snippet_runs_and_returns_typed_results():
+    blocks = re.findall(r"```python\n(.*?)```", _section("The library"), re.S)
+    assert len(blocks) >= 2, "the README's library section has no pipeline block"
+    leaves = "print('policy leaves', len(__import__('jax').tree_util.tree_leaves(policy)))"
+    code = blocks[1] + "\n" + leaves
+    proc = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=900
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "'mean'" in proc.stdout and "policy leaves" in proc.stdout, proc.stdout

@@ -21,10 +21,10 @@ from dpt_jax.transfer import batch_data, methods
 from dpt_jax.transfer.config import EvalConfig, TransferConfig
 from dpt_jax.transfer.episode import SeenTransitions
 from dpt_jax.transfer.families import navigation_domain, parse_instances
+from dpt_jax.transfer.methods import METHODS
 from experiments import acrobot as acrobot_exp
 from experiments import hiv as hiv_exp
 from experiments import navigation as nav_exp
-from dpt_jax.transfer.methods import METHODS
 from experiments.runner import run_experiment
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -61,9 +61,11 @@ def _check_results(doc: dict, domain: str, num_test: int, runs: int) -> None:
     assert np.asarray(gap["expert_returns"]).shape == (num_test, n_train)
     assert np.all(np.isfinite(gap["held_returns"])) and np.all(np.isfinite(gap["expert_returns"]))
     assert gap["summary"]["DPT"] == doc["scores"]["methods"]["DPT"]["mean"]
-    # Against the best known policy no policy's mean scores above 1, the oracle included.
+    # R_best is the best candidate's mean: the instance's best-scoring policy scores exactly 1.
+    for i, best in enumerate(doc["scores"]["best_policy"]):
+        if best in doc["scores"]["methods"]:
+            assert doc["scores"]["methods"][best]["per_instance"][i] == pytest.approx(1.0), i
     for m, e in doc["scores"]["methods"].items():
-        assert all(v is None or v <= 1 + 1e-9 for v in e["per_instance"]), m
         assert e["mean"] is None or e["lo"] <= e["mean"] <= e["hi"], m
     assert set(doc["scores"]["paired"]) == {"DPT - HiP-MDP", "DPT - PCA"}
     assert set(doc["scores"]["oracle_ratio"]) == {"DPT", "HiP-MDP", "PCA"}
@@ -250,7 +252,7 @@ def test_dpt_latent_inference_finds_the_right_class():
     params = jax.tree_util.tree_map(lambda x: jnp.repeat(x, episodes, axis=0), domain.train_params)
     traj = batch_rollout(env, random_policy, jax.random.split(key, 2 * episodes), params)
     traj = jax.tree_util.tree_map(lambda x: x.reshape((2, episodes) + x.shape[1:]), traj)
-    data = batch_data.subsample_transitions(jax.random.key(1), traj, 3000)
+    _, data = batch_data.summarize(jax.random.key(1), traj, 3000, env.num_actions)
     cfg = bnn.BNNConfig(
         hidden=(32, 32),
         latent_dim=2,

@@ -25,18 +25,14 @@ import numpy as np
 from flax import struct
 from jax.sharding import Mesh
 
+from dpt_jax import distributed
 from dpt_jax.artifacts import StageCache
 from dpt_jax.envs.core import Trajectory
 from dpt_jax.learn import bnn, pca, policy
 from dpt_jax.transfer import batch_data, distill
 from dpt_jax.transfer.config import BatchConfig
 from dpt_jax.transfer.domain import Domain
-from dpt_jax.transfer.experts import (
-    DQNResult,
-    dqn_template,
-    snapshot_key,
-    train_dqns,
-)
+from dpt_jax.transfer.experts import dqn_template, snapshot_key, train_dqns
 from dpt_jax.transfer.keys import BatchKeys, batch_keys, expert_keys
 from dpt_jax.transfer.progress import Progress, null_progress
 from dpt_jax.transfer.stages import batch_identities
@@ -103,26 +99,40 @@ def train_experts(
     progress: Progress = null_progress,
     mesh: Mesh | None = None,
 ) -> ExpertStage:
-    """Stage 1: the experts on ``domain``'s training instances, ``psi_n`` and the BNN's rows."""
+    """Stage 1: the experts on ``domain``'s training instances, ``psi_n`` and the BNN's rows
+    (an equal share of ``bnn_max_transitions`` per instance, uniform without replacement over
+    its valid transitions), both gathered chunk by chunk on the device."""
     keys = expert_keys(key)
     snapshots = config.expert_snapshot_episodes
-    result, traj = train_dqns(
-        domain, keys, domain.train_params, config.ddqn, progress, mesh=mesh,
-        snapshot_episodes=snapshots,
-    )
     data_key = snapshot_key(keys)[0] if snapshots else keys.subsample
-    return _expert_stage(result, traj, domain, data_key, config.bnn_max_transitions)
+    env, n = domain.env, domain.num_train
+    per = max(1, config.bnn_max_transitions // n)
+    summary = {"s": None}
 
+    def collect(first_episode: int, traj: Trajectory) -> None:
+        if summary["s"] is None:
+            rows = traj.valid.shape[0]  # padded to the mesh, with one
+            summary["s"] = batch_data.empty_summary(rows, per, env.obs_dim, env.num_actions)
+        offset = jnp.int32(first_episode * env.max_steps)
+        summary["s"] = batch_data.add_chunk(
+            summary["s"], jax.random.fold_in(data_key, first_episode), traj, offset,
+            env.num_actions,
+        )
 
-def _expert_stage(
-    result: DQNResult, traj: Trajectory, domain: Domain, key: jax.Array, cap: int
-) -> ExpertStage:
+    result = train_dqns(
+        domain, keys, domain.train_params, config.ddqn, progress, mesh=mesh,
+        snapshot_episodes=snapshots, on_chunk=collect,
+    )
+    s = summary["s"]
+    if mesh is not None:  # drop the padding
+        s = jax.tree_util.tree_map(lambda x: jnp.asarray(x), distributed.to_host(s, n))
+    psi, rows = batch_data.finish_summary(s)
     return ExpertStage(
         q_params=result.q_params,
         episode_returns=result.episode_returns,
         reward_norm=result.reward_norm,
-        bnn_data=batch_data.subsample_transitions(key, traj, cap),
-        psi=batch_data.transition_features(traj, domain.env.num_actions),
+        bnn_data=rows,
+        psi=psi,
         faults=result.faults,
         train_seconds=result.train_seconds,
     )

@@ -1,5 +1,6 @@
-"""What the later batch stages need of the experts' transitions D: the PCA baseline's features
-``psi_n`` and the BNN's (capped) training rows."""
+"""What the later batch stages need of the experts' transitions D, gathered chunk by chunk on the
+device: the PCA baseline's features ``psi_n`` (running sums) and the BNN's training rows (a
+capped uniform sample per instance, kept as the chunks arrive)."""
 
 from __future__ import annotations
 
@@ -7,58 +8,23 @@ import functools
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
 from dpt_jax.envs.core import Trajectory
 from dpt_jax.learn import bnn, pca
 
 
-def transition_features(traj: Trajectory, num_actions: int) -> jax.Array:
-    """``psi_n`` of every instance from its fault-free transitions: ``(n, num_actions * d)``."""
-    return jax.vmap(lambda o, a, no, v: pca.transition_features(o, a, no, v, num_actions))(
-        traj.obs, traj.action, traj.next_obs, traj.valid & ~traj.fault
-    )
-
-
-def subsample_transitions(key: jax.Array, traj: Trajectory, cap: int) -> bnn.TransitionData:
-    """Flatten per-instance trajectories (n, E, T, ...) into at most ``cap`` transitions.
-
-    Each instance contributes an equal share (``cap // n``), drawn uniformly without replacement
-    from its valid, fault-free transitions; instances with fewer keep all of theirs. Rows are
-    padded to a fixed size with ``valid=False``.
-    """
-    n = np.asarray(traj.obs).shape[0]
-    per = max(1, cap // n)
-    keys = jax.random.split(key, n)
-    flat = {
-        name: np.asarray(getattr(traj, name)).reshape(
-            (n, -1) + np.asarray(getattr(traj, name)).shape[3:]
-        )
-        for name in ("obs", "action", "next_obs")
-    }
-    ok = np.asarray(traj.valid & ~traj.fault).reshape(n, -1)
-    chosen = np.zeros((n, per), np.int64)
-    valid = np.zeros((n, per), bool)
-    for i in range(n):
-        idx = np.flatnonzero(ok[i])
-        if idx.size > per:
-            idx = np.sort(idx[np.asarray(jax.random.permutation(keys[i], idx.size))[:per]])
-        chosen[i, : idx.size] = idx
-        valid[i, : idx.size] = True
-    rows = np.arange(n)[:, None]
-    take = lambda x: x[rows, chosen].reshape((n * per,) + x.shape[2:])  # noqa: E731
-    return bnn.TransitionData(
-        obs=jnp.asarray(take(flat["obs"]), jnp.float32),
-        action=jnp.asarray(take(flat["action"]), jnp.int32),
-        next_obs=jnp.asarray(take(flat["next_obs"]), jnp.float32),
-        instance=jnp.asarray(np.repeat(np.arange(n), per), jnp.int32),
-        valid=jnp.asarray(valid.reshape(-1)),
-    )
+def summarize(key: jax.Array, traj: Trajectory, cap: int, num_actions: int):
+    """``(psi, rows)`` of a whole trajectory (leaves ``(n, E, T, ...)``): :class:`BatchSummary`
+    in one chunk (the experts' stage adds its chunks one by one)."""
+    n = traj.valid.shape[0]
+    obs_dim = traj.obs.shape[-1]
+    empty = empty_summary(n, max(1, cap // n), obs_dim, num_actions)
+    return finish_summary(add_chunk(empty, key, traj, jnp.int32(0), num_actions))
 
 
 def data_template(n: int, obs_dim: int, cap: int) -> bnn.TransitionData:
-    """The structure of :func:`subsample_transitions`' output for ``n`` instances."""
+    """The structure of the BNN's rows (:func:`finish_summary`) for ``n`` instances."""
     rows = n * max(1, cap // n)
     sds = jax.ShapeDtypeStruct
     return bnn.TransitionData(
@@ -136,6 +102,7 @@ def add_chunk(
     return BatchSummary(sums=sums, rows=rows, priority=prio)
 
 
+@jax.jit
 def finish_summary(summary: BatchSummary) -> tuple[jax.Array, bnn.TransitionData]:
     """``(psi, rows)``: psi_n of every instance and the BNN's flat rows (each instance's kept
     transitions in the order of D, invalid rows last)."""

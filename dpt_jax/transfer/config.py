@@ -1,6 +1,6 @@
 """Configuration of Algorithm 1, one sub-config per phase: the batch phase, the test phase and the
-oracle. Each checkpointed stage is keyed on the sub-config it reads (:mod:`dpt_jax.transfer.stages`),
-so a test-phase setting never retrains the batch phase."""
+oracle. Each checkpointed stage is keyed on the part it reads (:mod:`dpt_jax.transfer.stages`), so
+a test-phase setting never retrains the batch phase."""
 
 from __future__ import annotations
 

@@ -2,9 +2,9 @@
 oracle on the test instances.
 
 :func:`train_dqns` trains one DDQN per instance in chunks of episodes (the Python loop is only for
-the progress bar and the snapshots); it returns the networks and the whole trajectory of the
-training, which stays on the device (:mod:`dpt_jax.transfer.batch_data` reduces it to what the
-later stages need).
+the progress bar, the snapshots and ``on_chunk``); each chunk's transitions go to ``on_chunk`` on
+the device and are then dropped (:mod:`dpt_jax.transfer.batch_data` keeps what the later stages
+need of them), so the batch D is never held whole nor copied to the host.
 """
 
 from __future__ import annotations
@@ -93,11 +93,12 @@ def train_dqns(
     mesh: Mesh | None = None,
     snapshot_episodes: int = 0,
     init_q_params: PyTree | None = None,
-) -> tuple[DQNResult, Trajectory]:
+    on_chunk: Callable[[int, Trajectory], None] | None = None,
+) -> DQNResult:
     """Train one DDQN per instance in ``params`` (vmapped), in chunks of episodes.
 
-    Returns the result and the training trajectory, leaves ``(n, episodes, T, ...)`` on the
-    device (without padding).
+    ``on_chunk(first_episode, trajectory)`` sees every chunk's training transitions, leaves
+    ``(n, episodes, T, ...)`` on the device (sharded, padded to the mesh, with ``mesh``).
 
     With ``snapshot_episodes > 0``, each instance's online network is scored after every chunk by
     its mean greedy return over that many episodes (a non-finite or faulted episode scores
@@ -139,7 +140,7 @@ def train_dqns(
                 place(jax.random.split(jax.random.fold_in(eval_key, num_chunks), n)), run_params,
             )
     bar = progress(config.num_episodes, f"{desc}: DDQN x{n}")
-    returns, trajs = [], []
+    returns, faults = [], jnp.zeros((), jnp.int32)
     start = time.perf_counter()
     done = 0
     for i, chunk_key in enumerate(jax.random.split(keys.train, num_chunks)):
@@ -153,26 +154,23 @@ def train_dqns(
                 place(jax.random.split(eval_keys[i], n)), run_params,
             )
         returns.append(np.asarray(fetch(chunk_returns)))
-        trajs.append(chunk_traj)
+        faults = faults + jnp.sum(chunk_traj.fault & chunk_traj.valid, axis=(1, 2))
+        if on_chunk is not None:
+            on_chunk(done, chunk_traj)
         done += size
         bar.update(size)
     bar.close()
     seconds = time.perf_counter() - start
-    traj = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=1), *trajs)
-    if mesh is not None:
-        traj = jax.tree_util.tree_map(jnp.asarray, fetch(traj))
-    faults = jnp.sum(traj.fault & traj.valid, axis=(1, 2))
     q_params = best_params if snapshot_episodes else state.online_params
     if mesh is not None:
         q_params = jax.tree_util.tree_map(jnp.asarray, fetch(q_params))
-    result = DQNResult(
+    return DQNResult(
         q_params=q_params,
         episode_returns=jnp.asarray(np.concatenate(returns, axis=1)),
         reward_norm=reward_norm,
-        faults=faults.astype(jnp.int32),
+        faults=jnp.asarray(np.asarray(fetch(faults)), jnp.int32),
         train_seconds=jnp.asarray(seconds, jnp.float32),
     )
-    return result, traj
 
 
 @functools.lru_cache(maxsize=64)

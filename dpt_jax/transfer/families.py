@@ -68,7 +68,7 @@ NAV_STUCK = 0.05
 """Navigation model reward: a predicted move shorter than this counts as invalid (-5)."""
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _env(kind: type) -> Environment:
     """One environment object per family: every domain built from it (seeds, batch sizes,
     panels) shares it, so the jitted test-phase methods keyed by it compile once."""

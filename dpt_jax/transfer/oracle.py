@@ -139,7 +139,7 @@ def train_oracle(
             expert_q_params,
             fresh,
         )
-    stage, _ = train_dqns(
+    stage = train_dqns(
         domain, expert_keys(train_key), params, cfg, progress,
         f"oracle x{seeds}" if seeds > 1 else "oracle", mesh, config.oracle.snapshot_episodes, init,
     )

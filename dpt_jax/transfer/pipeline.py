@@ -125,7 +125,7 @@ def expert_checks(
 ) -> ExpertChecks:
     """Each training expert against the constant-action policies, and pi held at the
     instance's own latent and at the mean latent (acting as DPT acts), ``CHECK_EPISODES`` keys
-    each (:func:`dpt_jax.transfer.keys.constant_keys`, :func:`~dpt_jax.transfer.keys.fidelity_keys`)."""
+    each (keys: :func:`~dpt_jax.transfer.keys.constant_keys`, ``fidelity_keys``)."""
     env, n = domain.env, domain.num_train
     actions = jnp.arange(env.num_actions, dtype=jnp.int32)
     const = _constant_fn(env)(constant_keys(key, env.num_actions, n, CHECK_EPISODES), actions,
