@@ -85,7 +85,7 @@ def test_stage_cache_runs_once_and_retrains_corrupt(tmp_path):
 
     first = cache.run("stage", {"k": 1}, compute, _template)
     second = cache.run("stage", {"k": 1}, compute, _template)
-    assert len(calls) == 1 and "loaded" in events[-1]
+    assert len(calls) == 1 and "reused checkpoint" in events[-1]
     np.testing.assert_array_equal(first.a, second.a)
     cache.run("stage", {"k": 2}, compute, _template)  # another config: computed again
     assert len(calls) == 2
@@ -94,7 +94,7 @@ def test_stage_cache_runs_once_and_retrains_corrupt(tmp_path):
     doc["sha256"] = "0" * 64
     meta.write_text(json.dumps(doc))
     cache.run("stage", {"k": 1}, compute, _template)
-    assert len(calls) == 3 and "retraining" in events[-1]
+    assert len(calls) == 3 and "not used" in events[-1]
 
 
 @pytest.mark.parametrize("umask, want", [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)])
