@@ -4,13 +4,18 @@
 """
 
 import sys
+from pathlib import Path
 
 import numpy as np
 
 from dpt_jax.envs import gymnax_family
 from dpt_jax.transfer.families import make_domain
 from dpt_jax.transfer.pipeline import run
-from experiments.gymnax import config  # the budgets of python -m experiments.gymnax
+
+# experiments/ is not installed: import it from this clone
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from experiments.gymnax import config  # noqa: E402  (the budgets of python -m experiments.gymnax)
+from experiments.report import score_text  # noqa: E402  (a score, and the instances it leaves out)
 
 
 def main(quick: bool) -> dict:
@@ -21,8 +26,7 @@ def main(quick: bool) -> dict:
     for method, entry in doc["methods"].items():
         print(f"{method:8} mean first-episode return {np.mean(entry['returns']):8.2f}")
     for name, e in {**doc["scores"]["methods"], **doc["scores"]["paired"]}.items():
-        score = "-" if e["mean"] is None else f"{e['mean']:.3f} [{e['lo']:.3f}, {e['hi']:.3f}]"
-        print(f"{name:14} score {score}")
+        print(f"{name:14} score {score_text(e, doc['scores'])}")
     return doc
 
 

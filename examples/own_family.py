@@ -93,8 +93,14 @@ def main(quick: bool) -> dict:
     doc = run(domain, config(quick), seed=0)  # cache=StageCache(dir) checkpoints and resumes
     for method, entry in doc["methods"].items():
         print(f"{method:8} mean first-episode return {np.mean(entry['returns']):8.2f}")
+    names = [t["name"] for t in doc["test_instances"]]
     for name, e in {**doc["scores"]["methods"], **doc["scores"]["paired"]}.items():
         score = "-" if e["mean"] is None else f"{e['mean']:.3f} [{e['lo']:.3f}, {e['hi']:.3f}]"
+        missing = {n for n, v in zip(names, e["per_instance"], strict=True) if v is None}
+        if missing:
+            why = missing <= set(doc["scores"]["undefined"])  # else: no finite return there
+            why = "nothing beat random" if why else "nothing beat random or no finite return"
+            score += f" ({len(missing)} of {len(names)} instances undefined: {why})"
         print(f"{name:14} score {score}")
     return doc
 

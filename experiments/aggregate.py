@@ -91,6 +91,9 @@ def aggregate(docs: list[dict[str, Any]], names: list[str] | None = None) -> dic
         }
         for m, v in per_run.items():
             entry["methods"][m] = scores.bootstrap_mean(v, resample_instances=resample)
+            # (seed, instance) cells without a score (nothing beat random, or no finite return)
+            entry["methods"][m]["undefined_cells"] = int((~np.isfinite(v).any(axis=-1)).sum())
+            entry["methods"][m]["cells"] = int(v.shape[0] * v.shape[1])
             entry["per_seed"][m] = [s["scores"]["methods"][m]["mean"] for s in sets]
         for m in SCORED:
             ratios = [s["scores"]["oracle_ratio"][m]["mean"] for s in sets]
@@ -124,9 +127,14 @@ def _mean_or_none(values: list[float | None]) -> float | None:
 
 
 def _ci(e: dict[str, Any]) -> str:
-    if e["mean"] is None:
-        return "-"
-    return f"{e['mean']:.3f} [{e['lo']:.3f}, {e['hi']:.3f}]"
+    """``mean [lo, hi]``, and how many (seed, instance) cells the mean leaves out, if any."""
+    text = "-" if e["mean"] is None else f"{e['mean']:.3f} [{e['lo']:.3f}, {e['hi']:.3f}]"
+    if e.get("undefined_cells"):
+        text += (
+            f" ({e['undefined_cells']} of {e['cells']} seed x instance cells undefined: "
+            "nothing beat random or no finite return)"
+        )
+    return text
 
 
 def markdown(agg: dict[str, Any]) -> str:

@@ -11,8 +11,17 @@ from dpt_jax.artifacts import atomic_write_bytes
 
 ROWS = ("PCA", "HiP-MDP", "DPT", "oracle", "random")
 
-# The paper's Table 1 (5 runs, first episode of a new instance; their hardware, their units).
-PAPER_TIME_S = {"PCA": "17-181", "HiP-MDP": "1.0e4-1.9e4", "DPT": "1.1e3-1.2e3"}
+# The paper's Table 1 times (5 runs, first episode of a new instance; their hardware), per domain:
+# the paper gives them for HIV only. A spec's ``paper["times"]`` takes precedence over this.
+PAPER_TIME_S = {"hiv": {"PCA": "17-181", "HiP-MDP": "1.0e4-1.9e4", "DPT": "1.1e3-1.2e3"}}
+
+
+def paper_columns(domain: str, paper: dict[str, Any]) -> dict[str, dict[str, str]]:
+    """The paper's figures that table.md shows for ``domain``: ``{"times": ..., "returns": ...}``,
+    each present only where the paper has it (a family not in the paper gets neither)."""
+    times = paper.get("times", PAPER_TIME_S.get(domain))
+    cols = {"times": times, "returns": paper.get("returns")}
+    return {k: v for k, v in cols.items() if v}
 
 
 def _ci(e: dict[str, Any] | None) -> str:
@@ -20,6 +29,29 @@ def _ci(e: dict[str, Any] | None) -> str:
     if not e or e.get("mean") is None:
         return "-"
     return f"{e['mean']:.3f} [{e['lo']:.3f}, {e['hi']:.3f}]"
+
+
+def score_text(e: dict[str, Any] | None, sc: dict[str, Any]) -> str:
+    """``mean [lo, hi]`` of a score entry (a method's or a paired difference, with its
+    ``per_instance``) of the scores ``sc``, followed by how many instances the mean leaves out
+    and why: ``0.700 [0.600, 0.800] (1 of 2 instances undefined: nothing beat random)``."""
+    text = _ci(e)
+    per = (e or {}).get("per_instance") or []
+    missing = [i for i, v in enumerate(per) if v is None]
+    if not missing:
+        return text
+    r_best, r_random = sc.get("r_best") or [], sc.get("r_random") or []
+
+    def beaten(i: int) -> bool:  # some policy beat random there: the score is defined
+        if i >= len(r_best) or i >= len(r_random):
+            return True
+        return None not in (r_best[i], r_random[i]) and r_best[i] > r_random[i]
+
+    unbeaten = sum(not beaten(i) for i in missing)
+    why = [(unbeaten, "nothing beat random"), (len(missing) - unbeaten, "no finite return")]
+    why = [(k, what) for k, what in why if k]
+    reasons = why[0][1] if len(why) == 1 else ", ".join(f"{k} {what}" for k, what in why)
+    return f"{text} ({len(missing)} of {len(per)} instances undefined: {reasons})"
 
 
 def _mean_std(values: Any) -> tuple[float, float]:
@@ -50,7 +82,7 @@ def _score_lines(doc: dict[str, Any], names: list[str]) -> list[str]:
     lines = ["", "| comparison (paired per instance) | mean difference [95% CI] | won / lost |",
              "|---|---|---|"]
     for name, d in sc["paired"].items():
-        lines.append(f"| {name} | {_ci(d)} | {d['wins']} / {d['losses']} |")
+        lines.append(f"| {name} | {score_text(d, sc)} | {d['wins']} / {d['losses']} |")
     chk = sc["oracle_check"]
     lines += [
         "",
@@ -82,31 +114,35 @@ def write_table(path: Path, doc: dict[str, Any], paper: dict[str, Any]) -> None:
     ]
     if paper.get("unit_note"):
         lines += [paper["unit_note"], ""]
-    header = (
-        "| method | compile s | time s (ours) | time s (paper) | "
-        + " | ".join(f"return: {n} (ours)" for n in names)
-        + " | return (paper) | score [95% CI] | oracle-ratio score |"
-    )
-    lines += [header, "|" + "---|" * (header.count("|") - 1)]
+    ours = {"times": "time s (paper)", "returns": "return (paper)"}
+    theirs = paper_columns(doc["domain"], paper)
+    head = ["method", "compile s", "time s (ours)"]
+    head += [ours["times"]] if "times" in theirs else []
+    head += [f"return: {n} (ours)" for n in names]
+    head += [ours["returns"]] if "returns" in theirs else []
+    head += ["score [95% CI]", "oracle-ratio score"]
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    sc = doc["scores"]
     for m in ROWS:
         e = doc["methods"][m]
         t_mean, t_std = _mean_std(e["compute_s"])
-        cells = []
+        row = [m, f"{e['compile_s']:.1f}", f"{t_mean:.3g} ± {t_std:.2g}"]
+        if "times" in theirs:
+            row.append(theirs["times"].get(m, "-"))
         for i in range(len(names)):
             mu, sd = _mean_std(e["returns"][i])
-            cells.append(f"{_fmt(mu)} ± {_fmt(sd)}")
-        score = doc["scores"]["methods"].get(m)
-        ratio = doc["scores"]["oracle_ratio"].get(m, {}).get("mean")
-        lines.append(
-            f"| {m} | {e['compile_s']:.1f} | {t_mean:.3g} ± {t_std:.2g} | "
-            f"{PAPER_TIME_S.get(m, '-')} | "
-            + " | ".join(cells)
-            + f" | {paper.get('returns', {}).get(m, '-')} | {_ci(score)} | "
-            + (f"{ratio:.3f}" if ratio is not None else "-")
-            + " |"
-        )
+            row.append(f"{_fmt(mu)} ± {_fmt(sd)}")
+        if "returns" in theirs:
+            row.append(theirs["returns"].get(m, "-"))
+        ratio = sc["oracle_ratio"].get(m, {}).get("mean")
+        row += [score_text(sc["methods"].get(m), sc), "-" if ratio is None else f"{ratio:.3f}"]
+        lines.append("| " + " | ".join(row) + " |")
     lines += _score_lines(doc, names)
-    lines += ["", "The paper's times come from its own hardware and budgets; ours from this run."]
+    if "times" in theirs:
+        lines += [
+            "",
+            "The paper's times come from its own hardware and budgets; ours from this run.",
+        ]
     if doc.get("panel"):
         lines += ["", *_panel_lines(doc["panel"])]
     lines += [
@@ -158,7 +194,8 @@ def _panel_lines(panel: dict[str, Any]) -> list[str]:
         ratio = sc["oracle_ratio"].get(m, {}).get("mean")
         per = " ".join("-" if v is None else f"{v:.2f}" for v in e["per_instance"])
         lines.append(
-            f"| {m} | {_ci(e)} | {'-' if ratio is None else f'{ratio:.3f}'} | {per} |"
+            f"| {m} | {score_text(e, sc)} | {'-' if ratio is None else f'{ratio:.3f}'} "
+            f"| {per} |"
         )
     lines += _score_lines(panel, names)
     s = panel["transfer_gap"]["summary"]
@@ -258,23 +295,27 @@ def write_curves(out: Path, doc: dict[str, Any]) -> list[str]:
 def summary(doc: dict[str, Any]) -> str:
     """A plain-text table for the console (and the panel's scores, if any)."""
     names = [t["name"] for t in doc["test_instances"]]
-    rows = [
-        f"{'method':<8} {'time s':>9} " + " ".join(f"{n[:14]:>16}" for n in names)
-        + "  score [95% CI]"
-    ]
+    widths = [max(16, len(n)) for n in names]  # names in full: gymnax's share a long prefix
+    heads = " ".join(f"{n:>{w}}" for n, w in zip(names, widths, strict=True))
+    rows = [f"{'method':<8} {'time s':>9} {heads}  score [95% CI]"]
+    sc = doc["scores"]
     for m in ROWS:
         e = doc["methods"][m]
         t = np.mean(e["compute_s"])
-        rets = " ".join(f"{_fmt(np.mean(e['returns'][i])):>16}" for i in range(len(names)))
-        rows.append(f"{m:<8} {t:>9.3g} {rets}  {_ci(doc['scores']['methods'].get(m))}")
-    for name, d in doc["scores"]["paired"].items():
-        rows.append(f"{name}: {_ci(d)}")
+        rets = " ".join(
+            f"{_fmt(np.mean(e['returns'][i])):>{w}}" for i, w in enumerate(widths)
+        )
+        score = score_text(sc["methods"].get(m), sc)
+        rows.append(f"{m:<8} {t:>9.3g} {rets}  {score}".rstrip())
+    for name, d in sc["paired"].items():
+        rows.append(f"{name}: {score_text(d, sc)}")
     panel = doc.get("panel")
     if panel:
+        psc = panel["scores"]
         rows.append(f"panel of {len(panel['test_instances'])}: " + ", ".join(
-            f"{m} {_ci(e)}" for m, e in panel["scores"]["methods"].items()
+            f"{m} {score_text(e, psc)}" for m, e in psc["methods"].items()
         ))
-        rows += [f"panel {name}: {_ci(d)}" for name, d in panel["scores"]["paired"].items()]
+        rows += [f"panel {name}: {score_text(d, psc)}" for name, d in psc["paired"].items()]
     return "\n".join(rows)
 
 

@@ -1,0 +1,141 @@
+"""The report's outputs for families in and out of the paper, long instance names and undefined
+scores (issue 32, points 5 and 6), from small fabricated results documents: no training."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dpt_jax.transfer import scores
+from experiments import aggregate, report
+
+METHODS = ("DPT", "HiP-MDP", "PCA")
+
+
+def _doc(domain: str, names: list[str], returns: dict[str, list[list[float]]]) -> dict:
+    """A results document with what write_table and summary read; ``returns`` per method
+    ``(instances, runs)``, scored as the pipeline scores them."""
+    arr = {m: np.asarray(v, dtype=float) for m, v in returns.items()}
+    sc = scores.score_panel(arr, {}, methods=METHODS, names=names)
+    methods = {
+        m: {"returns": v, "compute_s": [0.5] * len(v[0]), "compile_s": 1.0}
+        for m, v in returns.items()
+    }
+    return {
+        "domain": domain, "seed": 0, "quick": True,
+        "test_instances": [{"name": n} for n in names],
+        "methods": methods, "scores": sc, "experts": [],
+    }
+
+
+def _cartpole() -> dict:
+    names = ["new_CartPole-v1_0", "new_CartPole-v1_1", "new_CartPole-v1_2"]
+    r = lambda a, b, c: [[a, a], [b, b], [c, c]]  # noqa: E731
+    return _doc("CartPole-v1", names, {
+        "DPT": r(80, 60, 40), "HiP-MDP": r(50, 30, 20), "PCA": r(40, 20, 30),
+        "oracle": r(100, 90, 70), "random": r(10, 12, 9),
+    })
+
+
+def _one_undefined() -> dict:
+    """Two instances; on the second nothing beats random (every policy returns what random does)."""
+    return _doc("pointmass", ["new_0", "new_1"], {
+        "DPT": [[5.0], [-3.0]], "HiP-MDP": [[4.0], [-3.0]], "PCA": [[3.0], [-3.0]],
+        "oracle": [[5.0], [-3.0]], "random": [[0.0], [-3.0]],
+    })
+
+
+HIV_PAPER = {
+    "returns": {"PCA": "100.8 / 207.8", "HiP-MDP": "726.7 / 580.0", "DPT": "1425.0 / 562.2"}
+}
+GYMNAX_PAPER = {"unit_note": "Family: gymnax CartPole-v1 ... Not in the paper."}
+
+
+def _table(tmp_path, doc, paper) -> list[str]:
+    path = tmp_path / "table.md"
+    report.write_table(path, doc, paper)
+    return path.read_text().splitlines()
+
+
+def _header(lines: list[str]) -> str:
+    return next(line for line in lines if line.startswith("| method |"))
+
+
+def test_a_family_not_in_the_paper_gets_no_paper_columns(tmp_path):
+    lines = _table(tmp_path, _cartpole(), GYMNAX_PAPER)
+    header = _header(lines)
+    assert "paper" not in header
+    assert not any("17-181" in line or "1.1e3" in line for line in lines)
+    assert not any("The paper's times" in line for line in lines)
+    cells = header.count("|") - 1
+    rows = [line for line in lines if line.startswith(("| DPT |", "| random |"))]
+    assert rows and all(r.count("|") - 1 == cells for r in rows)  # every row fills the header
+
+
+def test_hiv_keeps_the_papers_times_and_returns(tmp_path):
+    doc = _cartpole()
+    doc["domain"] = "hiv"
+    lines = _table(tmp_path, doc, HIV_PAPER)
+    assert "time s (paper)" in _header(lines) and "return (paper)" in _header(lines)
+    dpt = next(line for line in lines if line.startswith("| DPT |"))
+    assert "1.1e3-1.2e3" in dpt and "1425.0 / 562.2" in dpt
+    assert any("The paper's times" in line for line in lines)
+
+
+def test_paper_columns_follow_the_spec():
+    assert report.paper_columns("CartPole-v1", GYMNAX_PAPER) == {}
+    assert set(report.paper_columns("acrobot", {"returns": {"DPT": "-27.7"}})) == {"returns"}
+    assert report.paper_columns("x", {"times": {"DPT": "3"}})["times"] == {"DPT": "3"}
+
+
+def test_summary_prints_instance_names_in_full():
+    text = report.summary(_cartpole())
+    header = text.splitlines()[0]
+    for n in ("new_CartPole-v1_0", "new_CartPole-v1_1", "new_CartPole-v1_2"):
+        assert n in header
+    # the returns stay under their names
+    row = next(line for line in text.splitlines() if line.startswith("DPT "))
+    assert len(row.split()) >= 5
+
+
+def test_an_undefined_score_says_how_many_instances_it_leaves_out(tmp_path):
+    doc = _one_undefined()
+    assert doc["scores"]["undefined"] == ["new_1"]
+    note = "(1 of 2 instances undefined: nothing beat random)"
+    oracle = report.score_text(doc["scores"]["methods"]["oracle"], doc["scores"])
+    assert oracle == "1.000 [1.000, 1.000] " + note
+    text = report.summary(doc)
+    for line in text.splitlines():
+        if line.startswith(("DPT", "PCA", "oracle", "HiP-MDP")):
+            assert line.endswith(note), line
+    assert not next(line for line in text.splitlines() if line.startswith("random")).endswith(")")
+    table = "\n".join(_table(tmp_path, doc, {}))
+    assert table.count(note) >= 4 + 2  # the four scored rows and both paired differences
+
+
+def test_a_fully_defined_score_has_no_note():
+    doc = _cartpole()
+    assert "undefined" not in report.summary(doc)
+    e = doc["scores"]["methods"]["DPT"]
+    assert report.score_text(e, doc["scores"]) == report._ci(e)
+
+
+def test_every_instance_undefined_prints_no_number():
+    doc = _doc("pointmass", ["a", "b"], {m: [[1.0], [2.0]] for m in (*METHODS, "oracle", "random")})
+    e = doc["scores"]["methods"]["DPT"]
+    assert report.score_text(e, doc["scores"]) == (
+        "- (2 of 2 instances undefined: nothing beat random)"
+    )
+
+
+def test_aggregate_counts_the_undefined_cells(tmp_path):
+    docs = []
+    for seed in (0, 1):
+        d = _one_undefined()
+        d["seed"] = seed
+        d["transfer_gap"] = {"summary": dict.fromkeys(
+            ("held_at_mean", "held_at_best_latent", "best_expert"), 0.5)}
+        docs.append(d)
+    agg = aggregate.aggregate(docs)
+    dpt = agg["parts"]["default"]["methods"]["DPT"]
+    assert (dpt["undefined_cells"], dpt["cells"]) == (2, 4)
+    assert "(2 of 4 seed x instance cells undefined" in aggregate.markdown(agg)
