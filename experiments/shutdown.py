@@ -1,0 +1,76 @@
+"""Leaving the process after Ctrl-C without a crash in JAX's teardown.
+
+A ``KeyboardInterrupt`` can reach the main thread while XLA is still compiling on one of its own
+threads: jaxlib compiles on a thread pool (``PjRtCompiler::CompileAndLoad``) while the main thread
+waits, and that wait returns to Python on the interrupt. The runner then prints its message and
+returns 130, and the interpreter's normal exit runs JAX's ``atexit`` handler
+(``jax._src.api.clean_up``), whose ``clear_caches()`` frees the cached lowerings and with them the
+MLIR context the compiling thread still uses: that thread faults in libjax_common.so
+(``mlir::DiagnosticEngine::eraseHandler`` from ``xla::MlirToXlaComputation``) and the process
+exits 139 instead of 130. Seen on jax 0.10.2 at one interrupt in two during the test phase's
+compilations.
+
+Nothing of an interrupted run needs that teardown: every stage is checkpointed with atomic writes
+as it finishes, and what is unfinished is dropped. So after an interrupt the process leaves
+through ``os._exit``: stdout and stderr flushed, child processes stopped, and no ``atexit``
+handler, module teardown or C++ destructor run while XLA's threads may still be working.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import sys
+import threading
+from typing import NoReturn
+
+INTERRUPTED = 130
+"""The exit status of a run stopped by Ctrl-C (128 + SIGINT), as the shells report it."""
+
+
+def exit_after_interrupt(status: int = INTERRUPTED) -> NoReturn:
+    """End the process now with ``status``, skipping the interpreter's teardown.
+
+    Call it after the interrupt's message is printed. It ignores a second Ctrl-C from here on,
+    flushes stdout, stderr and the logging handlers, stops any child process
+    (``multiprocessing``) still running, and leaves through ``os._exit(status)``.
+    """
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not re-enter teardown
+    try:
+        logging.shutdown()
+        _stop_children()
+    finally:
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (AttributeError, OSError, ValueError):  # closed, or replaced by None
+                pass
+        os._exit(status)
+
+
+def leave(status: int) -> NoReturn:
+    """The process exit of a CLI whose ``main`` returned ``status``: ``sys.exit(status)``, except
+    after an interrupt (``status == 130``), which leaves through :func:`exit_after_interrupt`.
+
+    For ``if __name__ == "__main__": leave(main(...))``; in-process callers of ``main`` (the
+    tests) still get 130 returned.
+    """
+    if status == INTERRUPTED:
+        exit_after_interrupt(status)
+    sys.exit(status)
+
+
+def _stop_children(timeout_s: float = 5.0) -> None:
+    """Terminate and reap the ``multiprocessing`` children still alive (a study's batch-phase
+    worker), which the skipped atexit handler would otherwise have joined."""
+    if "multiprocessing" not in sys.modules:
+        return
+    import multiprocessing
+
+    children = multiprocessing.active_children()
+    for child in children:
+        child.terminate()
+    for child in children:
+        child.join(timeout_s)
