@@ -7,8 +7,8 @@ returns 130, and the interpreter's normal exit runs JAX's ``atexit`` handler
 (``jax._src.api.clean_up``), whose ``clear_caches()`` frees the cached lowerings and with them the
 MLIR context the compiling thread still uses: that thread faults in libjax_common.so
 (``mlir::DiagnosticEngine::eraseHandler`` from ``xla::MlirToXlaComputation``) and the process
-exits 139 instead of 130. Seen on jax 0.10.2 at one interrupt in two during the test phase's
-compilations.
+exits 139 instead of 130. Seen on jax 0.10.2 (2-core CPU) at 4 of 8 interrupts during the quick
+HIV run's test phase, none of 4 earlier in the run; through this module, 0 of 8.
 
 Nothing of an interrupted run needs that teardown: every stage is checkpointed with atomic writes
 as it finishes, and what is unfinished is dropped. So after an interrupt the process leaves
