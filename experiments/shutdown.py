@@ -10,6 +10,12 @@ MLIR context the compiling thread still uses: that thread faults in libjax_commo
 exits 139 instead of 130. Seen on jax 0.10.2 (2-core CPU) at 4 of 8 interrupts during the quick
 HIV run's test phase, none of 4 earlier in the run; through this module, 0 of 8.
 
+A second way to lose Ctrl-C: Python raises the ``KeyboardInterrupt`` at the next bytecode the
+main thread runs, and when that is inside a garbage-collection callback (jax registers
+``_xla_gc_callback``), a weakref callback or a ``__del__``, CPython prints "Exception ignored in"
+and drops it: the run goes on to the end and exits 0. :func:`handle_interrupts` delivers such a
+dropped interrupt again a moment later, outside that callback.
+
 Nothing of an interrupted run needs that teardown: every stage is checkpointed with atomic writes
 as it finishes, and what is unfinished is dropped. So after an interrupt the process leaves
 through ``os._exit``: stdout and stderr flushed, child processes stopped, and no ``atexit``
@@ -23,6 +29,7 @@ import os
 import signal
 import sys
 import threading
+from collections.abc import Callable
 from typing import NoReturn
 
 INTERRUPTED = 130
@@ -60,6 +67,34 @@ def leave(status: int) -> NoReturn:
     if status == INTERRUPTED:
         exit_after_interrupt(status)
     sys.exit(status)
+
+
+def handle_interrupts() -> None:
+    """Make sure that no Ctrl-C is dropped: an interrupt that CPython reports as unraisable (raised
+    inside a gc or weakref callback or a ``__del__``) is sent again 50 ms later, so that it
+    reaches the run's code. Other unraisable exceptions go to the previous ``sys.unraisablehook``.
+    """
+    previous = sys.unraisablehook
+    if getattr(previous, "_redelivers_interrupts", False):
+        return
+
+    def hook(unraisable) -> None:
+        if unraisable.exc_type is not None and issubclass(unraisable.exc_type, KeyboardInterrupt):
+            timer = threading.Timer(0.05, os.kill, (os.getpid(), signal.SIGINT))
+            timer.daemon = True
+            timer.start()
+            return
+        previous(unraisable)
+
+    hook._redelivers_interrupts = True  # type: ignore[attr-defined]
+    sys.unraisablehook = hook
+
+
+def run_cli(main: Callable[[], int]) -> NoReturn:
+    """A CLI's whole process: :func:`handle_interrupts`, then ``main()``, then :func:`leave` with
+    its status. For ``if __name__ == "__main__": run_cli(lambda: main(SPEC))``."""
+    handle_interrupts()
+    leave(main())
 
 
 def _stop_children(timeout_s: float = 5.0) -> None:

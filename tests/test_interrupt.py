@@ -22,14 +22,14 @@ from experiments import shutdown
 ROOT = Path(__file__).resolve().parents[1]
 MESSAGE = "interrupted; finished stages are checkpointed and will be reused"
 
-# The CLI's entry point, leaving through experiments.shutdown.leave. Until experiments/hiv.py's
-# __main__ calls it, the same main through a two-line wrapper.
+# The CLI's entry point, run through experiments.shutdown.run_cli. Until experiments/hiv.py's
+# __main__ calls it, the same main through a one-line wrapper.
 _HIV_CALLS_SHUTDOWN = "shutdown" in (ROOT / "experiments" / "hiv.py").read_text()
 ENTRY = (
     ["-m", "experiments.hiv"] if _HIV_CALLS_SHUTDOWN else [
         "-c",
         "import sys; from experiments import shutdown; from experiments.hiv import SPEC; "
-        "from experiments.runner import main; shutdown.leave(main(SPEC, sys.argv[1:]))",
+        "from experiments.runner import main; shutdown.run_cli(lambda: main(SPEC, sys.argv[1:]))",
     ]
 )
 
@@ -108,3 +108,39 @@ def test_leave_returns_through_sys_exit_except_after_an_interrupt():
     )
     assert proc.returncode == 130
     assert proc.stdout == "before\n" and proc.stderr == "to stderr"  # flushed, no atexit handler
+
+
+_GC_CALLBACK_SWALLOWS = """
+import gc, sys
+from experiments import shutdown
+{install}
+state = {{"armed": True}}
+def callback(phase, info):  # what an interrupt landing in jax's _xla_gc_callback does
+    if phase == "start" and state["armed"]:
+        state["armed"] = False
+        raise KeyboardInterrupt
+gc.callbacks.append(callback)
+try:
+    gc.collect()
+    for _ in range(200):
+        [[] for _ in range(1000)]
+        __import__("time").sleep(0.005)
+except KeyboardInterrupt:
+    print("interrupted", flush=True)
+    shutdown.leave(130)
+print("ran to the end", flush=True)
+"""
+
+
+@pytest.mark.parametrize("install", [True, False])
+def test_an_interrupt_dropped_in_a_gc_callback_is_delivered_again(install):
+    code = _GC_CALLBACK_SWALLOWS.format(install="shutdown.handle_interrupts()" if install else "")
+    proc = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60
+    )
+    if install:
+        assert (proc.returncode, proc.stdout) == (130, "interrupted\n"), proc.stderr
+        assert "Exception ignored" not in proc.stderr
+    else:  # CPython alone drops it: the reason for handle_interrupts
+        assert (proc.returncode, proc.stdout) == (0, "ran to the end\n"), proc.stderr
+        assert "Exception ignored" in proc.stderr
