@@ -4,6 +4,7 @@
 """
 
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -11,7 +12,11 @@ from dpt_jax.envs import gymnax_family
 from dpt_jax.transfer.evaluate import score
 from dpt_jax.transfer.families import make_domain
 from dpt_jax.transfer.pipeline import RunResult, run
-from experiments.gymnax import CONFIG  # the budgets of python -m experiments.gymnax
+
+# experiments/ is not installed: import it from this clone
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from experiments.gymnax import CONFIG  # noqa: E402  (the budgets of python -m experiments.gymnax)
+from experiments.report import score_text  # noqa: E402  (a score, and the instances it leaves out)
 
 
 def main(quick: bool) -> RunResult:
@@ -24,8 +29,7 @@ def main(quick: bool) -> RunResult:
         print(f"{method:8} mean first-episode return {np.mean(res.returns):8.2f}")
     scores = score(domain, out.default)
     for name, e in {**scores["methods"], **scores["paired"]}.items():
-        value = "-" if e["mean"] is None else f"{e['mean']:.3f} [{e['lo']:.3f}, {e['hi']:.3f}]"
-        print(f"{name:14} score {value}")
+        print(f"{name:14} score {score_text(e, scores)}")
     return out
 
 

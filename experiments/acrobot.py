@@ -6,8 +6,6 @@ python -m experiments.acrobot [--quick] [--out DIR] [--seed N] [--runs N]
 
 from __future__ import annotations
 
-import sys
-
 from dpt_jax.learn.bnn import BNNConfig
 from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.learn.policy import PolicyConfig
@@ -16,6 +14,7 @@ from dpt_jax.transfer.families import (
     ACROBOT_PANEL_SEED,
     acrobot_domain,
 )
+from experiments import shutdown
 from experiments.runner import ExperimentSpec, experiment_config, main
 
 PAPER = {"returns": {"PCA": "-42.7", "HiP-MDP": "-30.8", "DPT": "-27.7"}}
@@ -45,4 +44,4 @@ SPEC = ExperimentSpec(
 )
 
 if __name__ == "__main__":
-    sys.exit(main(SPEC))
+    shutdown.run_cli(lambda: main(SPEC))

@@ -30,7 +30,7 @@ from dpt_jax.transfer.families import (
     make_domain,
     parse_instances,
 )
-from experiments import acrobot, cli, runner
+from experiments import acrobot, cli, runner, shutdown
 from experiments.cli import CLIError
 from experiments.runner import ExperimentSpec
 
@@ -196,4 +196,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    shutdown.run_cli(main)

@@ -6,8 +6,6 @@ python -m experiments.hiv [--quick] [--out DIR] [--seed N] [--runs N] [--num-tra
 
 from __future__ import annotations
 
-import sys
-
 from dpt_jax.learn.bnn import BNNConfig
 from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.learn.policy import PolicyConfig
@@ -16,6 +14,7 @@ from dpt_jax.transfer.families import (
     HIV_PANEL_SEED,
     hiv_domain,
 )
+from experiments import shutdown
 from experiments.runner import ExperimentSpec, experiment_config, main
 
 PAPER = {
@@ -77,4 +76,4 @@ SPEC = ExperimentSpec(
 )
 
 if __name__ == "__main__":
-    sys.exit(main(SPEC))
+    shutdown.run_cli(lambda: main(SPEC))

@@ -6,13 +6,11 @@ python -m experiments.navigation [--quick] [--out DIR] [--seed N] [--runs N]
 
 from __future__ import annotations
 
-import sys
-
 from dpt_jax.learn.bnn import BNNConfig
 from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.learn.policy import PolicyConfig
 from dpt_jax.transfer.families import navigation_domain
-from experiments import report
+from experiments import report, shutdown
 from experiments.runner import ExperimentSpec, experiment_config, main
 
 PAPER = {"returns": {"PCA": "317.9", "HiP-MDP": "809.9", "DPT": "891.9"}}
@@ -52,4 +50,4 @@ SPEC = ExperimentSpec(
 )
 
 if __name__ == "__main__":
-    sys.exit(main(SPEC))
+    shutdown.run_cli(lambda: main(SPEC))

@@ -15,7 +15,7 @@ from benchmarks.dpt_vs_hipmdp import measure, report
 from benchmarks.dpt_vs_hipmdp.artifacts import HIPMDP_ORIGINAL_EPISODES, prepare
 from benchmarks.timing import machine_info, write_report
 from dpt_jax.transfer.keys import run_keys, stage_keys
-from experiments import cli
+from experiments import cli, shutdown
 from experiments.runner import versions
 
 DOMAINS = ("hiv", "acrobot", "navigation")
@@ -147,4 +147,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    shutdown.run_cli(main)
