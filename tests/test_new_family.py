@@ -181,7 +181,7 @@ def test_make_domain_of_a_gymnax_family_without_a_model_reward_says_how_to_give_
         (["--env", "FourRooms-misc", "--vary", "fail_prob=0.1"], "no built-in model reward"),
         (["--env", "CartPole-v1", "--vary", "length=0.3", "--num-train", "2"], "--num-train"),
         (["--env", "CartPole-v1", "--vary", "length=0.3", "--num-train", "x"], "invalid int"),
-        (["--env", "CartPole-v1", "--vary", "length=0.3", "--runs", "0"], "--runs must be >= 1"),
+        (["--env", "CartPole-v1", "--vary", "length=0.3", "--runs", "0"], "--runs: must be >= 1"),
         (["--env", "CartPole-v1", "--vary", "length=0.3", "--bogus"], "unrecognized arguments"),
     ],
 )
@@ -210,11 +210,13 @@ def test_cli_bad_test_instances_name_the_field(tmp_path, capsys):
 @pytest.mark.skipif(not HAS_GYMNAX, reason=NO_GYMNAX)
 def test_cli_spec_instances_out_dir_and_panel():
     from experiments import gymnax as gymnax_exp
-    from experiments.runner import build_parser
+    from experiments.runner import parse_args
 
     spec = gymnax_exp.spec_from_argv(["--env", "CartPole-v1", "--vary", "length=0.3,masspole=0.3"])
-    args = build_parser(spec).parse_args(["--env", "CartPole-v1", "--vary", "x", "--quick"])
-    assert args.out == Path("runs/gymnax-CartPole-v1") and args.quick
+    args, _ = parse_args(spec, ["--env", "CartPole-v1", "--vary", "x", "--quick"])
+    assert args.out == Path("runs/gymnax-CartPole-v1-quick") and args.quick  # apart from a full run
+    args, _ = parse_args(spec, ["--env", "CartPole-v1", "--vary", "x"])
+    assert args.out == Path("runs/gymnax-CartPole-v1")
     domain = spec.build_domain(None, None)
     assert domain.name == "gymnax-CartPole-v1" and domain.num_train == 8 and domain.num_test == 3
     assert domain.train_names[0] == "CartPole-v1_000"
@@ -226,7 +228,8 @@ def test_cli_spec_instances_out_dir_and_panel():
     assert given.test_names == ("long",)
     np.testing.assert_allclose(given.test_params.length, [0.75], rtol=1e-6)
     np.testing.assert_allclose(given.test_params.polemass_length, [0.075], rtol=1e-6)
-    assert spec.config(False).ddqn.num_episodes == 150 and spec.config(True).ddqn.num_episodes == 4
+    assert spec.config.batch.ddqn.num_episodes == 150
+    assert spec.config.quick().batch.ddqn.num_episodes == 6  # QUICK_CAPS
 
 
 @pytest.mark.skipif(not HAS_GYMNAX, reason=NO_GYMNAX)

@@ -321,3 +321,31 @@ def test_transfer_config_validation():
         TransferConfig(eval=3)
     cfg = TransferConfig().replace(**{"eval.num_runs": 3})
     assert dataclasses.asdict(cfg)["eval"]["num_runs"] == 3
+
+
+def test_cli_out_problems_are_one_line_and_status_2(tmp_path):
+    a_file = tmp_path / "file"
+    a_file.write_text("x")
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "results.json").write_text(json.dumps({"report_key": "another configuration"}))
+    cases = [
+        (["--out", str(a_file)], "exists and is not a directory"),
+        (["--out", "/proc/x/y"], "cannot create /proc/x/y"),
+        (["--out", str(other)], "holds the report of another configuration"),
+    ]
+    for args, needle in cases:
+        proc = _cli("experiments.navigation", "--quick", *args)
+        lines = proc.stderr.strip().splitlines()
+        assert proc.returncode == 2 and len(lines) == 1 and needle in lines[0], (args, proc.stderr)
+    assert json.loads((other / "results.json").read_text()) == {
+        "report_key": "another configuration"
+    }  # the old report is untouched
+
+
+def test_quick_writes_apart_from_the_full_run():
+    from experiments.runner import parse_args
+
+    assert parse_args(nav_exp.SPEC, [])[0].out == Path("runs/navigation")
+    assert parse_args(nav_exp.SPEC, ["--quick"])[0].out == Path("runs/navigation-quick")
+    assert parse_args(nav_exp.SPEC, ["--quick", "--out", "x"])[0].out == Path("x")
