@@ -49,7 +49,7 @@ def test_student_rollouts_act_with_pi_at_a_test_phase_latent_and_carry_expert_la
     # A new policy (the next round's) reuses the compiled rollout.
     other = pol.replace(params=jax.tree_util.tree_map(lambda x: x + 0.1, pol.params))
     assert not np.array_equal(np.asarray(rollouts(jax.random.key(3), other).obs), traj.obs)
-    assert rollouts._cache_size() == 1
+    assert rollouts.compiled._cache_size() == 1
     assert traj.obs.shape == (domain.num_train, episodes, env.max_steps, env.obs_dim)
 
     starts = np.concatenate([np.mean(latents, 0, keepdims=True), latents])

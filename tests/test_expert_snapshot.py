@@ -41,7 +41,7 @@ def _greedy_return(q_params, params) -> float:
 
 
 def test_keeper_keeps_the_best_scoring_network_per_instance():
-    keep = training._snapshot_keeper(ENV, TRAINER, 2)
+    keep = training._snapshot_keeper(ENV, CONFIG, 2)
     rewards = stack_trees([pe.one_step_action_reward((1.0, 0.0, -1.0))] * 2)
     good, bad = _preferring((1.0, 0.0, 0.0)), _preferring((0.0, 0.0, 1.0))
     keys = jax.random.split(jax.random.key(1), 2)
@@ -57,7 +57,7 @@ def test_keeper_keeps_the_best_scoring_network_per_instance():
 
 
 def test_faulted_snapshot_never_replaces_a_finite_one():
-    keep = training._snapshot_keeper(ENV, TRAINER, 1)
+    keep = training._snapshot_keeper(ENV, CONFIG, 1)
     params = stack_trees([pe.faulty(), pe.one_step_action_reward((1.0, 0.0, -1.0))])
     keys = jax.random.split(jax.random.key(1), 2)
     net = stack_trees([_preferring((1.0, 0.0, 0.0))] * 2)

@@ -5,6 +5,7 @@ relabelling rounds and an ensemble of members fitted with their own keys."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -40,9 +41,13 @@ def expert_rollouts(
     ``action`` field always holds the expert's greedy action in the visited state: with
     ``epsilon > 0`` the rollouts visit more states while the labels stay the expert's choice.
     """
-    env = domain.env
+    run = _expert_rollouts_fn(domain.env, config, episodes, float(epsilon))
+    return run(jax.random.split(key, domain.num_train), q_params, domain.train_params)
+
+
+@functools.lru_cache(maxsize=32)
+def _expert_rollouts_fn(env: Any, config: ddqn.DDQNConfig, episodes: int, epsilon: float):
     trainer = ddqn.make_train(config, env)
-    n = domain.num_train
     eps = jnp.asarray(epsilon, jnp.float32)
 
     def per_instance(k, qp, p):
@@ -56,7 +61,7 @@ def expert_rollouts(
         )
         return _with_expert_labels(trainer, qp, traj)
 
-    return jax.jit(jax.vmap(per_instance))(jax.random.split(key, n), q_params, domain.train_params)
+    return jax.jit(jax.vmap(per_instance))
 
 
 def make_student_rollouts(
@@ -74,15 +79,24 @@ def make_student_rollouts(
     and each row of ``latents``, near which a re-fit lands), so the rollouts visit the states a
     transfer episode reaches before and after ``w_b`` settles. The returned ``action`` field
     holds expert ``n``'s greedy action in every visited state (DAgger's labels, Ross et al. 2011).
-    Leaves (n, E, T, ...). Jitted once, with the policy an argument: every round reuses the
-    compiled rollout.
+    Leaves (n, E, T, ...). The policy, latents and experts are arguments of one jitted function
+    (``rollouts.compiled``), built once per (environment, settings): every round, stage and seed
+    reuses its compilation.
     """
-    env = domain.env
-    trainer = ddqn.make_train(config, env)
-    starts = jnp.concatenate([jnp.mean(latents, axis=0, keepdims=True), latents], axis=0)
-    n = domain.num_train
+    run = _student_rollouts_fn(domain.env, config, episodes, float(epsilon))
 
-    def per_episode(k, policy_state, qp, p):
+    def rollouts(key: jax.Array, policy_state: policy.PolicyState) -> Trajectory:
+        return run(key, policy_state, latents, q_params, domain.train_params)
+
+    rollouts.compiled = run  # type: ignore[attr-defined]
+    return rollouts
+
+
+@functools.lru_cache(maxsize=32)
+def _student_rollouts_fn(env: Any, config: ddqn.DDQNConfig, episodes: int, epsilon: float):
+    trainer = ddqn.make_train(config, env)
+
+    def per_episode(k, policy_state, starts, qp, p):
         pick_key, run_key = jax.random.split(k)
         w = starts[jax.random.randint(pick_key, (), 0, starts.shape[0])]
 
@@ -92,17 +106,21 @@ def make_student_rollouts(
         traj = rollout(env, pol, run_key, p)
         return _with_expert_labels(trainer, qp, traj)
 
-    def per_instance(k, policy_state, qp, p):
+    def per_instance(k, policy_state, starts, qp, p):
         keys = jax.random.split(k, episodes)
-        return jax.vmap(per_episode, in_axes=(0, None, None, None))(keys, policy_state, qp, p)
-
-    @jax.jit
-    def rollouts(key: jax.Array, policy_state: policy.PolicyState) -> Trajectory:
-        return jax.vmap(per_instance, in_axes=(0, None, 0, 0))(
-            jax.random.split(key, n), policy_state, q_params, domain.train_params
+        return jax.vmap(per_episode, in_axes=(0, None, None, None, None))(
+            keys, policy_state, starts, qp, p
         )
 
-    return rollouts
+    @jax.jit
+    def run(key, policy_state, latents, q_params, params) -> Trajectory:
+        starts = jnp.concatenate([jnp.mean(latents, axis=0, keepdims=True), latents], axis=0)
+        n = latents.shape[0]
+        return jax.vmap(per_instance, in_axes=(0, None, None, 0, 0))(
+            jax.random.split(key, n), policy_state, starts, q_params, params
+        )
+
+    return run
 
 
 @dataclasses.dataclass(frozen=True)

@@ -60,11 +60,21 @@ def reward_normalization(
     if not domain.normalize_rewards:
         return jnp.tile(jnp.asarray([0.0, 1.0], jnp.float32), (n, 1))
     keys = jax.random.split(key, n)
-    stats = jax.jit(jax.vmap(lambda k, p: random_policy_reward_stats(domain.env, k, p)))
+    stats = _reward_stats_fn(domain.env)
     if mesh is None:
         return stats(keys, params)
     placed, _ = distributed.pad_and_shard((keys, params), mesh)
     return jnp.asarray(distributed.to_host(stats(*placed), n))
+
+
+@functools.lru_cache(maxsize=32)
+def _reward_stats_fn(env: Any) -> Callable:
+    return jax.jit(jax.vmap(lambda k, p: random_policy_reward_stats(env, k, p)))
+
+
+@functools.lru_cache(maxsize=32)
+def _init_fn(config: ddqn.DDQNConfig, env: Any) -> Callable:
+    return jax.jit(jax.vmap(ddqn.make_train(config, env).init))
 
 
 def init_networks(
@@ -72,8 +82,7 @@ def init_networks(
 ) -> PyTree:
     """The fresh online networks :func:`train_dqns` starts from with ``keys``."""
     n = jax.tree_util.tree_leaves(params)[0].shape[0]
-    trainer = ddqn.make_train(config, domain.env)
-    return jax.jit(jax.vmap(trainer.init))(jax.random.split(keys.init, n), params).online_params
+    return _init_fn(config, domain.env)(jax.random.split(keys.init, n), params).online_params
 
 
 def snapshot_key(keys: ExpertKeys) -> tuple[jax.Array, jax.Array]:
@@ -121,15 +130,14 @@ def train_dqns(
         place = lambda tree: distributed.pad_and_shard(tree, mesh)[0]  # noqa: E731
         fetch = lambda tree: distributed.to_host(tree, n)  # noqa: E731
     run_params, run_norm = place((params, reward_norm))
-    trainer = ddqn.make_train(config, env)
-    state = jax.jit(jax.vmap(trainer.init))(place(jax.random.split(keys.init, n)), run_params)
+    state = _init_fn(config, env)(place(jax.random.split(keys.init, n)), run_params)
     if init_q_params is not None:
         warm = place(jax.tree_util.tree_map(jnp.asarray, init_q_params))
         state = state.replace(online_params=warm, target_params=warm)
     chunk = min(CHUNK_EPISODES, config.num_episodes)
     num_chunks = -(-config.num_episodes // chunk)
     if snapshot_episodes:
-        keep_best = _snapshot_keeper(env, trainer, snapshot_episodes)
+        keep_best = _snapshot_keeper(env, config, snapshot_episodes)
         eval_key = snapshot_key(keys)[1]
         eval_keys = jax.random.split(eval_key, num_chunks)
         best_params = state.online_params
@@ -181,8 +189,10 @@ def _train_chunk(config: ddqn.DDQNConfig, env: Any, episodes: int) -> Callable:
     return jax.jit(jax.vmap(lambda s, k, p, r: trainer.train_episodes(s, k, p, r, episodes)))
 
 
-def _snapshot_keeper(env: Any, trainer: ddqn.DDQNTrainer, episodes: int):
+@functools.lru_cache(maxsize=32)
+def _snapshot_keeper(env: Any, config: ddqn.DDQNConfig, episodes: int):
     """Jitted ``(best, best_score, online, keys, params) -> (best, best_score)``, per instance."""
+    trainer = ddqn.make_train(config, env)
 
     def score(q_params, key, p):
         greedy = lambda k, obs: trainer.act(q_params, k, obs, jnp.asarray(0.0))  # noqa: E731

@@ -17,6 +17,7 @@ of defaults and what each lever buys are measured in docs/results.md (oracle stu
 
 from __future__ import annotations
 
+import functools
 import time
 from typing import Any
 
@@ -53,9 +54,8 @@ class OracleStage:
     """() wall seconds of all the oracle's DDQN training (warm-start scoring included)."""
 
 
-def _greedy_episode(domain: Domain, config: ddqn.DDQNConfig):
+def _greedy_episode(env: Any, config: ddqn.DDQNConfig):
     """``(key, params, q_params) -> (return, any_fault)`` of one greedy episode."""
-    env = domain.env
     trainer = ddqn.make_train(config, env)
 
     def episode(key, p, qp):
@@ -66,6 +66,21 @@ def _greedy_episode(domain: Domain, config: ddqn.DDQNConfig):
     return episode
 
 
+@functools.lru_cache(maxsize=32)
+def _all_pairs_fn(env: Any, config: ddqn.DDQNConfig):
+    episode = _greedy_episode(env, config)
+    per_net = lambda ks, p, qp: jax.vmap(lambda k: episode(k, p, qp))(ks)  # noqa: E731
+    per_instance = lambda q, ks, p: jax.vmap(lambda qp: per_net(ks, p, qp))(q)  # noqa: E731
+    return jax.jit(jax.vmap(per_instance, in_axes=(None, 0, 0)))
+
+
+@functools.lru_cache(maxsize=32)
+def _paired_fn(env: Any, config: ddqn.DDQNConfig):
+    episode = _greedy_episode(env, config)
+    per_pair = lambda ks, p, qp: jax.vmap(lambda k: episode(k, p, qp))(ks)  # noqa: E731
+    return jax.jit(jax.vmap(per_pair))
+
+
 def greedy_returns(
     domain: Domain, config: ddqn.DDQNConfig, q_params: PyTree, params: PyTree, keys: jax.Array
 ) -> tuple[jax.Array, jax.Array]:
@@ -74,19 +89,14 @@ def greedy_returns(
     ``q_params`` leading axis m (networks), ``params`` leading axis n (instances), ``keys``
     ``(n, episodes)``; returns ``(n, m, episodes)`` arrays.
     """
-    episode = _greedy_episode(domain, config)
-    per_net = lambda ks, p, qp: jax.vmap(lambda k: episode(k, p, qp))(ks)  # noqa: E731
-    per_instance = lambda ks, p: jax.vmap(lambda qp: per_net(ks, p, qp))(q_params)  # noqa: E731
-    return jax.jit(jax.vmap(per_instance))(keys, params)
+    return _all_pairs_fn(domain.env, config)(q_params, keys, params)
 
 
 def paired_greedy_returns(
     domain: Domain, config: ddqn.DDQNConfig, q_params: PyTree, params: PyTree, keys: jax.Array
 ) -> tuple[jax.Array, jax.Array]:
     """Network ``i`` on instance ``i``: greedy returns and faults, ``(n, episodes)`` each."""
-    episode = _greedy_episode(domain, config)
-    per_pair = lambda ks, p, qp: jax.vmap(lambda k: episode(k, p, qp))(ks)  # noqa: E731
-    return jax.jit(jax.vmap(per_pair))(keys, params, q_params)
+    return _paired_fn(domain.env, config)(keys, params, q_params)
 
 
 def _scores(returns: jax.Array, faults: jax.Array) -> np.ndarray:
