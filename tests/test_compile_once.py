@@ -1,0 +1,76 @@
+"""Trained weights are arguments of the test-phase episodes, not constants: one compiled episode
+serves every seed's artifacts of the same shapes (the --seeds runs compile each method once)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from dpt_jax.envs.core import batch_rollout
+from dpt_jax.learn import bnn, policy
+from dpt_jax.learn.bnn import BNNConfig
+from dpt_jax.learn.ddqn import DDQNConfig
+from dpt_jax.learn.policy import PolicyConfig
+from dpt_jax.transfer import evaluate, methods
+from dpt_jax.transfer.config import EvalConfig
+from dpt_jax.transfer.families import navigation_domain
+
+BNN = BNNConfig(hidden=(8,), latent_dim=2, num_samples=2)
+EVAL = EvalConfig(update_every=5, max_updates=2, infer_steps=2)
+
+
+@struct.dataclass
+class _Distill:
+    policy_state: object
+
+
+@struct.dataclass
+class _Art:  # the fields of BatchArtifacts that DPT reads
+    bnn_state: object
+    distill: _Distill
+
+
+def _artifacts(domain, seed: int) -> _Art:
+    """Untrained artifacts (numerics, not quality) of one 'seed'."""
+    env = domain.env
+    key = jax.random.key(seed)
+    pol_key, roll_key, bnn_key = jax.random.split(key, 3)
+    rand = lambda k, obs: jax.random.randint(k, (), 0, env.num_actions)  # noqa: E731
+    traj = batch_rollout(env, rand, jax.random.split(roll_key, 2), domain.train_params)
+    state = bnn.init(bnn_key, BNN, bnn.TransitionData.from_trajectory(traj), env.num_actions, 2)
+    inputs = jnp.zeros((4, env.obs_dim + BNN.latent_dim))
+    members = policy.stack([policy.init(pol_key, PolicyConfig(hidden=(8,)), inputs,
+                                        env.num_actions, latent_dim=BNN.latent_dim)])
+    return _Art(bnn_state=state, distill=_Distill(policy_state=members))
+
+
+def test_one_compiled_dpt_episode_serves_every_seed():
+    domain = navigation_domain()
+    fn = methods.episode_fn("DPT", domain.env, EVAL, BNN, DDQNConfig(), domain.model_reward)
+    # equal settings built anew give the same function (its compilations are shared)
+    again = methods.episode_fn("DPT", domain.env, EvalConfig(update_every=5, max_updates=2,
+                                                             infer_steps=2),
+                               BNNConfig(hidden=(8,), latent_dim=2, num_samples=2),
+                               DDQNConfig(), domain.model_reward)
+    assert again is fn
+    jitted = methods.jitted(fn)
+    key, params = jax.random.key(1), domain.test_instance(0)
+    returns = []
+    for seed in range(3):
+        art = _artifacts(domain, seed)
+        exe, compile_s = evaluate.compiled(jitted, art, key, params)
+        assert (compile_s > 0) == (seed == 0), (seed, compile_s)  # compiled for the first only
+        returns.append(float(exe(art, key, params).episode_return))
+        assert float(jitted(art, key, params).episode_return) == returns[-1]
+    assert jitted._cache_size() == 1  # three seeds' weights, one trace
+    assert len(set(returns)) > 1  # the weights really are inputs: other weights, other episodes
+
+
+def test_compiled_keys_on_shapes():
+    f = jax.jit(lambda x: x * 2)
+    a, s_a = evaluate.compiled(f, np.ones(3, np.float32))
+    b, s_b = evaluate.compiled(f, np.zeros(3, np.float32))
+    c, s_c = evaluate.compiled(f, np.ones(4, np.float32))
+    assert a is b and s_b == 0.0 and s_a > 0 and c is not a and s_c > 0
