@@ -125,8 +125,8 @@ from dpt_jax.envs import acrobot
 from dpt_jax.envs.core import batch_rollout, stack_trees
 from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.transfer.domain import Domain
-from dpt_jax.transfer.experts import train_dqns
-from dpt_jax.transfer.keys import expert_keys
+from dpt_jax.transfer.batch import train_experts
+from dpt_jax.transfer.config import BatchConfig
 
 assert jax.device_count() == 2
 mesh = dist.make_mesh()
@@ -148,7 +148,7 @@ got = dist.to_host(res, n)
 for name in ("obs", "reward", "next_obs", "valid", "fault", "action"):
     out["rollout_" + name] = (np.asarray(getattr(ref, name)), getattr(got, name))
 
-# train_dqns on 3 probe instances (padded to 4), reward normalization on
+# the experts' stage on 3 probe instances (padded to 4), reward normalization on
 probes = stack_trees([pe.one_step_action_reward((1.0, 0.0, -1.0)), pe.two_step_chain(1.0),
                       pe.action_chain()])
 names = ("a", "b", "c")
@@ -156,14 +156,16 @@ dom = Domain("probe", pe.TabularProbe(), probes, names, probes, names, None,
              normalize_rewards=True)
 cfg = DDQNConfig(hidden=(8,), num_episodes=12, batch_size=4, learning_starts=2, train_every=1,
                  updates_per_block=2, buffer_capacity=64)
-a = jax.device_get(train_dqns(dom, expert_keys(jax.random.key(0)), probes, cfg))
-b = jax.device_get(train_dqns(dom, expert_keys(jax.random.key(0)), probes, cfg, mesh=mesh))
+batch_cfg = BatchConfig(ddqn=cfg, bnn_max_transitions=30)
+a = jax.device_get(train_experts(dom, jax.random.key(0), batch_cfg))
+b = jax.device_get(train_experts(dom, jax.random.key(0), batch_cfg, mesh=mesh))
 for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(a), jax.tree_util.tree_leaves(b),
                         strict=True):
     name = jax.tree_util.keystr(path)
     if "train_seconds" not in name:
         out["experts" + name] = (np.asarray(x), np.asarray(y))
-assert float(np.max(np.abs(a[0].episode_returns))) > 0  # the probes pay something
+assert float(np.max(np.abs(a.episode_returns))) > 0  # the probes pay something
+assert int(np.asarray(a.bnn_data.valid).sum()) > 0  # the BNN's rows, gathered on the mesh too
 np.savez(sys.argv[0] + ".npz", **{k + "|ref": v[0] for k, v in out.items()},
          **{k + "|got": v[1] for k, v in out.items()})
 """
