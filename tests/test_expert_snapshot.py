@@ -73,7 +73,7 @@ def probe_experts():
     keys = expert_keys(jax.random.key(0))
     run = lambda snap: training.train_dqns(  # noqa: E731
         dom, keys, probes, CONFIG, snapshot_episodes=snap
-    )[0]
+    )
     return probes, run(0), run(1)
 
 
