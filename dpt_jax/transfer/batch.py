@@ -107,12 +107,10 @@ def train_experts(
     data_key = snapshot_key(keys)[0] if snapshots else keys.subsample
     env, n = domain.env, domain.num_train
     per = max(1, config.bnn_max_transitions // n)
-    summary = {"s": None}
+    rows = n if mesh is None else distributed.padded_size(n, mesh)  # the chunks' instance axis
+    summary = {"s": batch_data.empty_summary(rows, per, env.obs_dim, env.num_actions)}
 
     def collect(first_episode: int, traj: Trajectory) -> None:
-        if summary["s"] is None:
-            rows = traj.valid.shape[0]  # padded to the mesh, with one
-            summary["s"] = batch_data.empty_summary(rows, per, env.obs_dim, env.num_actions)
         offset = jnp.int32(first_episode * env.max_steps)
         summary["s"] = batch_data.add_chunk(
             summary["s"], jax.random.fold_in(data_key, first_episode), traj, offset,
@@ -291,27 +289,6 @@ def pca_template(config: BatchConfig, env: Any, psi: jax.Array) -> PCAStage:
         latents=_sds((n, k)),
         policy_state=distill.policy_template(config.policy, env, k, config.distill_members),
         accuracy=_sds(()),
-    )
-
-
-def artifacts_template(domain: Domain, config: BatchConfig) -> BatchArtifacts:
-    """The structure of :func:`train_batch`'s output, computed without training."""
-    experts = expert_template(domain, config)
-    n, env = domain.num_train, domain.env
-    data = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), experts.bnn_data)
-    key = jax.random.key(0)
-    bnn_state = jax.eval_shape(lambda: bnn.init(key, config.bnn, data, env.num_actions, n))
-    return BatchArtifacts(
-        experts=experts,
-        bnn_state=bnn_state,
-        distill=DistillStage(
-            policy_state=distill.policy_template(
-                config.policy, env, config.bnn.latent_dim, config.distill_members
-            ),
-            greedy_returns=_sds((n,)),
-            accuracy=_sds(()),
-        ),
-        pca=pca_template(config, env, _sds((n, env.num_actions * env.obs_dim))),
     )
 
 

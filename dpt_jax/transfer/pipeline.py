@@ -15,6 +15,7 @@ phase of DPT, HiP-MDP, PCA, the oracle and random, and the diagnostics) with the
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from collections.abc import Callable
 from typing import Any
@@ -142,22 +143,16 @@ def expert_checks(
     )
 
 
-_CONSTANT: dict[Any, Callable] = {}
-
-
+@functools.lru_cache(maxsize=32)
 def _constant_fn(env: Any) -> Callable:
     """Jitted ``(keys (A, n, E), actions, params) -> (returns, faults)`` of always-``a``."""
-    if env not in _CONSTANT:
-        episode = methods.constant(env)
+    episode = methods.constant(env)
 
-        def per_action(keys, a, params):
-            res = jax.vmap(jax.vmap(lambda k, p: episode(a, k, p), in_axes=(0, None)))(
-                keys, params
-            )
-            return res.episode_return, jnp.any(res.fault, axis=-1)
+    def per_action(keys, a, params):
+        res = jax.vmap(jax.vmap(lambda k, p: episode(a, k, p), in_axes=(0, None)))(keys, params)
+        return res.episode_return, jnp.any(res.fault, axis=-1)
 
-        _CONSTANT[env] = jax.jit(jax.vmap(per_action, in_axes=(0, 0, None)))
-    return _CONSTANT[env]
+    return jax.jit(jax.vmap(per_action, in_axes=(0, 0, None)))
 
 
 def best_constant(
