@@ -15,7 +15,7 @@ from typing import Any
 import jax
 
 from dpt_jax.artifacts import atomic_write_json
-from experiments import cli
+from experiments import cli, machine
 
 
 def compile_fn(fn: Callable, *example: Any) -> tuple[Callable, float]:
@@ -78,7 +78,7 @@ def machine_info() -> dict[str, Any]:
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     return {
         "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
+        "processor": machine.processor(),
         "cpu_count": os.cpu_count(),
         "jax_backend": jax.default_backend(),
         "jax_devices": [str(d) for d in jax.devices()],

@@ -30,7 +30,7 @@ from dpt_jax.transfer.config import BatchConfig, EvalConfig, OracleConfig, Trans
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.families import parse_instances
 from dpt_jax.transfer.methods import METHODS
-from experiments import cli
+from experiments import cli, machine
 from experiments.cli import CLIError
 from experiments.document import results_document
 
@@ -332,6 +332,7 @@ def _run_one(
         "quick": bool(args.quick),
         "report_key": key,
         "versions": versions(),
+        "machine": machine.processor(),
         **results_document(
             result, fixed_instances=spec.fixed_instances, sharded=mesh is not None
         ),
@@ -340,13 +341,16 @@ def _run_one(
         doc["panel"] = {"test_seed": spec.panel_seed, "role": "reported", **doc["panel"]}
     if not primary:
         return doc
-    write_report(spec, out, doc, log)
+    write_report(spec, out, doc, log, one_seed=args.seeds is None)
     return doc
 
 
-def write_report(spec: ExperimentSpec, out: Path, doc: dict[str, Any], log: Callable) -> None:
-    """results.json, table.md, the figures and the console summary of one run."""
-    from experiments import report
+def write_report(
+    spec: ExperimentSpec, out: Path, doc: dict[str, Any], log: Callable, one_seed: bool = True
+) -> None:
+    """results.json, table.md, the figures and the console summary of one run (``one_seed``:
+    with the spread over seeds that the README's headlines measured)."""
+    from experiments import headlines, report
 
     atomic_write_json(out / "results.json", doc)
     report.write_table(out / "table.md", doc, spec.paper)
@@ -356,6 +360,8 @@ def write_report(spec: ExperimentSpec, out: Path, doc: dict[str, Any], log: Call
     written = [out / "results.json", out / "table.md", *(out / f for f in figures)]
     log("wrote " + ", ".join(str(p) for p in written))
     print(report.summary(doc), flush=True)
+    if one_seed:
+        print(headlines.seed_note(doc, headlines.load()), flush=True)
     for where, part in (("", doc), ("panel: ", doc.get("panel"))):
         for m in METHODS if part else ():
             if any(part["methods"][m]["faults"]):

@@ -57,3 +57,32 @@ def test_experiments_and_benchmarks_still_run_from_the_clone():
         )
         assert proc.returncode == 0, proc.stderr
         assert proc.stdout.startswith("usage:")
+
+
+def _name(requirement: str) -> str:
+    import re
+
+    return re.split(r"[<>=!~\[; ]", requirement, maxsplit=1)[0].lower().replace("_", "-")
+
+
+def test_constraints_pin_every_requirement():
+    """constraints.txt (issue 30) pins every direct requirement and extra to one version, within
+    the range pyproject allows."""
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    wanted = list(project["dependencies"])
+    for extra in project["optional-dependencies"].values():
+        wanted += extra
+    pins = {}
+    for line in (ROOT / "constraints.txt").read_text().splitlines():
+        if line.strip() and not line.startswith("#"):
+            name, _, version = line.partition("==")
+            assert version, f"constraints.txt: {line!r} is not pinned with =="
+            pins[_name(name)] = version
+    from packaging.requirements import Requirement
+
+    for req in wanted:
+        r = Requirement(req)
+        name = _name(r.name)
+        assert name in pins, f"constraints.txt does not pin {name}"
+        assert r.specifier.contains(pins[name]), f"{name}=={pins[name]} is outside {r.specifier}"

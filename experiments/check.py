@@ -1,0 +1,150 @@
+"""Does this machine reproduce the README? Reruns cheap headlines and compares, figure by figure.
+
+    python -m experiments.check [--out runs/check] [--only navigation,hiv]
+
+reruns navigation over the README's three seeds (about 10 minutes on a 2-core CPU) and the HIV
+experiment for its first seed (default patients and panel, about 9 minutes), with the shipped
+defaults, then says for every figure whether this machine's value lies inside the README's
+interval over seeds x instances (``experiments/headlines.json``) and whether it is the README
+machine's number itself. A one-seed value carries the training's variance that the README's
+mean over seeds averages out, so a one-seed figure outside is a flag, not a proof. Writes
+``check.json`` and ``check.md`` in ``--out``; the exit status is 1 when a figure lies outside.
+What varies across machines and why: docs/results.md#numbers-across-machines.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+from pathlib import Path
+from typing import Any
+
+from dpt_jax.artifacts import atomic_write_bytes, atomic_write_json
+from experiments import aggregate, cli, headlines, machine, shutdown
+from experiments.cli import CLIError
+
+# domain -> the seeds it reruns (the README's first ones): cheap and still the headline.
+PLAN: dict[str, tuple[int, ...]] = {"navigation": (0, 1, 2), "hiv": (0,)}
+SAME_DIGITS = 1e-9  # "the README machine's number": equal up to JSON's float printing
+
+
+def rerun(domain: str, seeds: tuple[int, ...], out: Path, progress: bool) -> list[dict[str, Any]]:
+    """The domain's default experiment for ``seeds`` into ``out``: each seed's results.json."""
+    from experiments import runner
+
+    spec = importlib.import_module(f"experiments.{domain}").SPEC
+    docs = []
+    for seed in seeds:
+        argv = ["--seed", str(seed), "--out", str(out / f"seed_{seed}")]
+        docs.append(runner.run_experiment(spec, argv + ([] if progress else ["--no-progress"])))
+    return docs
+
+
+def compare(
+    entry: dict[str, Any], docs: list[dict[str, Any]], agg: dict[str, Any]
+) -> list[dict[str, Any]]:
+    """Each figure of this machine's ``docs`` (results.json, one per seed) and their aggregate
+    ``agg`` (:func:`experiments.aggregate.aggregate`) against the headline ``entry``."""
+    seeds = [d["seed"] for d in docs]
+    index = [entry["seeds"].index(s) for s in seeds]
+    rows = []
+    for part, head in entry["parts"].items():
+        if part not in agg["parts"]:
+            continue
+        mine = agg["parts"][part]
+        for name, ref in head["figures"].items():
+            paired = name in headlines.PAIRED
+            value = mine["paired" if paired else "methods"][name]["mean"]
+            per_seed = [d if part == "default" else d["panel"] for d in docs]
+            mine_per = [p["scores"]["paired" if paired else "methods"][name]["mean"]
+                        for p in per_seed]  # fmt: skip
+            theirs = [ref["per_seed"][i] for i in index]
+            rows.append({
+                "figure": f"{part}: {name}",
+                "readme": ref,
+                "seeds": seeds,
+                "value": value,
+                "inside": value is not None and ref["lo"] <= value <= ref["hi"],
+                "same_numbers": all(
+                    a is not None and b is not None and abs(a - b) <= SAME_DIGITS
+                    for a, b in zip(mine_per, theirs, strict=True)
+                ),
+            })
+    return rows
+
+
+def markdown(doc: dict[str, Any]) -> str:
+    lines = [f"# Does this machine reproduce the README? ({doc['machine']['model']})", "",
+             "| domain | figure | this machine (seeds) | README: mean [CI] over seeds | inside "
+             "| the README machine's numbers |", "|---|---|---|---|---|---|"]  # fmt: skip
+    for domain, rows in doc["domains"].items():
+        for r in rows:
+            seeds = ",".join(map(str, r["seeds"]))
+            value = "-" if r["value"] is None else f"{r['value']:.3f}"
+            lines.append(
+                f"| {domain} | {r['figure']} | {value} ({seeds}) | "
+                f"{headlines.ci_text(r['readme'])} | {'yes' if r['inside'] else 'NO'} | "
+                f"{'identical' if r['same_numbers'] else 'other numbers'} |"
+            )
+    outside = doc["outside"]
+    lines += ["", f"{outside} figure(s) outside the README's intervals." if outside else
+              "Every figure lies inside the README's intervals."]  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def run_check(args: argparse.Namespace) -> dict[str, Any]:
+    head = headlines.load()
+    if head is None:
+        raise CLIError(f"{headlines.PATH} is missing or unreadable (a clone ships it)")
+    domains = {}
+    for domain in args.only:
+        entry = head["domains"].get(domain)
+        if entry is None:
+            raise CLIError(f"--only: {domain} has no headline (have: {sorted(head['domains'])})")
+        if entry["setting"] != headlines.default_setting(domain):
+            raise CLIError(
+                f"{headlines.PATH.name}: {domain}'s headline was measured on other settings than"
+                " this clone's defaults; refresh it (python -m experiments.headlines)"
+            )
+        docs = rerun(domain, PLAN[domain], args.out / domain, not args.no_progress)
+        domains[domain] = compare(entry, docs, aggregate.aggregate(docs))
+    doc = {
+        "machine": machine.processor(),
+        "readme_machine": {d: head["domains"][d].get("machine") for d in domains},
+        "revision": head.get("revision"),
+        "domains": domains,
+        "outside": sum(not r["inside"] for rows in domains.values() for r in rows),
+    }
+    atomic_write_json(args.out / "check.json", doc)
+    text = markdown(doc)
+    atomic_write_bytes(args.out / "check.md", text.encode())
+    print(text, flush=True)
+    print(f"wrote {args.out / 'check.json'}, {args.out / 'check.md'}", flush=True)
+    return doc
+
+
+def _domains(text: str) -> list[str]:
+    names = [t for t in text.split(",") if t]
+    bad = [n for n in names if n not in PLAN]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"choose from {','.join(PLAN)}, got {text!r}")
+    return names
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = cli.parser("python -m experiments.check", __doc__.splitlines()[0])
+    p.add_argument("--out", type=Path, default=Path("runs/check"), help="output directory")
+    p.add_argument("--only", type=_domains, default=list(PLAN),
+                   help=f"comma-separated domains to check (default {','.join(PLAN)})")  # fmt: skip
+    cli.add_progress(p)
+    outcome: dict[str, Any] = {}
+
+    def go() -> None:
+        outcome.update(run_check(p.parse_args(argv)))
+
+    status = cli.exit_status(go)
+    return status if status else int(outcome.get("outside", 0) > 0)
+
+
+if __name__ == "__main__":
+    shutdown.run_cli(main)

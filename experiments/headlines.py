@@ -1,0 +1,199 @@
+"""The README's headline figures, over pipeline seeds, as data: ``experiments/headlines.json``.
+
+    python -m experiments.headlines runs/seeds_hiv runs/seeds_acrobot runs/seeds_navigation
+
+reads each ``--seeds`` run directory (its ``aggregate.json`` and every ``seed_N/results.json``),
+writes ``headlines.json`` beside this module and prints the README's tables. It is refreshed on
+purpose, with the constraints file, when the numbers change (docs/results.md#headlines-over-seeds).
+A single-seed run prints the spread the seeds measured (:func:`seed_note`), and
+``python -m experiments.check`` compares this machine's figures with it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import subprocess
+from pathlib import Path
+from typing import Any
+
+from dpt_jax.artifacts import atomic_write_json
+from dpt_jax.transfer.evaluate import SCORED
+from experiments import aggregate, shutdown
+
+PATH = Path(__file__).with_name("headlines.json")
+PAIRED = tuple(f"DPT - {m}" for m in SCORED if m != "DPT")
+FIGURES = (*SCORED, *PAIRED)
+"""The figures of each test set: every method's score and DPT's paired differences."""
+
+
+def _key(ident: dict[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def setting_key(doc: dict[str, Any]) -> str:
+    """What makes two runs' figures comparable, the seed apart: the budgets, the training and
+    test instances, and whether the budgets were capped (of a results.json document)."""
+    return _key({
+        "domain": doc["domain"],
+        "config": doc["config"],
+        "train": doc["train_instances"],
+        "test": [t["name"] for t in doc["test_instances"]],
+        "panel": [t["name"] for t in doc["panel"]["test_instances"]] if doc.get("panel") else None,
+        "quick": bool(doc.get("quick")),
+    })
+
+
+def default_setting(domain: str) -> str:
+    """:func:`setting_key` of ``python -m experiments.<domain>`` on its defaults, without
+    running it."""
+    import dataclasses
+    import importlib
+
+    from experiments import runner
+
+    spec = importlib.import_module(f"experiments.{domain}").SPEC
+    args = runner.build_parser(spec).parse_args([])
+    built = runner.build_domain(spec, args, None, None)
+    panel = runner.panel_domain(spec, args)
+    config = runner.config_for(spec, False, runner.num_train(spec, args))
+    return _key({
+        "domain": spec.name,
+        "config": json.loads(json.dumps(dataclasses.asdict(config))),
+        "train": list(built.train_names),
+        "test": list(built.test_names),
+        "panel": None if panel is None else list(panel.test_names),
+        "quick": False,
+    })
+
+
+def _figures(agg_part: dict[str, Any], seed_parts: list[dict[str, Any]]) -> dict[str, Any]:
+    out = {}
+    for name in FIGURES:
+        paired = name in PAIRED
+        e = agg_part["paired" if paired else "methods"][name]
+        per_seed = [s["scores"]["paired" if paired else "methods"][name]["mean"]
+                    for s in seed_parts]  # fmt: skip
+        out[name] = {"mean": e["mean"], "lo": e["lo"], "hi": e["hi"], "per_seed": per_seed}
+        if paired:
+            out[name].update(wins=e["wins"], losses=e["losses"])
+    return out
+
+
+def _revision() -> str | None:
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, check=True, cwd=Path(__file__).parent)  # fmt: skip
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return rev.stdout.strip()
+
+
+def domain_entry(run_dir: Path) -> dict[str, Any]:
+    """One ``--seeds`` directory's headline entry."""
+    agg = json.loads((run_dir / "aggregate.json").read_text())
+    docs = aggregate.load([run_dir / f"seed_{s}" for s in agg["seeds"]])
+    keys = {setting_key(d) for d in docs}
+    if len(keys) != 1:
+        raise aggregate.AggregateError(f"{run_dir}: the seeds ran other settings")
+    parts = {}
+    for part, e in agg["parts"].items():
+        seed_parts = [aggregate._part(d, part) for d in docs]
+        parts[part] = {
+            "instances": len(e["test_instances"]),
+            "runs": len(seed_parts[0]["methods"]["DPT"]["returns"][0]),
+            "ci_over": e["ci_over"],
+            "figures": _figures(e, seed_parts),
+        }
+    first = docs[0]
+    return {
+        "seeds": agg["seeds"],
+        "setting": keys.pop(),
+        "command": f"python -m experiments.{agg['domain']} --seeds "
+        + ",".join(map(str, agg["seeds"])),
+        "versions": first.get("versions"),
+        "machine": first.get("machine"),
+        "parts": parts,
+    }
+
+
+def build(dirs: list[Path]) -> dict[str, Any]:
+    """The headlines document of several domains' ``--seeds`` directories."""
+    domains = {}
+    for d in dirs:
+        entry = domain_entry(Path(d))
+        name = json.loads((Path(d) / "aggregate.json").read_text())["domain"]
+        domains[name] = entry
+    return {"revision": _revision(), "domains": domains}
+
+
+def load(path: Path = PATH) -> dict[str, Any] | None:
+    """The shipped headlines (None if absent or unreadable)."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def ci_text(f: dict[str, Any]) -> str:
+    return f"{f['mean']:.3f} [{f['lo']:.3f}, {f['hi']:.3f}]"
+
+
+def seed_note(doc: dict[str, Any], headlines: dict[str, Any] | None) -> str:
+    """The console's line under a single-seed run: one seed, and the spread over seeds."""
+    head = f"One pipeline seed ({doc['seed']}): the training's own variance is not in these CIs."
+    entry = (headlines or {}).get("domains", {}).get(doc["domain"])
+    if entry is None or entry["setting"] != setting_key(doc):
+        return head + " Run --seeds 0,1,2 for intervals over seeds."
+    seeds = ", ".join(map(str, entry["seeds"]))
+    spans = []
+    for part, e in entry["parts"].items():
+        per = e["figures"]["DPT"]["per_seed"]
+        where = "default set" if part == "default" else "panel"
+        spans.append(f"{where} {min(per):.3f} to {max(per):.3f} per seed, "
+                     f"{ci_text(e['figures']['DPT'])} over seeds x instances")  # fmt: skip
+    return head + f" Over seeds {seeds} (README) DPT scored: " + "; ".join(spans) + "."
+
+
+def markdown(doc: dict[str, Any]) -> str:
+    """The README's results tables: each figure's mean [CI] over seeds x instances, and the
+    per-seed means beside it."""
+    lines = []
+    for domain, entry in doc["domains"].items():
+        seeds = ", ".join(map(str, entry["seeds"]))
+        lines += [f"**{domain}** (`{entry['command']}`)", "",
+                  "| test set | " + " | ".join(FIGURES) + " |",
+                  "|---|" + "---|" * len(FIGURES)]  # fmt: skip
+        for part, e in entry["parts"].items():
+            label = f"{part}, {e['instances']} instances x {e['runs']} runs, seeds {seeds}"
+            cells = []
+            for name in FIGURES:
+                f = e["figures"][name]
+                per = " / ".join(f"{v:.2f}" for v in f["per_seed"])
+                extra = f" ({f['wins']} / {f['losses']})" if "wins" in f else ""
+                cells.append(f"{ci_text(f)}{extra}<br>seeds: {per}")
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI entry point (errors: one line on stderr, status 2)."""
+    p = argparse.ArgumentParser(prog="python -m experiments.headlines",
+                                description="Write headlines.json from --seeds run directories.")
+    p.add_argument("dirs", type=Path, nargs="+", help="--seeds run directories")
+    p.add_argument("--out", type=Path, default=PATH, help=f"output (default {PATH.name})")
+    args = p.parse_args(argv)
+    try:
+        doc = build(args.dirs)
+    except (aggregate.AggregateError, OSError, KeyError) as err:
+        p.exit(2, f"error: {err}\n")
+    atomic_write_json(args.out, doc)
+    print(markdown(doc), flush=True)
+    print(f"wrote {args.out}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    shutdown.run_cli(main)
