@@ -30,12 +30,16 @@ from benchmarks import timing
 from experiments import cli
 
 DEFAULT_OUT = Path("runs/benchmarks/determinism.json")
-# name -> XLA_FLAGS: the host's own code, then instruction-set caps (docs/results.md).
+# name -> XLA_FLAGS: the host's own code, instruction-set caps of XLA's generated code, and the
+# dots kept out of YNNPACK (whose kernels are chosen at run time by the processor; docs/results.md).
+NO_YNN = "--xla_cpu_experimental_ynn_fusion_type="
 SETTINGS: dict[str, str] = {
     "host": "",
     "avx2": "--xla_cpu_max_isa=AVX2",
     "avx": "--xla_cpu_max_isa=AVX",
     "sse4_2": "--xla_cpu_max_isa=SSE4_2",
+    "no_ynn": NO_YNN,
+    "no_ynn_avx2": f"{NO_YNN} --xla_cpu_max_isa=AVX2",
 }
 DOMAINS = ("navigation", "hiv", "acrobot")
 ROUNDING_RTOL = 1e-6  # a few float32 ulps: the same sums in another order
@@ -153,10 +157,8 @@ def table(doc: dict[str, Any]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = timing.parser(
-        "python -m benchmarks.determinism", __doc__.splitlines()[0], DEFAULT_OUT,
-        "unused: the pipeline is always the capped one",
-    )  # fmt: skip
+    p = cli.parser("python -m benchmarks.determinism", __doc__.splitlines()[0])
+    p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="JSON output file")
     p.add_argument("--domain", choices=DOMAINS, default="navigation")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(

@@ -156,26 +156,31 @@ def seed_note(doc: dict[str, Any], headlines: dict[str, Any] | None) -> str:
     return head + f" Over seeds {seeds} (README) DPT scored: " + "; ".join(spans) + "."
 
 
+LABELS = {"hiv": "HIV", "acrobot": "Acrobot", "navigation": "navigation"}
+COLUMNS = ("DPT", "PCA", "HiP-MDP", "DPT - PCA", "DPT - HiP-MDP")
+
+
+def _cell(f: dict[str, Any]) -> str:
+    text = ci_text(f)
+    if "wins" in f:
+        text += f" ({f['wins']} / {f['losses']})"
+    return text + "<br>" + " · ".join(f"{v:.2f}" for v in f["per_seed"])
+
+
 def markdown(doc: dict[str, Any]) -> str:
-    """The README's results tables: each figure's mean [CI] over seeds x instances, and the
-    per-seed means beside it."""
-    lines = []
+    """The README's results table: each figure's mean [95% CI over seeds x instances] (paired
+    differences: instances won / lost, averaged over seeds), and under it the per-seed means."""
+    lines = ["| test set (seeds) | " + " | ".join(c.replace("-", "−") for c in COLUMNS) + " |",
+             "|---|" + "---|" * len(COLUMNS)]  # fmt: skip
     for domain, entry in doc["domains"].items():
         seeds = ", ".join(map(str, entry["seeds"]))
-        lines += [f"**{domain}** (`{entry['command']}`)", "",
-                  "| test set | " + " | ".join(FIGURES) + " |",
-                  "|---|" + "---|" * len(FIGURES)]  # fmt: skip
         for part, e in entry["parts"].items():
-            label = f"{part}, {e['instances']} instances x {e['runs']} runs, seeds {seeds}"
-            cells = []
-            for name in FIGURES:
-                f = e["figures"][name]
-                per = " / ".join(f"{v:.2f}" for v in f["per_seed"])
-                extra = f" ({f['wins']} / {f['losses']})" if "wins" in f else ""
-                cells.append(f"{ci_text(f)}{extra}<br>seeds: {per}")
+            what = "default set" if part == "default" else "panel"
+            label = (f"{LABELS.get(domain, domain)} {what}: {e['instances']} instances x "
+                     f"{e['runs']} runs ({seeds})")  # fmt: skip
+            cells = [_cell(e["figures"][c]).replace("-", "−") for c in COLUMNS]
             lines.append(f"| {label} | " + " | ".join(cells) + " |")
-        lines.append("")
-    return "\n".join(lines)
+    return "\n".join(lines) + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:
