@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import re
 import subprocess
 from pathlib import Path
 from typing import Any
@@ -160,25 +161,29 @@ LABELS = {"hiv": "HIV", "acrobot": "Acrobot", "navigation": "navigation"}
 COLUMNS = ("DPT", "PCA", "HiP-MDP", "DPT - PCA", "DPT - HiP-MDP")
 
 
+def _minus(text: str) -> str:
+    return re.sub(r"(?<![\w.])-(?=\d)", "−", text)
+
+
 def _cell(f: dict[str, Any]) -> str:
     text = ci_text(f)
     if "wins" in f:
-        text += f" ({f['wins']} / {f['losses']})"
-    return text + "<br>" + " · ".join(f"{v:.2f}" for v in f["per_seed"])
+        text = f"{f['mean']:+.3f}" + text[text.index(" ["):] + f" ({f['wins']} / {f['losses']})"
+    return _minus(text + "<br>" + " · ".join(f"{v:.3f}" for v in f["per_seed"]))
 
 
 def markdown(doc: dict[str, Any]) -> str:
     """The README's results table: each figure's mean [95% CI over seeds x instances] (paired
     differences: instances won / lost, averaged over seeds), and under it the per-seed means."""
-    lines = ["| test set (seeds) | " + " | ".join(c.replace("-", "−") for c in COLUMNS) + " |",
+    lines = ["| test set | " + " | ".join(c.replace(" - ", " − ") for c in COLUMNS) + " |",
              "|---|" + "---|" * len(COLUMNS)]  # fmt: skip
     for domain, entry in doc["domains"].items():
         seeds = ", ".join(map(str, entry["seeds"]))
         for part, e in entry["parts"].items():
             what = "default set" if part == "default" else "panel"
-            label = (f"{LABELS.get(domain, domain)} {what}: {e['instances']} instances x "
-                     f"{e['runs']} runs ({seeds})")  # fmt: skip
-            cells = [_cell(e["figures"][c]).replace("-", "−") for c in COLUMNS]
+            label = (f"{LABELS.get(domain, domain)} {what}: {e['instances']} instances × "
+                     f"{e['runs']} run{'s' * (e['runs'] != 1)} (seeds {seeds})")  # fmt: skip
+            cells = [_cell(e["figures"][c]) for c in COLUMNS]
             lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

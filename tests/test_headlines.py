@@ -1,0 +1,112 @@
+"""The README's headlines as data (experiments/headlines.json), the single-seed note, the
+reproduction check's comparisons, and the processor a run records."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+from benchmarks import determinism
+from experiments import check, headlines, machine
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    doc = headlines.load()
+    assert doc is not None, "experiments/headlines.json is missing"
+    return doc
+
+
+@pytest.mark.parametrize("domain", ["hiv", "acrobot", "navigation"])
+def test_headlines_are_of_the_defaults(shipped, domain):
+    """A changed default budget or instance set must come with refreshed headlines."""
+    entry = shipped["domains"][domain]
+    assert entry["setting"] == headlines.default_setting(domain)
+    assert len(entry["seeds"]) >= 3
+
+
+def test_readme_shows_the_headlines(shipped):
+    """Every DPT figure of headlines.json is in the README, with its interval."""
+    text = README.read_text()
+    for domain, entry in shipped["domains"].items():
+        for part, e in entry["parts"].items():
+            for name in ("DPT", "DPT - PCA", "DPT - HiP-MDP"):
+                f = e["figures"][name]
+                want = f"{f['mean']:.3f} [{f['lo']:.3f}, {f['hi']:.3f}]".replace("-", "−")
+                assert want in text.replace("-", "−"), (domain, part, name, want)
+
+
+def _entry(dpt=(0.5, 0.6, 0.7), lo=0.4, hi=0.8):
+    figs = {n: {"mean": 0.6, "lo": lo, "hi": hi, "per_seed": list(dpt)} for n in headlines.FIGURES}
+    for n in headlines.PAIRED:
+        figs[n].update(wins=1, losses=1)
+    return {"seeds": [0, 1, 2], "setting": "x", "parts": {"default": {"figures": figs}}}
+
+
+def _run(seed, value):
+    methods = {n: {"mean": value} for n in headlines.FIGURES if n not in headlines.PAIRED}
+    paired = {n: {"mean": value} for n in headlines.PAIRED}
+    return {"seed": seed, "scores": {"methods": methods, "paired": paired}}
+
+
+def _agg(value):
+    part = {"methods": {n: {"mean": value} for n in headlines.FIGURES},
+            "paired": {n: {"mean": value} for n in headlines.PAIRED}}  # fmt: skip
+    return {"parts": {"default": part}}
+
+
+def test_check_inside_outside_and_identity():
+    entry = _entry()
+    rows = check.compare(entry, [_run(1, 0.6)], _agg(0.6))
+    assert all(r["inside"] and r["same_numbers"] for r in rows)
+    assert len(rows) == len(headlines.FIGURES)
+    rows = check.compare(entry, [_run(1, 0.61)], _agg(0.61))
+    assert all(r["inside"] and not r["same_numbers"] for r in rows)  # other bits, same law
+    rows = check.compare(entry, [_run(1, 0.9)], _agg(0.9))
+    assert not any(r["inside"] for r in rows)
+    assert "NO" in check.markdown(
+        {"machine": {"model": "cpu"}, "domains": {"hiv": rows}, "outside": len(rows)}
+    )
+
+
+def test_seed_note_names_the_spread(shipped):
+    entry = shipped["domains"]["navigation"]
+    doc = {"domain": "navigation", "seed": 0}
+    note = headlines.seed_note(doc | {"config": {}, "train_instances": [], "test_instances": []},
+                               shipped)  # fmt: skip
+    assert "One pipeline seed (0)" in note and "--seeds 0,1,2" in note  # another setting
+    matching = {"domain": "navigation", "seed": 0}
+    per = entry["parts"]["default"]["figures"]["DPT"]["per_seed"]
+    fake = {"domains": {"navigation": {**entry, "setting": "k"}}}
+    original = headlines.setting_key
+    try:
+        headlines.setting_key = lambda d: "k"
+        note = headlines.seed_note(matching, fake)
+    finally:
+        headlines.setting_key = original
+    assert f"{min(per):.3f} to {max(per):.3f}" in note
+
+
+def test_processor_records_the_isa(monkeypatch):
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_max_isa=AVX2")
+    info = machine.processor()
+    assert info["xla_flags"] == "--xla_cpu_max_isa=AVX2"
+    assert info["model"] and info["cores"] >= 1
+    if Path("/proc/cpuinfo").exists() and re.search(r"\bavx2\b", Path("/proc/cpuinfo").read_text()):
+        assert "avx2" in info["isa"]
+
+
+def test_determinism_fingerprints():
+    import numpy as np
+
+    a = determinism.fingerprint({"w": np.arange(10, dtype=np.float32)})
+    b = determinism.fingerprint({"w": np.arange(10, dtype=np.float32)})
+    c = determinism.fingerprint({"w": np.arange(10, dtype=np.float32) * (1 + 2e-7)})
+    d = determinism.fingerprint({"w": np.arange(10, dtype=np.float32) + 1e-3})
+    assert determinism.compare(a, b) == "identical"
+    assert determinism.compare(a, c) == "rounding"
+    assert determinism.compare(a, d) == "differs"
