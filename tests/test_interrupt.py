@@ -113,7 +113,7 @@ def callback(phase, info):  # what an interrupt landing in jax's _xla_gc_callbac
 gc.callbacks.append(callback)
 try:
     gc.collect()
-    for _ in range(200):
+    for _ in range(1000):  # 5 s or more: room for the 50 ms re-delivery on a busy machine
         [[] for _ in range(1000)]
         __import__("time").sleep(0.005)
 except KeyboardInterrupt:
