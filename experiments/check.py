@@ -55,7 +55,7 @@ def compare(
         for name, ref in head["figures"].items():
             paired = name in headlines.PAIRED
             value = mine["paired" if paired else "methods"][name]["mean"]
-            per_seed = [d if part == "default" else d["panel"] for d in docs]
+            per_seed = [aggregate._part(d, part) for d in docs]
             mine_per = [p["scores"]["paired" if paired else "methods"][name]["mean"]
                         for p in per_seed]  # fmt: skip
             theirs = [ref["per_seed"][i] for i in index]

@@ -92,7 +92,7 @@ def _revision() -> str | None:
 
 
 def domain_entry(run_dir: Path) -> dict[str, Any]:
-    """One ``--seeds`` directory's headline entry."""
+    """One ``--seeds`` directory's headline entry (with its ``domain``)."""
     agg = json.loads((run_dir / "aggregate.json").read_text())
     docs = aggregate.load([run_dir / f"seed_{s}" for s in agg["seeds"]])
     keys = {setting_key(d) for d in docs}
@@ -109,6 +109,7 @@ def domain_entry(run_dir: Path) -> dict[str, Any]:
         }
     first = docs[0]
     return {
+        "domain": agg["domain"],
         "seeds": agg["seeds"],
         "setting": keys.pop(),
         "command": f"python -m experiments.{agg['domain']} --seeds "
@@ -121,12 +122,8 @@ def domain_entry(run_dir: Path) -> dict[str, Any]:
 
 def build(dirs: list[Path]) -> dict[str, Any]:
     """The headlines document of several domains' ``--seeds`` directories."""
-    domains = {}
-    for d in dirs:
-        entry = domain_entry(Path(d))
-        name = json.loads((Path(d) / "aggregate.json").read_text())["domain"]
-        domains[name] = entry
-    return {"revision": _revision(), "domains": domains}
+    entries = [domain_entry(Path(d)) for d in dirs]
+    return {"revision": _revision(), "domains": {e.pop("domain"): e for e in entries}}
 
 
 def load(path: Path = PATH) -> dict[str, Any] | None:
