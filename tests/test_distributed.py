@@ -171,6 +171,7 @@ np.savez(sys.argv[0] + ".npz", **{k + "|ref": v[0] for k, v in out.items()},
 """
 
 
+@pytest.mark.slow  # 33 s; by default the two-process test below shards a rollout across devices
 def test_sharded_equals_unsharded_on_two_cpu_devices(tmp_path):
     _run(_TWO_DEVICES, tmp_path)
     data = np.load(tmp_path / "worker.py.npz")
@@ -289,6 +290,7 @@ np.savez(sys.argv[0] + ".npz", **{k + "|ref": v[0] for k, v in out.items()},
 """
 
 
+@pytest.mark.slow  # 90 s of compiling in a two-device subprocess
 def test_map_sharded_is_bitwise_the_unsharded_run_and_vmap_only_close(tmp_path):
     """What holds on two CPU devices, for the README's sharding sentence.
 

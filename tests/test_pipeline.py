@@ -133,8 +133,9 @@ def test_navigation_quick_end_to_end_and_resume(tmp_path, monkeypatch, capsys):
 @pytest.mark.parametrize(
     "spec,domain",
     [
-        (hiv_exp.SPEC, "hiv"),
-        # Same code paths as navigation and HIV; deselected by default to keep the suite short.
+        # Five minutes of compiling between them; the navigation run above covers the same
+        # pipeline by default, these add the panel and the domains' own code paths.
+        pytest.param(hiv_exp.SPEC, "hiv", marks=pytest.mark.slow),
         pytest.param(acrobot_exp.SPEC, "acrobot", marks=pytest.mark.slow),
     ],
 )

@@ -1,0 +1,24 @@
+"""Test-session settings.
+
+The default suite is ~95% XLA compilation (hundreds of small programs, each compiled once), so
+it compiles with LLVM's optimizations off (``--xla_backend_optimization_level=0``): about a third
+less time, the same programs, other float rounding. No default test pins bits computed by the
+optimized code; any other selection (``-m slow``: ``test_regression`` compares with the
+README's numbers) compiles as the experiments do. A user's ``XLA_FLAGS`` that sets the level
+wins. Measured in docs/results.md#test-suite-time.
+"""
+
+from __future__ import annotations
+
+import os
+
+_LEVEL = "--xla_backend_optimization_level"
+
+
+def pytest_configure(config) -> None:
+    """Set the compile level before JAX starts its CPU backend (subprocesses inherit it)."""
+    if config.getoption("markexpr", "") != "not slow":
+        return  # any other selection may hold the slow tests: compile as the experiments do
+    flags = os.environ.get("XLA_FLAGS", "")
+    if _LEVEL not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {_LEVEL}=0".strip()
