@@ -71,7 +71,8 @@ def child(domain_name: str, seed: int) -> dict[str, Any]:
 
     spec = importlib.import_module(f"experiments.{domain_name}").SPEC
     start = time.perf_counter()
-    out = run(spec.build_domain(None, None), spec.config.quick(), seed=seed)
+    # force: capped budgets, whose experts need not learn (fingerprints, not scores)
+    out = run(spec.build_domain(None, None), spec.config.quick(), seed=seed, force=True)
     seconds = time.perf_counter() - start
     art, ex = out.artifacts, out.artifacts.experts
     stages = {  # every array a stage keeps but its seconds

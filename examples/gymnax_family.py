@@ -24,7 +24,7 @@ def main(quick: bool) -> RunResult:
     env = gymnax_family("CartPole-v1", {"length": 0.3, "masspole": 0.3})  # field: prior std
     domain = make_domain(env, 8, 2 if quick else 3)  # the first 8 presets; prior draws to test on
     config = CONFIG.quick().replace(**{"eval.num_runs": 1}) if quick else CONFIG
-    out = run(domain, config, seed=0)
+    out = run(domain, config, seed=0, force=quick)  # --quick: experts that need not learn
     for method, res in out.default.methods.items():
         print(f"{method:8} mean first-episode return {np.mean(res.returns):8.2f}")
     scores = score(domain, out.default)

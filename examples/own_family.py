@@ -90,7 +90,8 @@ def main(quick: bool) -> RunResult:
     env = PointMass()
     domain = make_domain(env, 8, 2 if quick else 10)  # the 8 presets; prior draws to test on
     config = CONFIG.quick().replace(**{"eval.num_runs": 1}) if quick else CONFIG
-    out = run(domain, config, seed=0)  # cache=StageCache(dir) checkpoints and resumes
+    # cache=StageCache(dir) checkpoints and resumes; --quick: experts that need not learn
+    out = run(domain, config, seed=0, force=quick)
     for method, res in out.default.methods.items():
         print(f"{method:8} mean first-episode return {np.mean(res.returns):8.2f}")
     scores, names = score(domain, out.default), domain.test_names

@@ -19,6 +19,7 @@ from typing import Any
 from dpt_jax import distributed
 from dpt_jax.artifacts import ArtifactError
 from dpt_jax.transfer.batch import NumericalFault
+from dpt_jax.transfer.preflight import ExpertsDidNotLearn
 
 
 class CLIError(Exception):
@@ -159,7 +160,8 @@ def exit_status(
     more: tuple[type[BaseException], ...] = (),
 ) -> int:
     """Run a CLI's work and map its errors to one stderr line and an exit status: user errors 2,
-    numerical faults 3, artifact errors (and ``more``) 4, an interrupt 130."""
+    numerical faults 3, artifact errors (and ``more``) 4, experts that did not learn 5 (the
+    pre-flight check), an interrupt 130."""
     try:
         run()
     except CLIError as err:
@@ -168,6 +170,9 @@ def exit_status(
     except NumericalFault as err:
         print(f"numerical fault: {err}", file=sys.stderr)
         return 3
+    except ExpertsDidNotLearn as err:
+        print(f"stopped after the experts (kept in the checkpoints): {err}", file=sys.stderr)
+        return 5
     except (ArtifactError, *more) as err:
         print(f"{artifact_prefix}: {err}", file=sys.stderr)
         return 4

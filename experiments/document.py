@@ -186,6 +186,7 @@ def results_document(
         "train_instances": list(domain.train_names),
         **evaluation_document(domain, run.default, resample_instances=not fixed_instances),
         "experts": expert_entries(domain, run.experts),
+        "preflight": None if run.preflight is None else run.preflight.to_json(),
         "batch_phase_s": run.batch_s,
         "units": UNITS,
     }

@@ -171,6 +171,13 @@ def write_table(path: Path, doc: dict[str, Any], paper: dict[str, Any]) -> None:
             f"| {e['name']} | {_fmt(e['greedy_return'])} | {const} "
             f"| {opt(e.get('distilled_return'))} | {opt(e.get('distilled_at_mean_return'))} |"
         )
+    pf = doc.get("preflight")
+    if pf:
+        lines += ["", (
+            f"Pre-flight check after the experts ({pf['episodes']} episodes each): "
+            f"{pf['learned']} of {len(pf['instances'])} experts beat both random actions and the "
+            "best constant action on their own instance."
+        )]
     if "transfer_gap" in doc:
         lines += ["", *_gap_lines(doc, names)]
     atomic_write_bytes(Path(path), ("\n".join(lines) + "\n").encode())

@@ -120,6 +120,16 @@ def build_parser(spec: ExperimentSpec) -> argparse.ArgumentParser:
                    help="write over a report of another configuration in --out")
     cli.add_seeds(p)
     cli.add_budgets(p)
+    p.add_argument(
+        "--expert-episodes", type=cli.int_at_least(1), default=None,
+        help="training episodes of each expert DDQN (default: the domain's, "
+        f"{spec.config.batch.ddqn.num_episodes})",
+    )
+    p.add_argument(
+        "--force", action="store_true",
+        help="go on when no expert beats random and the best constant action on its own "
+        "instance (the pre-flight check after the experts; implied by --quick, which warns)",
+    )
     cli.add_runs(p, None, "5; 2 with --quick")
     p.add_argument(
         "--panel", type=cli.int_at_least(0), default=None,
@@ -212,10 +222,10 @@ def build_domain(
 
 def config_for(
     spec: ExperimentSpec, quick: bool, batch: int | None, runs: int | None = None,
-    hipmdp_episodes: int | None = None,
+    hipmdp_episodes: int | None = None, expert_episodes: int | None = None,
 ) -> TransferConfig:
     """The domain's budgets (``--quick``: derived by ``TransferConfig.quick``) for a training
-    batch of ``batch``, with the CLI's test-phase overrides."""
+    batch of ``batch``, with the CLI's overrides (the experts' episodes, the test phase's)."""
     config = spec.config.quick() if quick else spec.config
     if batch is not None:
         config = config.for_batch(batch, spec.num_train)
@@ -224,6 +234,9 @@ def config_for(
     if hipmdp_episodes is not None:
         hip = dataclasses.replace(config.eval.hipmdp_ddqn, num_episodes=hipmdp_episodes)
         config = config.replace(**{"eval.hipmdp_ddqn": hip})
+    if expert_episodes is not None:
+        experts = dataclasses.replace(config.batch.ddqn, num_episodes=expert_episodes)
+        config = config.replace(**{"batch.ddqn": experts})
     return config
 
 
@@ -305,7 +318,8 @@ def _run_one(
     mesh = distributed.make_mesh() if args.shard or jax.process_count() > 1 else None
     primary = distributed.is_primary()
     config = config_for(
-        spec, args.quick, num_train(spec, args), args.runs, args.hipmdp_episodes
+        spec, args.quick, num_train(spec, args), args.runs, args.hipmdp_episodes,
+        args.expert_episodes,
     )
     domain = build_domain(spec, args, args.num_test, instances, test_seed=args.test_seed)
     panel = panel_domain(spec, args)
@@ -323,7 +337,8 @@ def _run_one(
         panel_runs = min(spec.panel_runs, config.eval.num_runs)
     result = pipeline.run(
         domain, config, seed=seed, cache=cache, panel=panel, panel_runs=panel_runs,
-        progress=progress, mesh=mesh, log=log,
+        progress=progress, mesh=mesh, log=log, force=args.force or args.quick,
+        what_to_change=f"--expert-episodes (now {config.batch.ddqn.num_episodes})",
     )
     doc = {
         "domain": spec.name,

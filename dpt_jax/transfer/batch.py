@@ -17,6 +17,7 @@ stage (:class:`dpt_jax.artifacts.StageCache`).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -169,12 +170,15 @@ def train_batch(
     cache: StageCache | None = None,
     progress: Progress = null_progress,
     mesh: Mesh | None = None,
+    after_experts: Callable[[ExpertStage], None] | None = None,
 ) -> BatchArtifacts:
     """Run (or resume from ``cache``) the four batch-phase stages for ``domain``.
 
     ``key``: the batch phase's key (``keys.stage_keys(seed).batch`` in the pipeline), or its
     stage keys. ``cache``: where the stages are checkpointed (default: nothing kept). The experts
-    are sharded over ``mesh`` when given.
+    are sharded over ``mesh`` when given. ``after_experts(experts)`` runs once the experts are
+    trained (or loaded) and checkpointed, before the other stages: an exception there stops the
+    phase with the experts kept (the pipeline's pre-flight check, :mod:`~.preflight`).
     """
     keys = key if isinstance(key, BatchKeys) else batch_keys(key)
     cache = StageCache(None) if cache is None else cache
@@ -186,6 +190,8 @@ def train_batch(
         lambda: expert_template(domain, config),
     )
     check_faults("batch training", experts.faults, domain.train_names)
+    if after_experts is not None:
+        after_experts(experts)
     bnn_state = cache.run(
         "bnn", ids.bnn,
         lambda: fit_model(keys.bnn, config.bnn, experts.bnn_data, env.num_actions, n, progress),

@@ -9,6 +9,7 @@ changes every consumer together (and the stages' cache keys with it, which hold 
     experts (train_dqns) -> (reward_norm, init, train, subsample)
     oracle -> (train, warm, select); train as experts
     panel: fold_in(oracle, PANEL_STREAM), fold_in(test, PANEL_STREAM)
+    the experts' pre-flight check: fold_in(experts, PREFLIGHT_STREAM)
 """
 
 from __future__ import annotations
@@ -18,6 +19,9 @@ from flax import struct
 
 PANEL_STREAM = 1
 """``fold_in`` index of the panel's oracle and test keys (the default test set uses the keys)."""
+PREFLIGHT_STREAM = 1
+"""``fold_in`` index of the experts' pre-flight check from the experts' key (a branch of its
+own: the stages' keys and numbers are those of a run without the check)."""
 
 
 @struct.dataclass
@@ -101,6 +105,11 @@ def stage_keys(seed: int) -> StageKeys:
             test=jax.random.fold_in(test, PANEL_STREAM),
         ),
     )
+
+
+def preflight_key(batch: BatchKeys) -> jax.Array:
+    """The experts' pre-flight check (:mod:`dpt_jax.transfer.preflight`) from the batch keys."""
+    return jax.random.fold_in(batch.experts, PREFLIGHT_STREAM)
 
 
 def run_keys(key: jax.Array, num_test: int, runs: int) -> jax.Array:

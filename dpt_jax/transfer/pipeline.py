@@ -4,6 +4,7 @@
     out.artifacts            # BatchArtifacts: the experts, the BNN, pi(s, w), pi_PCA
     out.default.methods      # EvalResults of the test instances: every method's returns
     out.panel                # the same on the panel (other test instances), or None
+    out.preflight            # did the experts learn? (checked before the rest of the batch)
 
 composes :func:`~dpt_jax.transfer.batch.train_batch` (the batch phase, stage by stage,
 checkpointed in ``cache``) and :func:`~dpt_jax.transfer.evaluate.evaluate` (the oracle, the test
@@ -26,12 +27,12 @@ import numpy as np
 from jax.sharding import Mesh
 
 from dpt_jax.artifacts import StageCache
-from dpt_jax.transfer import diagnostics, methods
-from dpt_jax.transfer.batch import BatchArtifacts, train_batch
+from dpt_jax.transfer import diagnostics, methods, preflight
+from dpt_jax.transfer.batch import BatchArtifacts, ExpertStage, train_batch
 from dpt_jax.transfer.config import TransferConfig
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.evaluate import EvalResults, evaluate
-from dpt_jax.transfer.keys import constant_keys, fidelity_keys, stage_keys
+from dpt_jax.transfer.keys import constant_keys, fidelity_keys, preflight_key, stage_keys
 from dpt_jax.transfer.progress import Progress, null_progress
 
 PyTree = Any
@@ -73,6 +74,8 @@ class RunResult:
     """Wall seconds of the batch phase (loading checkpoints included)."""
     total_s: float
     """Wall seconds of the whole run."""
+    preflight: preflight.ExpertPreflight | None = None
+    """The experts against random and the best constant action on their own instances."""
 
 
 def run(
@@ -86,6 +89,8 @@ def run(
     progress: Progress = null_progress,
     mesh: Mesh | None = None,
     log: Callable[[str], Any] = lambda msg: None,
+    force: bool = False,
+    what_to_change: str = "the experts' budget (config.batch.ddqn.num_episodes)",
 ) -> RunResult:
     """The whole of Algorithm 1 on ``domain`` (and ``panel``).
 
@@ -93,6 +98,11 @@ def run(
     panel's episodes of a method run in one vmapped call. ``cache``: where the stages are
     checkpointed and resumed from (``StageCache(dir)``); None trains every stage and keeps
     nothing.
+
+    Once the experts are trained (and checkpointed), a pre-flight check scores each against
+    random and the best constant action on its own instance (:mod:`~.preflight`); if none beats
+    both, the run stops with :class:`~.preflight.ExpertsDidNotLearn` (its message names
+    ``what_to_change``) unless ``force``, which logs a warning and goes on.
     """
     cache = StageCache(None) if cache is None else cache
     if panel is not None and panel.train_names != domain.train_names:
@@ -100,7 +110,20 @@ def run(
     keys = stage_keys(seed)
     started = time.perf_counter()
     log(f"batch phase: {domain.num_train} training instances ({', '.join(domain.train_names)})")
-    art = train_batch(domain, config.batch, keys.batch, cache, progress, mesh)
+    checked: list[preflight.ExpertPreflight] = []
+
+    def check(experts: ExpertStage) -> None:
+        report = preflight.check_experts(
+            domain, experts.q_params, config.batch.ddqn, preflight_key(keys.batch)
+        )
+        checked.append(report)
+        log(f"pre-flight: {report.summary()}")
+        if force and not report.learned.any():
+            log("WARNING: no expert learned; going on as asked (force), the scores mean little")
+        elif not force:
+            preflight.require_learned(report, what_to_change)
+
+    art = train_batch(domain, config.batch, keys.batch, cache, progress, mesh, check)
     batch_s = time.perf_counter() - started
     common = dict(batch_key=keys.batch, cache=cache, progress=progress, mesh=mesh, log=log)
     default = evaluate(domain, art, config, keys.default, timed=True, **common)
@@ -117,7 +140,7 @@ def run(
     return RunResult(
         domain=domain, config=config, seed=seed, artifacts=art, default=default,
         experts=checks, panel_domain=panel, panel=panel_results, batch_s=batch_s,
-        total_s=time.perf_counter() - started,
+        total_s=time.perf_counter() - started, preflight=checked[0],
     )
 
 

@@ -1,0 +1,151 @@
+"""The experts' pre-flight check: did any expert learn, before the rest of the batch phase?
+
+Everything after the experts (the BNN's data, pi's labels, PCA's statistics, the oracle's warm
+start) inherits what they learned. A family whose experts never beat a trivial policy gives a
+table of numbers that mean nothing, after the whole run. :func:`check_experts` scores each
+expert greedily on its own training instance against two trivial references on that instance:
+uniformly random actions and the best constant action. :func:`require_learned` stops when no
+expert beats both.
+
+    report = check_experts(domain, experts.q_params, config.batch.ddqn, key)
+    require_learned(report)  # raises ExpertsDidNotLearn naming what to change
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dpt_jax.learn import ddqn
+from dpt_jax.transfer import methods
+from dpt_jax.transfer.domain import Domain
+
+PyTree = Any
+EPISODES = 5
+"""Episodes per training instance of each of the check's policies."""
+
+
+class ExpertsDidNotLearn(RuntimeError):
+    """No training expert beats both random actions and the best constant action."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ExpertPreflight:
+    """Per training instance: the expert's greedy return and the two trivial references'."""
+
+    names: tuple[str, ...]
+    """The training instances."""
+    greedy: np.ndarray
+    """(n,) the expert's mean greedy return on its own instance (NaN where an episode faulted)."""
+    random: np.ndarray
+    """(n,) uniformly random actions' mean return (NaN where an episode faulted)."""
+    best_constant: np.ndarray
+    """(n,) the best mean return of always taking one action, over the actions whose episodes
+    never faulted (-inf when every action faulted)."""
+    best_constant_action: np.ndarray
+    """(n,) int, that action (-1 when every action faulted)."""
+
+    @property
+    def learned(self) -> np.ndarray:
+        """(n,) bool: the expert's greedy return beats both references (a NaN never does)."""
+        with np.errstate(invalid="ignore"):
+            return (self.greedy > self.random) & (self.greedy > self.best_constant)
+
+    def to_json(self) -> dict[str, Any]:
+        """results.json's ``preflight``: one row per instance, non-finite values as null."""
+
+        def num(x: float) -> float | None:
+            return float(x) if np.isfinite(x) else None
+
+        rows = [
+            {"name": name, "greedy_return": num(g), "random_return": num(r),
+             "best_constant_return": num(c), "best_constant_action": int(a), "learned": bool(ok)}
+            for name, g, r, c, a, ok in zip(
+                self.names, self.greedy, self.random, self.best_constant,
+                self.best_constant_action, self.learned, strict=True,
+            )
+        ]  # fmt: skip
+        return {"episodes": EPISODES, "learned": int(self.learned.sum()), "instances": rows}
+
+    def summary(self) -> str:
+        """One line: how many experts learned, and the best one against its references."""
+        n, ok = len(self.names), int(self.learned.sum())
+        margin = self.greedy - np.maximum(self.random, self.best_constant)
+        i = int(np.nanargmax(margin)) if np.isfinite(margin).any() else 0
+        return (
+            f"{ok} of {n} experts beat random and the best constant action on their own "
+            f"instance (best margin: {self.names[i]}, greedy {_fmt(self.greedy[i])} vs random "
+            f"{_fmt(self.random[i])}, constant {_fmt(self.best_constant[i])})"
+        )
+
+
+def check_experts(
+    domain: Domain, q_params: PyTree, config: ddqn.DDQNConfig, key: jax.Array,
+    episodes: int = EPISODES,
+) -> ExpertPreflight:
+    """Each training expert (``q_params``, leading axis n, networks of ``config``) greedy on its
+    own instance, random actions and every constant action there: ``episodes`` episodes each,
+    one compiled call. ``key`` is the check's own (the pipeline's: ``keys.preflight_key``)."""
+    env, n = domain.env, domain.num_train
+    k_greedy, k_random, k_const = jax.random.split(key, 3)
+    split = lambda k: jax.random.split(k, n * episodes).reshape(n, episodes)  # noqa: E731
+    const_keys = jax.vmap(split)(jax.random.split(k_const, env.num_actions))
+    out = _check_fn(env, config)(
+        q_params, split(k_greedy), split(k_random), const_keys, domain.train_params
+    )
+    (g, gf), (r, rf), (c, cf) = jax.tree_util.tree_map(np.asarray, out)
+    mean_or_nan = lambda x, f: np.where(f.any(-1), np.nan, x.mean(-1))  # noqa: E731
+    const = np.where(cf.any(-1), -np.inf, c.mean(-1))  # (A, n)
+    action = np.where(np.isfinite(const).any(0), np.argmax(const, axis=0), -1)
+    return ExpertPreflight(
+        names=tuple(domain.train_names),
+        greedy=mean_or_nan(g, gf),
+        random=mean_or_nan(r, rf),
+        best_constant=const.max(axis=0),
+        best_constant_action=action.astype(np.int64),
+    )
+
+
+def require_learned(report: ExpertPreflight, what_to_change: str = "the experts' budget") -> None:
+    """Raise :class:`ExpertsDidNotLearn` (a one-line message) when no expert learned."""
+    if not report.learned.any():
+        raise ExpertsDidNotLearn(
+            f"no expert learned: {report.summary()}; raise {what_to_change}, or force the run "
+            "on (--force; library: force=True)"
+        )
+
+
+@functools.lru_cache(maxsize=32)
+def _check_fn(env: Any, config: ddqn.DDQNConfig) -> Callable:
+    """Jitted ``(q_params, greedy keys, random keys, constant keys, params)`` -> the three
+    policies' ``(returns, faults)``, keys ``(n, E)`` (constants: ``(A, n, E)``)."""
+    greedy, rand, const = methods.greedy(env, config), methods.random_method(env), \
+        methods.constant(env)  # fmt: skip
+
+    def over(fn, art, keys, params):
+        res = jax.vmap(lambda k: fn(art, k, params))(keys)
+        return res.episode_return, jnp.any(res.fault, axis=-1)
+
+    def per_instance(q, kg, kr, kc, params):
+        actions = jnp.arange(env.num_actions, dtype=jnp.int32)
+        return (
+            over(greedy, q, kg, params),
+            over(rand, None, kr, params),
+            jax.vmap(lambda a, k: over(const, a, k, params))(actions, kc),
+        )
+
+    def run(q_params, kg, kr, kc, params):
+        g, r, c = jax.vmap(per_instance, in_axes=(0, 0, 0, 1, 0))(q_params, kg, kr, kc, params)
+        return g, r, jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), c)
+
+    return jax.jit(run)
+
+
+def _fmt(x: float) -> str:
+    return "n/a" if not np.isfinite(x) else f"{x:.4g}"
