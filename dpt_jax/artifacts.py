@@ -37,9 +37,17 @@ class ArtifactError(RuntimeError):
     """A checkpoint is missing, corrupted, or does not match what the caller expected."""
 
 
+OMIT_AT_DEFAULT = {"omit_at_default": True}
+"""Field metadata: a setting added after others that leaves a config's identity (its
+checkpoints' keys, results.json) unchanged while it holds its default."""
+
+
 def _jsonable(obj: Any) -> Any:
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: _jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+        return {
+            f.name: _jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)
+            if not (f.metadata.get("omit_at_default") and getattr(obj, f.name) == f.default)
+        }
     if isinstance(obj, dict):
         return {str(k): _jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
@@ -49,6 +57,12 @@ def _jsonable(obj: Any) -> Any:
     if isinstance(obj, (np.floating, np.integer, np.bool_)):
         return obj.item()
     return obj
+
+
+def config_document(config: Any) -> Any:
+    """``config`` (dataclasses, dicts, lists, numbers, arrays) as plain JSON values: the form
+    :func:`config_key` hashes and results.json records."""
+    return _jsonable(config)
 
 
 def config_key(config: Any) -> str:

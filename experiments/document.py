@@ -11,6 +11,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from dpt_jax.artifacts import config_document
 from dpt_jax.transfer import scores
 from dpt_jax.transfer.diagnostics import TransferGap
 from dpt_jax.transfer.domain import Domain
@@ -179,7 +180,7 @@ def results_document(
         "domain": domain.name,
         "env": domain.env.spec,  # what defines the family besides its params (gymnax: --vary)
         "seed": run.seed,
-        "config": dataclasses.asdict(run.config),
+        "config": config_document(run.config),
         "devices": [str(d) for d in jax.devices()],
         "process_count": jax.process_count(),
         "sharded": sharded,

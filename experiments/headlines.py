@@ -49,9 +49,9 @@ def setting_key(doc: dict[str, Any]) -> str:
 def default_setting(domain: str) -> str:
     """:func:`setting_key` of ``python -m experiments.<domain>`` on its defaults, without
     running it."""
-    import dataclasses
     import importlib
 
+    from dpt_jax.artifacts import config_document
     from experiments import runner
 
     spec = importlib.import_module(f"experiments.{domain}").SPEC
@@ -61,7 +61,7 @@ def default_setting(domain: str) -> str:
     config = runner.config_for(spec, False, runner.num_train(spec, args))
     return _key({
         "domain": spec.name,
-        "config": json.loads(json.dumps(dataclasses.asdict(config))),
+        "config": json.loads(json.dumps(config_document(config))),
         "train": list(built.train_names),
         "test": list(built.test_names),
         "panel": None if panel is None else list(panel.test_names),

@@ -120,10 +120,16 @@ def build_parser(spec: ExperimentSpec) -> argparse.ArgumentParser:
                    help="write over a report of another configuration in --out")
     cli.add_seeds(p)
     cli.add_budgets(p)
-    p.add_argument(
+    budget = p.add_mutually_exclusive_group()
+    budget.add_argument(
         "--expert-episodes", type=cli.int_at_least(1), default=None,
         help="training episodes of each expert DDQN (default: the domain's, "
-        f"{spec.config.batch.ddqn.num_episodes})",
+        f"{_budget_text(spec.config.batch.ddqn)})",
+    )
+    budget.add_argument(
+        "--expert-steps", type=cli.int_at_least(1), default=None,
+        help="training transitions of each expert DDQN instead (episodes end and restart "
+        "within the budget; epsilon falls over its first half)",
     )
     p.add_argument(
         "--force", action="store_true",
@@ -220,12 +226,28 @@ def build_domain(
     )
 
 
+def _budget_text(cfg: DDQNConfig) -> str:
+    """A DDQN's training budget in its own unit."""
+    if cfg.num_steps:
+        return f"{cfg.num_steps} transitions"
+    return f"{cfg.num_episodes} episodes"
+
+
+def what_to_change(cfg: DDQNConfig) -> str:
+    """The pre-flight stop's advice: the option that sets the experts' budget, and its value."""
+    if cfg.num_steps:
+        return f"--expert-steps (now {cfg.num_steps})"
+    return f"--expert-episodes (now {cfg.num_episodes})"
+
+
 def config_for(
     spec: ExperimentSpec, quick: bool, batch: int | None, runs: int | None = None,
     hipmdp_episodes: int | None = None, expert_episodes: int | None = None,
+    expert_steps: int | None = None,
 ) -> TransferConfig:
     """The domain's budgets (``--quick``: derived by ``TransferConfig.quick``) for a training
-    batch of ``batch``, with the CLI's overrides (the experts' episodes, the test phase's)."""
+    batch of ``batch``, with the CLI's overrides (the experts' budget in episodes or in
+    transitions, the test phase's)."""
     config = spec.config.quick() if quick else spec.config
     if batch is not None:
         config = config.for_batch(batch, spec.num_train)
@@ -235,7 +257,14 @@ def config_for(
         hip = dataclasses.replace(config.eval.hipmdp_ddqn, num_episodes=hipmdp_episodes)
         config = config.replace(**{"eval.hipmdp_ddqn": hip})
     if expert_episodes is not None:
-        experts = dataclasses.replace(config.batch.ddqn, num_episodes=expert_episodes)
+        experts = dataclasses.replace(
+            config.batch.ddqn, num_episodes=expert_episodes, num_steps=0, eps_anneal_steps=0
+        )
+        config = config.replace(**{"batch.ddqn": experts})
+    if expert_steps is not None:  # epsilon over the first half of the new budget
+        experts = dataclasses.replace(
+            config.batch.ddqn, num_steps=expert_steps, eps_anneal_steps=0
+        )
         config = config.replace(**{"batch.ddqn": experts})
     return config
 
@@ -319,7 +348,7 @@ def _run_one(
     primary = distributed.is_primary()
     config = config_for(
         spec, args.quick, num_train(spec, args), args.runs, args.hipmdp_episodes,
-        args.expert_episodes,
+        args.expert_episodes, args.expert_steps,
     )
     domain = build_domain(spec, args, args.num_test, instances, test_seed=args.test_seed)
     panel = panel_domain(spec, args)
@@ -338,7 +367,7 @@ def _run_one(
     result = pipeline.run(
         domain, config, seed=seed, cache=cache, panel=panel, panel_runs=panel_runs,
         progress=progress, mesh=mesh, log=log, force=args.force or args.quick,
-        what_to_change=f"--expert-episodes (now {config.batch.ddqn.num_episodes})",
+        what_to_change=what_to_change(config.batch.ddqn),
     )
     doc = {
         "domain": spec.name,

@@ -1,7 +1,7 @@
 """The experts' pre-flight check: returns against plain loops on probe instances whose best
 constant action and optimal policy are known, the stop before the BNN with the experts kept,
-``force``, and the CLI's one-line stop (exit status 5) on a gymnax MountainCar family given one
-episode per expert."""
+``force``, and the CLI's one-line stop (exit status 5) on a gymnax MountainCar family given 200
+transitions per expert."""
 
 from __future__ import annotations
 
@@ -129,17 +129,17 @@ def test_cli_stops_after_the_experts_in_one_line_with_status_5(tmp_path):
     pytest.importorskip("gymnax")
     env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
     out = tmp_path / "mountaincar"
-    # MountainCar's reward is -1 a step until the goal: one episode per expert never reaches it,
+    # MountainCar's reward is -1 a step until the goal: 200 transitions (one episode) miss it,
     # so greedy, random and constant all score -200 (a CartPole net at init already beats random).
     proc = subprocess.run(
         [sys.executable, "-m", "experiments.gymnax", "--env", "MountainCar-v0", "--vary",
-         "gravity=0.1", "--expert-episodes", "1", "--out", str(out), "--no-progress"],
+         "gravity=0.1", "--expert-steps", "200", "--out", str(out), "--no-progress"],
         cwd=ROOT, env=env, capture_output=True, text=True, timeout=300,
     )
     assert proc.returncode == 5, proc.stderr[-3000:]
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr[-3000:]
-    assert "no expert learned" in lines[0] and "--expert-episodes (now 1)" in lines[0]
+    assert "no expert learned" in lines[0] and "--expert-steps (now 200)" in lines[0]
     assert "--force" in lines[0]
     assert any(out.glob("artifacts/experts-*")) and not any(out.glob("artifacts/bnn-*"))
     assert not (out / "results.json").exists()

@@ -37,6 +37,7 @@ EXPECTED = {
     "oracle.": {"oracle"},
 }
 BASE = TransferConfig(oracle=OracleConfig(starts=("expert",)))  # the oracle reads the experts
+REFUSED = {"eval.hipmdp_ddqn.num_steps"}  # must stay 0 (tests/test_step_budget.py)
 CHOICES = {"loss": ("huber", "mse"), "reward_transform": ("none", "symlog")}
 
 
@@ -99,6 +100,8 @@ def test_every_setting_retrains_exactly_the_stages_that_read_it():
     leaves = list(_leaves(BASE))
     assert len(leaves) > 60  # every leaf of the nested config, not a sample
     for path, value in leaves:
+        if path in REFUSED:
+            continue
         changed = _set(BASE, path, _changed(path.rsplit(".", 1)[-1], value))
         assert _retrained(base, _keys(domain, changed)) == _expected(path), path
 

@@ -31,7 +31,15 @@ Choices, documented here once:
   stays in the returned trajectory (with its fault flag) but is not written to the buffer; their
   number is counted in ``DDQNState.masked_transitions``.
 - ε-greedy: ε starts at ``eps_start`` and is multiplied by ``eps_decay`` after every episode,
-  floored at ``eps_min``.
+  floored at ``eps_min``; or, with ``eps_anneal_steps`` (and always with a budget in
+  transitions), falls linearly to ``eps_min`` over that many valid env steps, step by step.
+- Budget: ``num_episodes`` episodes, or with ``num_steps > 0`` that many env transitions. Then the
+  scan unit is a *segment* of ``max_steps`` transitions in which episodes end and restart (the
+  env state carries over from one segment to the next, in ``DDQNState.segment``), so an episode
+  that ends early consumes fewer transitions and the next one starts at once; transitions past
+  ``num_steps`` (the last segment's tail) are masked. A segment's reported return is the mean
+  return of the episodes that ended in it. Families whose episodes end when the agent fails
+  (CartPole) need this: 150 episodes there are ~2,000 transitions (docs/results.md).
 """
 
 from __future__ import annotations
@@ -47,6 +55,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from dpt_jax.artifacts import OMIT_AT_DEFAULT
 from dpt_jax.envs.core import Environment, Trajectory
 from dpt_jax.learn.replay import ReplayBuffer, replay_add, replay_init, replay_sample
 from dpt_jax.validation import check_choice, check_int, check_range
@@ -83,7 +92,12 @@ class DDQNConfig:
     eps_min: float = 0.15
     """Floor of ε in [0, eps_start]."""
     num_episodes: int = 500
-    """Episodes per instance run by ``train`` (>= 1)."""
+    """Episodes per instance run by ``train`` (>= 1; unused when ``num_steps > 0``)."""
+    num_steps: int = dataclasses.field(default=0, metadata=OMIT_AT_DEFAULT)
+    """Env transitions per instance run by ``train`` (>= 0; 0: count ``num_episodes``)."""
+    eps_anneal_steps: int = dataclasses.field(default=0, metadata=OMIT_AT_DEFAULT)
+    """Valid env steps over which ε falls linearly to ``eps_min`` (>= 0; 0: half of
+    ``num_steps`` with a budget in transitions, else ε decays by ``eps_decay`` per episode)."""
     buffer_capacity: int = 100_000
     """Replay capacity in transitions (>= 1; 500 HIV episodes of 200 steps fit exactly)."""
     normalize_rewards: bool = False
@@ -92,6 +106,11 @@ class DDQNConfig:
     """TD loss: "huber" (delta 1) or "mse" (half squared error)."""
     reward_transform: str = "none"
     """Applied to the (normalized) learning reward: "none", or "symlog" = sign(r)·log(1 + |r|)."""
+
+    @property
+    def anneal_steps(self) -> int:
+        """The linear ε schedule's length in transitions (0: ε decays per episode)."""
+        return self.eps_anneal_steps or self.num_steps // 2
 
     def __post_init__(self) -> None:
         hidden = tuple(self.hidden) if isinstance(self.hidden, (list, tuple)) else self.hidden
@@ -112,6 +131,8 @@ class DDQNConfig:
         check_range("eps_decay", self.eps_decay, 0.0, 1.0, low_inclusive=False)
         check_range("eps_min", self.eps_min, 0.0, self.eps_start)
         check_int("num_episodes", self.num_episodes, low=1)
+        check_int("num_steps", self.num_steps, low=0)
+        check_int("eps_anneal_steps", self.eps_anneal_steps, low=0)
         check_int("buffer_capacity", self.buffer_capacity, low=1)
         if not isinstance(self.normalize_rewards, bool):
             raise ValueError(f"normalize_rewards must be a bool, got {self.normalize_rewards!r}")
@@ -174,6 +195,16 @@ def double_q_loss(
 
 
 @struct.dataclass
+class SegmentCarry:
+    """Where the env stands between segments of a budget in transitions (one instance)."""
+
+    obs: jax.Array
+    env_state: PyTree
+    episode_step: jax.Array  # () int32, steps into the running episode
+    episode_return: jax.Array  # () float32, its raw return so far
+
+
+@struct.dataclass
 class DDQNState:
     """Everything a Double-DQN learner carries between episodes."""
 
@@ -186,6 +217,7 @@ class DDQNState:
     episodes: jax.Array  # () int32, episodes done
     num_updates: jax.Array  # () int32, minibatch updates applied
     masked_transitions: jax.Array  # () int32, valid transitions kept out of the buffer (faults)
+    segment: SegmentCarry | None = None  # the running episode (budget in transitions), else None
 
 
 class DDQNTrainer(NamedTuple):
@@ -193,6 +225,8 @@ class DDQNTrainer(NamedTuple):
 
     init: Callable[[jax.Array, PyTree], DDQNState]
     train_episodes: Callable[..., tuple[DDQNState, jax.Array, Trajectory]]
+    train_segments: Callable[..., tuple[DDQNState, jax.Array, Trajectory]]
+    train_units: Callable[..., tuple[DDQNState, jax.Array, Trajectory]]
     train: Callable[[jax.Array, PyTree, jax.Array], tuple[DDQNState, jax.Array, Trajectory]]
     update: Callable[[DDQNState, jax.Array, jax.Array], tuple[DDQNState, jax.Array]]
     act: Callable[[PyTree, jax.Array, jax.Array, jax.Array], jax.Array]
@@ -203,6 +237,14 @@ class DDQNTrainer(NamedTuple):
 
 def _select(flag: jax.Array, new: PyTree, old: PyTree) -> PyTree:
     return jax.tree_util.tree_map(lambda a, b: jnp.where(flag, a, b), new, old)
+
+
+def num_units(config: DDQNConfig, env: Environment) -> int:
+    """Scan units ``train`` runs: episodes, or segments of ``env.max_steps`` transitions
+    (rounded up) when the budget is in transitions."""
+    if config.num_steps:
+        return -(-config.num_steps // int(env.max_steps))
+    return config.num_episodes
 
 
 def make_train(config: DDQNConfig, env: Environment) -> DDQNTrainer:
@@ -234,7 +276,12 @@ def make_train(config: DDQNConfig, env: Environment) -> DDQNTrainer:
         return lambda key, obs: act(state.online_params, key, obs, jnp.asarray(eps, jnp.float32))
 
     def init(key: jax.Array, env_params: PyTree) -> DDQNState:
-        del env_params  # the network depends on the env's shapes only
+        segment = None
+        if config.num_steps:  # the first episode starts here (a budget in episodes: unchanged)
+            key, reset_key = jax.random.split(key)
+            obs, env_state = env.reset(reset_key, env_params)
+            segment = SegmentCarry(obs, env_state, jnp.asarray(0, jnp.int32),
+                                   jnp.asarray(0.0, jnp.float32))  # fmt: skip
         params = network.init(key, jnp.zeros((obs_dim,), jnp.float32))
         return DDQNState(
             online_params=params,
@@ -246,7 +293,65 @@ def make_train(config: DDQNConfig, env: Environment) -> DDQNTrainer:
             episodes=jnp.asarray(0, jnp.int32),
             num_updates=jnp.asarray(0, jnp.int32),
             masked_transitions=jnp.asarray(0, jnp.int32),
+            segment=segment,
         )
+
+    anneal = config.anneal_steps
+
+    def epsilon_at(ls: DDQNState, episode_eps: jax.Array) -> jax.Array:
+        """ε of the next step: linear in the valid steps seen, or the episode's own."""
+        if not anneal:
+            return episode_eps
+        frac = jnp.minimum(ls.total_steps.astype(jnp.float32) / anneal, 1.0)
+        return jnp.float32(config.eps_start) + frac * (config.eps_min - config.eps_start)
+
+    def store(ls: DDQNState, obs, action, reward, next_obs, terminated, valid, info):
+        """Write one transition (faulty or non-finite ones masked) and count it."""
+        fault = jnp.asarray(info["fault"], jnp.bool_)
+        finite = jnp.all(jnp.isfinite(obs)) & jnp.all(jnp.isfinite(next_obs)) & jnp.isfinite(reward)
+        keep = valid & (~fault) & finite
+        ls = ls.replace(
+            buffer=replay_add(ls.buffer, obs, action, reward, next_obs, terminated, keep),
+            total_steps=ls.total_steps + valid.astype(jnp.int32),
+            masked_transitions=ls.masked_transitions + (valid & ~keep).astype(jnp.int32),
+        )
+        return ls, fault
+
+    def learn_after_block(ls: DDQNState, before: jax.Array, key: jax.Array, reward_norm):
+        """``updates_per_block`` updates if the block crossed a multiple of ``train_every``."""
+        after = ls.total_steps
+        active = (
+            (after // block > before // block)
+            & (after >= config.learning_starts)
+            & (ls.buffer.size > 0)
+        )
+
+        def learn(ls_, k):
+            new, _ = update(ls_, k, reward_norm)
+            return _select(active, new, ls_), None
+
+        ls, _ = jax.lax.scan(learn, ls, jax.random.split(key, config.updates_per_block))
+        return ls
+
+    def scan_blocks(env_step: Callable, carry, key: jax.Array, reward_norm):
+        """The env steps of one episode or segment, in blocks with updates after each."""
+
+        def run_block(carry, inp):
+            b, block_key = inp
+            steps_key, update_key = jax.random.split(block_key)
+            before = carry[0].total_steps
+            ts = b * block + jnp.arange(block)
+            carry, traj = jax.lax.scan(env_step, carry, (ts, jax.random.split(steps_key, block)))
+            ls = learn_after_block(carry[0], before, update_key, reward_norm)
+            return (ls,) + carry[1:], traj
+
+        carry, traj = jax.lax.scan(
+            run_block, carry, (jnp.arange(num_blocks), jax.random.split(key, num_blocks))
+        )
+        traj = jax.tree_util.tree_map(
+            lambda x: x.reshape((num_blocks * block,) + x.shape[2:])[:max_steps], traj
+        )
+        return carry, traj
 
     def update(
         state: DDQNState, key: jax.Array, reward_norm: jax.Array
@@ -289,81 +394,88 @@ def make_train(config: DDQNConfig, env: Environment) -> DDQNTrainer:
         eps = state.epsilon
 
         def env_step(carry, inp):
-            obs, env_state, done, ls = carry
+            ls, obs, env_state, done = carry
             t, step_key = inp
             act_key, env_key = jax.random.split(step_key)
-            action = act(ls.online_params, act_key, obs, eps)
+            action = act(ls.online_params, act_key, obs, epsilon_at(ls, eps))
             next_obs, next_env_state, reward, terminated, truncated, info = env.step(
                 env_key, env_state, action, env_params
             )
             valid = (~done) & (t < max_steps)
-            fault = jnp.asarray(info["fault"], jnp.bool_)
-            finite = (
-                jnp.all(jnp.isfinite(obs)) & jnp.all(jnp.isfinite(next_obs)) & jnp.isfinite(reward)
-            )
-            store = valid & (~fault) & finite
-            buffer = replay_add(ls.buffer, obs, action, reward, next_obs, terminated, store)
-            ls = ls.replace(
-                buffer=buffer,
-                total_steps=ls.total_steps + valid.astype(jnp.int32),
-                masked_transitions=ls.masked_transitions + (valid & ~store).astype(jnp.int32),
-            )
+            ls, fault = store(ls, obs, action, reward, next_obs, terminated, valid, info)
             new_done = done | terminated | truncated | (t + 1 >= max_steps)
             keep = lambda new, old: jnp.where(done, old, new)  # noqa: E731
             carry = (
+                ls,
                 keep(next_obs, obs),
                 jax.tree_util.tree_map(keep, next_env_state, env_state),
                 new_done,
-                ls,
             )
             out = Trajectory(
-                obs=obs,
-                action=action,
-                reward=reward,
-                next_obs=next_obs,
-                terminated=terminated,
-                truncated=truncated,
-                valid=valid,
-                fault=fault,
+                obs=obs, action=action, reward=reward, next_obs=next_obs, terminated=terminated,
+                truncated=truncated, valid=valid, fault=fault,
             )
             return carry, out
 
-        def run_block(carry, inp):
-            b, block_key = inp
-            steps_key, update_key = jax.random.split(block_key)
-            before = carry[3].total_steps
-            ts = b * block + jnp.arange(block)
-            carry, traj = jax.lax.scan(env_step, carry, (ts, jax.random.split(steps_key, block)))
-            obs, env_state, done, ls = carry
-            after = ls.total_steps
-            active = (
-                (after // block > before // block)
-                & (after >= config.learning_starts)
-                & (ls.buffer.size > 0)
-            )
-
-            def learn(ls_, k):
-                new, _ = update(ls_, k, reward_norm)
-                return _select(active, new, ls_), None
-
-            ls, _ = jax.lax.scan(learn, ls, jax.random.split(update_key, config.updates_per_block))
-            return (obs, env_state, done, ls), traj
-
-        carry0 = (obs0, env_state0, jnp.asarray(False), state)
-        (_, _, _, state), traj = jax.lax.scan(
-            run_block, carry0, (jnp.arange(num_blocks), jax.random.split(blocks_key, num_blocks))
-        )
-        traj = jax.tree_util.tree_map(
-            lambda x: x.reshape((num_blocks * block,) + x.shape[2:])[:max_steps], traj
-        )
-        state = state.replace(
-            epsilon=jnp.maximum(state.epsilon * config.eps_decay, config.eps_min).astype(
-                jnp.float32
-            ),
-            episodes=state.episodes + 1,
-        )
+        carry0 = (state, obs0, env_state0, jnp.asarray(False))
+        (state, *_), traj = scan_blocks(env_step, carry0, blocks_key, reward_norm)
+        next_eps = epsilon_at(state, jnp.maximum(state.epsilon * config.eps_decay, config.eps_min))
+        state = state.replace(epsilon=next_eps.astype(jnp.float32), episodes=state.episodes + 1)
         episode_return = jnp.sum(jnp.where(traj.valid, traj.reward, 0.0))
         return state, episode_return, traj
+
+    def run_segment(
+        state: DDQNState, key: jax.Array, env_params: PyTree, reward_norm: jax.Array
+    ) -> tuple[DDQNState, jax.Array, Trajectory]:
+        """``max_steps`` transitions of a budget in transitions: episodes end and restart."""
+
+        def env_step(carry, inp):
+            ls, seg, ended_sum, ended = carry
+            _, step_key = inp
+            act_key, env_key, reset_key = jax.random.split(step_key, 3)
+            action = act(ls.online_params, act_key, seg.obs, epsilon_at(ls, ls.epsilon))
+            next_obs, next_env_state, reward, terminated, truncated, info = env.step(
+                env_key, seg.env_state, action, env_params
+            )
+            valid = ls.total_steps < config.num_steps
+            ls, fault = store(ls, seg.obs, action, reward, next_obs, terminated, valid, info)
+            time_limit = seg.episode_step + 1 >= max_steps
+            ends = valid & (terminated | truncated | time_limit)
+            ret = seg.episode_return + reward
+            reset_obs, reset_state = env.reset(reset_key, env_params)
+            running = SegmentCarry(next_obs, next_env_state, seg.episode_step + 1, ret)
+            fresh = SegmentCarry(reset_obs, reset_state, jnp.asarray(0, jnp.int32),
+                                 jnp.asarray(0.0, jnp.float32))  # fmt: skip
+            new_seg = _select(valid, _select(ends, fresh, running), seg)
+            out = Trajectory(
+                obs=seg.obs, action=action, reward=reward, next_obs=next_obs,
+                terminated=terminated, truncated=truncated | time_limit, valid=valid, fault=fault,
+            )
+            ended_sum = ended_sum + jnp.where(ends, ret, 0.0)
+            return (ls, new_seg, ended_sum, ended + ends.astype(jnp.int32)), out
+
+        carry0 = (state, state.segment, jnp.asarray(0.0, jnp.float32), jnp.asarray(0, jnp.int32))
+        (state, seg, ended_sum, ended), traj = scan_blocks(env_step, carry0, key, reward_norm)
+        state = state.replace(
+            segment=seg,
+            epsilon=epsilon_at(state, state.epsilon).astype(jnp.float32),
+            episodes=state.episodes + ended,
+        )
+        # the mean return of the episodes that ended here; none (a masked tail): the running one's
+        segment_return = jnp.where(ended > 0, ended_sum / jnp.maximum(ended, 1), seg.episode_return)
+        return state, segment_return, traj
+
+    def scan_units(run_unit: Callable, state, key, env_params, reward_norm, num: int):
+        """``num`` (static) episodes or segments in a scan: the state, returns, transitions."""
+        reward_norm = jnp.asarray(reward_norm, jnp.float32)
+        chex.assert_shape(reward_norm, (2,))
+
+        def body(s, k):
+            s, ret, traj = run_unit(s, k, env_params, reward_norm)
+            return s, (ret, traj)
+
+        state, (returns, traj) = jax.lax.scan(body, state, jax.random.split(key, num))
+        return state, returns, traj
 
     def train_episodes(
         state: DDQNState,
@@ -374,27 +486,37 @@ def make_train(config: DDQNConfig, env: Environment) -> DDQNTrainer:
     ) -> tuple[DDQNState, jax.Array, Trajectory]:
         """Run ``num_episodes`` (static) ε-greedy training episodes; raw returns and all
         transitions (leaves ``(num_episodes, max_steps, ...)``)."""
-        reward_norm = jnp.asarray(reward_norm, jnp.float32)
-        chex.assert_shape(reward_norm, (2,))
+        return scan_units(run_episode, state, key, env_params, reward_norm, num_episodes)
 
-        def body(s, k):
-            s, ret, traj = run_episode(s, k, env_params, reward_norm)
-            return s, (ret, traj)
+    def train_segments(
+        state: DDQNState,
+        key: jax.Array,
+        env_params: PyTree,
+        reward_norm: jax.Array,
+        num_segments: int,
+    ) -> tuple[DDQNState, jax.Array, Trajectory]:
+        """Run ``num_segments`` (static) segments of a budget in transitions (``state`` from
+        ``init`` of a config with ``num_steps > 0``); each segment's return (the mean over the
+        episodes that ended in it) and its transitions."""
+        if state.segment is None:
+            raise ValueError("train_segments needs a DDQNConfig with num_steps > 0")
+        return scan_units(run_segment, state, key, env_params, reward_norm, num_segments)
 
-        state, (returns, traj) = jax.lax.scan(body, state, jax.random.split(key, num_episodes))
-        return state, returns, traj
+    train_units = train_segments if config.num_steps else train_episodes
 
     def train(
         key: jax.Array, env_params: PyTree, reward_norm: jax.Array
     ) -> tuple[DDQNState, jax.Array, Trajectory]:
-        """``init`` then ``config.num_episodes`` training episodes."""
+        """``init`` then the config's whole budget (:func:`num_units` episodes or segments)."""
         init_key, run_key = jax.random.split(key)
         state = init(init_key, env_params)
-        return train_episodes(state, run_key, env_params, reward_norm, config.num_episodes)
+        return train_units(state, run_key, env_params, reward_norm, num_units(config, env))
 
     return DDQNTrainer(
         init=init,
         train_episodes=train_episodes,
+        train_segments=train_segments,
+        train_units=train_units,
         train=train,
         update=update,
         act=act,

@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+from dpt_jax.artifacts import OMIT_AT_DEFAULT
 from dpt_jax.learn.bnn import BNNConfig
 from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.learn.policy import PolicyConfig
@@ -107,6 +108,11 @@ class EvalConfig:
                 "eval.infer_learning_rate", self.infer_learning_rate, 0.0, low_inclusive=False
             )
         check_int("eval.hipmdp_model_samples", self.hipmdp_model_samples, 1)
+        if self.hipmdp_ddqn.num_steps:
+            raise ValueError(
+                "eval.hipmdp_ddqn.num_steps must be 0: HiP-MDP's plans count simulated episodes "
+                f"(hipmdp_ddqn.num_episodes), got {self.hipmdp_ddqn.num_steps}"
+            )
         check_int("eval.select_horizon", self.select_horizon, 0)
         check_int("eval.num_runs", self.num_runs, 1)
 
@@ -119,7 +125,10 @@ class OracleConfig:
     """The oracle: a DDQN trained on each test instance itself (see dpt_jax.transfer.oracle)."""
 
     episodes: int = 0
-    """DDQN episodes on each test instance (0: the experts' ``batch.ddqn.num_episodes``)."""
+    """DDQN episodes on each test instance (0: the experts' budget)."""
+    steps: int = dataclasses.field(default=0, metadata=OMIT_AT_DEFAULT)
+    """DDQN transitions on each test instance instead (0: the experts' budget; not with
+    ``episodes``)."""
     starts: tuple[str, ...] = ("fresh",)
     """One DDQN per entry on each test instance, each from a fresh network ("fresh") or from the
     training expert that does best on the instance ("expert"); the best is kept."""
@@ -128,6 +137,12 @@ class OracleConfig:
 
     def __post_init__(self) -> None:
         check_int("oracle.episodes", self.episodes, 0)
+        check_int("oracle.steps", self.steps, 0)
+        if self.episodes and self.steps:
+            raise ValueError(
+                f"oracle.episodes ({self.episodes}) and oracle.steps ({self.steps}): set one "
+                "budget, the other 0"
+            )
         starts = self.starts
         if (
             not isinstance(starts, (tuple, list))
@@ -141,15 +156,18 @@ class OracleConfig:
         check_int("oracle.snapshot_episodes", self.snapshot_episodes, 0)
 
     def ddqn(self, experts: DDQNConfig) -> DDQNConfig:
-        """The oracle's DDQN: the experts' ``experts`` with this episode budget."""
+        """The oracle's DDQN: the experts' ``experts`` with this budget, if one is set."""
+        if self.steps:
+            return dataclasses.replace(experts, num_steps=self.steps)
         if self.episodes:
-            return dataclasses.replace(experts, num_episodes=self.episodes)
+            return dataclasses.replace(experts, num_episodes=self.episodes, num_steps=0)
         return experts
 
 
 # --quick: every budget capped at these values, everything else the domain's own (see quick()).
 QUICK_CAPS = {
     "ddqn.num_episodes": 6,
+    "ddqn.num_steps": 2_000,
     "ddqn.buffer_capacity": 5_000,
     "ddqn.hidden": 64,
     "bnn.num_samples": 10,
@@ -167,12 +185,14 @@ QUICK_CAPS = {
     "infer_steps": 20,
     "infer_num_samples": 10,
     "hipmdp_ddqn.num_episodes": 1,
+    "hipmdp_ddqn.num_steps": 0,  # refused: plans count simulated episodes
     "hipmdp_ddqn.buffer_capacity": 2_000,
     "hipmdp_ddqn.hidden": 64,
     "hipmdp_model_samples": 5,
     "select_horizon": 20,
     "num_runs": 2,
     "oracle.episodes": 6,
+    "oracle.steps": 2_000,
     "oracle.snapshot_episodes": 1,
 }
 """The caps of :meth:`TransferConfig.quick`: a smoke test of every code path in minutes."""
@@ -183,6 +203,8 @@ def _cap_ddqn(cfg: DDQNConfig, prefix: str) -> DDQNConfig:
     return dataclasses.replace(
         cfg,
         num_episodes=min(cfg.num_episodes, cap("num_episodes")),
+        num_steps=min(cfg.num_steps, cap("num_steps")),
+        eps_anneal_steps=min(cfg.eps_anneal_steps, cap("num_steps") // 2),
         buffer_capacity=min(cfg.buffer_capacity, cap("buffer_capacity")),
         hidden=tuple(min(h, cap("hidden")) for h in cfg.hidden),
     )
@@ -282,10 +304,12 @@ class TransferConfig:
             select_horizon=min(e.select_horizon or cap["select_horizon"], cap["select_horizon"]),
             num_runs=min(e.num_runs, cap["num_runs"]),
         )
-        episodes = o.episodes or b.ddqn.num_episodes
+        if o.steps or (b.ddqn.num_steps and not o.episodes):  # the oracle counts transitions
+            budget = {"steps": min(o.steps or b.ddqn.num_steps, cap["oracle.steps"])}
+        else:
+            budget = {"episodes": min(o.episodes or b.ddqn.num_episodes, cap["oracle.episodes"])}
         oracle = dataclasses.replace(
-            o,
-            episodes=min(episodes, cap["oracle.episodes"]),
+            o, **budget,
             snapshot_episodes=min(o.snapshot_episodes, cap["oracle.snapshot_episodes"]),
         )
         return TransferConfig(batch=batch, eval=test, oracle=oracle)

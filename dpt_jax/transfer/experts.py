@@ -40,7 +40,8 @@ class DQNResult:
     q_params: PyTree
     """Greedy Q-networks, leading axis n (the last, or the best-scoring snapshot)."""
     episode_returns: jax.Array
-    """(n, episodes) training returns (epsilon-greedy)."""
+    """(n, episodes) training returns (epsilon-greedy); with a budget in transitions, (n,
+    segments) each segment's mean over the episodes that ended in it."""
     reward_norm: jax.Array
     """(n, 2) the (mu, sigma) the learner standardized rewards with ((0, 1) when unused)."""
     faults: jax.Array
@@ -134,8 +135,9 @@ def train_dqns(
     if init_q_params is not None:
         warm = place(jax.tree_util.tree_map(jnp.asarray, init_q_params))
         state = state.replace(online_params=warm, target_params=warm)
-    chunk = min(CHUNK_EPISODES, config.num_episodes)
-    num_chunks = -(-config.num_episodes // chunk)
+    units = ddqn.num_units(config, env)  # episodes, or segments of a budget in transitions
+    chunk = min(CHUNK_EPISODES, units)
+    num_chunks = -(-units // chunk)
     if snapshot_episodes:
         keep_best = _snapshot_keeper(env, config, snapshot_episodes)
         eval_key = snapshot_key(keys)[1]
@@ -147,12 +149,13 @@ def train_dqns(
                 best_params, best_score, state.online_params,
                 place(jax.random.split(jax.random.fold_in(eval_key, num_chunks), n)), run_params,
             )
-    bar = progress(config.num_episodes, f"{desc}: DDQN x{n}")
+    what = f" ({env.max_steps}-step segments)" if config.num_steps else ""
+    bar = progress(units, f"{desc}: DDQN x{n}{what}")
     returns, faults = [], jnp.zeros((), jnp.int32)
     start = time.perf_counter()
     done = 0
     for i, chunk_key in enumerate(jax.random.split(keys.train, num_chunks)):
-        size = min(chunk, config.num_episodes - done)
+        size = min(chunk, units - done)
         state, chunk_returns, chunk_traj = _train_chunk(config, env, size)(
             state, place(jax.random.split(chunk_key, n)), run_params, run_norm
         )
@@ -183,10 +186,10 @@ def train_dqns(
 
 @functools.lru_cache(maxsize=64)
 def _train_chunk(config: ddqn.DDQNConfig, env: Any, episodes: int) -> Callable:
-    """The jitted, vmapped ``train_episodes`` of ``episodes`` episodes, built once per
+    """The jitted, vmapped ``train_units`` of ``episodes`` episodes (or segments), built once per
     (configuration, environment, size): later seeds and batches reuse its compilations."""
     trainer = ddqn.make_train(config, env)
-    return jax.jit(jax.vmap(lambda s, k, p, r: trainer.train_episodes(s, k, p, r, episodes)))
+    return jax.jit(jax.vmap(lambda s, k, p, r: trainer.train_units(s, k, p, r, episodes)))
 
 
 @functools.lru_cache(maxsize=32)
@@ -221,7 +224,7 @@ def dqn_template(
     sds = jax.ShapeDtypeStruct
     return DQNResult(
         q_params=q_params,
-        episode_returns=sds((n, config.num_episodes), jnp.float32),
+        episode_returns=sds((n, ddqn.num_units(config, domain.env)), jnp.float32),
         reward_norm=sds((n, 2), jnp.float32),
         faults=sds((n,), jnp.int32),
         train_seconds=sds((), jnp.float32),
