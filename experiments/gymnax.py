@@ -17,7 +17,6 @@ figures, artifacts/). Everything after the family is :mod:`experiments.runner`'s
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 from typing import Any
 
@@ -42,18 +41,21 @@ NUM_TEST = 3
 PANEL_SIZE, QUICK_PANEL_SIZE = 10, 2
 """The reported panel's size (prior draws with ``FAMILY_PANEL_SEED``), and with ``--quick``."""
 
-# Budgets for small classic-control envs (a few observations and actions, episodes of a few
-# hundred steps), set before any run of a gymnax family and not tuned on one: Acrobot's
-# (experiments/acrobot.py) with (64, 64) Q-networks instead of (128, 128), for time. Measured
-# once (docs/results.md#cartpole-family-gymnax): the default CartPole run with its panel took
-# 17 minutes on the shared 2-core CPU, 10 of them HiP-MDP's episodes, and its experts never
-# learned, since 150 episodes that end when the pole falls are only ~2,000 transitions.
-EXPERT_DDQN = DDQNConfig(hidden=(64, 64), num_episodes=150, eps_decay=0.98, buffer_capacity=60_000)
+# Budgets for small classic-control envs (a few observations and actions, episodes of up to a
+# few hundred steps), one rule set on a family that is not reported (CartPole varying gravity
+# and force_mag; docs/results.md#a-budget-in-transitions): 200 x max_steps transitions per
+# expert and oracle (CartPole, Acrobot: 100,000), epsilon linear to 0.05 over the first half
+# (purejaxrl's and CleanRL's shape), the whole budget in the buffer, (64, 64) Q-networks, and
+# the best chunk's greedy network kept (5 scoring episodes). A budget in episodes gave CartPole
+# experts ~2,000 transitions and none learned. HiP-MDP's plans keep 3 simulated episodes.
+EXPERT_DDQN = DDQNConfig(hidden=(64, 64), num_steps=100_000, eps_min=0.05, learning_starts=1_000,
+                         buffer_capacity=100_000)
+HIPMDP_DDQN = DDQNConfig(hidden=(64, 64), num_episodes=3, eps_decay=0.98, buffer_capacity=30_000)
 
 
 CONFIG = acrobot.CONFIG.replace(
-    **{"batch.ddqn": EXPERT_DDQN, "eval.hipmdp_ddqn": dataclasses.replace(
-        EXPERT_DDQN, num_episodes=3, buffer_capacity=30_000), "oracle": OracleConfig()}
+    **{"batch.ddqn": EXPERT_DDQN, "batch.expert_snapshot_episodes": 5,
+       "eval.hipmdp_ddqn": HIPMDP_DDQN, "oracle": OracleConfig(snapshot_episodes=5)}
 )
 """A small classic-control gymnax family's default budgets (``--quick``: ``CONFIG.quick()``)."""
 
