@@ -105,3 +105,15 @@ def test_oracle_and_quick_budgets_follow_the_experts_unit():
     assert quick.oracle.ddqn(quick.batch.ddqn).num_steps == 2_000
     with pytest.raises(ValueError, match="hipmdp_ddqn.num_steps must be 0"):
         TransferConfig().replace(**{"eval.hipmdp_ddqn": big})
+
+
+def test_hipmdp_cost_is_a_plan_before_the_first_step_and_after_every_block():
+    from dpt_jax.envs import hiv
+    from dpt_jax.transfer import methods
+    from dpt_jax.transfer.config import EvalConfig
+
+    cfg = EvalConfig(update_every=5, max_updates=10, hipmdp_ddqn=ddqn.DDQNConfig(num_episodes=3))
+    # HIV: 200 steps, re-fits at 5, 10, ..., 50, then none: 1 + 10 plans of 3 x 200 model steps
+    assert methods.hipmdp_cost(hiv.HIV(), cfg) == (11, 11 * 3 * 200)
+    # the probe's 3 steps hold no block of 5: the one plan before the first step
+    assert methods.hipmdp_cost(ENV, cfg) == (1, 3 * 3)

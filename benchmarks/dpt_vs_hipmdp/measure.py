@@ -91,7 +91,7 @@ def _hipmdp(p: Prepared, keys: Sequence[jax.Array], params: Any, inference_s: fl
     })
     whole = r.pop("HiP-MDP")
     plan_s, roll_s, upd_s = (r[n]["median_s"] for n in ("plan", "bnn_rollouts", "ddqn_updates"))
-    plans = blocks + 1  # before the first action and after every update
+    plans, _ = methods.hipmdp_cost(p.domain.env, p.config.eval)  # blocks + 1
     out = {
         "num_updates": blocks,
         "num_plans": plans,

@@ -109,6 +109,11 @@ def evaluate(
     """
     cache = StageCache(None) if cache is None else cache
     log(f"oracle: DDQN on each of {test_set.num_test} test instance(s)")
+    if "HiP-MDP" in include:  # its cost is fixed by the schedule: say it before it is spent
+        plans, steps = methods.hipmdp_cost(test_set.env, config.eval)
+        episodes = test_set.num_test * config.eval.num_runs
+        log(f"HiP-MDP: {episodes} first episode(s), each {plans} plans of "
+            f"{config.eval.hipmdp_ddqn.num_episodes} simulated episodes ({steps:,} model steps)")
     oracle = cached_oracle(
         test_set, artifacts, config, keys.oracle, batch_key, cache, progress, mesh
     )
@@ -161,9 +166,10 @@ def test_phase(
         raise ValueError(f"include: unknown method(s) {sorted(unknown)}; expected {known}")
     oracle_ddqn = config.oracle.ddqn(config.batch.ddqn)
     n, runs = keys.shape
-    bar = progress(len(include) * n * runs, f"test phase: {n} instance(s) x {runs} run(s)")
     results: dict[str, MethodResults] = {}
     for name in (m for m in known if m in include):
+        # one bar per method: its rate and time left are HiP-MDP's cost, measured as it goes
+        bar = progress(n * runs, f"test phase, {name}: {n} instance(s) x {runs} run(s)")
         fn = methods.episode_fn(
             name, domain.env, config.eval, config.batch.bnn, oracle_ddqn, domain.model_reward
         )
@@ -179,7 +185,7 @@ def test_phase(
             out = _batched_episodes(fn, art, keys, domain.test_params, mesh, one_at_a_time=timed)
             bar.update(n * runs)
         results[name] = out
-    bar.close()
+        bar.close()
     return results
 
 

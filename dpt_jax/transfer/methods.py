@@ -36,7 +36,12 @@ from dpt_jax.envs.core import Environment, rollout
 from dpt_jax.learn import bnn, ddqn, pca, policy
 from dpt_jax.transfer.batch import BatchArtifacts
 from dpt_jax.transfer.config import EvalConfig
-from dpt_jax.transfer.episode import EpisodeResult, adaptive_episode, epsilon_greedy
+from dpt_jax.transfer.episode import (
+    EpisodeResult,
+    adaptive_episode,
+    epsilon_greedy,
+    schedule_blocks,
+)
 from dpt_jax.transfer.model_env import ModelEnv, ModelParams, ModelReward
 
 PyTree = Any
@@ -201,6 +206,15 @@ def pca_method(env: Environment, cfg: EvalConfig) -> EpisodeFn:
         return result
 
     return pca_episode
+
+
+def hipmdp_cost(env: Environment, cfg: EvalConfig) -> tuple[int, int]:
+    """``(plans, model_steps)`` of one HiP-MDP first episode, fixed before it runs: a plan before
+    the first step and one after every adaptive block, each ``hipmdp_ddqn.num_episodes``
+    simulated episodes of ``env.max_steps`` steps on the BNN (a DDQN update per block of them)."""
+    blocks, _ = schedule_blocks(env.max_steps, cfg.update_every, cfg.max_updates)
+    plans = 1 + blocks
+    return plans, plans * cfg.hipmdp_ddqn.num_episodes * env.max_steps
 
 
 def hipmdp(
