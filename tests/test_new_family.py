@@ -102,6 +102,34 @@ def test_both_examples_run_end_to_end_in_quick_mode(tmp_path):
     assert gym["train_instances"] == [f"CartPole-v1_{i:03d}" for i in range(8)]
 
 
+@pytest.mark.slow
+@pytest.mark.skipif(not HAS_GYMNAX, reason=NO_GYMNAX)
+def test_library_path_and_cli_give_the_same_numbers_for_one_seed(tmp_path):
+    """examples/gymnax_family.py (``run`` in a user program) and ``python -m experiments.gymnax``
+    on the same family, instances, budgets and seed: every method's returns to the bit."""
+    lib = subprocess.Popen(
+        [sys.executable, "-c", RUN_EXAMPLE, str(EXAMPLES / "gymnax_family.py"),
+         str(tmp_path / "lib.json")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=FAST_COMPILE, cwd=tmp_path,
+    )
+    cli = subprocess.Popen(
+        [sys.executable, "-m", "experiments.gymnax", "--env", "CartPole-v1", "--vary",
+         "length=0.3,masspole=0.3", "--quick", "--num-test", "2", "--runs", "1", "--panel", "0",
+         "--out", str(tmp_path / "cli"), "--no-progress"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=FAST_COMPILE, cwd=ROOT,
+    )
+    for p in (lib, cli):
+        _, err = p.communicate(timeout=900)
+        assert p.returncode == 0, err[-3000:]
+    a = json.loads((tmp_path / "lib.json").read_text())
+    b = json.loads((tmp_path / "cli" / "results.json").read_text())
+    assert a["config"] == b["config"] and a["train_instances"] == b["train_instances"]
+    # the same instances (the example names them test_i, the CLI new_<env>_i)
+    assert [t["params"] for t in a["test_instances"]] == [t["params"] for t in b["test_instances"]]
+    for m in METHODS:
+        assert a["methods"][m]["returns"] == b["methods"][m]["returns"], m
+
+
 def test_the_doc_shows_each_example_as_it_is():
     doc = (ROOT / "docs" / "new_family.md").read_text()
     for name in ("own_family", "gymnax_family"):
