@@ -16,7 +16,8 @@ from dpt_jax.transfer import scores
 from dpt_jax.transfer.diagnostics import TransferGap
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.evaluate import EvalResults, MethodResults, score
-from dpt_jax.transfer.pipeline import ExpertChecks, RunResult, best_constant
+from dpt_jax.transfer.pipeline import ExpertChecks, RunResult
+from dpt_jax.transfer.preflight import best_constant
 
 UNITS = "raw environment returns (sum of per-step rewards of the first episode)"
 ORACLE_NOTE = "compute_s is the oracle's DDQN training time per test instance (amortized)"

@@ -15,7 +15,7 @@ from dpt_jax.learn import ddqn, policy
 from dpt_jax.transfer import diagnostics, methods
 from dpt_jax.transfer.evaluate import EvalResults, MethodResults, score
 from dpt_jax.transfer.families import navigation_domain
-from dpt_jax.transfer.pipeline import best_constant
+from dpt_jax.transfer.preflight import best_constant
 from experiments.document import gap_entry
 
 EPSILON = 0.15

@@ -275,13 +275,16 @@ def make_train(config: DDQNConfig, env: Environment) -> DDQNTrainer:
     def epsilon_policy(state: DDQNState, eps: Any) -> Callable[[jax.Array, jax.Array], jax.Array]:
         return lambda key, obs: act(state.online_params, key, obs, jnp.asarray(eps, jnp.float32))
 
+    def new_episode(key: jax.Array, env_params: PyTree) -> SegmentCarry:
+        """A reset env at the start of an episode of a budget in transitions."""
+        obs, env_state = env.reset(key, env_params)
+        return SegmentCarry(obs, env_state, jnp.asarray(0, jnp.int32), jnp.float32(0.0))
+
     def init(key: jax.Array, env_params: PyTree) -> DDQNState:
         segment = None
         if config.num_steps:  # the first episode starts here (a budget in episodes: unchanged)
             key, reset_key = jax.random.split(key)
-            obs, env_state = env.reset(reset_key, env_params)
-            segment = SegmentCarry(obs, env_state, jnp.asarray(0, jnp.int32),
-                                   jnp.asarray(0.0, jnp.float32))  # fmt: skip
+            segment = new_episode(reset_key, env_params)
         params = network.init(key, jnp.zeros((obs_dim,), jnp.float32))
         return DDQNState(
             online_params=params,
@@ -442,10 +445,8 @@ def make_train(config: DDQNConfig, env: Environment) -> DDQNTrainer:
             time_limit = seg.episode_step + 1 >= max_steps
             ends = valid & (terminated | truncated | time_limit)
             ret = seg.episode_return + reward
-            reset_obs, reset_state = env.reset(reset_key, env_params)
             running = SegmentCarry(next_obs, next_env_state, seg.episode_step + 1, ret)
-            fresh = SegmentCarry(reset_obs, reset_state, jnp.asarray(0, jnp.int32),
-                                 jnp.asarray(0.0, jnp.float32))  # fmt: skip
+            fresh = new_episode(reset_key, env_params)
             new_seg = _select(valid, _select(ends, fresh, running), seg)
             out = Trajectory(
                 obs=seg.obs, action=action, reward=reward, next_obs=next_obs,

@@ -16,7 +16,6 @@ phase of DPT, HiP-MDP, PCA, the oracle and random, and the diagnostics) with the
 from __future__ import annotations
 
 import dataclasses
-import functools
 import time
 from collections.abc import Callable
 from typing import Any
@@ -27,7 +26,7 @@ import numpy as np
 from jax.sharding import Mesh
 
 from dpt_jax.artifacts import StageCache
-from dpt_jax.transfer import diagnostics, methods, preflight
+from dpt_jax.transfer import diagnostics, preflight
 from dpt_jax.transfer.batch import BatchArtifacts, ExpertStage, train_batch
 from dpt_jax.transfer.config import TransferConfig
 from dpt_jax.transfer.domain import Domain
@@ -90,7 +89,7 @@ def run(
     mesh: Mesh | None = None,
     log: Callable[[str], Any] = lambda msg: None,
     force: bool = False,
-    what_to_change: str = "the experts' budget (config.batch.ddqn.num_episodes)",
+    what_to_change: str | None = None,
 ) -> RunResult:
     """The whole of Algorithm 1 on ``domain`` (and ``panel``).
 
@@ -102,7 +101,8 @@ def run(
     Once the experts are trained (and checkpointed), a pre-flight check scores each against
     random and the best constant action on its own instance (:mod:`~.preflight`); if none beats
     both, the run stops with :class:`~.preflight.ExpertsDidNotLearn` (its message names
-    ``what_to_change``) unless ``force``, which logs a warning and goes on.
+    ``what_to_change``, by default the experts' budget field) unless ``force``, which logs a
+    warning and goes on.
     """
     cache = StageCache(None) if cache is None else cache
     if panel is not None and panel.train_names != domain.train_names:
@@ -121,7 +121,10 @@ def run(
         if force and not report.learned.any():
             log("WARNING: no expert learned; going on as asked (force), the scores mean little")
         elif not force:
-            preflight.require_learned(report, what_to_change)
+            budget = "num_steps" if config.batch.ddqn.num_steps else "num_episodes"
+            preflight.require_learned(
+                report, what_to_change or f"the experts' budget (config.batch.ddqn.{budget})"
+            )
 
     art = train_batch(domain, config.batch, keys.batch, cache, progress, mesh, check)
     batch_s = time.perf_counter() - started
@@ -152,8 +155,8 @@ def expert_checks(
     each (keys: :func:`~dpt_jax.transfer.keys.constant_keys`, ``fidelity_keys``)."""
     env, n = domain.env, domain.num_train
     actions = jnp.arange(env.num_actions, dtype=jnp.int32)
-    const = _constant_fn(env)(constant_keys(key, env.num_actions, n, CHECK_EPISODES), actions,
-                              domain.train_params)
+    keys = constant_keys(key, env.num_actions, n, CHECK_EPISODES)
+    const = preflight.constant_returns_fn(env)(keys, actions, domain.train_params)
     returns, faults = (np.asarray(x).swapaxes(0, 1) for x in const)  # (n_train, A, episodes)
     fid = diagnostics.distillation_fidelity(
         domain, art, config.eval.epsilon, fidelity_keys(key, env.num_actions, n, CHECK_EPISODES)
@@ -166,28 +169,3 @@ def expert_checks(
     )
 
 
-@functools.lru_cache(maxsize=32)
-def _constant_fn(env: Any) -> Callable:
-    """Jitted ``(keys (A, n, E), actions, params) -> (returns, faults)`` of always-``a``."""
-    episode = methods.constant(env)
-
-    def per_action(keys, a, params):
-        res = jax.vmap(jax.vmap(lambda k, p: episode(a, k, p), in_axes=(0, None)))(keys, params)
-        return res.episode_return, jnp.any(res.fault, axis=-1)
-
-    return jax.jit(jax.vmap(per_action, in_axes=(0, 0, None)))
-
-
-def best_constant(
-    returns: np.ndarray, faults: np.ndarray
-) -> tuple[float | None, int | None, list[int]]:
-    """Of the constant-action policies, ``returns`` and ``faults`` (actions, episodes): the best
-    mean return and its action among those whose episodes never faulted, and the faulted actions
-    (a faulted episode's return is NaN and says nothing; (None, None, all) if every one faulted)."""
-    faulted = np.asarray(faults).any(axis=1)
-    means = np.where(faulted, -np.inf, np.asarray(returns).mean(axis=1))
-    bad = [int(a) for a in np.flatnonzero(faulted)]
-    if faulted.all():
-        return None, None, bad
-    a = int(np.argmax(means))
-    return float(means[a]), a, bad

@@ -91,24 +91,24 @@ def check_experts(
 ) -> ExpertPreflight:
     """Each training expert (``q_params``, leading axis n, networks of ``config``) greedy on its
     own instance, random actions and every constant action there: ``episodes`` episodes each,
-    one compiled call. ``key`` is the check's own (the pipeline's: ``keys.preflight_key``)."""
+    two compiled calls. ``key`` is the check's own (the pipeline's: ``keys.preflight_key``)."""
     env, n = domain.env, domain.num_train
     k_greedy, k_random, k_const = jax.random.split(key, 3)
     split = lambda k: jax.random.split(k, n * episodes).reshape(n, episodes)  # noqa: E731
     const_keys = jax.vmap(split)(jax.random.split(k_const, env.num_actions))
-    out = _check_fn(env, config)(
-        q_params, split(k_greedy), split(k_random), const_keys, domain.train_params
-    )
-    (g, gf), (r, rf), (c, cf) = jax.tree_util.tree_map(np.asarray, out)
+    out = _check_fn(env, config)(q_params, split(k_greedy), split(k_random), domain.train_params)
+    (g, gf), (r, rf) = jax.tree_util.tree_map(np.asarray, out)
+    actions = jnp.arange(env.num_actions, dtype=jnp.int32)
+    c, cf = (np.asarray(x) for x in constant_returns_fn(env)(const_keys, actions,
+                                                              domain.train_params))
+    best = [best_constant(c[:, i], cf[:, i]) for i in range(n)]  # (A, E) per instance
     mean_or_nan = lambda x, f: np.where(f.any(-1), np.nan, x.mean(-1))  # noqa: E731
-    const = np.where(cf.any(-1), -np.inf, c.mean(-1))  # (A, n)
-    action = np.where(np.isfinite(const).any(0), np.argmax(const, axis=0), -1)
     return ExpertPreflight(
         names=tuple(domain.train_names),
         greedy=mean_or_nan(g, gf),
         random=mean_or_nan(r, rf),
-        best_constant=const.max(axis=0),
-        best_constant_action=action.astype(np.int64),
+        best_constant=np.array([-np.inf if v is None else v for v, _, _ in best]),
+        best_constant_action=np.array([-1 if a is None else a for _, a, _ in best], np.int64),
     )
 
 
@@ -123,28 +123,47 @@ def require_learned(report: ExpertPreflight, what_to_change: str = "the experts'
 
 @functools.lru_cache(maxsize=32)
 def _check_fn(env: Any, config: ddqn.DDQNConfig) -> Callable:
-    """Jitted ``(q_params, greedy keys, random keys, constant keys, params)`` -> the three
-    policies' ``(returns, faults)``, keys ``(n, E)`` (constants: ``(A, n, E)``)."""
-    greedy, rand, const = methods.greedy(env, config), methods.random_method(env), \
-        methods.constant(env)  # fmt: skip
+    """Jitted ``(q_params, greedy keys, random keys, params)`` -> the expert's and random
+    actions' ``(returns, faults)``, keys ``(n, E)``."""
+    greedy, rand = methods.greedy(env, config), methods.random_method(env)
 
     def over(fn, art, keys, params):
         res = jax.vmap(lambda k: fn(art, k, params))(keys)
         return res.episode_return, jnp.any(res.fault, axis=-1)
 
-    def per_instance(q, kg, kr, kc, params):
-        actions = jnp.arange(env.num_actions, dtype=jnp.int32)
-        return (
-            over(greedy, q, kg, params),
-            over(rand, None, kr, params),
-            jax.vmap(lambda a, k: over(const, a, k, params))(actions, kc),
+    def run(q_params, kg, kr, params):
+        return jax.vmap(lambda q, g, r, p: (over(greedy, q, g, p), over(rand, None, r, p)))(
+            q_params, kg, kr, params
         )
 
-    def run(q_params, kg, kr, kc, params):
-        g, r, c = jax.vmap(per_instance, in_axes=(0, 0, 0, 1, 0))(q_params, kg, kr, kc, params)
-        return g, r, jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), c)
-
     return jax.jit(run)
+
+
+@functools.lru_cache(maxsize=32)
+def constant_returns_fn(env: Any) -> Callable:
+    """Jitted ``(keys (A, n, E), actions, params) -> (returns, faults)`` of always-``a``."""
+    episode = methods.constant(env)
+
+    def per_action(keys, a, params):
+        res = jax.vmap(jax.vmap(lambda k, p: episode(a, k, p), in_axes=(0, None)))(keys, params)
+        return res.episode_return, jnp.any(res.fault, axis=-1)
+
+    return jax.jit(jax.vmap(per_action, in_axes=(0, 0, None)))
+
+
+def best_constant(
+    returns: np.ndarray, faults: np.ndarray
+) -> tuple[float | None, int | None, list[int]]:
+    """Of the constant-action policies, ``returns`` and ``faults`` (actions, episodes): the best
+    mean return and its action among those whose episodes never faulted, and the faulted actions
+    (a faulted episode's return is NaN and says nothing; (None, None, all) if every one faulted)."""
+    faulted = np.asarray(faults).any(axis=1)
+    means = np.where(faulted, -np.inf, np.asarray(returns).mean(axis=1))
+    bad = [int(a) for a in np.flatnonzero(faulted)]
+    if faulted.all():
+        return None, None, bad
+    a = int(np.argmax(means))
+    return float(means[a]), a, bad
 
 
 def _fmt(x: float) -> str:
