@@ -76,9 +76,11 @@ def aggregate(docs: list[dict[str, Any]], names: list[str] | None = None) -> dic
         if any(i != inst[0] for i in inst):
             raise AggregateError(f"{part}: the runs were not on the same test instances")
         resample = sets[0]["scores"]["ci"]["over"] != "runs (instances fixed)"
+        # a method every seed ran (results of an older revision have no robust row)
+        scored = [m for m in SCORED if all(m in s["scores"]["methods"] for s in sets)]
         per_run = {
             m: _stack([s["scores"]["methods"][m]["per_run"] for s in sets])
-            for m in (*SCORED, "oracle")
+            for m in (*scored, "oracle")
         }
         entry: dict[str, Any] = {
             "test_instances": inst[0],
@@ -96,7 +98,7 @@ def aggregate(docs: list[dict[str, Any]], names: list[str] | None = None) -> dic
             entry["methods"][m]["undefined_cells"] = int((~np.isfinite(v).any(axis=-1)).sum())
             entry["methods"][m]["cells"] = int(v.shape[0] * v.shape[1])
             entry["per_seed"][m] = [s["scores"]["methods"][m]["mean"] for s in sets]
-        for m in SCORED:
+        for m in scored:
             ratios = [s["scores"]["oracle_ratio"][m]["mean"] for s in sets]
             entry["oracle_ratio"][m] = _mean_or_none(ratios)
             if m != "DPT":

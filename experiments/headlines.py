@@ -73,7 +73,9 @@ def _figures(agg_part: dict[str, Any], seed_parts: list[dict[str, Any]]) -> dict
     out = {}
     for name in FIGURES:
         paired = name in PAIRED
-        e = agg_part["paired" if paired else "methods"][name]
+        e = agg_part["paired" if paired else "methods"].get(name)
+        if e is None:  # a method these seeds did not run (an older revision's results)
+            continue
         per_seed = [s["scores"]["paired" if paired else "methods"][name]["mean"]
                     for s in seed_parts]  # fmt: skip
         out[name] = {"mean": e["mean"], "lo": e["lo"], "hi": e["hi"], "per_seed": per_seed}

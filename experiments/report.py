@@ -9,7 +9,12 @@ import numpy as np
 
 from dpt_jax.artifacts import atomic_write_bytes
 
-ROWS = ("PCA", "HiP-MDP", "DPT", "oracle", "random")
+ROWS = ("PCA", "HiP-MDP", "robust", "DPT", "oracle", "random")
+
+
+def _rows(doc: dict[str, Any]) -> list[str]:
+    """The :data:`ROWS` this run has (results of an older revision have no robust row)."""
+    return [m for m in ROWS if m in doc["methods"]]
 
 # The paper's Table 1 times (5 runs, first episode of a new instance; their hardware), per domain:
 # the paper gives them for HIV only. A spec's ``paper["times"]`` takes precedence over this.
@@ -123,7 +128,7 @@ def write_table(path: Path, doc: dict[str, Any], paper: dict[str, Any]) -> None:
     head += ["score [95% CI]", "oracle-ratio score"]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     sc = doc["scores"]
-    for m in ROWS:
+    for m in _rows(doc):
         e = doc["methods"][m]
         t_mean, t_std = _mean_std(e["compute_s"])
         row = [m, f"{e['compile_s']:.1f}", f"{t_mean:.3g} ± {t_std:.2g}"]
@@ -269,7 +274,7 @@ def write_curves(out: Path, doc: dict[str, Any]) -> list[str]:
     names = [t["name"] for t in doc["test_instances"]]
     fig, axes = plt.subplots(1, len(names), figsize=(5 * len(names), 4), squeeze=False)
     for i, (ax, name) in enumerate(zip(axes[0], names, strict=True)):
-        for m in ROWS:
+        for m in _rows(doc):
             e = doc["methods"][m]
             mean = np.asarray(e["curves"][i])
             std = np.asarray(e["curves_std"][i])
@@ -306,7 +311,7 @@ def summary(doc: dict[str, Any]) -> str:
     heads = " ".join(f"{n:>{w}}" for n, w in zip(names, widths, strict=True))
     rows = [f"{'method':<8} {'time s':>9} {heads}  score [95% CI]"]
     sc = doc["scores"]
-    for m in ROWS:
+    for m in _rows(doc):
         e = doc["methods"][m]
         t = np.mean(e["compute_s"])
         rets = " ".join(

@@ -26,7 +26,7 @@ from dpt_jax.learn.policy import PolicyConfig
 from dpt_jax.transfer.batch import train_batch
 from dpt_jax.transfer.config import BatchConfig, EvalConfig, TransferConfig
 from dpt_jax.transfer.keys import stage_keys
-from dpt_jax.transfer.stages import batch_identities
+from dpt_jax.transfer.stages import BATCH_STAGES, batch_identities
 from experiments import navigation as nav_exp
 from experiments.runner import config_for
 
@@ -128,7 +128,7 @@ def test_probe_finds_the_pipelines_checkpoints(tmp_path):
     cache.store("experts", ids.experts, {"x": np.zeros(1)})
     assert bench_artifacts.missing_stage(domain, TINY, 3, tmp_path) == "bnn"
     assert bench_artifacts.missing_stage(domain, TINY, 0, tmp_path) == "experts"  # other seed
-    for stage in ("bnn", "distill", "pca"):
+    for stage in ("bnn", "distill", "pca", "reuse", "robust"):
         cache.store(stage, getattr(ids, stage), {"x": np.zeros(1)})
     assert bench_artifacts.missing_stage(domain, TINY, 3, tmp_path) is None
     other = TINY.replace(**{"batch.pca_components": 2})  # retrains the PCA stage only
@@ -142,7 +142,7 @@ def test_unreadable_default_artifacts_are_an_error_not_a_training(tmp_path, monk
     domain = nav_exp.SPEC.build_domain(None, None)
     directory = bench_artifacts.artifact_dir(tmp_path, "navigation", False)
     ids = batch_identities(domain, TINY.batch, stage_keys(0).batch)
-    for stage in ("experts", "bnn", "distill", "pca"):
+    for stage in BATCH_STAGES:
         StageCache(directory).store(stage, getattr(ids, stage), {"x": np.zeros(1)})
     argv = ["--domains", "navigation", "--artifacts-root", str(tmp_path)]
     assert bench.main(argv + ["--out", str(tmp_path / "b.json")]) == 4
@@ -242,7 +242,7 @@ def test_report_and_targets_from_given_numbers(tmp_path, monkeypatch, capsys):
         "hiv.DPT_100_instances_s<=10": False,  # 11 s
     }
     printed = capsys.readouterr().out
-    assert "| hiv | 1.5 | 15 | 0.01 | 10.0x | 500 |" in printed
+    assert "| hiv | 1.5 | 15 | 0.01 | - | - | 10.0x | 500 |" in printed  # BPR, robust: untimed
     assert "- navigation: HiP-MDP 31.0, DPT 1.0" in printed
     assert "| hiv | DPT | 11 (0.11) |" in printed
     _assert_no_negative_printed(printed)

@@ -32,14 +32,20 @@ def _trajectory(obs: np.ndarray, action: np.ndarray) -> Trajectory:
     )
 
 
-def test_student_rollouts_act_with_pi_at_a_test_phase_latent_and_carry_expert_labels():
+def _untrained_experts():
+    """Navigation's domain and freshly initialized experts: labels that are not the policy's."""
     domain = navigation_domain()
-    env = domain.env
     cfg = ddqn.DDQNConfig(hidden=(16,), buffer_capacity=10)
-    trainer = ddqn.make_train(cfg, env)
+    trainer = ddqn.make_train(cfg, domain.env)
     q_params = jax.vmap(lambda k: trainer.init(k, None).online_params)(
         jax.random.split(jax.random.key(0), domain.num_train)
     )
+    return domain, cfg, trainer, q_params
+
+
+def test_student_rollouts_act_with_pi_at_a_test_phase_latent_and_carry_expert_labels():
+    domain, cfg, trainer, q_params = _untrained_experts()
+    env = domain.env
     latents = jnp.array([[1.0, -1.0], [-1.0, 1.0]])
     inputs = jax.random.normal(jax.random.key(1), (64, env.obs_dim + 2))
     pol = policy.init(jax.random.key(2), policy.PolicyConfig(hidden=(8,)), inputs, 4, latent_dim=2)
@@ -141,3 +147,66 @@ def test_ensemble_member_zero_is_the_single_distillation_and_members_differ():
     assert shapes(template) == shapes(members)
     with pytest.raises(ValueError, match="batch.distill_members"):
         BatchConfig(distill_members=0)
+
+
+def test_inference_rollouts_are_dpts_own_episodes_at_the_latents_its_refits_produce():
+    """Inference-aware relabelling: each episode is DPT's first episode on the training instance
+    (same states as methods.dpt with the same key and network), each step carries the w_b the
+    re-fits had produced by then (the mean latent before the first), labels are the expert's."""
+    from dpt_jax.learn import bnn
+    from dpt_jax.transfer import methods
+    from dpt_jax.transfer.config import EvalConfig
+
+    domain, cfg, trainer, q_params = _untrained_experts()
+    env = domain.env
+    rng = np.random.default_rng(0)
+    rows = 256
+    obs = rng.uniform(-2, 2, (rows, env.obs_dim)).astype(np.float32)
+    data = bnn.TransitionData(
+        obs=jnp.asarray(obs), action=jnp.asarray(rng.integers(0, 4, rows), jnp.int32),
+        next_obs=jnp.asarray(obs + rng.normal(0, 0.1, obs.shape).astype(np.float32)),
+        instance=jnp.asarray(rng.integers(0, domain.num_train, rows), jnp.int32),
+        valid=jnp.ones(rows, bool),
+    )
+    bnn_cfg = bnn.BNNConfig(hidden=(8,), num_samples=4, latent_dim=2)
+    bnn_state = bnn.init(jax.random.key(1), bnn_cfg, data, env.num_actions, domain.num_train)
+    bnn_state = bnn_state.replace(latents=jnp.array([[1.0, -1.0], [-1.0, 1.0]]))
+    inputs = jax.random.normal(jax.random.key(2), (64, env.obs_dim + 2))
+    pol = policy.init(jax.random.key(3), policy.PolicyConfig(hidden=(8,)), inputs, 4, latent_dim=2)
+    refit = EvalConfig(update_every=5, max_updates=4, infer_steps=20)
+    episodes = 3
+    rollouts = training.make_inference_rollouts(
+        domain, bnn_cfg, bnn_state, q_params, cfg, episodes, refit
+    )
+    key = jax.random.key(4)
+    res, latents = rollouts(key, pol)
+    T = env.max_steps
+    assert latents.shape == (domain.num_train, episodes, T, 2)
+    mean = np.asarray(bnn.latent_mean(bnn_state))
+    dpt = methods.dpt(env, refit, bnn_cfg)
+    art = types.SimpleNamespace(
+        distill=types.SimpleNamespace(policy_state=policy.stack([pol])), bnn_state=bnn_state
+    )
+    inst_keys = jax.random.split(key, domain.num_train)
+    for n in range(domain.num_train):
+        q = index_tree(q_params, n)
+        labels = np.argmax(np.asarray(trainer.q_values(q, res.obs[n])), axis=-1)
+        np.testing.assert_array_equal(np.asarray(res.action[n]), labels)
+        for e, ek in enumerate(jax.random.split(inst_keys[n], episodes)):
+            own = dpt(art, ek, index_tree(domain.train_params, n))
+            valid = np.asarray(own.valid)
+            np.testing.assert_allclose(np.asarray(res.obs[n, e])[valid],
+                                       np.asarray(own.obs)[valid], rtol=1e-5, atol=1e-6)
+            w = np.asarray(latents[n, e])
+            np.testing.assert_allclose(w[:5], np.broadcast_to(mean, (5, 2)), rtol=1e-6)
+            for b in range(5):  # piecewise constant over the blocks, then the last re-fit's
+                block = w[5 * b: 5 * (b + 1)] if b < 4 else w[20:]
+                np.testing.assert_array_equal(block, np.broadcast_to(block[0], block.shape))
+            assert not np.allclose(w[-1], mean)  # the re-fits moved it
+    # the distillation takes each step's own latent as its input
+    relabel = training.Relabelling(rollouts, rounds=1, steps=5)
+    base = _trajectory(np.zeros((domain.num_train, 1, T, env.obs_dim)),
+                       np.zeros((domain.num_train, 1, T)))
+    state, _ = training.distill(jax.random.key(5), policy.PolicyConfig(hidden=(8,), num_steps=10),
+                                base, bnn_state.latents, 4, relabelling=relabel)
+    assert isinstance(state, policy.PolicyState)

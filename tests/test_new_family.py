@@ -65,7 +65,7 @@ def _check_doc(doc: dict, num_test: int, runs: int) -> None:
     dpt = scores["methods"]["DPT"]
     assert dpt["mean"] is not None and np.isfinite(dpt["mean"])
     assert dpt["lo"] <= dpt["mean"] <= dpt["hi"]
-    assert set(scores["paired"]) == {"DPT - HiP-MDP", "DPT - PCA"}
+    assert set(scores["paired"]) == {"DPT - HiP-MDP", "DPT - PCA", "DPT - robust"}
 
 
 # About two minutes of compiling: outside the default suite, which must stay under 10 minutes;

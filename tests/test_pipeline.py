@@ -67,8 +67,8 @@ def _check_results(doc: dict, domain: str, num_test: int, runs: int) -> None:
             assert doc["scores"]["methods"][best]["per_instance"][i] == pytest.approx(1.0), i
     for m, e in doc["scores"]["methods"].items():
         assert e["mean"] is None or e["lo"] <= e["mean"] <= e["hi"], m
-    assert set(doc["scores"]["paired"]) == {"DPT - HiP-MDP", "DPT - PCA"}
-    assert set(doc["scores"]["oracle_ratio"]) == {"DPT", "HiP-MDP", "PCA"}
+    assert set(doc["scores"]["paired"]) == {"DPT - HiP-MDP", "DPT - PCA", "DPT - robust"}
+    assert set(doc["scores"]["oracle_ratio"]) == {"DPT", "HiP-MDP", "PCA", "robust"}
 
 
 def _stage_files(out: Path) -> set[str]:
@@ -127,7 +127,7 @@ def test_navigation_quick_end_to_end_and_resume(tmp_path, monkeypatch, capsys):
     dpt = part["methods"]["DPT"]
     assert dpt["mean"] == pytest.approx(np.mean(per_seed)) and dpt["lo"] <= dpt["mean"] <= dpt["hi"]
     assert part["ci_over"] == "seeds, runs (instances fixed)"  # navigation's two fixed classes
-    assert set(part["paired"]) == {"DPT - HiP-MDP", "DPT - PCA"}
+    assert set(part["paired"]) == {"DPT - HiP-MDP", "DPT - PCA", "DPT - robust"}
 
 
 @pytest.mark.parametrize(
@@ -153,7 +153,7 @@ def test_quick_end_to_end(tmp_path, spec, domain):
     assert len(panel["test_instances"]) == 2 and panel["role"] == "reported"
     for m in METHODS:
         assert np.asarray(panel["methods"][m]["returns"]).shape == (2, 1), m
-    assert set(panel["scores"]["paired"]) == {"DPT - HiP-MDP", "DPT - PCA"}
+    assert set(panel["scores"]["paired"]) == {"DPT - HiP-MDP", "DPT - PCA", "DPT - robust"}
     assert panel["transfer_gap"]["summary"]["DPT"] == panel["scores"]["methods"]["DPT"]["mean"]
     # The panel's instances are the domain's fixed panel draw, not the --num-test ones.
     assert panel["test_instances"][0]["params"] != doc["test_instances"][0]["params"]

@@ -12,19 +12,19 @@ import pytest
 
 from dpt_jax.artifacts import MissingStage, StageCache, config_key
 from dpt_jax.transfer import stages
-from dpt_jax.transfer.config import OracleConfig, TransferConfig
+from dpt_jax.transfer.config import EvalConfig, OracleConfig, TransferConfig
 from dpt_jax.transfer.families import hiv_domain, navigation_domain
 from dpt_jax.transfer.keys import stage_keys
 
-ALL = {"experts", "bnn", "distill", "pca", "oracle"}
-DISTILLED = {"distill", "pca"}
+ALL = {"experts", "bnn", "distill", "pca", "reuse", "robust", "oracle"}
+DISTILLED = {"distill", "pca", "reuse"}  # reuse measures pi at the training latents
 # What each setting is read by, written out by hand (not derived from stages.py).
 EXPECTED = {
     "batch.ddqn.": ALL,
-    "batch.bnn.": {"bnn", "distill"},
+    "batch.bnn.": {"bnn", "distill", "reuse"},
     "batch.policy.": DISTILLED,
     "batch.expert_snapshot_episodes": ALL,
-    "batch.bnn_max_transitions": ALL,
+    "batch.bnn_max_transitions": ALL - {"robust"},  # the robust DDQN keeps no subsample
     "batch.expert_rollout_episodes": DISTILLED,
     "batch.expert_rollout_epsilon": DISTILLED,
     "batch.distill_members": DISTILLED,
@@ -33,6 +33,8 @@ EXPECTED = {
     "batch.dagger_steps": DISTILLED,
     "batch.dagger_epsilon": DISTILLED,
     "batch.pca_components": {"pca"},
+    "batch.reuse_episodes": {"reuse"},
+    "batch.dagger_refit": {"distill", "reuse"},  # pi's relabelling only, not pi_PCA's
     "eval.": set(),
     "oracle.": {"oracle"},
 }
@@ -55,6 +57,8 @@ def _changed(name: str, value):
         return 0.5 if value in (0.0, 1.0) else value * 0.9
     if isinstance(value, tuple):
         return (*value, 7)
+    if name == "dagger_refit":
+        return EvalConfig(update_every=3)
     if value is None:
         return 3
     raise AssertionError(f"no change rule for {name}={value!r}")

@@ -52,7 +52,7 @@ def missing_stage(domain: Domain, config: TransferConfig, seed: int, directory: 
 def prepare(name: str, args: Any, log) -> Prepared:
     """Domain, artifacts (loaded, or trained and checkpointed), config and their provenance.
 
-    ``--quick``: the quick budgets' artifacts; otherwise the default budgets' when all four
+    ``--quick``: the quick budgets' artifacts; otherwise the default budgets' when all
     stages exist (or ``--train-full``), else the quick budgets'. The test phase is always the
     selected budgets' (``--hipmdp-episodes``, else 500 without ``--quick``).
     """

@@ -9,6 +9,10 @@
    ``pi(s, w)`` distilled from all of them with ``w = w_n`` (``distill_members`` networks, each
    fitted with its own key, acting on their mean log-probabilities).
 4. ``pca``: ``psi_n`` from all of D, the PCA basis, and ``pi_PCA(s, w_PCA)`` from the same rollouts.
+5. ``reuse``: each candidate policy's greedy return on each training instance (pi held at each
+   ``w_n`` and each expert), DPT-BPR's performance matrix (:mod:`dpt_jax.transfer.reuse`).
+6. ``robust``: one latent-free DDQN on episodes of random training instances, with the batch's
+   whole budget (:mod:`dpt_jax.transfer.robust`).
 
 Each stage's checkpoint is keyed by its identity (:mod:`dpt_jax.transfer.stages`): a changed
 setting retrains exactly the stages that read it; a killed run resumes after its last finished
@@ -30,11 +34,11 @@ from dpt_jax import distributed
 from dpt_jax.artifacts import StageCache
 from dpt_jax.envs.core import Trajectory
 from dpt_jax.learn import bnn, pca, policy
-from dpt_jax.transfer import batch_data, distill
+from dpt_jax.transfer import batch_data, distill, reuse, robust
 from dpt_jax.transfer.config import BatchConfig
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.experts import dqn_template, snapshot_key, train_dqns
-from dpt_jax.transfer.keys import BatchKeys, batch_keys, expert_keys
+from dpt_jax.transfer.keys import BatchKeys, batch_keys, expert_keys, reuse_key, robust_key
 from dpt_jax.transfer.progress import Progress, null_progress
 from dpt_jax.transfer.stages import batch_identities
 
@@ -91,6 +95,8 @@ class BatchArtifacts:
     bnn_state: bnn.BNNState
     distill: DistillStage
     pca: PCAStage
+    reuse: reuse.ReuseStage
+    robust: robust.RobustStage
 
 
 def train_experts(
@@ -172,7 +178,7 @@ def train_batch(
     mesh: Mesh | None = None,
     after_experts: Callable[[ExpertStage], None] | None = None,
 ) -> BatchArtifacts:
-    """Run (or resume from ``cache``) the four batch-phase stages for ``domain``.
+    """Run (or resume from ``cache``) the batch-phase stages for ``domain``.
 
     ``key``: the batch phase's key (``keys.stage_keys(seed).batch`` in the pipeline), or its
     stage keys. ``cache``: where the stages are checkpointed (default: nothing kept). The experts
@@ -209,20 +215,27 @@ def train_batch(
             )
         return rollouts_memo["r"]
 
-    def relabelling(latents: jax.Array) -> distill.Relabelling | None:
+    def relabelling(latents: jax.Array, inference: bool = False) -> distill.Relabelling | None:
         if config.dagger_rounds == 0:
             return None
-        run = distill.make_student_rollouts(
-            domain, latents, experts.q_params, config.ddqn, config.dagger_episodes,
-            config.dagger_epsilon,
-        )
+        if inference and config.dagger_refit is not None:
+            run = distill.make_inference_rollouts(
+                domain, config.bnn, bnn_state, experts.q_params, config.ddqn,
+                config.dagger_episodes, config.dagger_refit, config.dagger_epsilon,
+            )
+        else:
+            run = distill.make_student_rollouts(
+                domain, latents, experts.q_params, config.ddqn, config.dagger_episodes,
+                config.dagger_epsilon,
+            )
         return distill.Relabelling(run, config.dagger_rounds, config.dagger_steps)
 
     def run_distill() -> DistillStage:
         r = rollouts()
         state, acc = distill.distill_ensemble(
             keys.distill, config.policy, r, bnn_state.latents, env.num_actions,
-            config.distill_members, progress, relabelling=relabelling(bnn_state.latents),
+            config.distill_members, progress,
+            relabelling=relabelling(bnn_state.latents, inference=True),
         )
         greedy = r
         if config.expert_rollout_epsilon > 0:
@@ -260,8 +273,23 @@ def train_batch(
     pca_stage = cache.run(
         "pca", ids.pca, run_pca, lambda: pca_template(config, env, experts.psi)
     )
+    reuse_stage = cache.run(
+        "reuse", ids.reuse,
+        lambda: reuse.measure(
+            domain, reuse_key(keys),
+            BatchArtifacts(experts, bnn_state, distill_stage, pca_stage, None, None),
+            config.ddqn, config.reuse_episodes,
+        ),
+        lambda: reuse.reuse_template(n),
+    )
+    robust_stage = cache.run(
+        "robust", ids.robust,
+        lambda: robust.train_robust(domain, robust_key(keys), config, progress),
+        lambda: robust.robust_template(domain, config),
+    )
     return BatchArtifacts(
-        experts=experts, bnn_state=bnn_state, distill=distill_stage, pca=pca_stage
+        experts=experts, bnn_state=bnn_state, distill=distill_stage, pca=pca_stage,
+        reuse=reuse_stage, robust=robust_stage,
     )
 
 

@@ -52,6 +52,14 @@ class BatchConfig:
     """Cap on the transitions of D used to fit the BNN (a seeded uniform subsample)."""
     pca_components: int = 3
     """Dimension of the PCA embedding."""
+    dagger_refit: EvalConfig | None = dataclasses.field(default=None, metadata=OMIT_AT_DEFAULT)
+    """Inference-aware relabelling of pi (not pi_PCA): with the test phase's settings here, each
+    relabelling episode is DPT's own first episode on the training instance (``w_b`` re-fitted on
+    that schedule) and its rows carry the latent the inference had produced at each step, early
+    and noisy ones included (None: episodes held at a training latent, as before)."""
+    reuse_episodes: int = dataclasses.field(default=3, metadata=OMIT_AT_DEFAULT)
+    """Greedy episodes per (training instance, candidate policy) of DPT-BPR's performance
+    matrix (:mod:`dpt_jax.transfer.reuse`)."""
 
     def __post_init__(self) -> None:
         check_int("batch.expert_snapshot_episodes", self.expert_snapshot_episodes, 0)
@@ -64,6 +72,11 @@ class BatchConfig:
         check_range("batch.dagger_epsilon", self.dagger_epsilon, 0.0, 1.0)
         check_int("batch.bnn_max_transitions", self.bnn_max_transitions, 1)
         check_int("batch.pca_components", self.pca_components, 1)
+        check_int("batch.reuse_episodes", self.reuse_episodes, 1)
+        if self.dagger_refit is not None and not isinstance(self.dagger_refit, EvalConfig):
+            raise ValueError(
+                f"batch.dagger_refit must be an EvalConfig or None, got {self.dagger_refit!r}"
+            )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,6 +107,16 @@ class EvalConfig:
     docs/results.md#scaling-the-batch)."""
     num_runs: int = 5
     """Independent runs (keys) per test instance."""
+
+    REFIT_FIELDS = (
+        "update_every", "max_updates", "infer_steps", "infer_multistart", "infer_num_samples",
+        "infer_learning_rate",
+    )
+
+    def refit_schedule(self) -> EvalConfig:
+        """Only DPT's re-fit schedule of these settings, the rest at their defaults: what the
+        inference-aware relabelling reads (``BatchConfig.dagger_refit``)."""
+        return EvalConfig(**{f: getattr(self, f) for f in self.REFIT_FIELDS})
 
     def __post_init__(self) -> None:
         check_int("eval.update_every", self.update_every, 1)

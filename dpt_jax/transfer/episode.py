@@ -24,6 +24,8 @@ import jax.numpy as jnp
 from flax import struct
 
 from dpt_jax.envs.core import Environment
+from dpt_jax.learn import bnn
+from dpt_jax.transfer.config import EvalConfig
 
 PyTree = Any
 ActFn = Callable[[PyTree, jax.Array, jax.Array], jax.Array]
@@ -165,3 +167,16 @@ def epsilon_greedy(key: jax.Array, greedy_action: jax.Array, epsilon: float, num
     random_action = jax.random.randint(action_key, (), 0, num_actions)
     explore = jax.random.uniform(explore_key) < epsilon
     return jnp.where(explore, random_action, greedy_action).astype(jnp.int32)
+
+
+def refit_latent(
+    key: jax.Array, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig, bnn_state: bnn.BNNState, seen, w
+) -> jax.Array:
+    """One test-phase w_b re-fit on the transitions seen so far (posterior fixed), warm-started at
+    ``w`` (or, with ``cfg.infer_multistart``, from the best of it and the training latents)."""
+    return bnn.infer_latent(
+        key, bnn_cfg, bnn_state, seen.obs, seen.action, seen.next_obs, seen.valid, w,
+        cfg.infer_steps, num_samples=cfg.infer_num_samples,
+        candidates=bnn_state.latents if cfg.infer_multistart else None,
+        learning_rate=cfg.infer_learning_rate,
+    )

@@ -286,7 +286,7 @@ def _path(res) -> np.ndarray | None:
     return obs[np.asarray(res.valid)]
 
 
-SCORED = ("DPT", "HiP-MDP", "PCA")
+SCORED = ("DPT", "HiP-MDP", "PCA", "robust")
 """The transfer methods that are scored and compared."""
 
 
@@ -317,6 +317,7 @@ def score(
         for m in names
     }
     return scores.score_panel(
-        returns, ref, {**faults, **ref_faults}, methods=SCORED, names=test_set.test_names,
+        returns, ref, {**faults, **ref_faults}, methods=[m for m in SCORED if m in returns],
+        names=test_set.test_names,
         resample_instances=resample_instances, seed=seed,
     )

@@ -10,6 +10,8 @@ changes every consumer together (and the stages' cache keys with it, which hold 
     oracle -> (train, warm, select); train as experts
     panel: fold_in(oracle, PANEL_STREAM), fold_in(test, PANEL_STREAM)
     the experts' pre-flight check: fold_in(experts, PREFLIGHT_STREAM)
+    the robust baseline: fold_in(experts, ROBUST_STREAM); split as experts
+    DPT-BPR's performance matrix: fold_in(distill, REUSE_STREAM)
 """
 
 from __future__ import annotations
@@ -22,6 +24,10 @@ PANEL_STREAM = 1
 PREFLIGHT_STREAM = 1
 """``fold_in`` index of the experts' pre-flight check from the experts' key (a branch of its
 own: the stages' keys and numbers are those of a run without the check)."""
+ROBUST_STREAM = 2
+"""``fold_in`` index of the robust baseline's training from the experts' key."""
+REUSE_STREAM = 1
+"""``fold_in`` index of DPT-BPR's performance-matrix episodes from the distillation key."""
 
 
 @struct.dataclass
@@ -110,6 +116,16 @@ def stage_keys(seed: int) -> StageKeys:
 def preflight_key(batch: BatchKeys) -> jax.Array:
     """The experts' pre-flight check (:mod:`dpt_jax.transfer.preflight`) from the batch keys."""
     return jax.random.fold_in(batch.experts, PREFLIGHT_STREAM)
+
+
+def robust_key(batch: BatchKeys) -> jax.Array:
+    """The robust baseline's training (:mod:`dpt_jax.transfer.robust`) from the batch keys."""
+    return jax.random.fold_in(batch.experts, ROBUST_STREAM)
+
+
+def reuse_key(batch: BatchKeys) -> jax.Array:
+    """DPT-BPR's performance-matrix episodes (:mod:`dpt_jax.transfer.reuse`)."""
+    return jax.random.fold_in(batch.distill, REUSE_STREAM)
 
 
 def run_keys(key: jax.Array, num_test: int, runs: int) -> jax.Array:

@@ -16,8 +16,14 @@ serve every seed, batch size and panel. All adaptive methods share the schedule 
   fitted ``w_b`` and the training ``w_n`` scores the best return of pi in the BNN model.
 - HiP-MDP: the same ``w_b`` updates; before the first action and after each update, train a DDQN
   (warm-started, ``hipmdp_ddqn.num_episodes`` simulated BNN episodes) and act with it greedily.
+- DPT-BPR (an option): no latent re-fit; after each block, the BNN likelihood of the transitions
+  so far at each training latent gives a posterior over the training instances, and the agent acts
+  with the batch's candidate policy (pi at a training latent, or an expert) of the highest
+  expected score on them (:mod:`dpt_jax.transfer.reuse`).
 - PCA: after each block, ``psi_b`` from the transitions so far, ``w_PCA = project(psi_b)``; act with
   ``pi_PCA(s, w_PCA)``; starts at the mean training ``w_PCA``.
+- robust: the latent-free DDQN trained on the whole batch (:mod:`dpt_jax.transfer.robust`),
+  greedy from the first step, no adaptation.
 - Oracle (``greedy``): a DDQN trained on the test instance itself, acting greedily; its
   artifacts are its Q-network.
 - Random: uniform actions.
@@ -32,14 +38,16 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from dpt_jax.envs.core import Environment, rollout
+from dpt_jax.envs.core import Environment, index_tree, rollout
 from dpt_jax.learn import bnn, ddqn, pca, policy
+from dpt_jax.transfer import reuse
 from dpt_jax.transfer.batch import BatchArtifacts
 from dpt_jax.transfer.config import EvalConfig
 from dpt_jax.transfer.episode import (
     EpisodeResult,
     adaptive_episode,
     epsilon_greedy,
+    refit_latent,
     schedule_blocks,
 )
 from dpt_jax.transfer.model_env import ModelEnv, ModelParams, ModelReward
@@ -47,9 +55,9 @@ from dpt_jax.transfer.model_env import ModelEnv, ModelParams, ModelReward
 PyTree = Any
 EpisodeFn = Callable[[PyTree, jax.Array, PyTree], EpisodeResult]
 """``episode(artifacts, key, params) -> EpisodeResult``."""
-METHODS = ("DPT", "HiP-MDP", "PCA", "oracle", "random")
+METHODS = ("DPT", "HiP-MDP", "PCA", "robust", "oracle", "random")
 """Every policy of the test phase, in results.json's order."""
-OPTIONS = ("DPT-select",)
+OPTIONS = ("DPT-select", "DPT-BPR")
 """Methods run only when asked: not the paper's."""
 
 
@@ -60,19 +68,6 @@ def _from_trajectory(traj) -> EpisodeResult:
         obs=traj.obs,
         valid=traj.valid,
         fault=traj.fault & traj.valid,
-    )
-
-
-def refit_latent(
-    key: jax.Array, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig, bnn_state: bnn.BNNState, seen, w
-) -> jax.Array:
-    """One test-phase w_b re-fit on the transitions seen so far (posterior fixed), warm-started at
-    ``w`` (or, with ``cfg.infer_multistart``, from the best of it and the training latents)."""
-    return bnn.infer_latent(
-        key, bnn_cfg, bnn_state, seen.obs, seen.action, seen.next_obs, seen.valid, w,
-        cfg.infer_steps, num_samples=cfg.infer_num_samples,
-        candidates=bnn_state.latents if cfg.infer_multistart else None,
-        learning_rate=cfg.infer_learning_rate,
     )
 
 
@@ -184,6 +179,63 @@ def dpt_select(
         return result
 
     return dpt_select_episode
+
+
+def dpt_bpr(env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig,
+            ddqn_cfg: ddqn.DDQNConfig) -> EpisodeFn:
+    """DPT-BPR: act with the batch's candidate of the highest expected score.
+
+    Candidates ``c``: pi held at training latent ``w_c`` (``c < N``), at their mean (``c = N``),
+    or expert ``c - N - 1`` (``ddqn_cfg``: the experts' networks). Before the first transition the
+    posterior over the training instances is uniform; after each block it is the softmax of the
+    BNN log-likelihoods of the transitions so far at each ``w_i``
+    (:func:`dpt_jax.learn.bnn.latent_log_likelihoods`, ``cfg.infer_num_samples`` networks), and the
+    choice is :func:`dpt_jax.transfer.reuse.choose`. No ``w_b`` is fitted.
+    """
+    trainer = ddqn.make_train(ddqn_cfg, env)
+
+    def bpr_episode(art: BatchArtifacts, key, params):
+        bnn_state, members = art.bnn_state, art.distill.policy_state
+        latents = bnn_state.latents
+        n = latents.shape[0]
+        held = jnp.concatenate([latents, bnn.latent_mean(bnn_state)[None]], axis=0)
+        scores = reuse.candidate_scores(art.reuse)
+
+        def act(choice, k, obs):
+            pick_key, explore_key = jax.random.split(k)
+            from_pi = policy.ensemble_act(members, obs, held[jnp.minimum(choice, n)])
+            q = index_tree(art.experts.q_params, jnp.clip(choice - n - 1, 0, n - 1))
+            from_expert = trainer.act(q, pick_key, obs, jnp.asarray(0.0))
+            greedy_action = jnp.where(choice <= n, from_pi, from_expert)
+            return epsilon_greedy(explore_key, greedy_action, cfg.epsilon, env.num_actions)
+
+        def adapt(choice, k, seen):
+            del choice
+            log_lik = bnn.latent_log_likelihoods(
+                k, bnn_cfg, bnn_state, seen.obs, seen.action, seen.next_obs, seen.valid,
+                latents, cfg.infer_num_samples,
+            )
+            return reuse.choose(log_lik, scores)
+
+        first = reuse.choose(jnp.zeros((n,), jnp.float32), scores)
+        result, _ = adaptive_episode(
+            env, key, params, first, act, adapt, cfg.update_every, cfg.max_updates
+        )
+        return result
+
+    return bpr_episode
+
+
+def robust_method(env: Environment, ddqn_cfg: ddqn.DDQNConfig) -> EpisodeFn:
+    """The robust baseline: its one latent-free DDQN (``art.robust``), greedy throughout."""
+    trainer = ddqn.make_train(ddqn_cfg, env)
+
+    def robust_episode(art: BatchArtifacts, key, params):
+        q = art.robust.q_params
+        pol = lambda k, obs: trainer.act(q, k, obs, jnp.asarray(0.0))  # noqa: E731
+        return _from_trajectory(rollout(env, pol, key, params))
+
+    return robust_episode
 
 
 def pca_method(env: Environment, cfg: EvalConfig) -> EpisodeFn:
@@ -303,12 +355,14 @@ def episode_fn(
 ) -> EpisodeFn:
     """The episode function of ``method``, built once per (method, environment, settings): the
     same object serves every seed, batch and panel, so its jitted forms compile once per shape.
-    ``ddqn_cfg`` is the oracle's (its networks' shape)."""
+    ``ddqn_cfg`` is the oracle's (its networks' shape, the experts' and the robust DDQN's too)."""
     builders = {
         "DPT": lambda: dpt(env, cfg, bnn_cfg),
         "DPT-select": lambda: dpt_select(env, cfg, bnn_cfg, model_reward),
+        "DPT-BPR": lambda: dpt_bpr(env, cfg, bnn_cfg, ddqn_cfg),
         "HiP-MDP": lambda: hipmdp(env, cfg, bnn_cfg, model_reward),
         "PCA": lambda: pca_method(env, cfg),
+        "robust": lambda: robust_method(env, ddqn_cfg),
         "oracle": lambda: greedy(env, ddqn_cfg),
         "random": lambda: random_method(env),
     }

@@ -22,11 +22,11 @@ from flax import struct
 from dpt_jax.artifacts import config_key
 from dpt_jax.transfer.config import BatchConfig, OracleConfig
 from dpt_jax.transfer.domain import Domain
-from dpt_jax.transfer.keys import BatchKeys
+from dpt_jax.transfer.keys import BatchKeys, reuse_key, robust_key
 
-FORMAT = {"experts": 3, "bnn": 3, "distill": 3, "pca": 3, "oracle": 3}
+FORMAT = {"experts": 3, "bnn": 3, "distill": 3, "pca": 3, "reuse": 1, "robust": 1, "oracle": 3}
 """Cache format version of each stage (3: the nested configuration and named keys)."""
-BATCH_STAGES = ("experts", "bnn", "distill", "pca")
+BATCH_STAGES = ("experts", "bnn", "distill", "pca", "reuse", "robust")
 """The batch phase's stages, in training order."""
 
 EXPERT_FIELDS = ("ddqn", "expert_snapshot_episodes", "bnn_max_transitions")
@@ -53,12 +53,14 @@ def _identity(name: str, **parts: Any) -> dict[str, Any]:
 
 @struct.dataclass
 class BatchIdentities:
-    """The identities of the four batch-phase stages of one (domain, config, key)."""
+    """The identities of the batch-phase stages of one (domain, config, key)."""
 
     experts: dict = struct.field(pytree_node=False)
     bnn: dict = struct.field(pytree_node=False)
     distill: dict = struct.field(pytree_node=False)
     pca: dict = struct.field(pytree_node=False)
+    reuse: dict = struct.field(pytree_node=False)
+    robust: dict = struct.field(pytree_node=False)
 
     def keys(self) -> dict[str, str]:
         """Each stage's cache key."""
@@ -67,14 +69,13 @@ class BatchIdentities:
 
 def batch_identities(domain: Domain, config: BatchConfig, keys: BatchKeys) -> BatchIdentities:
     """The batch-phase stages' identities (see the module docstring)."""
+    batch_domain = {
+        "env": domain.env.spec,
+        "train_params": domain.train_params,
+        "normalize_rewards": domain.normalize_rewards,
+    }
     experts = _identity(
-        "experts",
-        config=_fields(config, EXPERT_FIELDS),
-        domain={
-            "env": domain.env.spec,
-            "train_params": domain.train_params,
-            "normalize_rewards": domain.normalize_rewards,
-        },
+        "experts", config=_fields(config, EXPERT_FIELDS), domain=batch_domain,
         key=key_data(keys.experts),
     )
     upstream = {"experts": config_key(experts)}
@@ -82,7 +83,10 @@ def batch_identities(domain: Domain, config: BatchConfig, keys: BatchKeys) -> Ba
     rollouts = _fields(config, ROLLOUT_FIELDS)
     distill = _identity(
         "distill",
-        config=rollouts,
+        # pi's relabelling only (pi_PCA's stays held); absent at its default, so the checkpoints
+        # of runs before the option keep their keys
+        config={**rollouts, **({"dagger_refit": config.dagger_refit}
+                               if config.dagger_refit is not None else {})},
         key={"rollouts": key_data(keys.rollouts), "distill": key_data(keys.distill)},
         upstream={**upstream, "bnn": config_key(bnn)},
     )
@@ -92,7 +96,21 @@ def batch_identities(domain: Domain, config: BatchConfig, keys: BatchKeys) -> Ba
         key={"rollouts": key_data(keys.rollouts), "pca": key_data(keys.pca)},
         upstream=upstream,
     )
-    return BatchIdentities(experts=experts, bnn=bnn, distill=distill, pca=pca)
+    reuse = _identity(
+        "reuse",
+        config={"reuse_episodes": config.reuse_episodes},
+        key=key_data(reuse_key(keys)),
+        upstream={**upstream, "bnn": config_key(bnn), "distill": config_key(distill)},
+    )
+    robust = _identity(
+        "robust",
+        config=_fields(config, ("ddqn", "expert_snapshot_episodes")),
+        domain=batch_domain,
+        key=key_data(robust_key(keys)),
+    )
+    return BatchIdentities(
+        experts=experts, bnn=bnn, distill=distill, pca=pca, reuse=reuse, robust=robust
+    )
 
 
 def oracle_identity(

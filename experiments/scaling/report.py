@@ -15,11 +15,15 @@ SERIES = (  # (score, label, line style, marker) of the figure, in the table's o
     ("DPT", "DPT", "-", "o"),
     ("PCA", "PCA", "-", "s"),
     ("HiP-MDP", "HiP-MDP", "-", "^"),
+    ("robust", "robust (one latent-free DDQN)", "-", "P"),
     ("DPT-select", "DPT-select (latent by model return)", "-.", "x"),
+    ("DPT-BPR", "DPT-BPR (policy by expected score)", "-.", "*"),
     ("pi_at_best_latent", "pi at the best training latent (hindsight)", "--", "d"),
     ("best_expert", "best training expert (hindsight)", ":", "v"),
 )
-METHODS = tuple(key for key, *_ in SERIES[:4])
+STAGE_LABELS = {"experts": "experts", "bnn": "BNN", "distill": "distill", "pca": "PCA",
+                "reuse": "reuse (U)", "robust": "robust"}
+METHODS = tuple(key for key, *_ in SERIES[:6])
 
 
 def _seconds(seconds: float | None) -> str:
@@ -56,8 +60,8 @@ def write_table(path: Path, doc: dict[str, Any]) -> None:
         f"{doc['budget_rule']}.",
         "",
         "| N | seeds | " + " | ".join(methods) + " | best training expert | pi at best latent | "
-        "oracle | DPT - PCA |",
-        "|---|---|" + "---|" * (len(methods) + 4),
+        "oracle | DPT - PCA | DPT - robust |",
+        "|---|---|" + "---|" * (len(methods) + 5),
     ]
     for row in doc["rows"]:
         s = row["scores"]
@@ -65,15 +69,29 @@ def write_table(path: Path, doc: dict[str, Any]) -> None:
             f"| {row['num_train']} | {len(row['seeds'])} | "
             + " | ".join(_ci(s[m]) for m in methods)
             + f" | {_ci(s['best_expert'])} | {_ci(s['pi_at_best_latent'])} | "
-            f"{_ci(s['oracle'])} | {_ci(row['paired'].get('DPT - PCA'))} |"
+            f"{_ci(s['oracle'])} | {_ci(row['paired'].get('DPT - PCA'))} | "
+            f"{_ci(row['paired'].get('DPT - robust'))} |"
         )
+    options = [p for p in doc["rows"][0]["paired"] if p.endswith((" - DPT", " - robust"))
+               and not p.startswith("DPT - ")]
+    if options:
+        gap_names = list(doc["rows"][0].get("inference_gap_by_method", {}))
+        lines += ["", "Options against the paper's DPT and the robust baseline (paired), and the "
+                  "inference gap (pi at the best training latent − the method):", "",
+                  "| N | " + " | ".join([*options, *(f"gap: {g}" for g in gap_names)]) + " |",
+                  "|---|" + "---|" * (len(options) + len(gap_names))]
+        for row in doc["rows"]:
+            gaps = row.get("inference_gap_by_method", {})
+            cells = [*(row["paired"].get(p) for p in options), *(gaps.get(g) for g in gap_names)]
+            lines.append(f"| {row['num_train']} | " + " | ".join(_ci(c) for c in cells) + " |")
     lines += [
         "",
         "Cost of the batch phase per N (each stage: the mean over seeds of the runs that trained "
         "it; the batch phase: their sum; peak resident memory of its process, max over seeds):",
         "",
-        "| N | experts | BNN | distill | PCA | batch phase | peak memory |",
-        "|---|---|---|---|---|---|---|",
+        "| N | " + " | ".join(STAGE_LABELS[s] for s in BATCH_STAGES)
+        + " | batch phase | peak memory |",
+        "|---|" + "---|" * (len(BATCH_STAGES) + 2),
         *(_cost_row(row) for row in doc["rows"]),
     ]
     path.write_text("\n".join(lines) + "\n")
@@ -118,7 +136,9 @@ def summary(doc: dict[str, Any]) -> str:
         s = row["scores"]
         lines.append(
             f"  N={row['num_train']:>3} ({len(row['seeds'])} seed(s)): DPT {_ci(s['DPT'])}  "
-            f"PCA {_ci(s['PCA'])}  pi at best latent {_ci(s['pi_at_best_latent'])}  "
+            f"PCA {_ci(s['PCA'])}  robust {_ci(s.get('robust'))}  "
+            + "".join(f"{o} {_ci(s[o])}  " for o in ("DPT-select", "DPT-BPR") if o in s)
+            + f"pi at best latent {_ci(s['pi_at_best_latent'])}  "
             f"best expert {_ci(s['best_expert'])}"
         )
     return "\n".join(lines)

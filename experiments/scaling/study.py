@@ -62,6 +62,14 @@ def build_parser() -> cli.Parser:
     p.add_argument("--with-select", action="store_true",
                    help="run DPT-select too: pi acts at the candidate latent with the best return "
                    "in the BNN model (an option beside the paper's DPT; dpt_jax.transfer.methods)")
+    p.add_argument("--with-bpr", action="store_true",
+                   help="run DPT-BPR too: act with the batch's policy of the highest expected "
+                   "score under the BNN's posterior over the training instances (an option "
+                   "beside the paper's DPT; dpt_jax.transfer.reuse)")
+    p.add_argument("--inference-aware", action="store_true",
+                   help="relabel pi on DPT's own first episodes on each training instance, at "
+                   "the latents its re-fits produce (batch.dagger_refit; a variant to measure: "
+                   "give it its own --out, sharing --artifacts)")
     p.add_argument("--fixed-policy-steps", action="store_true",
                    help="keep the paper batch's distillation steps (policy.num_steps, "
                    "dagger_steps) at every N, the rest of TransferConfig.for_batch applied (a "
@@ -96,6 +104,8 @@ class Study:
     progress: bool = True
     batch_only: bool = False
     with_select: bool = False
+    with_bpr: bool = False
+    inference_aware: bool = False
     fixed_policy_steps: bool = False
     available_only: bool = False
     oracle_num_train: int | None = None
@@ -116,8 +126,9 @@ class Study:
     @property
     def methods(self) -> tuple[str, ...]:
         """The scored methods, in table order."""
-        return (("DPT", "PCA") + (("HiP-MDP",) if self.with_hipmdp else ())
-                + (("DPT-select",) if self.with_select else ()))
+        return (("DPT", "PCA", "robust") + (("HiP-MDP",) if self.with_hipmdp else ())
+                + (("DPT-select",) if self.with_select else ())
+                + (("DPT-BPR",) if self.with_bpr else ()))
 
     @property
     def oracle_source(self) -> tuple[int, int]:
@@ -134,6 +145,8 @@ class Study:
             config = config.replace(
                 **{"batch.policy": base.policy, "batch.dagger_steps": base.dagger_steps}
             )
+        if self.inference_aware:
+            config = config.replace(**{"batch.dagger_refit": config.eval.refit_schedule()})
         return config
 
     def panel(self, n: int) -> Domain:
@@ -171,6 +184,8 @@ def parse_args(argv: list[str] | None) -> Study:
         progress=not args.no_progress,
         batch_only=args.batch_only,
         with_select=args.with_select,
+        with_bpr=args.with_bpr,
+        inference_aware=args.inference_aware,
         fixed_policy_steps=args.fixed_policy_steps,
         available_only=args.available_only,
         oracle_num_train=args.oracle_num_train,
