@@ -320,8 +320,18 @@ def test_transfer_config_validation():
         TransferConfig().replace(**{"evals.num_runs": 3})
     with pytest.raises(ValueError, match="eval must be a EvalConfig"):
         TransferConfig(eval=3)
+    with pytest.raises(ValueError, match="eval.bpr_power"):
+        EvalConfig(bpr_power=-0.5)
+    with pytest.raises(ValueError, match="batch.reuse_episodes"):
+        TransferConfig().replace(**{"batch.reuse_episodes": 0})
+    with pytest.raises(ValueError, match="batch.dagger_refit must be an EvalConfig"):
+        TransferConfig().replace(**{"batch.dagger_refit": 5})
     cfg = TransferConfig().replace(**{"eval.num_runs": 3})
     assert dataclasses.asdict(cfg)["eval"]["num_runs"] == 3
+    # the inference-aware relabelling reads the re-fit schedule only
+    refit = EvalConfig(update_every=2, infer_steps=50, num_runs=1, epsilon=0.3).refit_schedule()
+    assert (refit.update_every, refit.infer_steps) == (2, 50)
+    assert (refit.num_runs, refit.epsilon) == (EvalConfig().num_runs, EvalConfig().epsilon)
 
 
 def test_cli_out_problems_are_one_line_and_status_2(tmp_path):

@@ -107,6 +107,10 @@ class EvalConfig:
     docs/results.md#scaling-the-batch)."""
     num_runs: int = 5
     """Independent runs (keys) per test instance."""
+    bpr_power: float = dataclasses.field(default=1.0, metadata=OMIT_AT_DEFAULT)
+    """DPT-BPR (an option): exponent of the BNN likelihood in its posterior over the training
+    instances (1: Bayes' rule; below 1 a flatter posterior; 0: the prior, so the candidate best
+    on average over the batch)."""
 
     REFIT_FIELDS = (
         "update_every", "max_updates", "infer_steps", "infer_multistart", "infer_num_samples",
@@ -138,6 +142,7 @@ class EvalConfig:
             )
         check_int("eval.select_horizon", self.select_horizon, 0)
         check_int("eval.num_runs", self.num_runs, 1)
+        check_range("eval.bpr_power", self.bpr_power, 0.0, float("inf"))
 
 
 ORACLE_STARTS = ("fresh", "expert")

@@ -189,8 +189,9 @@ def dpt_bpr(env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig,
     or expert ``c - N - 1`` (``ddqn_cfg``: the experts' networks). Before the first transition the
     posterior over the training instances is uniform; after each block it is the softmax of the
     BNN log-likelihoods of the transitions so far at each ``w_i``
-    (:func:`dpt_jax.learn.bnn.latent_log_likelihoods`, ``cfg.infer_num_samples`` networks), and the
-    choice is :func:`dpt_jax.transfer.reuse.choose`. No ``w_b`` is fitted.
+    (:func:`dpt_jax.learn.bnn.latent_log_likelihoods`, ``cfg.infer_num_samples`` networks) raised
+    to ``cfg.bpr_power``, and the choice is :func:`dpt_jax.transfer.reuse.choose`. No ``w_b`` is
+    fitted.
     """
     trainer = ddqn.make_train(ddqn_cfg, env)
 
@@ -215,7 +216,7 @@ def dpt_bpr(env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig,
                 k, bnn_cfg, bnn_state, seen.obs, seen.action, seen.next_obs, seen.valid,
                 latents, cfg.infer_num_samples,
             )
-            return reuse.choose(log_lik, scores)
+            return reuse.choose(cfg.bpr_power * log_lik, scores)
 
         first = reuse.choose(jnp.zeros((n,), jnp.float32), scores)
         result, _ = adaptive_episode(
