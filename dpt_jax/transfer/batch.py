@@ -34,7 +34,7 @@ from dpt_jax import distributed
 from dpt_jax.artifacts import StageCache
 from dpt_jax.envs.core import Trajectory
 from dpt_jax.learn import bnn, pca, policy
-from dpt_jax.transfer import batch_data, distill, reuse, robust
+from dpt_jax.transfer import batch_data, diagnostics, distill, reuse, robust
 from dpt_jax.transfer.config import BatchConfig
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.experts import dqn_template, snapshot_key, train_dqns
@@ -275,7 +275,7 @@ def train_batch(
     )
     reuse_stage = cache.run(
         "reuse", ids.reuse,
-        lambda: reuse.measure(
+        lambda: diagnostics.performance_matrix(
             domain, reuse_key(keys),
             BatchArtifacts(experts, bnn_state, distill_stage, pca_stage, None, None),
             config.ddqn, config.reuse_episodes,

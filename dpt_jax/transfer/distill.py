@@ -28,8 +28,9 @@ from dpt_jax.transfer.progress import Progress, null_progress
 PyTree = Any
 
 
-def _with_expert_labels(trainer: ddqn.DDQNTrainer, q_params: PyTree, traj: Trajectory):
-    """``traj`` with ``action`` replaced by the expert's greedy action in every visited state."""
+def _with_expert_labels(trainer: ddqn.DDQNTrainer, q_params: PyTree, traj: Any):
+    """``traj`` (a Trajectory or an EpisodeResult) with ``action`` replaced by the expert's greedy
+    action in every visited state."""
     greedy = jnp.argmax(trainer.q_values(q_params, traj.obs), axis=-1).astype(jnp.int32)
     return traj.replace(action=greedy)
 
@@ -183,8 +184,7 @@ def _inference_rollouts_fn(
             env, k, p, (w0, history, jnp.int32(0)), act, adapt, every, updates
         )
         steps = jnp.minimum(jnp.arange(env.max_steps) // every, blocks)  # the re-fits before t
-        labels = jnp.argmax(trainer.q_values(qp, res.obs), axis=-1).astype(jnp.int32)
-        return res.replace(action=labels), history[steps]
+        return _with_expert_labels(trainer, qp, res), history[steps]
 
     def per_instance(k, policy_state, bnn_state, qp, p):
         keys = jax.random.split(k, episodes)

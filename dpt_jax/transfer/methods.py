@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import jax
 import jax.numpy as jnp
@@ -41,7 +41,6 @@ import jax.numpy as jnp
 from dpt_jax.envs.core import Environment, index_tree, rollout
 from dpt_jax.learn import bnn, ddqn, pca, policy
 from dpt_jax.transfer import reuse
-from dpt_jax.transfer.batch import BatchArtifacts
 from dpt_jax.transfer.config import EvalConfig
 from dpt_jax.transfer.episode import (
     EpisodeResult,
@@ -51,6 +50,9 @@ from dpt_jax.transfer.episode import (
     schedule_blocks,
 )
 from dpt_jax.transfer.model_env import ModelEnv, ModelParams, ModelReward
+
+if TYPE_CHECKING:  # annotations only: the batch phase imports this module
+    from dpt_jax.transfer.batch import BatchArtifacts
 
 PyTree = Any
 EpisodeFn = Callable[[PyTree, jax.Array, PyTree], EpisodeResult]
@@ -69,6 +71,12 @@ def _from_trajectory(traj) -> EpisodeResult:
         valid=traj.valid,
         fault=traj.fault & traj.valid,
     )
+
+
+def held_latents(bnn_state: bnn.BNNState) -> jax.Array:
+    """The latents pi is held at by the diagnostics and DPT-BPR's candidates: each training
+    ``w_n``, then their mean (where ``w_b`` starts), shape (n + 1, k)."""
+    return jnp.concatenate([bnn_state.latents, bnn.latent_mean(bnn_state)[None]], axis=0)
 
 
 def distilled_act(env: Environment, epsilon: float, members: policy.PolicyState):
@@ -199,7 +207,7 @@ def dpt_bpr(env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig,
         bnn_state, members = art.bnn_state, art.distill.policy_state
         latents = bnn_state.latents
         n = latents.shape[0]
-        held = jnp.concatenate([latents, bnn.latent_mean(bnn_state)[None]], axis=0)
+        held = held_latents(bnn_state)
         scores = reuse.candidate_scores(art.reuse)
 
         def act(choice, k, obs):

@@ -3,7 +3,8 @@
 
 The batch phase already holds candidate policies: pi held at each training latent ``w_j`` (and
 at their mean) and each expert. The ``reuse`` stage measures the performance matrix: each
-candidate's greedy return on each training instance (:class:`ReuseStage`). At test time
+candidate's greedy return on each training instance (:class:`ReuseStage`, measured by
+:func:`dpt_jax.transfer.diagnostics.performance_matrix`). At test time
 (:func:`dpt_jax.transfer.methods.dpt_bpr`) the BNN's likelihood of the transitions seen so far
 at each training latent gives a posterior over the training instances, and the agent acts with
 the candidate of the highest expected score ``sum_i p(i | data) S[i, c]``, re-chosen at every
@@ -18,16 +19,11 @@ returns (HIV spans 1e5 to 7e10) does not outweigh the others.
 
 from __future__ import annotations
 
-import functools
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 from flax import struct
-
-from dpt_jax.envs.core import Environment, rollout
-from dpt_jax.learn import bnn, ddqn, policy
-from dpt_jax.transfer.domain import Domain
 
 PyTree = Any
 FAULT_SCORE = -1.0
@@ -73,52 +69,6 @@ def choose(log_lik: jax.Array, scores: jax.Array) -> jax.Array:
     over the training instances (uniform prior): ``argmax_c sum_i p(i) S[i, c]``."""
     posterior = jax.nn.softmax(log_lik)
     return jnp.argmax(posterior @ scores)
-
-
-def measure(
-    domain: Domain, key: jax.Array, art: Any, ddqn_cfg: ddqn.DDQNConfig, episodes: int
-) -> ReuseStage:
-    """The ``reuse`` stage: every candidate of ``art`` (a :class:`BatchArtifacts` with experts,
-    BNN and distilled pi) on every training instance, ``episodes`` greedy episodes each, and
-    the random policy's; one compiled call."""
-    n = domain.num_train
-    keys = jax.random.split(key, n * episodes).reshape(n, episodes)
-    latents = art.bnn_state.latents
-    ws = jnp.concatenate([latents, bnn.latent_mean(art.bnn_state)[None]], axis=0)
-    held, expert, rand = _measure_fn(domain.env, ddqn_cfg)(
-        art.distill.policy_state, ws, art.experts.q_params, keys, domain.train_params
-    )
-    (hr, hf), (er, ef), rr = held, expert, rand
-    return ReuseStage(
-        held=hr, expert=er, random=rr, faults=jnp.concatenate([hf, ef], axis=1)
-    )
-
-
-@functools.lru_cache(maxsize=16)
-def _measure_fn(env: Environment, ddqn_cfg: ddqn.DDQNConfig):
-    trainer = ddqn.make_train(ddqn_cfg, env)
-
-    def mean_return(traj_return, fault):
-        return jnp.mean(traj_return), jnp.any(fault)
-
-    def per_instance(members, ws, q_params, keys, params):
-        def held(w):
-            act = lambda k, obs: policy.ensemble_act(members, obs, w)  # noqa: E731
-            traj = jax.vmap(lambda k: rollout(env, act, k, params))(keys)
-            return mean_return(traj.episode_return, traj.any_fault)
-
-        def expert(qp):
-            act = lambda k, obs: trainer.act(qp, k, obs, jnp.asarray(0.0))  # noqa: E731
-            traj = jax.vmap(lambda k: rollout(env, act, k, params))(keys)
-            return mean_return(traj.episode_return, traj.any_fault)
-
-        def rand(k):
-            pol = lambda kk, obs: jax.random.randint(kk, (), 0, env.num_actions)  # noqa: E731
-            return rollout(env, pol, k, params).episode_return
-
-        return jax.vmap(held)(ws), jax.vmap(expert)(q_params), jnp.mean(jax.vmap(rand)(keys))
-
-    return jax.jit(jax.vmap(per_instance, in_axes=(None, None, None, 0, 0)))
 
 
 def reuse_template(num_train: int) -> ReuseStage:
