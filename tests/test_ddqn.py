@@ -97,6 +97,7 @@ def test_config_defaults_match_facts():
         ("buffer_capacity", 0),
         ("normalize_rewards", 1),
         ("learning_starts", -1),
+        ("target_every", -1),
     ],
 )
 def test_config_validation_names_field(field, value):
@@ -219,6 +220,41 @@ def test_one_update_matches_numpy_forward_pass(transform):
         lambda a, b: bool(np.any(a != b)), new_state.online_params, state.online_params
     )
     assert all(jax.tree_util.tree_leaves(changed))
+
+
+def test_hard_target_copies_online_after_every_kth_update():
+    cfg = dataclasses.replace(CONFIG, hidden=(8,), batch_size=8, buffer_capacity=32,
+                              target_every=3)  # fmt: skip
+    trainer = make_train(cfg, ENV)
+
+    @jax.jit
+    def six_updates(key):
+        k_init, k_data, k_upd = jax.random.split(key, 3)
+        state = trainer.init(k_init, ENV.default_params)
+        ks = jax.random.split(k_data, 3)
+        buf = state.buffer.replace(
+            obs=jax.random.normal(ks[0], state.buffer.obs.shape),
+            next_obs=jax.random.normal(ks[1], state.buffer.next_obs.shape),
+            reward=jax.random.normal(ks[2], state.buffer.reward.shape),
+            size=jnp.int32(32), pos=jnp.int32(0),
+        )
+        state = state.replace(buffer=buf)
+
+        def one(s, k):
+            s, _ = trainer.update(s, k, jnp.asarray([0.0, 1.0]))
+            return s, (s.online_params, s.target_params)
+
+        return jax.lax.scan(one, state, jax.random.split(k_upd, 6))[1]
+
+    online, target = jax.tree_util.tree_map(np.asarray, six_updates(jax.random.PRNGKey(5)))
+    row = lambda tree, i: jax.tree_util.tree_map(lambda x: x[i], tree)  # noqa: E731
+    init = trainer.init(jax.random.split(jax.random.PRNGKey(5), 3)[0], ENV.default_params)
+    # after update i (0-based) the target is the online net of the last multiple of 3 updates
+    expected = [init.online_params] * 2 + [row(online, 2)] * 3 + [row(online, 5)]
+    for i, want in enumerate(expected):
+        chex.assert_trees_all_equal(row(target, i), jax.tree_util.tree_map(np.asarray, want))
+    assert not all(jax.tree_util.tree_leaves(jax.tree_util.tree_map(
+        np.array_equal, row(online, 3), row(online, 2))))
 
 
 # ------------------------------------------------------------------------------- probe training

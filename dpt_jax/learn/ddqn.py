@@ -11,7 +11,8 @@ Choices, documented here once:
   (the original code does not), truncations bootstrap.
 - Loss: Huber (δ = 1) on the TD error by default, robust to heavy-tailed rewards (HIV) and to
   large early TD errors; ``loss="mse"`` gives the plain ½·td². Adam with global-norm clipping,
-  soft target update with τ after every minibatch update.
+  soft target update with τ after every minibatch update, or with ``target_every = K`` a hard
+  copy of the online network after every K-th update (CleanRL's and purejaxrl's DQN).
 - Schedule: an episode is a ``lax.scan`` over blocks of ``train_every`` env steps (the last
   block is padded with masked steps when ``max_steps`` is not a multiple). After a block,
   ``updates_per_block`` minibatch updates run if the global count of valid env steps crossed a
@@ -76,7 +77,8 @@ class DDQNConfig:
     max_grad_norm: float = 2.5
     """Global gradient-norm clip (> 0)."""
     tau: float = 0.005
-    """Soft target update rate in (0, 1] (1 copies the online network)."""
+    """Soft target update rate in (0, 1] (1 copies the online network; unused with
+    ``target_every``)."""
     batch_size: int = 50
     """Minibatch size of one update (>= 1)."""
     updates_per_block: int = 5
@@ -98,6 +100,8 @@ class DDQNConfig:
     eps_anneal_steps: int = dataclasses.field(default=0, metadata=OMIT_AT_DEFAULT)
     """Valid env steps over which ε falls linearly to ``eps_min`` (>= 0; 0: half of
     ``num_steps`` with a budget in transitions, else ε decays by ``eps_decay`` per episode)."""
+    target_every: int = dataclasses.field(default=0, metadata=OMIT_AT_DEFAULT)
+    """Copy the online network to the target after every K-th update (>= 0; 0: soft ``tau``)."""
     buffer_capacity: int = 100_000
     """Replay capacity in transitions (>= 1; 500 HIV episodes of 200 steps fit exactly)."""
     normalize_rewards: bool = False
@@ -133,6 +137,7 @@ class DDQNConfig:
         check_int("num_episodes", self.num_episodes, low=1)
         check_int("num_steps", self.num_steps, low=0)
         check_int("eps_anneal_steps", self.eps_anneal_steps, low=0)
+        check_int("target_every", self.target_every, low=0)
         check_int("buffer_capacity", self.buffer_capacity, low=1)
         if not isinstance(self.normalize_rewards, bool):
             raise ValueError(f"normalize_rewards must be a bool, got {self.normalize_rewards!r}")
@@ -359,7 +364,7 @@ def make_train(config: DDQNConfig, env: Environment) -> DDQNTrainer:
     def update(
         state: DDQNState, key: jax.Array, reward_norm: jax.Array
     ) -> tuple[DDQNState, jax.Array]:
-        """One minibatch Double-DQN update and soft target update (unconditional)."""
+        """One minibatch Double-DQN update and target update (unconditional)."""
         batch = replay_sample(state.buffer, key, config.batch_size)
         reward = batch.reward
         if config.normalize_rewards:
@@ -380,7 +385,11 @@ def make_train(config: DDQNConfig, env: Environment) -> DDQNTrainer:
         loss, grads = jax.value_and_grad(loss_fn)(state.online_params)
         updates, opt_state = tx.update(grads, state.opt_state, state.online_params)
         online = optax.apply_updates(state.online_params, updates)
-        target = optax.incremental_update(online, state.target_params, config.tau)
+        if config.target_every:  # hard copy after every K-th update
+            copy = (state.num_updates + 1) % config.target_every == 0
+            target = _select(copy, online, state.target_params)
+        else:
+            target = optax.incremental_update(online, state.target_params, config.tau)
         new_state = state.replace(
             online_params=online,
             target_params=target,
