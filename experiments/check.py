@@ -2,14 +2,15 @@
 
     python -m experiments.check [--out runs/check] [--only navigation,hiv]
 
-reruns navigation over the README's three seeds (about 10 minutes on a 2-core CPU) and the HIV
-experiment for its first seed (default patients and panel, about 9 minutes), with the shipped
-defaults, then says for every figure whether this machine's value lies inside the README's
-interval over seeds x instances (``experiments/headlines.json``) and whether it is the README
-machine's number itself. A one-seed value carries the training's variance that the README's
-mean over seeds averages out, so a one-seed figure outside is a flag, not a proof. Writes
-``check.json`` and ``check.md`` in ``--out``; the exit status is 1 when a figure lies outside.
-What varies across machines and why: docs/results.md#numbers-across-machines.
+reruns navigation over the README's first three seeds (about 12 minutes on a 2-core CPU) and the
+HIV experiment for its first seed (default patients and panel, about 12 minutes), with the
+shipped defaults. For every figure it says whether this machine's mean over those seeds lands
+where a mean of that many seeds should land, given the spread of the README's seeds
+(:func:`experiments.headlines.prediction_interval`: the verdict), whether it also lies inside the
+README's interval of the headline mean (narrower: a fresh few-seed mean can miss it with nothing
+wrong), and whether it is the README machine's number itself. Writes ``check.json`` and
+``check.md`` in ``--out``; the exit status is 1 when a figure lands outside its prediction
+interval. What varies across machines and why: docs/results.md#numbers-across-machines.
 """
 
 from __future__ import annotations
@@ -59,12 +60,16 @@ def compare(
             mine_per = [p["scores"]["paired" if paired else "methods"][name]["mean"]
                         for p in per_seed]  # fmt: skip
             theirs = [ref["per_seed"][i] for i in index]
+            predicted = headlines.prediction_interval(ref["per_seed"], len(docs))
             rows.append({
                 "figure": f"{part}: {name}",
                 "readme": ref,
                 "seeds": seeds,
                 "value": value,
-                "inside": value is not None and ref["lo"] <= value <= ref["hi"],
+                "predicted": predicted,
+                "inside": value is not None and predicted is not None
+                and predicted["lo"] <= value <= predicted["hi"],
+                "inside_ci": value is not None and ref["lo"] <= value <= ref["hi"],
                 "same_numbers": all(
                     a is not None and b is not None and abs(a - b) <= SAME_DIGITS
                     for a, b in zip(mine_per, theirs, strict=True)
@@ -75,20 +80,27 @@ def compare(
 
 def markdown(doc: dict[str, Any]) -> str:
     lines = [f"# Does this machine reproduce the README? ({doc['machine']['model']})", "",
-             "| domain | figure | this machine (seeds) | README: mean [CI] over seeds | inside "
-             "| the README machine's numbers |", "|---|---|---|---|---|---|"]  # fmt: skip
+             "| domain | figure | this machine (seeds) | README: mean [CI] over its seeds | "
+             "where this many seeds should land | lands there | inside the README's CI | "
+             "the README machine's numbers |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for domain, rows in doc["domains"].items():
         for r in rows:
             seeds = ",".join(map(str, r["seeds"]))
             value = "-" if r["value"] is None else f"{r['value']:.3f}"
+            pred = r.get("predicted")
+            where = "-" if pred is None else f"[{pred['lo']:.3f}, {pred['hi']:.3f}]"
             lines.append(
                 f"| {domain} | {r['figure']} | {value} ({seeds}) | "
-                f"{headlines.ci_text(r['readme'])} | {'yes' if r['inside'] else 'NO'} | "
+                f"{headlines.ci_text(r['readme'])} | {where} | {'yes' if r['inside'] else 'NO'} | "
+                f"{'yes' if r.get('inside_ci') else 'no'} | "
                 f"{'identical' if r['same_numbers'] else 'other numbers'} |"
             )
     outside = doc["outside"]
-    lines += ["", f"{outside} figure(s) outside the README's intervals." if outside else
-              "Every figure lies inside the README's intervals."]  # fmt: skip
+    lines += ["", f"{outside} figure(s) outside where this many seeds should land." if outside
+              else "Every figure lands where this many seeds should land.",
+              "Where they should land: the 95% prediction interval of a mean of this many seeds"
+              " from the README's per-seed means (docs/results.md#the-check-on-a-second-processor)."
+              ]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 

@@ -116,16 +116,19 @@ def domain_entry(run_dir: Path) -> dict[str, Any]:
         "setting": keys.pop(),
         "command": f"python -m experiments.{agg['domain']} --seeds "
         + ",".join(map(str, agg["seeds"])),
+        "revision": _revision(),
         "versions": first.get("versions"),
         "machine": first.get("machine"),
         "parts": parts,
     }
 
 
-def build(dirs: list[Path]) -> dict[str, Any]:
-    """The headlines document of several domains' ``--seeds`` directories."""
-    entries = [domain_entry(Path(d)) for d in dirs]
-    return {"revision": _revision(), "domains": {e.pop("domain"): e for e in entries}}
+def build(dirs: list[Path], keep: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The headlines document of several domains' ``--seeds`` directories; the domains of
+    ``keep`` (an earlier document) that ``dirs`` do not cover stay as they were."""
+    entries = {e.pop("domain"): e for e in (domain_entry(Path(d)) for d in dirs)}
+    kept = {d: e for d, e in (keep or {}).get("domains", {}).items() if d not in entries}
+    return {"revision": _revision(), "domains": {**kept, **entries}}
 
 
 def load(path: Path = PATH) -> dict[str, Any] | None:
@@ -138,6 +141,29 @@ def load(path: Path = PATH) -> dict[str, Any] | None:
 
 def ci_text(f: dict[str, Any]) -> str:
     return f"{f['mean']:.3f} [{f['lo']:.3f}, {f['hi']:.3f}]"
+
+
+# Two-sided 95% Student-t quantiles t(0.975, df) for df = 1..30; beyond, the normal's 1.960.
+T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179,
+        2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064,
+        2.060, 2.056, 2.052, 2.048, 2.045, 2.042)  # fmt: skip
+
+
+def prediction_interval(per_seed: list[float | None], k: int) -> dict[str, float] | None:
+    """Where the mean of ``k`` new pipeline seeds should land 95% of the time if they follow the
+    law of ``per_seed`` (the headline's seed means): ``m ± t(n-1)·s·sqrt(1/k + 1/n)``, the
+    normal-theory prediction interval. The README's CI is the uncertainty of the headline mean
+    itself, so a fresh k-seed mean lands outside it often though nothing is wrong; this is the
+    check's verdict (docs/results.md#the-check-on-a-second-processor). None under two seeds."""
+    xs = [float(x) for x in per_seed if x is not None]
+    n = len(xs)
+    if n < 2 or k < 1:
+        return None
+    mean = sum(xs) / n
+    sd = (sum((x - mean) ** 2 for x in xs) / (n - 1)) ** 0.5
+    t = T975[n - 2] if n - 1 <= len(T975) else 1.960
+    half = t * sd * (1.0 / k + 1.0 / n) ** 0.5
+    return {"mean": mean, "lo": mean - half, "hi": mean + half, "k": k}
 
 
 def seed_note(doc: dict[str, Any], headlines: dict[str, Any] | None) -> str:
@@ -193,9 +219,16 @@ def main(argv: list[str] | None = None) -> int:
                                 description="Write headlines.json from --seeds run directories.")
     p.add_argument("dirs", type=Path, nargs="+", help="--seeds run directories")
     p.add_argument("--out", type=Path, default=PATH, help=f"output (default {PATH.name})")
+    p.add_argument("--update", action="store_true",
+                   help="keep --out's other domains: refresh only these dirs' domains")
     args = p.parse_args(argv)
     try:
-        doc = build(args.dirs)
+        keep = None
+        if args.update:
+            keep = load(args.out)
+            if keep is None:
+                raise OSError(f"--update: {args.out} is missing or unreadable")
+        doc = build(args.dirs, keep)
     except (aggregate.AggregateError, OSError, KeyError) as err:
         p.exit(2, f"error: {err}\n")
     atomic_write_json(args.out, doc)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from benchmarks import determinism
@@ -60,17 +61,40 @@ def _agg(value):
 
 
 def test_check_inside_outside_and_identity():
-    entry = _entry()
+    entry = _entry()  # seed means 0.5, 0.6, 0.7: one new seed should land in 0.6 +- 0.497
     rows = check.compare(entry, [_run(1, 0.6)], _agg(0.6))
-    assert all(r["inside"] and r["same_numbers"] for r in rows)
+    assert all(r["inside"] and r["inside_ci"] and r["same_numbers"] for r in rows)
     assert len(rows) == len(headlines.FIGURES)
     rows = check.compare(entry, [_run(1, 0.61)], _agg(0.61))
     assert all(r["inside"] and not r["same_numbers"] for r in rows)  # other bits, same law
-    rows = check.compare(entry, [_run(1, 0.9)], _agg(0.9))
-    assert not any(r["inside"] for r in rows)
+    rows = check.compare(entry, [_run(1, 0.9)], _agg(0.9))  # outside the CI, not the seeds' law
+    assert all(r["inside"] and not r["inside_ci"] for r in rows)
+    rows = check.compare(entry, [_run(1, 1.2)], _agg(1.2))
+    assert not any(r["inside"] or r["inside_ci"] for r in rows)
+    np.testing.assert_allclose([rows[0]["predicted"]["lo"], rows[0]["predicted"]["hi"]],
+                               0.6 + np.array([-1, 1]) * 4.303 * 0.1 * (4 / 3) ** 0.5)  # fmt: skip
     assert "NO" in check.markdown(
         {"machine": {"model": "cpu"}, "domains": {"hiv": rows}, "outside": len(rows)}
     )
+
+
+def test_t_quantiles_match_scipy():
+    from scipy import stats
+
+    np.testing.assert_allclose(headlines.T975, stats.t.ppf(0.975, np.arange(1, 31)), atol=6e-4)
+
+
+@pytest.mark.parametrize("n, k", [(3, 1), (6, 3), (9, 3)])
+def test_prediction_interval_covers_new_means_95_percent(n, k):
+    """Normal seeds: the mean of k fresh draws lands inside 95% of the time (Monte Carlo)."""
+    rng = np.random.default_rng(0)
+    reps = 4000
+    hits = 0
+    for old, new in zip(rng.normal(size=(reps, n)), rng.normal(size=(reps, k)), strict=True):
+        p = headlines.prediction_interval(list(old), k)
+        hits += p["lo"] <= new.mean() <= p["hi"]
+    assert abs(hits / reps - 0.95) < 0.012
+    assert headlines.prediction_interval([0.5, None], 3) is None  # under two defined seeds
 
 
 def test_seed_note_names_the_spread(shipped):
