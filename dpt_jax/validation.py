@@ -91,10 +91,13 @@ def check_positive_fields(obj: Any, names: tuple[str, ...]) -> None:
             raise ValueError(f"{name} must be positive and finite, got {getattr(obj, name)!r}")
 
 
-def perturbed_fields(obj: Any, names: tuple[str, ...], deltas: Any) -> dict[str, Any]:
+def perturbed_fields(
+    obj: Any, names: tuple[str, ...], deltas: Any, signed: tuple[str, ...] = ()
+) -> dict[str, Any]:
     """``{name: value * (1 + delta)}`` for a mapping of fractional perturbations ``deltas``.
 
-    Raises naming the field for an unknown name, a non-number, a non-finite delta or delta <= -1.
+    Raises naming the field for an unknown name, a non-number, a non-finite delta or delta <= -1
+    (for the ``signed`` fields, whose sign may flip: delta == -1, a zero value).
     """
     updates = {}
     for name, delta in deltas.items():
@@ -104,7 +107,10 @@ def perturbed_fields(obj: Any, names: tuple[str, ...], deltas: Any) -> dict[str,
             d = float(delta)
         except (TypeError, ValueError) as err:
             raise ValueError(f"delta for {name} must be a number, got {delta!r}") from err
-        if not np.isfinite(d) or d <= -1.0:
+        if name in signed:
+            if not np.isfinite(d) or d == -1.0:
+                raise ValueError(f"delta for {name} must be finite and != -1, got {delta!r}")
+        elif not np.isfinite(d) or d <= -1.0:
             raise ValueError(f"delta for {name} must be finite and > -1, got {delta!r}")
         updates[name] = getattr(obj, name) * (1.0 + d)
     return updates

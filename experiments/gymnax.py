@@ -41,15 +41,20 @@ NUM_TEST = 3
 PANEL_SIZE, QUICK_PANEL_SIZE = 10, 2
 """The reported panel's size (prior draws with ``FAMILY_PANEL_SEED``), and with ``--quick``."""
 
-# Budgets for small classic-control envs (a few observations and actions, episodes of up to a
-# few hundred steps), one rule set on a family that is not reported (CartPole varying gravity
-# and force_mag; docs/results.md#a-budget-in-transitions): 200 x max_steps transitions per
-# expert and oracle (CartPole, Acrobot: 100,000), epsilon linear to 0.05 over the first half
-# (purejaxrl's and CleanRL's shape), the whole budget in the buffer, (64, 64) Q-networks, and
-# the best chunk's greedy network kept (5 scoring episodes). A budget in episodes gave CartPole
-# experts ~2,000 transitions and none learned. HiP-MDP's plans keep 3 simulated episodes.
-EXPERT_DDQN = DDQNConfig(hidden=(64, 64), num_steps=100_000, eps_min=0.05, learning_starts=1_000,
-                         buffer_capacity=100_000)
+# One rule for small classic-control envs (a few observations and actions, episodes of up to a
+# few hundred steps): CleanRL's DQN for CartPole and Acrobot, set on a family that is not
+# reported (CartPole varying gravity and force_mag; docs/results.md#a-budget-in-transitions):
+# 500,000 transitions per expert and oracle, ε linear to 0.05 over the first half, a
+# 10,000-transition buffer, (120, 84) Q-networks, Adam 2.5e-4 on minibatches of 128, one update
+# every 10 steps from 10,000, a hard target copy every 50 updates (500 steps), squared TD error;
+# the best chunk's greedy network kept (5 scoring episodes). Our paper-domain DDQN (soft target)
+# at 100,000 transitions had 1 of 8 tuning experts >= 450, this rule 7 (the eighth 439).
+EXPERT_DDQN = DDQNConfig(
+    hidden=(120, 84), learning_rate=2.5e-4, batch_size=128, updates_per_block=1, train_every=10,
+    learning_starts=10_000, target_every=50, buffer_capacity=10_000, loss="mse",
+    max_grad_norm=10.0, num_steps=500_000, eps_min=0.05,
+)
+# HiP-MDP's plans keep 3 simulated episodes of the paper domains' DDQN (its cost, stated up front).
 HIPMDP_DDQN = DDQNConfig(hidden=(64, 64), num_episodes=3, eps_decay=0.98, buffer_capacity=30_000)
 
 
@@ -70,6 +75,12 @@ def add_family_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="hidden parameters as FIELD=STD,...: EnvParams float fields and the std of their "
         "multiplicative prior, e.g. length=0.3,masspole=0.3 (required)",
+    )
+    g.add_argument(
+        "--flip",
+        default=None,
+        help="varied fields whose sign is hidden too, FIELD,...: each instance negates them with "
+        "probability 1/2 (e.g. force_mag: the best action then depends on the instance)",
     )
     g.add_argument(
         "--num-train",
@@ -99,8 +110,11 @@ def parse_vary(text: str) -> dict[str, float]:
     return out
 
 
-def make_spec(env_id: str, vary: dict[str, float], num_train: int = NUM_TRAIN) -> ExperimentSpec:
-    """The runner's spec for the gymnax family ``env_id`` varying ``vary``; raises CLIError."""
+def make_spec(
+    env_id: str, vary: dict[str, float], num_train: int = NUM_TRAIN, flip: tuple[str, ...] = ()
+) -> ExperimentSpec:
+    """The runner's spec for the gymnax family ``env_id`` varying ``vary`` (the signs of ``flip``
+    hidden too); raises CLIError."""
     try:
         from dpt_jax.envs.gymnax_adapter import NUM_PRESETS, gymnax_family
     except ImportError as err:
@@ -115,8 +129,10 @@ def make_spec(env_id: str, vary: dict[str, float], num_train: int = NUM_TRAIN) -
         raise CLIError(f"--num-train must be >= {pca} (the PCA baseline's components), "
                        f"got {num_train}")
     where = f"--env {env_id} --vary {','.join(f'{k}={v:g}' for k, v in vary.items())}"
+    if flip:
+        where += f" --flip {','.join(flip)}"
     try:
-        env = gymnax_family(env_id, vary, presets=max(num_train, NUM_PRESETS))
+        env = gymnax_family(env_id, vary, presets=max(num_train, NUM_PRESETS), flip=flip)
     except ValueError as err:
         raise CLIError(f"{where}: {err}") from None
 
@@ -139,14 +155,17 @@ def make_spec(env_id: str, vary: dict[str, float], num_train: int = NUM_TRAIN) -
         build_domain(None, None)  # every check before any training: e.g. a missing model reward
     except ValueError as err:
         raise CLIError(f"{where}: {err}") from None
-    stds = ", ".join(f"{k} (std {v:g})" for k, v in env.vary.items())
+    stds = ", ".join(f"{k} (std {v:g}{', sign hidden' if k in flip else ''})"
+                     for k, v in env.vary.items())  # fmt: skip
     return ExperimentSpec(
         name=env.name,
         build_domain=build_domain,
         config=CONFIG,
         paper={"unit_note": (
             f"Family: gymnax {env_id}, hidden parameters {stds}, each nominal x (1 + delta), "
-            f"delta ~ N(0, std^2); trained on its first {num_train} presets. Not in the paper."
+            f"delta ~ N(0, std^2)"
+            + (", signs hidden, negated with probability 1/2 (presets alternate)" if flip else "")
+            + f"; trained on its first {num_train} presets. Not in the paper."
         )},
         parse_instances=lambda doc: parse_instances(doc, "gymnax", perturb=env.perturb),
         **_cli_fields(),
@@ -183,7 +202,8 @@ def spec_from_argv(argv: list[str]) -> ExperimentSpec:
     if args.env is None or args.vary is None:
         raise CLIError("--env and --vary are required, e.g. --env CartPole-v1 "
                        "--vary length=0.3,masspole=0.3")
-    return make_spec(args.env, parse_vary(args.vary), args.num_train)
+    flip = tuple(f.strip() for f in (args.flip or "").split(",") if f.strip())
+    return make_spec(args.env, parse_vary(args.vary), args.num_train, flip)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -437,3 +437,53 @@ def test_a_custom_derive_replaces_the_builtin_one():
     assert np.all(np.asarray(p.total_mass) == np.float32(1.1))  # not recomputed any more
     assert np.asarray(p.masspole).std() > 0.01
     assert own.spec["derive"] != CARTPOLE.spec["derive"]
+
+
+# ---------------------------------------------------------------------------------------------
+# A hidden sign (flip): the best action depends on the instance
+
+
+FLIPPED = gymnax_family("CartPole-v1", {"force_mag": 0.3, "length": 0.3}, flip=("force_mag",))
+
+
+def test_flip_negates_half_the_draws_and_keeps_the_other_fields_law():
+    plain = gymnax_family("CartPole-v1", {"force_mag": 0.3, "length": 0.3})
+    p = FLIPPED.sample_params(jax.random.key(3), 4000)
+    force = np.asarray(p.force_mag)
+    assert abs(np.mean(force < 0) - 0.5) < 0.03  # P(negated) = 1/2; 4000 draws: sd 0.008
+    ratio = np.abs(force) / 10.0 - 1.0
+    assert abs(ratio.std() / 0.3 - 1.0) < 0.06 and ratio.min() >= MIN_DELTA - 1e-6
+    assert abs(np.asarray(p.length).std() / 0.5 / 0.3 - 1.0) < 0.06
+    # without flip a family keeps its draws (no extra key is split off)
+    chex.assert_trees_all_equal(plain.presets(), plain.sample_params(jax.random.key(PRESET_SEED),
+                                                                     10))  # fmt: skip
+    assert FLIPPED.name == "gymnax-CartPole-v1-flip-force_mag" and FLIPPED.spec["flip"] == [
+        "force_mag"]  # fmt: skip
+    assert "flip" not in plain.spec
+
+
+def test_flip_presets_alternate_the_sign_and_perturb_takes_negated_deltas():
+    force = np.asarray(FLIPPED.presets().force_mag)
+    np.testing.assert_array_equal(np.sign(force), [1, -1] * 5)
+    assert float(FLIPPED.perturb({"force_mag": -2.5}).force_mag) == pytest.approx(-15.0)
+    with pytest.raises(ValueError, match="force_mag.*!= -1"):
+        FLIPPED.perturb({"force_mag": -1.0})
+    with pytest.raises(ValueError, match="length.*> -1"):
+        FLIPPED.perturb({"length": -1.5})  # a field without flip keeps its sign
+    with pytest.raises(ValueError, match="flip"):
+        gymnax_family("CartPole-v1", {"length": 0.3}, flip=("force_mag",))
+
+
+def test_a_negated_force_swaps_cartpoles_actions_exactly():
+    """CartPole pushes with +force_mag on action 1 and -force_mag on action 0, so negating the
+    force is the same instance with its two actions swapped: the best action flips."""
+    pos = FLIPPED.perturb({"force_mag": 0.2, "length": 0.1})
+    neg = FLIPPED.perturb({"force_mag": -2.2, "length": 0.1})
+    reset, step, *_ = jitted(FLIPPED)
+    obs, state = reset(jax.random.key(0), pos)
+    s_pos = s_neg = state
+    for t, a in enumerate([0, 1, 1, 0, 1, 0, 0, 0]):
+        k = jax.random.key(t)
+        o_pos, s_pos, *_ = step(k, s_pos, jnp.int32(a), pos)
+        o_neg, s_neg, *_ = step(k, s_neg, jnp.int32(1 - a), neg)
+        np.testing.assert_array_equal(o_pos, o_neg)

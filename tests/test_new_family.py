@@ -256,7 +256,7 @@ def test_cli_spec_instances_out_dir_and_panel():
     assert given.test_names == ("long",)
     np.testing.assert_allclose(given.test_params.length, [0.75], rtol=1e-6)
     np.testing.assert_allclose(given.test_params.polemass_length, [0.075], rtol=1e-6)
-    assert spec.config.batch.ddqn.num_steps == 100_000  # a budget in transitions
+    assert spec.config.batch.ddqn.num_steps == 500_000  # a budget in transitions
     quick = spec.config.quick()
     assert quick.batch.ddqn.num_steps == 2_000 and quick.oracle.steps == 2_000  # QUICK_CAPS
     assert spec.config.eval.hipmdp_ddqn.num_steps == 0

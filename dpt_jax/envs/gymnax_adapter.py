@@ -8,6 +8,11 @@ float fields of its ``EnvParams``, each perturbed multiplicatively:
 
 so a value keeps the sign of its nominal and at least 10% of its size (a 9-sigma event at std 0.1;
 at large stds the clip visibly skews the prior). Fields whose nominal value is 0 cannot be varied.
+Fields named in ``flip`` also have a hidden sign: each drawn instance negates them with
+probability 1/2 (CartPole's ``force_mag``: a motor wired either way, so the hidden parameter
+decides which action is best, not only when). A flipped value is ``delta < -1`` in a preset.
+The default presets of such a family alternate the sign (even presets keep it, odd ones negate
+it), so any first N of them hold both signs evenly; other draws negate at random.
 
 Parameters are gymnax's own ``EnvParams`` with every leaf a JAX array (floats float32, ints int32);
 a batch has a leading axis on every leaf, so ``jax.vmap(env.step)`` over it steps a family and the
@@ -219,6 +224,7 @@ class GymnaxFamily(Environment):
         derive: Callable[[EnvParams], EnvParams] | None = None,
         name: str | None = None,
         env_kwargs: Mapping[str, Any] | None = None,
+        flip: Sequence[str] = (),
     ):
         if not isinstance(env_id, str):
             raise ValueError(f"env_id must be a gymnax id string, got {env_id!r}")
@@ -229,7 +235,7 @@ class GymnaxFamily(Environment):
         self.env_id = env_id
         self.env_kwargs = dict(env_kwargs or {})
         self.gymnax_env, base = gymnax.make(env_id, **self.env_kwargs)
-        self.name = name or f"gymnax-{env_id}"
+        self.name = name or f"gymnax-{env_id}" + "".join(f"-flip-{f}" for f in dict.fromkeys(flip))
         # a custom derive replaces the built-in one; the fields it writes are the caller's to keep
         # out of vary
         self._derive, derived = DERIVED.get(env_id, (None, ())) if derive is None else (derive, ())
@@ -257,6 +263,11 @@ class GymnaxFamily(Environment):
         self.vary = self._checked_vary(vary, base, fields, derived)
         self.vary_fields = tuple(self.vary)
         self._stds = jnp.asarray([self.vary[f] for f in self.vary_fields], jnp.float32)
+        if isinstance(flip, str) or not all(f in self.vary for f in flip):
+            raise ValueError(
+                f"flip: fields must be among the varied ones {list(self.vary)}, got {flip!r}"
+            )
+        self.flip_fields = tuple(dict.fromkeys(flip))
 
         if model_reward is not None and not callable(model_reward):
             raise ValueError(f"model_reward must be callable, got {model_reward!r}")
@@ -370,6 +381,13 @@ class GymnaxFamily(Environment):
         else:
             check_int("presets", presets, low=1)
             batch = self.sample_params(jax.random.key(PRESET_SEED), int(presets))
+            if self.flip_fields:  # even presets keep the nominal's sign, odd ones negate it
+                sign = jnp.where(jnp.arange(int(presets)) % 2 == 1, -1.0, 1.0)
+                batch = batch.replace(**{
+                    f: jnp.abs(getattr(batch, f)) * jnp.sign(getattr(self._nominal, f)) * sign
+                    for f in self.flip_fields
+                })
+                batch = jax.vmap(self._derive)(batch) if self._derive is not None else batch
             return batch, [f"{self.env_id}_{i:03d}" for i in range(int(presets))]
         if not rows:
             raise ValueError("presets must hold at least one instance")
@@ -396,6 +414,7 @@ class GymnaxFamily(Environment):
             "nominal": {k: np.asarray(v).tolist() for k, v in self.overrides.items()},
             "env_kwargs": self.env_kwargs,
             "derive": getattr(self._derive, "__qualname__", None),
+            **({"flip": list(self.flip_fields)} if self.flip_fields else {}),
         }
 
     @property
@@ -412,14 +431,26 @@ class GymnaxFamily(Environment):
         return list(self._preset_names)
 
     def perturb(self, deltas: Mapping[str, float]) -> EnvParams:
-        """The nominal instance with each named varied field times ``1 + delta``."""
-        params = self._nominal.replace(**perturbed_fields(self._nominal, self.vary_fields, deltas))
+        """The nominal instance with each named varied field times ``1 + delta`` (a ``flip``
+        field may take ``delta < -1``: a negated value)."""
+        params = self._nominal.replace(
+            **perturbed_fields(self._nominal, self.vary_fields, deltas, signed=self.flip_fields)
+        )
         return self._derive(params) if self._derive is not None else params
 
     def sample_params(self, key: jax.Array, n: int) -> EnvParams:
-        """``n`` instances: each varied field times ``1 + delta``, delta ~ N(0, std^2) >= -0.9."""
+        """``n`` instances: each varied field times ``1 + delta``, delta ~ N(0, std^2) >= -0.9;
+        each ``flip`` field then negated with probability 1/2."""
+        if self.flip_fields:  # a key of its own, so families without flips keep their draws
+            key, sign_key = jax.random.split(key)
         z = jax.random.normal(key, (len(self.vary_fields), n), jnp.float32)
         deltas = jnp.maximum(self._stds[:, None] * z, MIN_DELTA)
+        if self.flip_fields:
+            negate = jax.random.bernoulli(sign_key, 0.5, (len(self.flip_fields), n))
+            signs = jnp.ones_like(deltas).at[
+                jnp.asarray([self.vary_fields.index(f) for f in self.flip_fields])
+            ].set(jnp.where(negate, -1.0, 1.0))
+            deltas = signs * (1.0 + deltas) - 1.0
         batch = jax.tree_util.tree_map(
             lambda x: jnp.broadcast_to(x, (n, *jnp.shape(x))), self._nominal
         )
@@ -490,6 +521,7 @@ def gymnax_family(
     derive: Callable[[EnvParams], EnvParams] | None = None,
     name: str | None = None,
     env_kwargs: Mapping[str, Any] | None = None,
+    flip: Sequence[str] = (),
 ) -> GymnaxFamily:
     """A HiP-MDP family from the registered gymnax env ``env_id``.
 
@@ -506,6 +538,8 @@ def gymnax_family(
             writes should not be varied.
         name: the family's name in reports (default ``gymnax-<env_id>``).
         env_kwargs: keyword arguments for ``gymnax.make``.
+        flip: varied fields whose sign is hidden too: each drawn instance negates them with
+            probability 1/2 (e.g. ``("force_mag",)``: the best action depends on the instance).
     """
     return GymnaxFamily(
         env_id,
@@ -516,4 +550,5 @@ def gymnax_family(
         derive=derive,
         name=name,
         env_kwargs=env_kwargs,
+        flip=flip,
     )
