@@ -134,3 +134,11 @@ def test_determinism_fingerprints():
     assert determinism.compare(a, b) == "identical"
     assert determinism.compare(a, c) == "rounding"
     assert determinism.compare(a, d) == "differs"
+
+
+def test_update_keeps_the_other_domains(tmp_path, shipped):
+    doc = headlines.build([], keep=shipped)
+    assert doc["domains"] == shipped["domains"]  # no dirs: every domain kept as it was
+    with pytest.raises(SystemExit) as exit_:
+        headlines.main([str(tmp_path), "--update", "--out", str(tmp_path / "missing.json")])
+    assert exit_.value.code == 2

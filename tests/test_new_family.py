@@ -211,6 +211,8 @@ def test_make_domain_of_a_gymnax_family_without_a_model_reward_says_how_to_give_
         (["--env", "CartPole-v1", "--vary", "length=0.3", "--num-train", "x"], "invalid int"),
         (["--env", "CartPole-v1", "--vary", "length=0.3", "--runs", "0"], "--runs: must be >= 1"),
         (["--env", "CartPole-v1", "--vary", "length=0.3", "--bogus"], "unrecognized arguments"),
+        (["--env", "CartPole-v1", "--vary", "length=0.3", "--flip", "masspole"],
+         "flip: fields must be among the varied ones"),
     ],
 )
 def test_cli_bad_family_is_one_line_and_status_2(args, needle, capsys):
@@ -260,6 +262,12 @@ def test_cli_spec_instances_out_dir_and_panel():
     quick = spec.config.quick()
     assert quick.batch.ddqn.num_steps == 2_000 and quick.oracle.steps == 2_000  # QUICK_CAPS
     assert spec.config.eval.hipmdp_ddqn.num_steps == 0
+    flipped = gymnax_exp.spec_from_argv(["--env", "CartPole-v1", "--vary",
+                                         "force_mag=0.3,length=0.3", "--flip", "force_mag"])
+    assert flipped.name == "gymnax-CartPole-v1-flip-force_mag" and "signs hidden" in flipped.paper[
+        "unit_note"]  # fmt: skip
+    flipped_domain = flipped.build_domain(None, None)
+    np.testing.assert_array_equal(np.sign(flipped_domain.train_params.force_mag), [1, -1] * 4)
 
 
 @pytest.mark.skipif(not HAS_GYMNAX, reason=NO_GYMNAX)
