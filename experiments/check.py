@@ -99,7 +99,8 @@ def markdown(doc: dict[str, Any]) -> str:
     lines += ["", f"{outside} figure(s) outside where this many seeds should land." if outside
               else "Every figure lands where this many seeds should land.",
               "Where they should land: the 95% prediction interval of a mean of this many seeds"
-              " from the README's per-seed means (docs/results.md#the-check-on-a-second-processor)."
+              " from the README's per-seed means"
+              " (docs/results.md#navigation-over-nine-seeds-and-the-checks-verdict)."
               ]  # fmt: skip
     return "\n".join(lines) + "\n"
 

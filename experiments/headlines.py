@@ -154,7 +154,8 @@ def prediction_interval(per_seed: list[float | None], k: int) -> dict[str, float
     law of ``per_seed`` (the headline's seed means): ``m ± t(n-1)·s·sqrt(1/k + 1/n)``, the
     normal-theory prediction interval. The README's CI is the uncertainty of the headline mean
     itself, so a fresh k-seed mean lands outside it often though nothing is wrong; this is the
-    check's verdict (docs/results.md#the-check-on-a-second-processor). None under two seeds."""
+    check's verdict (docs/results.md#navigation-over-nine-seeds-and-the-checks-verdict). None
+    under two seeds."""
     xs = [float(x) for x in per_seed if x is not None]
     n = len(xs)
     if n < 2 or k < 1:
