@@ -123,19 +123,24 @@ print("ran to the end", flush=True)
 """
 
 
+def _as_from_a_shell() -> None:
+    """The child's SIGINT as a shell gives it: default action, not blocked. A child inherits an
+    ignored or blocked SIGINT, and earlier tests in this process can leave it so (in the full
+    suite the re-delivered Ctrl-C then never arrived, though the test passed alone)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
 @pytest.mark.parametrize("install", [True, False])
 def test_an_interrupt_dropped_in_a_gc_callback_is_delivered_again(install):
     code = _GC_CALLBACK_SWALLOWS.format(install="shutdown.handle_interrupts()" if install else "")
-    for _attempt in range(3 if install else 1):
-        # up to 3 tries: with several jobs on 2 cores the re-delivery was twice seen not to land
-        # within the loop (docs/results.md#test-suite-time); one success shows the mechanism
-        proc = subprocess.run(
-            [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60
-        )
-        if proc.returncode == 130:
-            break
+    proc = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60,
+        preexec_fn=_as_from_a_shell,
+    )
     if install:
-        assert (proc.returncode, proc.stdout) == (130, "interrupted\n"), proc.stderr
+        parent = (signal.getsignal(signal.SIGINT), signal.pthread_sigmask(signal.SIG_BLOCK, []))
+        assert (proc.returncode, proc.stdout) == (130, "interrupted\n"), (proc.stderr, parent)
         assert "Exception ignored" not in proc.stderr
     else:  # CPython alone drops it: the reason for handle_interrupts
         assert (proc.returncode, proc.stdout) == (0, "ran to the end\n"), proc.stderr
