@@ -64,12 +64,12 @@ def main(argv: list[str] | None = None) -> None:
     seeds = sorted(int(d.name.split("_")[1]) for d in opts.run_dir.glob("seed_*")
                    if (d / "results.json").exists())  # fmt: skip
     table: dict[str, dict[str, list[np.ndarray]]] = {"default": {}, "panel": {}}
+    config = runner.config_for(spec, False, runner.num_train(spec, args))  # the same every seed
+    domain = runner.build_domain(spec, args, None, None)
+    panel = runner.panel_domain(spec, args)
     for seed in seeds:
         out = opts.run_dir / f"seed_{seed}"
         doc = json.loads((out / "results.json").read_text())
-        config = runner.config_for(spec, False, runner.num_train(spec, args))
-        domain = runner.build_domain(spec, args, None, None)
-        panel = runner.panel_domain(spec, args)
         keys = stage_keys(seed)
         cache = StageCache(out / "artifacts", mode="load")
         art = train_batch(domain, config.batch, keys.batch, cache)
