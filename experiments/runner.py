@@ -167,6 +167,7 @@ def build_parser(spec: ExperimentSpec) -> argparse.ArgumentParser:
         )
         p.add_argument("--presets-only", action="store_true",
                        help="train on presets only: an error if --num-train asks for more")
+    cli.add_overrides(p)
     cli.add_progress(p)
     cli.add_scale_out(p)
     return p
@@ -175,6 +176,7 @@ def build_parser(spec: ExperimentSpec) -> argparse.ArgumentParser:
 def parse_args(spec: ExperimentSpec, argv: list[str] | None) -> tuple[argparse.Namespace, Any]:
     """Parse and validate the CLI; returns (args, parsed test instances or None)."""
     args = build_parser(spec).parse_args(argv)
+    args.overrides = cli.parse_overrides(args.overrides)
     if args.test_seed is not None and args.num_test is None:
         raise CLIError("--test-seed needs --num-test (it seeds that draw)")
     args.out = cli.output_dir(args.out, Path("runs") / spec.name, args.quick)
@@ -243,11 +245,12 @@ def what_to_change(cfg: DDQNConfig) -> str:
 def config_for(
     spec: ExperimentSpec, quick: bool, batch: int | None, runs: int | None = None,
     hipmdp_episodes: int | None = None, expert_episodes: int | None = None,
-    expert_steps: int | None = None,
+    expert_steps: int | None = None, overrides: dict[str, Any] | None = None,
 ) -> TransferConfig:
     """The domain's budgets (``--quick``: derived by ``TransferConfig.quick``) for a training
     batch of ``batch``, with the CLI's overrides (the experts' budget in episodes or in
-    transitions, the test phase's)."""
+    transitions, the test phase's, then ``--set``'s dotted fields; a CLIError if one is not a
+    field or out of its range)."""
     config = spec.config.quick() if quick else spec.config
     if batch is not None:
         config = config.for_batch(batch, spec.num_train)
@@ -266,6 +269,20 @@ def config_for(
             config.batch.ddqn, num_steps=expert_steps, eps_anneal_steps=0
         )
         config = config.replace(**{"batch.ddqn": experts})
+    if overrides:
+        for name in overrides:
+            group, _, field = name.partition(".")
+            sub = getattr(config, group, None) if group in ("batch", "eval", "oracle") else None
+            if sub is None:
+                raise CLIError(f"--set {name}: the group must be batch, eval or oracle")
+            fields = [f.name for f in dataclasses.fields(sub)]
+            if field not in fields:
+                raise CLIError(f"--set {name}: {group} has no field {field!r}; "
+                               f"its fields: {', '.join(fields)}")
+        try:
+            config = config.replace(**overrides)
+        except (TypeError, ValueError) as err:
+            raise CLIError(f"--set {', '.join(overrides)}: {err}") from None
     return config
 
 
@@ -348,7 +365,7 @@ def _run_one(
     primary = distributed.is_primary()
     config = config_for(
         spec, args.quick, num_train(spec, args), args.runs, args.hipmdp_episodes,
-        args.expert_episodes, args.expert_steps,
+        args.expert_episodes, args.expert_steps, args.overrides,
     )
     domain = build_domain(spec, args, args.num_test, instances, test_seed=args.test_seed)
     panel = panel_domain(spec, args)

@@ -25,6 +25,7 @@ from dpt_jax.transfer.methods import METHODS
 from experiments import acrobot as acrobot_exp
 from experiments import hiv as hiv_exp
 from experiments import navigation as nav_exp
+from experiments import runner
 from experiments.runner import run_experiment
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -182,6 +183,10 @@ def _cli(module: str, *args: str) -> subprocess.CompletedProcess:
         (["--panel", "3"], "no prior to draw a panel from"),
         (["--seeds", "1,1"], "distinct integers >= 0"),
         (["--seeds", "0,x"], "comma-separated integers"),
+        (["--set", "eval.bogus=1"], "eval has no field 'bogus'"),
+        (["--set", "eval.infer_steps=-1"], "eval.infer_steps must be an integer in [0"),
+        (["--set", "evalx"], "expected GROUP.FIELD=VALUE"),
+        (["--set", "model.x=1"], "the group must be batch, eval or oracle"),
     ],
 )
 def test_cli_bad_flags_one_line(args, needle):
@@ -189,6 +194,18 @@ def test_cli_bad_flags_one_line(args, needle):
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0], proc.stderr
+
+
+def test_set_overrides_config_fields():
+    args, _ = runner.parse_args(nav_exp.SPEC, [
+        "--set", "eval.infer_steps=0", "--set", "batch.pca_components=2", "--runs", "3",
+    ])
+    config = runner.config_for(nav_exp.SPEC, False, None, args.runs, overrides=args.overrides)
+    assert (config.eval.infer_steps, config.batch.pca_components) == (0, 2)
+    assert config.eval.num_runs == 3
+    assert config == nav_exp.SPEC.config.replace(
+        **{"eval.infer_steps": 0, "batch.pca_components": 2, "eval.num_runs": 3}
+    )
 
 
 def test_cli_bad_instance_file_fails_before_training(tmp_path):
@@ -307,6 +324,12 @@ def test_dpt_latent_inference_finds_the_right_class():
                 state, seen, bnn.latent_mean(state),
             )
             np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-5, atol=1e-6)
+        # No gradient steps: w_b snaps to a training latent, its own class's (not the mean).
+        snap = methods.refit_latent(
+            jax.random.key(3), EvalConfig(infer_steps=0), cfg, state, seen,
+            bnn.latent_mean(state),
+        )
+        np.testing.assert_array_equal(np.asarray(snap), w[cls])
 
 
 def test_transfer_config_validation():
@@ -320,6 +343,10 @@ def test_transfer_config_validation():
         TransferConfig().replace(**{"evals.num_runs": 3})
     with pytest.raises(ValueError, match="eval must be a EvalConfig"):
         TransferConfig(eval=3)
+    with pytest.raises(ValueError, match="eval.infer_steps = 0 needs eval.infer_multistart"):
+        EvalConfig(infer_steps=0, infer_multistart=False)
+    with pytest.raises(ValueError, match=r"eval.infer_steps must be an integer in \[0"):
+        EvalConfig(infer_steps=-1)
     with pytest.raises(ValueError, match="eval.bpr_power"):
         EvalConfig(bpr_power=-0.5)
     with pytest.raises(ValueError, match="batch.reuse_episodes"):

@@ -90,7 +90,8 @@ class EvalConfig:
     epsilon: float = 0.0
     """Exploration rate of DPT, HiP-MDP and PCA while acting."""
     infer_steps: int = 100
-    """Adam steps of each w_b re-fit (posterior fixed)."""
+    """Adam steps of each w_b re-fit (posterior fixed); 0 with ``infer_multistart``: w_b snaps to
+    the best-fitting of the current w_b and the training w_n, where pi was trained."""
     infer_multistart: bool = True
     """Start each w_b re-fit from the best-fitting of the current w_b and the training w_n."""
     infer_num_samples: int | None = None
@@ -126,8 +127,11 @@ class EvalConfig:
         check_int("eval.update_every", self.update_every, 1)
         check_int("eval.max_updates", self.max_updates, 0)
         check_range("eval.epsilon", self.epsilon, 0.0, 1.0)
-        check_int("eval.infer_steps", self.infer_steps, 1)
+        check_int("eval.infer_steps", self.infer_steps, 0)
         _check_bool("eval.infer_multistart", self.infer_multistart)
+        if self.infer_steps == 0 and not self.infer_multistart:
+            raise ValueError("eval.infer_steps = 0 needs eval.infer_multistart = True "
+                             "(otherwise w_b never leaves the mean training latent)")
         if self.infer_num_samples is not None:
             check_int("eval.infer_num_samples", self.infer_num_samples, 1)
         if self.infer_learning_rate is not None:
