@@ -85,6 +85,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--variant", action="append", required=True,
                    help="[LABEL=]METHOD[,FIELD=VALUE...]; the first is the one others pair with")
     p.add_argument("--json", type=Path, default=None, help="write the table here too")
+    p.add_argument("--only-seeds", default=None, help="e.g. 0,1: these finished seeds only")
     opts = p.parse_args(argv[:cut])
     variants = [parse_variant(v) for v in opts.variant]
     labels = [v[0] for v in variants]
@@ -92,6 +93,8 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"--variant: labels must differ, got {labels}")
     spec, args = spec_and_args(argv[cut + 1:])
     seeds = seeds_in(opts.run_dir)
+    if opts.only_seeds:
+        seeds = [s for s in seeds if s in {int(x) for x in opts.only_seeds.split(",")}]
     if not seeds:
         raise SystemExit(f"{opts.run_dir}: no finished seed_N/results.json")
     base = runner.config_for(spec, args.quick, runner.num_train(spec, args), args.runs,
@@ -100,6 +103,7 @@ def main(argv: list[str] | None = None) -> None:
     configs = {label: base.replace(**changes) for label, _, changes in variants}
     test_set = runner.build_domain(spec, args, args.num_test, None, test_seed=args.test_seed)
     per_seed: dict[str, list[np.ndarray]] = {label: [] for label in labels}
+    raw: dict[str, list[list]] = {label: [] for label in labels}
     for seed in seeds:
         keys = stage_keys(seed)
         cache = StageCache(opts.run_dir / f"seed_{seed}" / "artifacts", mode="load")
@@ -119,6 +123,7 @@ def main(argv: list[str] | None = None) -> None:
         r_random = np.asarray(rand.returns, float).mean(axis=1)
         for label in labels:
             per_seed[label].append(scores.normalize(returns[label], r_random, r_best))
+            raw[label].append(returns[label].tolist())
         print(f"seed {seed}: " + ", ".join(
             f"{label} {np.nanmean(per_seed[label][-1]):.3f}" for label in labels), flush=True)
     table = {}
@@ -127,7 +132,8 @@ def main(argv: list[str] | None = None) -> None:
         s = np.stack(per_seed[label])  # (seeds, instances, runs)
         m = scores.bootstrap_mean(s)
         row = {"mean": float(m["mean"]), "lo": float(m["lo"]), "hi": float(m["hi"]),
-               "per_seed": [float(x) for x in np.nanmean(s, axis=(1, 2))]}  # fmt: skip
+               "per_seed": [float(x) for x in np.nanmean(s, axis=(1, 2))],
+               "returns": raw[label]}  # fmt: skip
         if label != labels[0]:
             d = scores.paired_difference(s, first)
             row["minus_first"] = {k: float(d[k]) for k in ("mean", "lo", "hi")}
