@@ -60,9 +60,15 @@ EXPERT_DDQN = DDQNConfig(
 HIPMDP_DDQN = DDQNConfig(hidden=(64, 64), num_episodes=3, eps_decay=0.98, buffer_capacity=30_000)
 
 
+# The oracle fine-tunes the training expert that does best on the test instance (scored first, so
+# it is never worse) for a fifth of an expert's budget, as the paper domains' oracles start from
+# an expert: a fresh 500,000-transition DDQN per test instance took 2 min 38 s of the CartPole
+# run's 11 min 29 s (docs/results.md#the-reported-cartpole-family-on-cleanrls-rule).
+ORACLE = OracleConfig(starts=("expert",), steps=100_000, snapshot_episodes=5)
+
 CONFIG = acrobot.CONFIG.replace(
     **{"batch.ddqn": EXPERT_DDQN, "batch.expert_snapshot_episodes": 5,
-       "eval.hipmdp_ddqn": HIPMDP_DDQN, "oracle": OracleConfig(snapshot_episodes=5)}
+       "eval.hipmdp_ddqn": HIPMDP_DDQN, "oracle": ORACLE}
 )
 """A small classic-control gymnax family's default budgets (``--quick``: ``CONFIG.quick()``)."""
 
