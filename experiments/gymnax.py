@@ -66,9 +66,16 @@ HIPMDP_DDQN = DDQNConfig(hidden=(64, 64), num_episodes=3, eps_decay=0.98, buffer
 # run's 11 min 29 s (docs/results.md#the-reported-cartpole-family-on-cleanrls-rule).
 ORACLE = OracleConfig(starts=("expert",), steps=100_000, snapshot_episodes=5)
 
+# The test phase adapts after every one of the first 20 transitions, and w_b snaps to the
+# best-fitting training latent (pi is trained only there) instead of 100 Adam steps away from it.
+# Chosen on the validation panels (test seed 777) of both CartPole families, seeds 0-2: DPT 0.662
+# -> 0.999 and, with the wiring hidden, 0.06 -> 0.9 (docs/results.md#snapping-the-latent). HiP-MDP
+# keeps its 21 plans.
+TEST_PHASE = {"eval.update_every": 1, "eval.max_updates": 20, "eval.infer_steps": 0}
+
 CONFIG = acrobot.CONFIG.replace(
     **{"batch.ddqn": EXPERT_DDQN, "batch.expert_snapshot_episodes": 5,
-       "eval.hipmdp_ddqn": HIPMDP_DDQN, "oracle": ORACLE}
+       "eval.hipmdp_ddqn": HIPMDP_DDQN, "oracle": ORACLE, **TEST_PHASE}
 )
 """A small classic-control gymnax family's default budgets (``--quick``: ``CONFIG.quick()``)."""
 
