@@ -1,8 +1,8 @@
 """Test-phase variants on a finished ``--seeds`` run's checkpoints, on any test set: the way to
 choose how a family acts on a validation panel without retraining anything.
 
-    python scripts/acting_on_runs.py runs/cp_rep --variant DPT \
-        --variant snap=DPT,eval.infer_steps=0 --variant DPT-BPR --variant robust \
+    python scripts/acting_on_runs.py runs/cp --variant DPT \
+        --variant refit=DPT,eval.infer_steps=100 --variant DPT-BPR --variant robust \
         --json runs/cp_val.json -- --env CartPole-v1 --vary length=0.3,masspole=0.3 \
         --num-test 10 --test-seed 777
 
@@ -11,10 +11,11 @@ Each ``--variant`` is ``[LABEL=]METHOD[,FIELD=VALUE...]``: a test-phase method
 run's ``TransferConfig`` as dotted fields (``eval.infer_steps=0``). After ``--`` come the
 experiment's own flags (``experiments.gymnax``'s; ``--experiment NAME`` first for
 ``experiments.NAME``), with the test set to use: ``--num-test N --test-seed S`` for a validation
-panel. For every finished ``DIR/seed_N`` the batch phase is loaded (nothing retrains) and each
-variant plays its first episodes with the seed's default test keys. The yardstick is this study's
-own: ``R_best`` per instance is the best mean return of every variant, pi held at each training
-latent and each training expert (no oracle is trained); ``R_random`` the random policy's.
+panel. For every finished ``DIR/seed_N`` (or a single-seed ``DIR``) the batch phase is loaded
+(nothing retrains) and each variant plays its first episodes with the seed's default test keys.
+The yardstick is this study's own: ``R_best`` per instance is the best mean return of every
+variant, pi held at each training latent and each training expert (no oracle is trained);
+``R_random`` the random policy's.
 Printed and saved (``--json``): each variant's score over seeds x instances x runs with its 95%
 interval, per seed, and its paired difference from the first variant.
 """
@@ -71,10 +72,14 @@ def parse_variant(text: str) -> tuple[str, str, dict]:
     return label, method, changes
 
 
-def seeds_in(run_dir: Path) -> list[int]:
-    """The seeds of ``run_dir`` whose run finished (``seed_N/results.json``)."""
-    return sorted(int(d.name.split("_")[1]) for d in run_dir.glob("seed_*")
-                  if (d / "results.json").exists())  # fmt: skip
+def seed_dirs(run_dir: Path) -> dict[int, Path]:
+    """The finished runs in ``run_dir`` by seed: a ``--seeds`` run's ``seed_N/`` with a
+    results.json, or a single-seed run's directory itself."""
+    found = {int(d.name.split("_")[1]): d for d in run_dir.glob("seed_*")
+             if (d / "results.json").exists()}  # fmt: skip
+    if not found and (run_dir / "results.json").exists():
+        found = {int(json.loads((run_dir / "results.json").read_text())["seed"]): run_dir}
+    return dict(sorted(found.items()))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -92,11 +97,13 @@ def main(argv: list[str] | None = None) -> None:
     if len(set(labels)) != len(labels):
         raise SystemExit(f"--variant: labels must differ, got {labels}")
     spec, args = spec_and_args(argv[cut + 1:])
-    seeds = seeds_in(opts.run_dir)
+    dirs = seed_dirs(opts.run_dir)
     if opts.only_seeds:
-        seeds = [s for s in seeds if s in {int(x) for x in opts.only_seeds.split(",")}]
-    if not seeds:
-        raise SystemExit(f"{opts.run_dir}: no finished seed_N/results.json")
+        keep = {int(x) for x in opts.only_seeds.split(",")}
+        dirs = {seed: d for seed, d in dirs.items() if seed in keep}
+    if not dirs:
+        raise SystemExit(f"{opts.run_dir}: no finished run (results.json, or seed_N/results.json)")
+    seeds = list(dirs)
     base = runner.config_for(spec, args.quick, runner.num_train(spec, args), args.runs,
                              args.hipmdp_episodes, args.expert_episodes, args.expert_steps,
                              args.overrides)
@@ -106,7 +113,7 @@ def main(argv: list[str] | None = None) -> None:
     raw: dict[str, list[list]] = {label: [] for label in labels}
     for seed in seeds:
         keys = stage_keys(seed)
-        cache = StageCache(opts.run_dir / f"seed_{seed}" / "artifacts", mode="load")
+        cache = StageCache(dirs[seed] / "artifacts", mode="load")
         art = train_batch(test_set, base.batch, keys.batch, cache)
         episode_keys = run_keys(keys.default.test, test_set.num_test, base.eval.num_runs)
         returns = {}
