@@ -8,14 +8,16 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from dpt_jax.artifacts import _jsonable
 from dpt_jax.envs.core import batch_rollout
-from dpt_jax.learn import bnn
+from dpt_jax.learn import bnn, pca, policy
 from dpt_jax.transfer import batch as training
 from dpt_jax.transfer import batch_data, methods
 from dpt_jax.transfer.config import EvalConfig, TransferConfig
@@ -330,6 +332,43 @@ def test_dpt_latent_inference_finds_the_right_class():
             bnn.latent_mean(state),
         )
         np.testing.assert_array_equal(np.asarray(snap), w[cls])
+
+
+def test_pca_keeps_its_own_schedule():
+    """``eval.pca_update_every`` / ``pca_max_updates`` give PCA the blocks of a shared schedule
+    with those values, whatever DPT's schedule is; unset, PCA follows the shared one."""
+    env = navigation_domain().env
+    params = jax.tree_util.tree_map(lambda x: x[0], navigation_domain().train_params)
+    k_psi, k_in, k_pol, k_run = jax.random.split(jax.random.key(0), 4)
+    psi = jax.random.normal(k_psi, (4, env.num_actions * env.obs_dim))
+    emb = pca.fit_pca(psi, 2)
+    # latents standardized by a small std: pi's action turns with w_PCA, so the schedule shows
+    scale = jnp.array([1.0] * env.obs_dim + [1e-2] * 2)
+    inputs = jax.random.normal(k_in, (64, env.obs_dim + 2)) * scale
+    members = policy.stack([
+        policy.init(k, policy.PolicyConfig(), inputs, env.num_actions, latent_dim=2)
+        for k in jax.random.split(k_pol, 2)
+    ])
+    stage = training.PCAStage(emb, pca.project(emb, psi), members, jnp.zeros(2))
+    art = SimpleNamespace(pca=stage)
+
+    def actions(cfg: EvalConfig) -> np.ndarray:
+        return np.asarray(methods.pca_method(env, cfg)(art, k_run, params).action)
+
+    # exploration makes the transitions, hence psi_b and w_PCA, change along the episode
+    shared = EvalConfig(update_every=1, max_updates=20, epsilon=0.5)
+    own = dataclasses.replace(shared, pca_update_every=5, pca_max_updates=4)
+    assert own.pca_schedule() == (5, 4) and shared.pca_schedule() == (1, 20)
+    as_shared = dataclasses.replace(shared, update_every=5, max_updates=4)
+    np.testing.assert_array_equal(actions(own), actions(as_shared))
+    assert not np.array_equal(actions(own), actions(shared))
+    with pytest.raises(ValueError, match=r"eval.pca_update_every must be an integer in \[1"):
+        EvalConfig(pca_update_every=0)
+    with pytest.raises(ValueError, match=r"eval.pca_max_updates must be an integer in \[0"):
+        EvalConfig(pca_max_updates=-1)
+    # unset, they stay out of the config's identity (checkpoints and results keep their keys)
+    assert "pca_update_every" not in _jsonable(EvalConfig())
+    assert _jsonable(own)["pca_update_every"] == 5
 
 
 def test_transfer_config_validation():

@@ -98,6 +98,11 @@ class EvalConfig:
     """Sampled networks of each w_b re-fit, fixed for its steps (None: the BNN's num_samples)."""
     infer_learning_rate: float | None = None
     """Adam step size of each w_b re-fit (None: the BNN's latent_learning_rate)."""
+    pca_update_every: int | None = dataclasses.field(default=None, metadata=OMIT_AT_DEFAULT)
+    """PCA's transitions between re-projections (None: ``update_every``): the features of a few
+    transitions fall far from the batch's, docs/results.md#pcas-own-schedule."""
+    pca_max_updates: int | None = dataclasses.field(default=None, metadata=OMIT_AT_DEFAULT)
+    """PCA's number of re-projections in the first episode (None: ``max_updates``)."""
     hipmdp_ddqn: DDQNConfig = DDQNConfig(num_episodes=50)
     """HiP-MDP baseline: its DDQN; ``num_episodes`` simulated BNN episodes after each w_b update."""
     hipmdp_model_samples: int = 10
@@ -123,9 +128,19 @@ class EvalConfig:
         inference-aware relabelling reads (``BatchConfig.dagger_refit``)."""
         return EvalConfig(**{f: getattr(self, f) for f in self.REFIT_FIELDS})
 
+    def pca_schedule(self) -> tuple[int, int]:
+        """``(update_every, max_updates)`` of PCA's re-projections."""
+        every = self.update_every if self.pca_update_every is None else self.pca_update_every
+        updates = self.max_updates if self.pca_max_updates is None else self.pca_max_updates
+        return every, updates
+
     def __post_init__(self) -> None:
         check_int("eval.update_every", self.update_every, 1)
         check_int("eval.max_updates", self.max_updates, 0)
+        if self.pca_update_every is not None:
+            check_int("eval.pca_update_every", self.pca_update_every, 1)
+        if self.pca_max_updates is not None:
+            check_int("eval.pca_max_updates", self.pca_max_updates, 0)
         check_range("eval.epsilon", self.epsilon, 0.0, 1.0)
         check_int("eval.infer_steps", self.infer_steps, 0)
         _check_bool("eval.infer_multistart", self.infer_multistart)

@@ -6,7 +6,7 @@ key and one new instance's parameters. The trained weights are an argument, not 
 compiled program, so :func:`episode_fn` builds each method once per (method, environment,
 settings) and its jitted forms (:func:`jitted`, :func:`vmapped`) compile once per shape and
 serve every seed, batch size and panel. All adaptive methods share the schedule of
-:func:`dpt_jax.transfer.episode.adaptive_episode`.
+:func:`dpt_jax.transfer.episode.adaptive_episode` (PCA's blocks may be its own).
 
 - DPT: ``w_b`` starts at the mean of the training ``w_n``; act with ``pi(s, w_b)``; every
   ``update_every`` transitions re-fit ``w_b`` (posterior fixed), starting from the current ``w_b``
@@ -21,7 +21,8 @@ serve every seed, batch size and panel. All adaptive methods share the schedule 
   with the batch's candidate policy (pi at a training latent, or an expert) of the highest
   expected score on them (:mod:`dpt_jax.transfer.reuse`).
 - PCA: after each block, ``psi_b`` from the transitions so far, ``w_PCA = project(psi_b)``; act with
-  ``pi_PCA(s, w_PCA)``; starts at the mean training ``w_PCA``.
+  ``pi_PCA(s, w_PCA)``; starts at the mean training ``w_PCA``. Its blocks may be its own
+  (``EvalConfig.pca_schedule``).
 - robust: the latent-free DDQN trained on the whole batch (:mod:`dpt_jax.transfer.robust`),
   greedy from the first step, no adaptation.
 - Oracle (``greedy``): a DDQN trained on the test instance itself, acting greedily; its
@@ -261,9 +262,7 @@ def pca_method(env: Environment, cfg: EvalConfig) -> EpisodeFn:
             return pca.project(emb, psi)
 
         w0 = jnp.mean(art.pca.latents, axis=0)
-        result, _ = adaptive_episode(
-            env, key, params, w0, act, adapt, cfg.update_every, cfg.max_updates
-        )
+        result, _ = adaptive_episode(env, key, params, w0, act, adapt, *cfg.pca_schedule())
         return result
 
     return pca_episode
