@@ -69,9 +69,14 @@ ORACLE = OracleConfig(starts=("expert",), steps=100_000, snapshot_episodes=5)
 # The test phase adapts after every one of the first 20 transitions, and w_b snaps to the
 # best-fitting training latent (pi is trained only there) instead of 100 Adam steps away from it.
 # Chosen on the validation panels (test seed 777) of both CartPole families, seeds 0-2: DPT 0.662
-# -> 0.999 and, with the wiring hidden, 0.06 -> 0.9 (docs/results.md#snapping-the-latent). HiP-MDP
-# keeps its 21 plans.
-TEST_PHASE = {"eval.update_every": 1, "eval.max_updates": 20, "eval.infer_steps": 0}
+# -> 0.999 and, with the wiring hidden, 0.03 -> 0.90 (docs/results.md#snapping-the-latent). HiP-MDP
+# keeps its 21 plans. PCA keeps its re-projection every 20 transitions, 20 times: from the first 20
+# transitions alone it fell to 0.00 on gymnax Acrobot's validation panel, against 0.44
+# (docs/results.md#pcas-own-schedule).
+TEST_PHASE = {
+    "eval.update_every": 1, "eval.max_updates": 20, "eval.infer_steps": 0,
+    "eval.pca_update_every": 20, "eval.pca_max_updates": 20,
+}
 
 CONFIG = acrobot.CONFIG.replace(
     **{"batch.ddqn": EXPERT_DDQN, "batch.expert_snapshot_episodes": 5,
