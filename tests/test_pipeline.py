@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dpt_jax.artifacts import _jsonable
+from dpt_jax.artifacts import config_document
 from dpt_jax.envs.core import batch_rollout
 from dpt_jax.learn import bnn, pca, policy
 from dpt_jax.transfer import batch as training
@@ -337,8 +337,9 @@ def test_dpt_latent_inference_finds_the_right_class():
 def test_pca_keeps_its_own_schedule():
     """``eval.pca_update_every`` / ``pca_max_updates`` give PCA the blocks of a shared schedule
     with those values, whatever DPT's schedule is; unset, PCA follows the shared one."""
-    env = navigation_domain().env
-    params = jax.tree_util.tree_map(lambda x: x[0], navigation_domain().train_params)
+    domain = navigation_domain()
+    env = domain.env
+    params = jax.tree_util.tree_map(lambda x: x[0], domain.train_params)
     k_psi, k_in, k_pol, k_run = jax.random.split(jax.random.key(0), 4)
     psi = jax.random.normal(k_psi, (4, env.num_actions * env.obs_dim))
     emb = pca.fit_pca(psi, 2)
@@ -367,8 +368,8 @@ def test_pca_keeps_its_own_schedule():
     with pytest.raises(ValueError, match=r"eval.pca_max_updates must be an integer in \[0"):
         EvalConfig(pca_max_updates=-1)
     # unset, they stay out of the config's identity (checkpoints and results keep their keys)
-    assert "pca_update_every" not in _jsonable(EvalConfig())
-    assert _jsonable(own)["pca_update_every"] == 5
+    assert "pca_update_every" not in config_document(EvalConfig())
+    assert config_document(own)["pca_update_every"] == 5
 
 
 def test_transfer_config_validation():
