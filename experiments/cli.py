@@ -10,7 +10,6 @@ Each command builds its parser from these groups, so a flag means the same every
 from __future__ import annotations
 
 import argparse
-import ast
 import os
 import sys
 from collections.abc import Callable
@@ -115,33 +114,6 @@ def add_budgets(p: argparse.ArgumentParser) -> None:
                    "path in minutes; its scores mean nothing")
     p.add_argument("--hipmdp-episodes", type=int_at_least(1), default=None,
                    help="simulated BNN episodes per HiP-MDP plan (default: the domain's)")
-
-
-def add_overrides(p: argparse.ArgumentParser) -> None:
-    """``--set GROUP.FIELD=VALUE`` (repeatable): any TransferConfig field, e.g. a test-phase
-    setting chosen on a validation panel."""
-    p.add_argument(
-        "--set", action="append", default=[], metavar="GROUP.FIELD=VALUE", dest="overrides",
-        help="override a TransferConfig field (group batch, eval or oracle), e.g. "
-        "eval.infer_steps=0; repeatable; checkpoints of the stages it changes are retrained",
-    )
-
-
-def parse_overrides(texts: list[str]) -> dict[str, Any]:
-    """``["eval.infer_steps=0"]`` as ``{"eval.infer_steps": 0}`` (values as Python literals,
-    else strings), or a CLIError."""
-    out: dict[str, Any] = {}
-    for text in texts:
-        name, sep, value = (part.strip() for part in text.partition("="))
-        group, dot, field = name.partition(".")
-        if not sep or not dot or not field:
-            raise CLIError(f"--set: expected GROUP.FIELD=VALUE, e.g. eval.infer_steps=0, "
-                           f"got {text!r}")
-        try:
-            out[name] = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            out[name] = value
-    return out
 
 
 def add_runs(p: argparse.ArgumentParser, default: int | None, help_default: str) -> None:

@@ -30,7 +30,7 @@ from dpt_jax.transfer.config import BatchConfig, EvalConfig, OracleConfig, Trans
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.families import parse_instances
 from dpt_jax.transfer.methods import METHODS
-from experiments import cli, machine
+from experiments import cli, machine, overrides
 from experiments.cli import CLIError
 from experiments.document import results_document
 
@@ -167,7 +167,7 @@ def build_parser(spec: ExperimentSpec) -> argparse.ArgumentParser:
         )
         p.add_argument("--presets-only", action="store_true",
                        help="train on presets only: an error if --num-train asks for more")
-    cli.add_overrides(p)
+    overrides.add_set(p)
     cli.add_progress(p)
     cli.add_scale_out(p)
     return p
@@ -176,7 +176,7 @@ def build_parser(spec: ExperimentSpec) -> argparse.ArgumentParser:
 def parse_args(spec: ExperimentSpec, argv: list[str] | None) -> tuple[argparse.Namespace, Any]:
     """Parse and validate the CLI; returns (args, parsed test instances or None)."""
     args = build_parser(spec).parse_args(argv)
-    args.overrides = cli.parse_overrides(args.overrides)
+    args.overrides = overrides.split(args.overrides)
     if args.test_seed is not None and args.num_test is None:
         raise CLIError("--test-seed needs --num-test (it seeds that draw)")
     args.out = cli.output_dir(args.out, Path("runs") / spec.name, args.quick)
@@ -245,7 +245,8 @@ def what_to_change(cfg: DDQNConfig) -> str:
 def config_for(
     spec: ExperimentSpec, quick: bool, batch: int | None, runs: int | None = None,
     hipmdp_episodes: int | None = None, expert_episodes: int | None = None,
-    expert_steps: int | None = None, overrides: dict[str, Any] | None = None,
+    expert_steps: int | None = None,
+    set_leaves: list[tuple[str, Any]] | dict[str, Any] | None = None,
 ) -> TransferConfig:
     """The domain's budgets (``--quick``: derived by ``TransferConfig.quick``) for a training
     batch of ``batch``, with the CLI's overrides (the experts' budget in episodes or in
@@ -254,36 +255,19 @@ def config_for(
     config = spec.config.quick() if quick else spec.config
     if batch is not None:
         config = config.for_batch(batch, spec.num_train)
+    # the budget flags are aliases of leaves, applied before --set's own
+    leaves: list[tuple[str, Any]] = []
     if runs is not None:
-        config = config.replace(**{"eval.num_runs": runs})
+        leaves.append(("eval.num_runs", runs))
     if hipmdp_episodes is not None:
-        hip = dataclasses.replace(config.eval.hipmdp_ddqn, num_episodes=hipmdp_episodes)
-        config = config.replace(**{"eval.hipmdp_ddqn": hip})
+        leaves.append(("eval.hipmdp_ddqn.num_episodes", hipmdp_episodes))
     if expert_episodes is not None:
-        experts = dataclasses.replace(
-            config.batch.ddqn, num_episodes=expert_episodes, num_steps=0, eps_anneal_steps=0
-        )
-        config = config.replace(**{"batch.ddqn": experts})
+        leaves += [("batch.ddqn.num_episodes", expert_episodes), ("batch.ddqn.num_steps", 0),
+                   ("batch.ddqn.eps_anneal_steps", 0)]
     if expert_steps is not None:  # epsilon over the first half of the new budget
-        experts = dataclasses.replace(
-            config.batch.ddqn, num_steps=expert_steps, eps_anneal_steps=0
-        )
-        config = config.replace(**{"batch.ddqn": experts})
-    if overrides:
-        for name in overrides:
-            group, _, field = name.partition(".")
-            sub = getattr(config, group, None) if group in ("batch", "eval", "oracle") else None
-            if sub is None:
-                raise CLIError(f"--set {name}: the group must be batch, eval or oracle")
-            fields = [f.name for f in dataclasses.fields(sub)]
-            if field not in fields:
-                raise CLIError(f"--set {name}: {group} has no field {field!r}; "
-                               f"its fields: {', '.join(fields)}")
-        try:
-            config = config.replace(**overrides)
-        except (TypeError, ValueError) as err:
-            raise CLIError(f"--set {', '.join(overrides)}: {err}") from None
-    return config
+        leaves += [("batch.ddqn.num_steps", expert_steps), ("batch.ddqn.eps_anneal_steps", 0)]
+    pairs = list(set_leaves.items()) if isinstance(set_leaves, dict) else list(set_leaves or [])
+    return overrides.apply(config, leaves + pairs)
 
 
 def panel_domain(spec: ExperimentSpec, args: argparse.Namespace) -> Domain | None:

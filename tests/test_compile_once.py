@@ -3,6 +3,8 @@ serves every seed's artifacts of the same shapes (the --seeds runs compile each 
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -74,3 +76,30 @@ def test_compiled_keys_on_shapes():
     b, s_b = evaluate.compiled(f, np.zeros(3, np.float32))
     c, s_c = evaluate.compiled(f, np.ones(4, np.float32))
     assert a is b and s_b == 0.0 and s_a > 0 and c is not a and s_c > 0
+
+
+def test_equal_environments_built_apart_share_every_compile():
+    """Environments hash by value: two built apart are one key of every compile cache, so two
+    separately built equal domains compile each function once; other settings stay apart."""
+    from dpt_jax.envs import hiv, navigation
+    from dpt_jax.transfer.families import make_domain
+
+    a, b = navigation.Navigation(), navigation.Navigation()
+    assert a is not b and a == b and hash(a) == hash(b)
+    assert hiv.HIV() == hiv.HIV() and hiv.HIV() != hiv.HIV(integrator="rk4")
+    assert a != hiv.HIV()
+    first = make_domain(a, a.presets(), a.presets(), model_reward=navigation_domain().model_reward)
+    second = make_domain(b, b.presets(), b.presets(), model_reward=first.model_reward)
+    fns = [methods.episode_fn("DPT", d.env, EVAL, BNN, DDQNConfig(), d.model_reward)
+           for d in (first, second)]
+    assert fns[0] is fns[1]
+    traces = []
+
+    @functools.partial(jax.jit, static_argnums=0)
+    def reset(env, key, params):
+        traces.append(env)
+        return env.reset(key, params)[0]
+
+    for d in (first, second):
+        reset(d.env, jax.random.key(0), d.test_instance(0))
+    assert len(traces) == 1  # the second domain's equal env hit the first one's compile

@@ -202,7 +202,7 @@ def test_set_overrides_config_fields():
     args, _ = runner.parse_args(nav_exp.SPEC, [
         "--set", "eval.infer_steps=0", "--set", "batch.pca_components=2", "--runs", "3",
     ])
-    config = runner.config_for(nav_exp.SPEC, False, None, args.runs, overrides=args.overrides)
+    config = runner.config_for(nav_exp.SPEC, False, None, args.runs, set_leaves=args.overrides)
     assert (config.eval.infer_steps, config.batch.pca_components) == (0, 2)
     assert config.eval.num_runs == 3
     assert config == nav_exp.SPEC.config.replace(
@@ -379,7 +379,7 @@ def test_transfer_config_validation():
         EvalConfig(epsilon=1.5)
     with pytest.raises(ValueError, match="eval.infer_num_samples"):
         TransferConfig().replace(**{"eval.infer_num_samples": 0})
-    with pytest.raises(ValueError, match="unknown config group"):
+    with pytest.raises(ValueError, match="unknown config field .evals.num_runs."):
         TransferConfig().replace(**{"evals.num_runs": 3})
     with pytest.raises(ValueError, match="eval must be a EvalConfig"):
         TransferConfig(eval=3)

@@ -19,6 +19,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 PyTree = Any
@@ -33,6 +34,14 @@ class Environment:
     num_actions: int
     obs_dim: int
     max_steps: int
+
+    def __eq__(self, other: object) -> bool:
+        """Equal when of one type with equal attributes: an environment is stateless, so two
+        equal ones simulate the same family and share every compiled function."""
+        return type(other) is type(self) and _frozen(vars(self)) == _frozen(vars(other))
+
+    def __hash__(self) -> int:
+        return hash((type(self), _frozen(vars(self))))
 
     @property
     def spec(self) -> dict[str, Any]:
@@ -73,6 +82,23 @@ class Environment:
         if not 0 <= index < n:
             raise ValueError(f"instance must be in [0, {n - 1}], got {index}")
         return index_tree(self.presets(), index)
+
+
+def _frozen(value: Any) -> Any:
+    """A hashable value standing for ``value``: containers by their items, arrays by their
+    bytes, anything else unhashable by its identity (equal only to itself)."""
+    if isinstance(value, dict):
+        return tuple(sorted((str(k), _frozen(v)) for k, v in value.items()))
+    if isinstance(value, (list, tuple)):
+        return (type(value).__name__, *(_frozen(v) for v in value))
+    if isinstance(value, (np.ndarray, jax.Array)):
+        x = np.asarray(value)
+        return ("array", x.shape, str(x.dtype), x.tobytes())
+    try:
+        hash(value)
+    except TypeError:
+        return ("id", id(value))
+    return value
 
 
 def index_tree(tree: PyTree, index: int | jax.Array) -> PyTree:

@@ -558,7 +558,10 @@ def fit_alternations(
 # test-time inference and prediction
 
 
-@functools.partial(jax.jit, static_argnames=("config", "num_steps", "num_samples"))
+# learning_rate is static: a Python float (or None) picks the optimizer, as config does
+@functools.partial(
+    jax.jit, static_argnames=("config", "num_steps", "num_samples", "learning_rate")
+)
 def infer_latent(
     key: jax.Array,
     config: BNNConfig,
@@ -611,7 +614,7 @@ def infer_latent(
         rows = (jax.nn.logsumexp(a * (ll - lf[:, None]), axis=0) - math.log(k)) / a
         return -jnp.sum(rows * mask)
 
-    opt = optax.adam(learning_rate or config.latent_learning_rate)
+    opt = optax.adam(config.latent_learning_rate if learning_rate is None else learning_rate)
 
     def step(carry, _):
         w, opt_state = carry

@@ -5,6 +5,7 @@ a test-phase setting never retrains the batch phase."""
 from __future__ import annotations
 
 import dataclasses
+import typing
 from typing import Any
 
 from dpt_jax.artifacts import OMIT_AT_DEFAULT
@@ -245,6 +246,28 @@ QUICK_CAPS = {
 """The caps of :meth:`TransferConfig.quick`: a smoke test of every code path in minutes."""
 
 
+def _field_names(obj: Any) -> list[str]:
+    return [f.name for f in dataclasses.fields(obj)]
+
+
+def _unknown(path: str, where: str, obj: Any) -> str:
+    at = where or "the configuration"
+    if not dataclasses.is_dataclass(obj):
+        return f"unknown config field {path!r}: {at} is a value, not a group"
+    return f"unknown config field {path!r}: {at} has the fields {', '.join(_field_names(obj))}"
+
+
+def _replace_path(obj: Any, parts: list[str], value: Any, path: str, done: str = "") -> Any:
+    """``obj`` with the leaf at ``parts`` set to ``value`` (each level rebuilt and validated)."""
+    name = parts[0]
+    if not dataclasses.is_dataclass(obj) or name not in _field_names(obj):
+        raise ValueError(_unknown(path, done, obj))
+    if len(parts) > 1:
+        here = f"{done}.{name}" if done else name
+        value = _replace_path(getattr(obj, name), parts[1:], value, path, here)
+    return dataclasses.replace(obj, **{name: value})
+
+
 def _cap_ddqn(cfg: DDQNConfig, prefix: str) -> DDQNConfig:
     cap = lambda name: QUICK_CAPS[f"{prefix}.{name}"]  # noqa: E731
     return dataclasses.replace(
@@ -275,24 +298,29 @@ class TransferConfig:
                 raise ValueError(f"{name} must be a {kind.__name__}, got {getattr(self, name)!r}")
 
     def replace(self, **changes: Any) -> TransferConfig:
-        """A copy with ``changes`` applied: ``batch=...``, or dotted sub-fields as keywords
-        ``{"eval.num_runs": 3}`` (validated again)."""
-        groups: dict[str, dict[str, Any]] = {}
-        top: dict[str, Any] = {}
-        for name, value in changes.items():
-            group, dot, field = name.partition(".")
-            if dot:
-                groups.setdefault(group, {})[field] = value
-            else:
-                top[name] = value
-        out = dataclasses.replace(self, **top)
-        for group, fields in groups.items():
-            if group not in ("batch", "eval", "oracle"):
-                raise ValueError(f"unknown config group {group!r} in {sorted(fields)}")
-            out = dataclasses.replace(
-                out, **{group: dataclasses.replace(getattr(out, group), **fields)}
-            )
+        """A copy with ``changes`` applied: ``batch=...``, or dotted leaves at any depth as
+        keywords (``{"eval.num_runs": 3, "batch.ddqn.num_episodes": 5}``), validated again; a
+        ValueError names an unknown path and the fields there."""
+        out = self
+        for path, value in changes.items():
+            out = _replace_path(out, path.split("."), value, path)
         return out
+
+    def leaf(self, path: str) -> Any:
+        """The value at the dotted ``path`` (a ValueError names an unknown one)."""
+        obj = self
+        for i, part in enumerate(path.split(".")):
+            if not dataclasses.is_dataclass(obj) or part not in _field_names(obj):
+                raise ValueError(_unknown(path, ".".join(path.split(".")[:i]), obj))
+            obj = getattr(obj, part)
+        return obj
+
+    def leaf_type(self, path: str) -> Any:
+        """The annotated type of the dotted ``path`` (``int``, ``float | None``, ...)."""
+        parts = path.split(".")
+        owner = self.leaf(".".join(parts[:-1])) if len(parts) > 1 else self
+        self.leaf(path)
+        return typing.get_type_hints(type(owner))[parts[-1]]
 
     def for_batch(self, num_train: int, reference: int) -> TransferConfig:
         """These budgets for a batch of ``num_train`` instances, set for ``reference`` of them.

@@ -21,7 +21,7 @@ from pathlib import Path
 from dpt_jax.transfer.config import TransferConfig
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.families import VALIDATION_TEST_SEED
-from experiments import cli, runner
+from experiments import cli, overrides, runner
 from experiments.cli import CLIError
 
 DOMAINS = ("hiv", "acrobot")
@@ -83,6 +83,7 @@ def build_parser() -> cli.Parser:
     p.add_argument("--oracle-num-train", type=cli.int_at_least(1), default=None,
                    help="the batch whose experts (first seed) the oracle is fine-tuned from "
                    "(default the largest N); fix it to add N later without re-evaluating points")
+    overrides.add_set(p)
     cli.add_progress(p)
     return p
 
@@ -110,6 +111,8 @@ class Study:
     available_only: bool = False
     oracle_num_train: int | None = None
     hipmdp_episodes: int | None = None
+    overrides: tuple[tuple[str, str], ...] = ()
+    """``--set`` leaves, applied to every batch size's configuration."""
 
     @property
     def spec(self) -> runner.ExperimentSpec:
@@ -139,7 +142,9 @@ class Study:
     def config(self, n: int) -> TransferConfig:
         """The budgets of batch size ``n``: the domain's, grown for the batch."""
         spec = self.spec
-        config = runner.config_for(spec, self.quick, n, self.runs, self.hipmdp_episodes)
+        config = runner.config_for(
+            spec, self.quick, n, self.runs, self.hipmdp_episodes, set_leaves=self.overrides
+        )
         if self.fixed_policy_steps:
             base = runner.config_for(spec, self.quick, None).batch
             config = config.replace(
@@ -170,7 +175,7 @@ def parse_args(argv: list[str] | None) -> Study:
     spec = importlib.import_module(f"experiments.{args.domain}").SPEC
     out = cli.output_dir(args.out, Path("runs") / f"scaling_{args.domain}", args.quick)
     default_num_test = 2 if args.quick else DEFAULT_NUM_TEST
-    return Study(
+    study = Study(
         domain=args.domain,
         num_train=tuple(sorted(args.num_train)),
         seeds=tuple(cli.seeds(args)),
@@ -190,4 +195,7 @@ def parse_args(argv: list[str] | None) -> Study:
         available_only=args.available_only,
         oracle_num_train=args.oracle_num_train,
         hipmdp_episodes=args.hipmdp_episodes,
+        overrides=tuple(overrides.split(args.overrides)),
     )
+    study.config(study.num_train[0])  # a bad --set is a one-line error before anything trains
+    return study
