@@ -45,7 +45,7 @@ PANEL_SIZE, QUICK_PANEL_SIZE = 10, 2
 
 # One rule for small classic-control envs (a few observations and actions, episodes of up to a
 # few hundred steps): CleanRL's DQN for CartPole and Acrobot, set on a family that is not
-# reported (CartPole varying gravity and force_mag; docs/results.md#a-budget-in-transitions):
+# reported (CartPole varying gravity and force_mag; docs/studies/gymnax_budget_in_transitions.md):
 # 500,000 transitions per expert and oracle, ε linear to 0.05 over the first half, a
 # 10,000-transition buffer, (120, 84) Q-networks, Adam 2.5e-4 on minibatches of 128, one update
 # every 10 steps from 10,000, a hard target copy every 50 updates (500 steps), squared TD error;
@@ -63,7 +63,7 @@ HIPMDP_DDQN = DDQNConfig(hidden=(64, 64), num_episodes=3, eps_decay=0.98, buffer
 # The oracle fine-tunes the training expert that does best on the test instance (scored first, so
 # it is never worse) for a fifth of an expert's budget, as the paper domains' oracles start from
 # an expert: a fresh 500,000-transition DDQN per test instance took 2 min 38 s of the CartPole
-# run's 11 min 29 s (docs/results.md#the-reported-cartpole-family-on-cleanrls-rule).
+# run's 11 min 29 s (docs/studies/cartpole_cleanrl_rule.md).
 ORACLE = OracleConfig(starts=("expert",), steps=100_000, snapshot_episodes=5)
 
 # The test phase adapts after every one of the first 20 transitions, and w_b snaps to the

@@ -28,7 +28,7 @@ PAPER = {
 
 
 # 2-core CPU budget, symlog learning rewards; the paper's 500 episodes scored lower on the 20
-# validation patients (docs/results.md#hiv-expert-budget).
+# validation patients (docs/studies/hiv_expert_budget.md).
 EXPERT_DDQN = DDQNConfig(
     hidden=(128, 128),
     num_episodes=200,
@@ -39,11 +39,11 @@ EXPERT_DDQN = DDQNConfig(
 )
 
 # Jitter on the standardized latents keeps pi(s, w) usable beside them; std 1.0 chosen on the 20
-# validation patients (docs/results.md#hiv-latent-jitter).
+# validation patients (docs/studies/hiv_latent_jitter.md).
 LATENT_NOISE = 1.0
 
 # Three networks on their mean log-probabilities: one network's score moved with its seed; 3 chosen
-# on the 20 validation patients (docs/results.md#hiv-distilled-ensemble).
+# on the 20 validation patients (docs/studies/hiv_distilled_ensemble.md).
 DISTILL_MEMBERS = 3
 
 
@@ -51,21 +51,21 @@ CONFIG = experiment_config(
     EXPERT_DDQN,
     hipmdp=(10, 20_000),
     # Oracle: fine-tuned from the best training expert on the patient, best greedy chunk kept
-    # (16 of 20 validation patients within 5% of R_best; docs/results.md#oracle-study).
+    # (16 of 20 validation patients within 5% of R_best; docs/studies/oracle_study.md).
     oracle_snapshots=1,
     batch=dict(
         bnn=BNNConfig(alpha=0.45, batch_size=100, num_alternations=40),
         policy=PolicyConfig(num_steps=5000, latent_noise=LATENT_NOISE),
         distill_members=DISTILL_MEMBERS,
         # A patient's greedy episodes are identical: exploring ones (labels greedy) show pi more
-        # states; chosen on the 20 validation patients (docs/results.md#hiv-distillation-rollouts).
+        # states; chosen on the 20 validation patients (docs/studies/hiv_distillation_rollouts.md).
         expert_rollout_episodes=20,
         expert_rollout_epsilon=0.1,
         bnn_max_transitions=20_000,
     ),
     # 10 re-fits of w_b, one every 2 transitions: chosen on the 20 validation patients over
-    # pipeline seeds 0-4 (docs/results.md#hiv-re-fit-schedule); 50 Adam steps per re-fit: the
-    # same DPT scores as 100 at half the cost (docs/results.md#hiv-re-fit-steps).
+    # pipeline seeds 0-4 (docs/studies/hiv_refit_schedule.md); 50 Adam steps per re-fit: the
+    # same DPT scores as 100 at half the cost (docs/studies/hiv_refit_steps.md).
     test=dict(update_every=2, max_updates=10, infer_steps=50),
 )
 """HIV's default budgets (``--quick``: ``CONFIG.quick()``)."""

@@ -23,7 +23,7 @@ EXPERT_DDQN = DDQNConfig(
 )
 
 # Jitter on the standardized latents: without it a re-fitted w_b beside the two training latents
-# fell off pi's map (DPT 0.75 against 0.97; docs/results.md#navigation-latent-jitter).
+# fell off pi's map (DPT 0.75 against 0.97; docs/studies/navigation_latent_jitter.md).
 LATENT_NOISE = 0.5
 
 

@@ -36,7 +36,7 @@ from experiments.document import results_document
 
 PyTree = Any
 # Three DAgger rounds in every domain: cloning never shows pi(s, w) the states a transfer episode
-# reaches; chosen on HIV validation patients (docs/results.md#relabelling-dagger-rounds).
+# reaches; chosen on HIV validation patients (docs/studies/relabelling_rounds.md).
 DAGGER_ROUNDS = 3
 INFER_NUM_SAMPLES = 10
 """Sampled networks per w_b re-fit in every domain (fixed for its steps)."""
@@ -91,7 +91,7 @@ def experiment_config(
     ``expert`` DDQN, :data:`DAGGER_ROUNDS` relabelling rounds, :data:`INFER_NUM_SAMPLES` per
     re-fit, HiP-MDP planning with the experts' DDQN for ``hipmdp = (episodes per plan, buffer)``,
     and an oracle fine-tuned from the best expert with ``oracle_snapshots`` scoring episodes per
-    chunk (docs/results.md#oracle-study; None: the default fresh oracle). ``batch`` and ``test``
+    chunk (docs/studies/oracle_study.md; None: the default fresh oracle). ``batch`` and ``test``
     are the domain's own fields of ``BatchConfig`` and ``EvalConfig``."""
     episodes, buffer = hipmdp
     planner = dataclasses.replace(expert, num_episodes=episodes, buffer_capacity=buffer)

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 import subprocess
 import sys
@@ -82,3 +83,109 @@ def test_readme_pipeline_snippet_runs_and_returns_typed_results():
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "'mean'" in proc.stdout and "policy leaves" in proc.stdout, proc.stdout
+
+
+# --- links into the measured record -------------------------------------------------------------
+
+# Pages another branch adds: a link to one may dangle here until that branch is merged.
+ALLOWED_MISSING = {
+    "docs/studies/retired_scripts.md",  # the removed research scripts (issue 40, its own branch)
+}
+_SKIP_DIRS = {".git", ".venv", "runs", "build", "dist", "__pycache__", "node_modules"}
+_MD_LINK = re.compile(r"\]\(([^)\s]+)\)")
+_RECORD_REF = re.compile(r"(?:docs/)?((?:results|studies/[\w-]+)\.md)(?:#([\w-]+))?")
+
+
+def slug(heading: str) -> str:
+    """GitHub's anchor for a heading: lower case, punctuation dropped, spaces to hyphens."""
+    text = re.sub(r"\[([^\]]*)\]\([^)]*\)", r"\1", heading).replace("`", "").strip().lower()
+    return re.sub(r"[^\w\- ]", "", text).replace(" ", "-")
+
+
+def anchors(markdown: str) -> set[str]:
+    """Every heading anchor of a page, repeats numbered as GitHub numbers them (-1, -2, ...)."""
+    seen: dict[str, int] = {}
+    out: set[str] = set()
+    fenced = False
+    for line in markdown.splitlines():
+        if line.startswith("```"):
+            fenced = not fenced
+        m = None if fenced else re.match(r"#{1,6} (.+?)#*\s*$", line)
+        if m:
+            base = slug(m.group(1))
+            n = seen.get(base, 0)
+            seen[base] = n + 1
+            out.add(base if n == 0 else f"{base}-{n}")
+    return out
+
+
+def _files(*suffixes: str) -> list[Path]:
+    return sorted(
+        p for p in ROOT.rglob("*")
+        if p.suffix in suffixes and p.is_file()
+        and not _SKIP_DIRS.intersection(p.relative_to(ROOT).parts)
+    )
+
+
+def broken_links(root: Path, files: list[Path]) -> list[str]:
+    """``file: target`` for each link that names a missing page or a heading it lacks: markdown
+    links between pages (``[x](page.md#anchor)``, ``[x](#anchor)``) and, in any file, references
+    to the measured record (``docs/results.md#anchor``, ``docs/studies/page.md#anchor``)."""
+    cache: dict[Path, set[str] | None] = {}
+
+    def resolves(page: Path, anchor: str) -> bool:
+        rel = page.resolve().relative_to(root.resolve()).as_posix()
+        if rel in ALLOWED_MISSING:
+            return True
+        if page not in cache:
+            cache[page] = anchors(page.read_text()) if page.is_file() else None
+        found = cache[page]
+        return found is not None and (not anchor or anchor in found)
+
+    out = []
+    for f in files:
+        text = f.read_text()
+        targets: list[tuple[Path, str]] = []
+        if f.suffix == ".md":
+            for link in _MD_LINK.findall(text):
+                path, _, anchor = link.partition("#")
+                if re.match(r"[a-z]+:", path) or (path and not path.endswith(".md")):
+                    continue  # a web address, an image or a source file
+                targets.append((Path(os.path.normpath(f.parent / path)) if path else f, anchor))
+        for page, anchor in _RECORD_REF.findall(text):
+            targets.append((root / "docs" / page, anchor))
+        for page, anchor in targets:
+            if not resolves(page, anchor):
+                name = page.relative_to(root) if page.is_relative_to(root) else page
+                out.append(f"{f.relative_to(root)}: {name}" + (f"#{anchor}" if anchor else ""))
+    return sorted(set(out))
+
+
+def test_slug_is_githubs():
+    assert slug("Choosing how to act on a new instance (issue 29)") == (
+        "choosing-how-to-act-on-a-new-instance-issue-29")
+    assert slug("Navigation over nine seeds, and the check's verdict") == (
+        "navigation-over-nine-seeds-and-the-checks-verdict")
+    assert slug("A family whose hidden parameter decides the best action (`--flip`)") == (
+        "a-family-whose-hidden-parameter-decides-the-best-action---flip")
+    assert anchors("# A\n## A\n```\n# not a heading\n```\n### B: c\n") == {"a", "a-1", "b-c"}
+
+
+def test_every_link_into_the_docs_resolves_to_a_heading():
+    files = [f for f in _files(".md", ".py", ".txt", ".toml") if f != Path(__file__).resolve()]
+    assert any(f.name == "results.md" for f in files)
+    assert broken_links(ROOT, files) == []
+
+
+def test_a_broken_link_is_caught(tmp_path):
+    (tmp_path / "docs" / "studies").mkdir(parents=True)
+    (tmp_path / "docs" / "results.md").write_text("# Record\n\n## Kept section\n")
+    (tmp_path / "docs" / "studies" / "a.md").write_text(
+        "# A study\n\n[up](../results.md#kept-section) [gone](../results.md#moved-away)\n")
+    (tmp_path / "code.py").write_text(
+        "# docs/results.md#kept-section, docs/studies/a.md#a-study, docs/studies/b.md#x,\n"
+        "# docs/studies/a.md and docs/studies/c.md\n")
+    files = [tmp_path / "docs" / "studies" / "a.md", tmp_path / "code.py"]
+    assert broken_links(tmp_path, files) == [
+        "code.py: docs/studies/b.md#x", "code.py: docs/studies/c.md",
+        "docs/studies/a.md: docs/results.md#moved-away"]

@@ -40,7 +40,8 @@ Choices, documented here once:
   that ends early consumes fewer transitions and the next one starts at once; transitions past
   ``num_steps`` (the last segment's tail) are masked. A segment's reported return is the mean
   return of the episodes that ended in it. Families whose episodes end when the agent fails
-  (CartPole) need this: 150 episodes there are ~2,000 transitions (docs/results.md).
+  (CartPole) need this: 150 episodes there are ~2,000 transitions
+  (docs/studies/cartpole_first_run.md).
 """
 
 from __future__ import annotations

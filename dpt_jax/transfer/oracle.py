@@ -12,7 +12,7 @@ It is the upper reference of the oracle-ratio score and one of the candidates of
   the start) and the best one kept, since a DDQN's greedy policy can collapse late in training.
 
 ``episodes`` sets the training budget (0: the experts' ``ddqn.num_episodes``). The choice
-of defaults and what each lever buys are measured in docs/results.md (oracle study).
+of defaults and what each lever buys are measured in docs/studies/oracle_study.md.
 """
 
 from __future__ import annotations
