@@ -320,8 +320,9 @@ def test_map_sharded_is_bitwise_the_unsharded_run_and_vmap_only_close(tmp_path):
 def test_two_local_processes_agree_with_unsharded(tmp_path):
     out = tmp_path / "demo.json"
     env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
+    env["PYTHONPATH"] = str(ROOT)  # the checkout's dpt_jax in the launcher and its workers
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "two_process_demo.py")]
+        [sys.executable, str(ROOT / "examples" / "two_process_demo.py")]
         + f"--instances 3 --steps 5 --out {out} --timeout 200".split(),
         cwd=ROOT,
         env=env,

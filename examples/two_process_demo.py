@@ -1,6 +1,6 @@
 """Two local CPU processes working as one JAX program (coordinator on 127.0.0.1).
 
-    python scripts/two_process_demo.py [--instances 5] [--steps 20] [--out FILE]
+    python examples/two_process_demo.py [--instances 5] [--steps 20] [--out FILE]
 
 The launcher picks a free port and starts two copies of itself as workers. Each worker calls
 :func:`dpt_jax.distributed.initialize` (the same call a cluster node makes with ``--coordinator``,
@@ -12,7 +12,7 @@ process 0 alone prints the summary and writes ``--out``. Exit status 0 means bot
 
 On a cluster, launch one worker per host with the coordinator's address instead::
 
-    python scripts/two_process_demo.py --worker --coordinator HOST0:PORT --num-processes N \
+    python examples/two_process_demo.py --worker --coordinator HOST0:PORT --num-processes N \
         --process-id I
 """
 
