@@ -99,7 +99,10 @@ def seed_dirs(run_dir: Path) -> dict[int, Path]:
 
 def build_parser() -> cli.Parser:
     """The options before ``--`` (the experiment's own flags come after it)."""
-    p = cli.parser(PROG, __doc__.splitlines()[0] + " After --: the experiment's own flags.")
+    p = cli.parser(PROG, "Test-phase variants played from a finished run's checkpoints on any "
+                   "test set, each paired against the first; nothing retrains. After --: the "
+                   "experiment's own flags (--experiment NAME first; gymnax's by default) with "
+                   "the test set (--num-test N --test-seed S, or --test-instances FILE).")
     p.add_argument("run_dir", type=Path, help="a finished run's --out (one seed or --seeds)")
     p.add_argument("--variant", action="append", required=True,
                    help="[LABEL=]METHOD[,FIELD=VALUE...]; the first is the one others pair with")
