@@ -42,7 +42,7 @@ def split(texts: list[str]) -> list[tuple[str, str]]:
     return out
 
 
-def parse_value(text: str, kind: Any, path: str) -> Any:
+def parse_value(text: str, kind: Any, path: str, where: str = "--set") -> Any:
     """``text`` as a value of the annotated type ``kind`` (a CLIError saying what was expected)."""
     origin, args = typing.get_origin(kind), typing.get_args(kind)
     if origin in (typing.Union, types.UnionType):
@@ -50,34 +50,36 @@ def parse_value(text: str, kind: Any, path: str) -> Any:
         if type(None) in args and text.lower() in _NONE:
             return None
         if len(inner) == 1:
-            return parse_value(text, inner[0], path)
+            return parse_value(text, inner[0], path, where)
     if kind is bool:
         if text.lower() in _TRUE + _FALSE:
             return text.lower() in _TRUE
-        raise CLIError(f"--set {path}={text}: expected true or false")
+        raise CLIError(f"{where} {path}={text}: expected true or false")
     if kind in (int, float, str):
         try:
             return kind(text)
         except ValueError:
-            raise CLIError(f"--set {path}={text}: expected {kind.__name__}") from None
+            raise CLIError(f"{where} {path}={text}: expected {kind.__name__}") from None
     if origin is tuple:
         item = args[0]
         parts = [p.strip() for p in text.strip("()[] ").split(",") if p.strip()]
-        return tuple(parse_value(p, item, path) for p in parts)
-    raise CLIError(f"--set {path}: a {kind} cannot be set from the command line")
+        return tuple(parse_value(p, item, path, where) for p in parts)
+    raise CLIError(f"{where} {path}: a {kind} cannot be set from the command line")
 
 
-def apply(config: TransferConfig, pairs: list[tuple[str, Any]]) -> TransferConfig:
+def apply(
+    config: TransferConfig, pairs: list[tuple[str, Any]], where: str = "--set"
+) -> TransferConfig:
     """``config`` with each ``(path, text or value)`` set, texts parsed by the leaf's type; a
-    CLIError names the path (unknown, out of range) in one line."""
+    CLIError names ``where`` (the option) and the path (unknown, out of range) in one line."""
     for path, value in pairs:
         try:
             kind = config.leaf_type(path)
             if dataclasses.is_dataclass(config.leaf(path)):
-                raise CLIError(f"--set {path}: a group, set its fields ({path}.FIELD=VALUE)")
+                raise CLIError(f"{where} {path}: a group, set its fields ({path}.FIELD=VALUE)")
             if isinstance(value, str):
-                value = parse_value(value, kind, path)
+                value = parse_value(value, kind, path, where)
             config = config.replace(**{path: value})
         except (TypeError, ValueError) as err:
-            raise CLIError(f"--set {path}: {err}") from None
+            raise CLIError(f"{where} {path}: {err}") from None
     return config

@@ -23,8 +23,6 @@ interval, per seed, and its paired difference from the first variant.
 
 from __future__ import annotations
 
-import ast
-import dataclasses
 import importlib
 import json
 import sys
@@ -40,7 +38,7 @@ from dpt_jax.transfer.config import TransferConfig
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.evaluate import _reference_candidates, test_phase
 from dpt_jax.transfer.keys import run_keys, stage_keys
-from experiments import cli, runner, shutdown
+from experiments import cli, overrides, runner, shutdown
 from experiments.cli import CLIError
 
 PROG = "python -m experiments.variants"
@@ -80,10 +78,7 @@ def parse_variant(text: str) -> tuple[str, str, dict]:
         field, sep, value = pair.partition("=")
         if not sep:
             raise CLIError(f"--variant {text!r}: expected FIELD=VALUE, got {pair!r}")
-        try:
-            changes[field] = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            raise CLIError(f"--variant {text!r}: {value!r} is not a Python literal") from None
+        changes[field.strip()] = value.strip()  # parsed by the leaf's type (experiments.overrides)
     return label, method, changes
 
 
@@ -113,17 +108,9 @@ def build_parser() -> cli.Parser:
 
 
 def _config_with(base: TransferConfig, text: str, changes: dict) -> TransferConfig:
-    """``base`` with a variant's overrides, or a CLIError naming the variant and the field."""
-    for name in changes:
-        group, _, field = name.partition(".")
-        sub = getattr(base, group, None) if group in ("batch", "eval", "oracle") else None
-        if sub is None or field not in {f.name for f in dataclasses.fields(sub)}:
-            raise CLIError(f"--variant {text!r}: {name!r} is not a field of TransferConfig "
-                           "(GROUP.FIELD, the group batch, eval or oracle)")
-    try:
-        return base.replace(**changes)
-    except (TypeError, ValueError) as err:
-        raise CLIError(f"--variant {text!r}: {err}") from None
+    """``base`` with a variant's leaves set (as ``--set`` sets them), or a CLIError naming the
+    variant."""
+    return overrides.apply(base, list(changes.items()), where=f"--variant {text!r}:")
 
 
 def run(argv: list[str]) -> dict[str, Any]:

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from dpt_jax.transfer.config import TransferConfig
 from experiments import navigation as nav_exp
 from experiments import variants
 from experiments.cli import CLIError
@@ -25,10 +26,10 @@ INSTANCES = [{"name": "b1", "theta": 1}, {"name": "a0", "theta": 0}, {"name": "c
 def test_parse_variant():
     assert variants.parse_variant("DPT") == ("DPT", "DPT", {})
     assert variants.parse_variant("snap=DPT,eval.infer_steps=0") == (
-        "snap", "DPT", {"eval.infer_steps": 0}
+        "snap", "DPT", {"eval.infer_steps": "0"}
     )
     assert variants.parse_variant("bpr=DPT-BPR,eval.bpr_power=0.05") == (
-        "bpr", "DPT-BPR", {"eval.bpr_power": 0.05}
+        "bpr", "DPT-BPR", {"eval.bpr_power": "0.05"}
     )
     with pytest.raises(CLIError, match="unknown method 'DTP'"):
         variants.parse_variant("DTP")
@@ -36,8 +37,12 @@ def test_parse_variant():
         variants.parse_variant("oracle")
     with pytest.raises(CLIError, match="expected FIELD=VALUE"):
         variants.parse_variant("DPT,eval.infer_steps")
-    with pytest.raises(CLIError, match="not a Python literal"):
-        variants.parse_variant("DPT,eval.infer_steps=1+")
+    base = TransferConfig()  # values are parsed by the leaf's type, as --set parses them
+    with pytest.raises(CLIError, match="expected int"):
+        variants._config_with(base, "DPT,eval.infer_steps=1+", {"eval.infer_steps": "1+"})
+    cfg = variants._config_with(base, "t", {"eval.infer_multistart": "false",
+                                            "batch.ddqn.num_episodes": "3"})
+    assert cfg.eval.infer_multistart is False and cfg.batch.ddqn.num_episodes == 3
 
 
 def test_the_test_instances_file_is_the_test_set(tmp_path):
@@ -78,7 +83,7 @@ def _fake_run(tmp_path: Path, seeds: tuple[int, ...]) -> Path:
      "unrecognized arguments: --num-tests 3"),
     (["--variant", "DPT", "--", "--env", "CartPole-v1"], "--env and --vary are required"),
     (["--variant", "DPT,eval.no_such_field=1", "--", "--experiment", "navigation"],
-     "--variant 'DPT,eval.no_such_field=1': 'eval.no_such_field' is not a field"),
+     "--variant 'DPT,eval.no_such_field=1': eval.no_such_field: unknown config field"),
     (["--variant", "DPT,eval.infer_steps=-1", "--", "--experiment", "navigation"],
      "--variant 'DPT,eval.infer_steps=-1': "),
 ])
