@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from benchmarks.timing import compile_and_time
-from dpt_jax.learn import bnn
+from dpt_jax.learn import bnn, bnn_inference
 
 OBS_DIM, NUM_ACTIONS, NUM_INSTANCES, STEPS = 6, 4, 10, 200
 
@@ -64,7 +64,7 @@ def bench_bnn(quick: bool) -> dict:
     w0 = bnn.latent_mean(state)
 
     def infer_one(k, o, a, n, v, w):
-        return bnn.infer_latent(k, config, state, o, a, n, v, w, infer_steps)
+        return bnn_inference.infer_latent(k, config, state, o, a, n, v, w, infer_steps)
 
     one_compile, one_run = compile_and_time(
         jax.jit(infer_one), k_inf, obs, act, nxt, valid, w0, repeats=repeats + 2
@@ -73,7 +73,7 @@ def bench_bnn(quick: bool) -> dict:
     tile = lambda x: jnp.broadcast_to(x, (many,) + x.shape)  # noqa: E731
 
     def infer_many(k, o, a, n, v, w):
-        return bnn.infer_latents(k, config, state, o, a, n, v, w, infer_steps)
+        return bnn_inference.infer_latents(k, config, state, o, a, n, v, w, infer_steps)
 
     many_compile, many_run = compile_and_time(
         jax.jit(infer_many),

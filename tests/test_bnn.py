@@ -13,7 +13,7 @@ from scipy import stats
 from scipy.special import expit, logsumexp
 
 from dpt_jax.envs.core import Trajectory
-from dpt_jax.learn import bnn
+from dpt_jax.learn import bnn, bnn_inference
 from dpt_jax.transfer import reuse
 
 _ENERGY = jax.jit(bnn.energy, static_argnums=0)
@@ -192,7 +192,9 @@ def _flat_data(obs, act, nxt):
 
 
 def _mse(state, data, key):
-    pred = bnn.predict(key, FAMILY, state, data.obs, data.action, state.latents[data.instance])
+    pred = bnn_inference.predict(
+        key, FAMILY, state, data.obs, data.action, state.latents[data.instance]
+    )
     return float(jnp.mean((pred - data.next_obs) ** 2))
 
 
@@ -284,22 +286,23 @@ def test_infer_latent_heldout_instance(family):
     obs, act, nxt = _family_data(HELDOUT_C, 64, 3)
     w0 = bnn.latent_mean(state)
     key = jax.random.key(4)
-    w = bnn.infer_latent(key, FAMILY, state, *_padded(obs[0], act[0], nxt[0], 64, 1e3), w0, 150)
+    infer = bnn_inference.infer_latent
+    w = infer(key, FAMILY, state, *_padded(obs[0], act[0], nxt[0], 64, 1e3), w0, 150)
     chex.assert_shape(w, (FAMILY.latent_dim,))
     dist = np.linalg.norm(np.asarray(state.latents) - np.asarray(w), axis=1)
     assert int(np.argmin(dist)) == int(np.argmin(np.abs(TRAIN_C - HELDOUT_C)))
     assert np.linalg.norm(np.asarray(w - w0)) > 0.1
     # Padding rows (valid=False) change nothing whatever they hold; no valid row returns w0.
-    w_p = bnn.infer_latent(key, FAMILY, state, *_padded(obs[0], act[0], nxt[0], 64, -7.0), w0, 150)
+    w_p = infer(key, FAMILY, state, *_padded(obs[0], act[0], nxt[0], 64, -7.0), w0, 150)
     np.testing.assert_allclose(np.asarray(w_p), np.asarray(w), rtol=1e-5, atol=1e-6)
-    w_none = bnn.infer_latent(key, FAMILY, state, *_padded(obs[0], act[0], nxt[0], 0, 1.0), w0, 150)
+    w_none = infer(key, FAMILY, state, *_padded(obs[0], act[0], nxt[0], 0, 1.0), w0, 150)
     np.testing.assert_array_equal(np.asarray(w_none), np.asarray(w0))
 
 
 def test_infer_latent_traces_once_and_vmaps(family):
     state = family["state"]
     counted = jax.jit(
-        chex.assert_max_traces(bnn.infer_latent.__wrapped__, n=1),
+        chex.assert_max_traces(bnn_inference.infer_latent.__wrapped__, n=1),
         static_argnames=("config", "num_steps", "num_samples"),
     )
     obs, act, nxt = _family_data(np.array([0.2, -0.7, 0.9]), 32, 4)
@@ -308,7 +311,7 @@ def test_infer_latent_traces_once_and_vmaps(family):
         valid = np.arange(32) < n_valid
         counted(jax.random.key(j), FAMILY, state, obs[0], act[0], nxt[0], valid, w0[0], 20)
     valid = np.ones((3, 32), bool)
-    ws = bnn.infer_latents(jax.random.key(0), FAMILY, state, obs, act, nxt, valid, w0, 20)
+    ws = bnn_inference.infer_latents(jax.random.key(0), FAMILY, state, obs, act, nxt, valid, w0, 20)
     chex.assert_shape(ws, (3, FAMILY.latent_dim))
     keys = jax.random.split(jax.random.key(0), 3)
     one = counted(keys[1], FAMILY, state, obs[1], act[1], nxt[1], valid[1], w0[1], 20)
@@ -323,8 +326,8 @@ def test_predict_shapes_and_mean(family):
     @jax.jit
     def both(o, a, ww):
         return (
-            bnn.predict_delta_samples(key, FAMILY, state, o, a, ww),
-            bnn.predict(key, FAMILY, state, o, a, ww),
+            bnn_inference.predict_delta_samples(key, FAMILY, state, o, a, ww),
+            bnn_inference.predict(key, FAMILY, state, o, a, ww),
         )
 
     samples, pred = both(obs, act, w)
@@ -423,7 +426,7 @@ def test_default_config_fit_improves():
     test = _flat_data(*_family_data(TRAIN_C, 100, 1))
     state = bnn.init(jax.random.key(0), config, train, 3, TRAIN_C.size)
     state, hist = bnn.fit(jax.random.key(1), config, state, train, 30)
-    pred = bnn.predict(
+    pred = bnn_inference.predict(
         jax.random.key(2), config, state, test.obs, test.action, state.latents[test.instance]
     )
     delta = np.asarray(test.next_obs - test.obs)
@@ -442,18 +445,18 @@ def test_latent_log_likelihoods_find_the_instance_and_drive_the_return_aware_cho
     ll_of = {}
     for i in (0, n - 1):
         obs, act, nxt = _family_data(TRAIN_C[i], 20, 11 + i)
-        ll = bnn.latent_log_likelihoods(
+        ll = bnn_inference.latent_log_likelihoods(
             key, FAMILY, state, *_padded(obs[0], act[0], nxt[0], 20, 1e3), state.latents
         )
         chex.assert_shape(ll, (n,))
         assert int(np.argmax(np.asarray(ll))) == i
         # padding rows change nothing whatever they hold
-        ll_p = bnn.latent_log_likelihoods(
+        ll_p = bnn_inference.latent_log_likelihoods(
             key, FAMILY, state, *_padded(obs[0], act[0], nxt[0], 20, -7.0), state.latents
         )
         np.testing.assert_allclose(np.asarray(ll_p), np.asarray(ll), rtol=1e-6)
         ll_of[i] = ll
-    none = bnn.latent_log_likelihoods(
+    none = bnn_inference.latent_log_likelihoods(
         key, FAMILY, state, *_padded(obs[0], act[0], nxt[0], 0, 1.0), state.latents
     )
     np.testing.assert_array_equal(np.asarray(none), np.zeros(n))

@@ -17,7 +17,7 @@ import pytest
 
 from dpt_jax.artifacts import config_document
 from dpt_jax.envs.core import batch_rollout
-from dpt_jax.learn import bnn, pca, policy
+from dpt_jax.learn import bnn, bnn_inference, pca, policy
 from dpt_jax.transfer import batch as training
 from dpt_jax.transfer import batch_data, methods
 from dpt_jax.transfer.config import EvalConfig, TransferConfig
@@ -185,10 +185,10 @@ def _cli(module: str, *args: str) -> subprocess.CompletedProcess:
         (["--panel", "3"], "no prior to draw a panel from"),
         (["--seeds", "1,1"], "distinct integers >= 0"),
         (["--seeds", "0,x"], "comma-separated integers"),
-        (["--set", "eval.bogus=1"], "eval has no field 'bogus'"),
+        (["--set", "eval.bogus=1"], "unknown config field 'eval.bogus'"),
         (["--set", "eval.infer_steps=-1"], "eval.infer_steps must be an integer in [0"),
-        (["--set", "evalx"], "expected GROUP.FIELD=VALUE"),
-        (["--set", "model.x=1"], "the group must be batch, eval or oracle"),
+        (["--set", "evalx"], "expected PATH=VALUE"),
+        (["--set", "model.x=1"], "the configuration has the fields batch, eval, oracle"),
     ],
 )
 def test_cli_bad_flags_one_line(args, needle):
@@ -296,7 +296,7 @@ def test_dpt_latent_inference_finds_the_right_class():
             jax.random.split(jax.random.key(10 + cls), 1),
             jax.tree_util.tree_map(lambda x: x[None], test),
         )
-        wb = bnn.infer_latent(
+        wb = bnn_inference.infer_latent(
             jax.random.key(3),
             cfg,
             state,
@@ -310,7 +310,7 @@ def test_dpt_latent_inference_finds_the_right_class():
         dists = np.linalg.norm(w - np.asarray(wb)[None], axis=1)
         assert dists[cls] < dists[1 - cls], (cls, dists)
         # Multi-start from the training latents: lands at least as near its own class.
-        wb_ms = bnn.infer_latent(
+        wb_ms = bnn_inference.infer_latent(
             jax.random.key(3), cfg, state, roll.obs[0], roll.action[0], roll.next_obs[0],
             roll.valid[0], bnn.latent_mean(state), 200, candidates=state.latents,
         )

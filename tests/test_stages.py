@@ -17,26 +17,9 @@ from dpt_jax.transfer.families import hiv_domain, navigation_domain
 from dpt_jax.transfer.keys import stage_keys
 
 ALL = {"experts", "bnn", "distill", "pca", "reuse", "robust", "oracle"}
-DISTILLED = {"distill", "pca", "reuse"}  # reuse measures pi at the training latents
-# What each setting is read by, written out by hand (not derived from stages.py).
-EXPECTED = {
-    "batch.ddqn.": ALL,
-    "batch.bnn.": {"bnn", "distill", "reuse"},
-    "batch.policy.": DISTILLED,
-    "batch.expert_snapshot_episodes": ALL,
-    "batch.bnn_max_transitions": ALL - {"robust"},  # the robust DDQN keeps no subsample
-    "batch.expert_rollout_episodes": DISTILLED,
-    "batch.expert_rollout_epsilon": DISTILLED,
-    "batch.distill_members": DISTILLED,
-    "batch.dagger_rounds": DISTILLED,
-    "batch.dagger_episodes": DISTILLED,
-    "batch.dagger_steps": DISTILLED,
-    "batch.dagger_epsilon": DISTILLED,
-    "batch.pca_components": {"pca"},
-    "batch.reuse_episodes": {"reuse"},
-    "batch.dagger_refit": {"distill", "reuse"},  # pi's relabelling only, not pi_PCA's
-    "eval.": set(),
-    "oracle.": {"oracle"},
+DOWNSTREAM = {  # who hashes whose key (the oracle reads the experts when it starts from one)
+    "experts": {"bnn", "distill", "pca", "reuse", "oracle"}, "bnn": {"distill", "reuse"},
+    "distill": {"reuse"}, "pca": set(), "reuse": set(), "robust": set(), "oracle": set(),
 }
 BASE = TransferConfig(oracle=OracleConfig(starts=("expert",)))  # the oracle reads the experts
 REFUSED = {"eval.hipmdp_ddqn.num_steps"}  # must stay 0 (tests/test_step_budget.py)
@@ -93,12 +76,19 @@ def _retrained(before: dict, after: dict) -> set[str]:
 
 
 def _expected(path: str) -> set[str]:
-    matches = [k for k in EXPECTED if path == k or (k.endswith(".") and path.startswith(k))]
-    assert len(matches) == 1, f"{path}: say in EXPECTED which stages read it"
-    return EXPECTED[matches[0]]
+    """The stages whose slice holds ``path``'s batch field, and every stage downstream."""
+    group, field = path.split(".")[:2]
+    if group != "batch":
+        return {"oracle"} if group == "oracle" else set()
+    out = {stage for stage, names in stages.STAGE_FIELDS.items() if field in names}
+    while True:
+        more = out | {d for s in out for d in DOWNSTREAM[s]}
+        if more == out:
+            return out
+        out = more
 
 
-def test_every_setting_retrains_exactly_the_stages_that_read_it():
+def test_every_setting_retrains_exactly_the_stages_whose_slice_holds_it():
     domain = navigation_domain()
     base = _keys(domain, BASE)
     leaves = list(_leaves(BASE))
@@ -108,6 +98,23 @@ def test_every_setting_retrains_exactly_the_stages_that_read_it():
             continue
         changed = _set(BASE, path, _changed(path.rsplit(".", 1)[-1], value))
         assert _retrained(base, _keys(domain, changed)) == _expected(path), path
+    batch_fields = {f.name for f in dataclasses.fields(BASE.batch)}
+    assert set().union(*stages.STAGE_FIELDS.values()) == batch_fields  # every field is read
+
+
+def test_a_stage_reads_only_its_slice_and_one_more_field_changes_its_key(monkeypatch):
+    cut = stages.stage_slices(BASE.batch)
+    assert cut["pca"].pca_components == BASE.batch.pca_components
+    with pytest.raises(AttributeError, match="stage 'pca' does not read 'reuse_episodes'"):
+        _ = cut["pca"].reuse_episodes
+    domain = navigation_domain()
+    before = _keys(domain, BASE)
+    wider = {**stages.STAGE_FIELDS, "pca": (*stages.STAGE_FIELDS["pca"], "reuse_episodes")}
+    monkeypatch.setattr(stages, "STAGE_FIELDS", wider)
+    after = _keys(domain, BASE)
+    assert _retrained(before, after) == {"pca"}
+    view = stages.batch_view(hiv_domain())
+    assert view.num_test == 0 and view.num_train == hiv_domain().num_train
 
 
 def test_every_domain_field_and_the_seed_retrain_what_read_them():

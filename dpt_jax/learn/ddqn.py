@@ -58,7 +58,7 @@ import optax
 from flax import struct
 
 from dpt_jax.artifacts import OMIT_AT_DEFAULT
-from dpt_jax.envs.core import Environment, Trajectory
+from dpt_jax.envs.core import Environment, Trajectory, rollout
 from dpt_jax.learn.replay import ReplayBuffer, replay_add, replay_init, replay_sample
 from dpt_jax.validation import check_choice, check_int, check_range
 
@@ -535,3 +535,18 @@ def make_train(config: DDQNConfig, env: Environment) -> DDQNTrainer:
         epsilon_policy=epsilon_policy,
         q_values=qv,
     )
+
+
+def greedy_episode(
+    config: DDQNConfig, env: Environment
+) -> Callable[[PyTree, jax.Array, PyTree], Trajectory]:
+    """``(q_params, key, params) -> Trajectory``: one greedy episode of a Q-network on one
+    instance. The only one: the oracle and robust methods, the oracle's scoring and the experts'
+    snapshot scores all play it."""
+    act = make_train(config, env).act
+
+    def episode(q_params: PyTree, key: jax.Array, params: PyTree) -> Trajectory:
+        policy = lambda k, obs: act(q_params, k, obs, jnp.asarray(0.0))  # noqa: E731
+        return rollout(env, policy, key, params)
+
+    return episode

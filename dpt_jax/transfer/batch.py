@@ -40,7 +40,7 @@ from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.experts import dqn_template, snapshot_key, train_dqns
 from dpt_jax.transfer.keys import BatchKeys, batch_keys, expert_keys, reuse_key, robust_key
 from dpt_jax.transfer.progress import Progress, null_progress
-from dpt_jax.transfer.stages import batch_identities
+from dpt_jax.transfer.stages import batch_identities, batch_view, stage_slices
 
 PyTree = Any
 BNN_CHUNK_ALTERNATIONS = 5
@@ -189,59 +189,62 @@ def train_batch(
     keys = key if isinstance(key, BatchKeys) else batch_keys(key)
     cache = StageCache(None) if cache is None else cache
     ids = batch_identities(domain, config, keys)
-    env, n = domain.env, domain.num_train
+    cut, view = stage_slices(config), batch_view(domain)
+    del config, domain  # each stage reads its slice and the training side only (stages.py)
+    env, n = view.env, view.num_train
     experts = cache.run(
         "experts", ids.experts,
-        lambda: train_experts(domain, keys.experts, config, progress, mesh),
-        lambda: expert_template(domain, config),
+        lambda: train_experts(view, keys.experts, cut["experts"], progress, mesh),
+        lambda: expert_template(view, cut["experts"]),
     )
-    check_faults("batch training", experts.faults, domain.train_names)
+    check_faults("batch training", experts.faults, view.train_names)
     if after_experts is not None:
         after_experts(experts)
+    bnn_cfg = cut["bnn"].bnn
     bnn_state = cache.run(
         "bnn", ids.bnn,
-        lambda: fit_model(keys.bnn, config.bnn, experts.bnn_data, env.num_actions, n, progress),
+        lambda: fit_model(keys.bnn, bnn_cfg, experts.bnn_data, env.num_actions, n, progress),
         lambda: jax.eval_shape(
-            lambda: bnn.init(keys.bnn, config.bnn, experts.bnn_data, env.num_actions, n)
+            lambda: bnn.init(keys.bnn, bnn_cfg, experts.bnn_data, env.num_actions, n)
         ),
     )
     rollouts_memo: dict[str, Trajectory] = {}
 
-    def rollouts() -> Trajectory:
+    def rollouts(cfg) -> Trajectory:  # the distillation's and pi_PCA's (same fields of each)
         if "r" not in rollouts_memo:
             rollouts_memo["r"] = distill.expert_rollouts(
-                domain, keys.rollouts, experts.q_params, config.ddqn,
-                config.expert_rollout_episodes, config.expert_rollout_epsilon,
+                view, keys.rollouts, experts.q_params, cfg.ddqn,
+                cfg.expert_rollout_episodes, cfg.expert_rollout_epsilon,
             )
         return rollouts_memo["r"]
 
-    def relabelling(latents: jax.Array, inference: bool = False) -> distill.Relabelling | None:
-        if config.dagger_rounds == 0:
+    def relabelling(cfg, latents: jax.Array, inference: bool = False):
+        if cfg.dagger_rounds == 0:
             return None
-        if inference and config.dagger_refit is not None:
+        if inference and cfg.dagger_refit is not None:
             run = distill.make_inference_rollouts(
-                domain, config.bnn, bnn_state, experts.q_params, config.ddqn,
-                config.dagger_episodes, config.dagger_refit, config.dagger_epsilon,
+                view, cfg.bnn, bnn_state, experts.q_params, cfg.ddqn,
+                cfg.dagger_episodes, cfg.dagger_refit, cfg.dagger_epsilon,
             )
         else:
             run = distill.make_student_rollouts(
-                domain, latents, experts.q_params, config.ddqn, config.dagger_episodes,
-                config.dagger_epsilon,
+                view, latents, experts.q_params, cfg.ddqn, cfg.dagger_episodes,
+                cfg.dagger_epsilon,
             )
-        return distill.Relabelling(run, config.dagger_rounds, config.dagger_steps)
+        return distill.Relabelling(run, cfg.dagger_rounds, cfg.dagger_steps)
 
-    def run_distill() -> DistillStage:
-        r = rollouts()
+    def run_distill(cfg) -> DistillStage:
+        r = rollouts(cfg)
         state, acc = distill.distill_ensemble(
-            keys.distill, config.policy, r, bnn_state.latents, env.num_actions,
-            config.distill_members, progress,
-            relabelling=relabelling(bnn_state.latents, inference=True),
+            keys.distill, cfg.policy, r, bnn_state.latents, env.num_actions,
+            cfg.distill_members, progress,
+            relabelling=relabelling(cfg, bnn_state.latents, inference=True),
         )
         greedy = r
-        if config.expert_rollout_epsilon > 0:
+        if cfg.expert_rollout_epsilon > 0:
             greedy = distill.expert_rollouts(
-                domain, keys.rollouts, experts.q_params, config.ddqn,
-                min(config.expert_rollout_episodes, GREEDY_EVAL_EPISODES),
+                view, keys.rollouts, experts.q_params, cfg.ddqn,
+                min(cfg.expert_rollout_episodes, GREEDY_EVAL_EPISODES),
             )
         return DistillStage(
             policy_state=state,
@@ -249,43 +252,48 @@ def train_batch(
             accuracy=acc,
         )
 
+    dcfg = cut["distill"]
     distill_stage = cache.run(
-        "distill", ids.distill, run_distill,
+        "distill", ids.distill, lambda: run_distill(dcfg),
         lambda: DistillStage(
             policy_state=distill.policy_template(
-                config.policy, env, bnn_state.latents.shape[1], config.distill_members
+                dcfg.policy, env, bnn_state.latents.shape[1], dcfg.distill_members
             ),
             greedy_returns=_sds((n,)),
             accuracy=_sds(()),
         ),
     )
 
-    def run_pca() -> PCAStage:
-        k = pca_template(config, env, experts.psi).latents.shape[1]
+    def run_pca(cfg) -> PCAStage:
+        k = pca_template(cfg, env, experts.psi).latents.shape[1]
         emb = pca.fit_pca(experts.psi, k)
         latents = pca.project(emb, experts.psi)
         state, acc = distill.distill_ensemble(
-            keys.pca, config.policy, rollouts(), latents, env.num_actions,
-            config.distill_members, progress, "distill pi_PCA(s, w_PCA)", relabelling(latents),
+            keys.pca, cfg.policy, rollouts(cfg), latents, env.num_actions,
+            cfg.distill_members, progress, "distill pi_PCA(s, w_PCA)",
+            relabelling(cfg, latents),
         )
         return PCAStage(embedding=emb, latents=latents, policy_state=state, accuracy=acc)
 
+    pcfg = cut["pca"]
     pca_stage = cache.run(
-        "pca", ids.pca, run_pca, lambda: pca_template(config, env, experts.psi)
+        "pca", ids.pca, lambda: run_pca(pcfg), lambda: pca_template(pcfg, env, experts.psi)
     )
+    rcfg = cut["reuse"]
     reuse_stage = cache.run(
         "reuse", ids.reuse,
         lambda: diagnostics.performance_matrix(
-            domain, reuse_key(keys),
+            view, reuse_key(keys),
             BatchArtifacts(experts, bnn_state, distill_stage, pca_stage, None, None),
-            config.ddqn, config.reuse_episodes,
+            rcfg.ddqn, rcfg.reuse_episodes,
         ),
         lambda: reuse.reuse_template(n),
     )
+    robust_cfg = cut["robust"]
     robust_stage = cache.run(
         "robust", ids.robust,
-        lambda: robust.train_robust(domain, robust_key(keys), config, progress),
-        lambda: robust.robust_template(domain, config),
+        lambda: robust.train_robust(view, robust_key(keys), robust_cfg, progress),
+        lambda: robust.robust_template(view, robust_cfg),
     )
     return BatchArtifacts(
         experts=experts, bnn_state=bnn_state, distill=distill_stage, pca=pca_stage,

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from dpt_jax.envs.core import Environment
-from dpt_jax.learn import bnn
+from dpt_jax.learn import bnn, bnn_inference
 from dpt_jax.transfer.config import EvalConfig
 
 PyTree = Any
@@ -174,7 +174,7 @@ def refit_latent(
 ) -> jax.Array:
     """One test-phase w_b re-fit on the transitions seen so far (posterior fixed), warm-started at
     ``w`` (or, with ``cfg.infer_multistart``, from the best of it and the training latents)."""
-    return bnn.infer_latent(
+    return bnn_inference.infer_latent(
         key, bnn_cfg, bnn_state, seen.obs, seen.action, seen.next_obs, seen.valid, w,
         cfg.infer_steps, num_samples=cfg.infer_num_samples,
         candidates=bnn_state.latents if cfg.infer_multistart else None,

@@ -21,7 +21,7 @@ from flax import struct
 from jax.sharding import Mesh
 
 from dpt_jax import distributed
-from dpt_jax.envs.core import Trajectory, rollout
+from dpt_jax.envs.core import Trajectory
 from dpt_jax.learn import ddqn
 from dpt_jax.learn.reward_stats import random_policy_reward_stats
 from dpt_jax.transfer.domain import Domain
@@ -195,11 +195,10 @@ def _train_chunk(config: ddqn.DDQNConfig, env: Any, episodes: int) -> Callable:
 @functools.lru_cache(maxsize=32)
 def _snapshot_keeper(env: Any, config: ddqn.DDQNConfig, episodes: int):
     """Jitted ``(best, best_score, online, keys, params) -> (best, best_score)``, per instance."""
-    trainer = ddqn.make_train(config, env)
+    play = ddqn.greedy_episode(config, env)
 
     def score(q_params, key, p):
-        greedy = lambda k, obs: trainer.act(q_params, k, obs, jnp.asarray(0.0))  # noqa: E731
-        traj = jax.vmap(lambda k: rollout(env, greedy, k, p))(jax.random.split(key, episodes))
+        traj = jax.vmap(lambda k: play(q_params, k, p))(jax.random.split(key, episodes))
         ret = jnp.mean(traj.episode_return)
         ok = jnp.isfinite(ret) & ~jnp.any(traj.any_fault)
         return jnp.where(ok, ret, -jnp.inf)

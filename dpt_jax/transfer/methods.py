@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 
 from dpt_jax.envs.core import Environment, index_tree, rollout
-from dpt_jax.learn import bnn, ddqn, pca, policy
+from dpt_jax.learn import bnn, bnn_inference, ddqn, pca, policy
 from dpt_jax.transfer import reuse
 from dpt_jax.transfer.config import EvalConfig
 from dpt_jax.transfer.episode import (
@@ -198,9 +198,9 @@ def dpt_bpr(env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig,
     or expert ``c - N - 1`` (``ddqn_cfg``: the experts' networks). Before the first transition the
     posterior over the training instances is uniform; after each block it is the softmax of the
     BNN log-likelihoods of the transitions so far at each ``w_i``
-    (:func:`dpt_jax.learn.bnn.latent_log_likelihoods`, ``cfg.infer_num_samples`` networks) raised
-    to ``cfg.bpr_power``, and the choice is :func:`dpt_jax.transfer.reuse.choose`. No ``w_b`` is
-    fitted.
+    (:func:`dpt_jax.learn.bnn_inference.latent_log_likelihoods`, ``cfg.infer_num_samples``
+    networks) raised to ``cfg.bpr_power``, and the choice is
+    :func:`dpt_jax.transfer.reuse.choose`. No ``w_b`` is fitted.
     """
     trainer = ddqn.make_train(ddqn_cfg, env)
 
@@ -221,7 +221,7 @@ def dpt_bpr(env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig,
 
         def adapt(choice, k, seen):
             del choice
-            log_lik = bnn.latent_log_likelihoods(
+            log_lik = bnn_inference.latent_log_likelihoods(
                 k, bnn_cfg, bnn_state, seen.obs, seen.action, seen.next_obs, seen.valid,
                 latents, cfg.infer_num_samples,
             )
@@ -238,12 +238,10 @@ def dpt_bpr(env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig,
 
 def robust_method(env: Environment, ddqn_cfg: ddqn.DDQNConfig) -> EpisodeFn:
     """The robust baseline: its one latent-free DDQN (``art.robust``), greedy throughout."""
-    trainer = ddqn.make_train(ddqn_cfg, env)
+    play = ddqn.greedy_episode(ddqn_cfg, env)
 
     def robust_episode(art: BatchArtifacts, key, params):
-        q = art.robust.q_params
-        pol = lambda k, obs: trainer.act(q, k, obs, jnp.asarray(0.0))  # noqa: E731
-        return _from_trajectory(rollout(env, pol, key, params))
+        return _from_trajectory(play(art.robust.q_params, key, params))
 
     return robust_episode
 
@@ -321,11 +319,10 @@ def hipmdp(
 
 def greedy(env: Environment, config: ddqn.DDQNConfig) -> EpisodeFn:
     """A fixed greedy DDQN whose artifacts are its Q-network (the oracle, the experts)."""
-    trainer = ddqn.make_train(config, env)
+    play = ddqn.greedy_episode(config, env)
 
     def greedy_episode(q_params, key, params):
-        pol = lambda k, obs: trainer.act(q_params, k, obs, jnp.asarray(0.0))  # noqa: E731
-        return _from_trajectory(rollout(env, pol, key, params))
+        return _from_trajectory(play(q_params, key, params))
 
     return greedy_episode
 

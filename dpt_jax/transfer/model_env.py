@@ -17,7 +17,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from dpt_jax.envs.core import Environment
-from dpt_jax.learn import bnn
+from dpt_jax.learn import bnn, bnn_inference
 
 ModelReward = Callable[[jax.Array, jax.Array, jax.Array], tuple[jax.Array, jax.Array]]
 """``(obs, action, next_obs) -> (reward, terminated)`` computed from observations alone."""
@@ -67,7 +67,7 @@ class ModelEnv(Environment):
         self, key: jax.Array, state: ModelState, action: jax.Array, params: ModelParams
     ) -> tuple[jax.Array, ModelState, jax.Array, jax.Array, jax.Array, dict[str, Any]]:
         """Predict the next observation (mean over sampled networks) and score it."""
-        next_obs = bnn.predict(
+        next_obs = bnn_inference.predict(
             key,
             self.bnn_config,
             params.bnn_state,

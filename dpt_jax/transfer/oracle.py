@@ -27,7 +27,6 @@ import numpy as np
 from flax import struct
 from jax.sharding import Mesh
 
-from dpt_jax.envs.core import rollout
 from dpt_jax.learn import ddqn
 from dpt_jax.transfer.config import TransferConfig
 from dpt_jax.transfer.domain import Domain
@@ -55,12 +54,11 @@ class OracleStage:
 
 
 def _greedy_episode(env: Any, config: ddqn.DDQNConfig):
-    """``(key, params, q_params) -> (return, any_fault)`` of one greedy episode."""
-    trainer = ddqn.make_train(config, env)
+    """``(key, params, q_params) -> (return, any_fault)`` of :func:`ddqn.greedy_episode`."""
+    play = ddqn.greedy_episode(config, env)
 
     def episode(key, p, qp):
-        pol = lambda k, obs: trainer.act(qp, k, obs, jnp.asarray(0.0))  # noqa: E731
-        traj = rollout(env, pol, key, p)
+        traj = play(qp, key, p)
         return traj.episode_return, traj.any_fault
 
     return episode

@@ -13,6 +13,7 @@ Bump a stage's entry of :data:`FORMAT` whenever what it computes changes for the
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import jax
@@ -24,27 +25,67 @@ from dpt_jax.transfer.config import BatchConfig, OracleConfig
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.keys import BatchKeys, reuse_key, robust_key
 
-FORMAT = {"experts": 3, "bnn": 3, "distill": 3, "pca": 3, "reuse": 1, "robust": 1, "oracle": 3}
-"""Cache format version of each stage (3: the nested configuration and named keys)."""
+FORMAT = {"experts": 4, "bnn": 4, "distill": 4, "pca": 4, "reuse": 2, "robust": 2, "oracle": 3}
+"""Cache format version of each stage (4: the stage slices of :data:`STAGE_FIELDS`)."""
 BATCH_STAGES = ("experts", "bnn", "distill", "pca", "reuse", "robust")
 """The batch phase's stages, in training order."""
 
-EXPERT_FIELDS = ("ddqn", "expert_snapshot_episodes", "bnn_max_transitions")
-"""What the experts' stage reads of :class:`BatchConfig` (the cap subsamples D for the BNN)."""
-ROLLOUT_FIELDS = (
-    "policy", "expert_rollout_episodes", "expert_rollout_epsilon", "distill_members",
-    "dagger_rounds", "dagger_episodes", "dagger_steps", "dagger_epsilon",
-)
-"""What both distillations (pi and pi_PCA) read of :class:`BatchConfig`."""
+STAGE_FIELDS = {
+    "experts": ("ddqn", "expert_snapshot_episodes", "bnn_max_transitions"),
+    "bnn": ("bnn",),
+    "distill": (
+        "ddqn", "bnn", "policy", "expert_rollout_episodes", "expert_rollout_epsilon",
+        "distill_members", "dagger_rounds", "dagger_episodes", "dagger_steps", "dagger_epsilon",
+        "dagger_refit",
+    ),
+    "pca": (
+        "ddqn", "policy", "expert_rollout_episodes", "expert_rollout_epsilon", "distill_members",
+        "dagger_rounds", "dagger_episodes", "dagger_steps", "dagger_epsilon", "pca_components",
+    ),
+    "reuse": ("ddqn", "reuse_episodes"),
+    "robust": ("ddqn", "expert_snapshot_episodes"),
+}
+"""What each batch stage reads of :class:`BatchConfig`: its compute is handed a
+:class:`ConfigSlice` of exactly these fields, and its key hashes that slice."""
+
+
+class ConfigSlice:
+    """A stage's view of a configuration: the named fields and nothing else, so a stage cannot
+    read a field its key omits (an AttributeError names the stage and the field)."""
+
+    def __init__(self, stage: str, source: Any, names: tuple[str, ...]) -> None:
+        self._stage = stage
+        self._values = {n: getattr(source, n) for n in names}
+
+    def __getattr__(self, name: str) -> Any:
+        values = self.__dict__.get("_values", {})
+        if name in values:
+            return values[name]
+        raise AttributeError(
+            f"stage {self.__dict__.get('_stage')!r} does not read {name!r}: add it to "
+            "STAGE_FIELDS in dpt_jax/transfer/stages.py (its key then hashes it too)"
+        )
+
+    def fields(self) -> dict[str, Any]:
+        """The fields it holds: what the stage's key hashes."""
+        return dict(self._values)
+
+
+def stage_slices(config: BatchConfig) -> dict[str, ConfigSlice]:
+    """Each batch stage's slice of ``config`` (:data:`STAGE_FIELDS`)."""
+    return {stage: ConfigSlice(stage, config, names) for stage, names in STAGE_FIELDS.items()}
+
+
+def batch_view(domain: Domain) -> Domain:
+    """``domain`` as the batch phase sees it: the training instances, no test instance (a batch
+    stage cannot read what its key does not hash)."""
+    empty = jax.tree_util.tree_map(lambda x: x[:0], domain.test_params)
+    return dataclasses.replace(domain, test_params=empty, test_names=())
 
 
 def key_data(key: jax.Array) -> list[int]:
     """A random key's raw bits, for an identity."""
     return np.asarray(jax.random.key_data(key)).tolist()
-
-
-def _fields(config: Any, names: tuple[str, ...]) -> dict[str, Any]:
-    return {n: getattr(config, n) for n in names}
 
 
 def _identity(name: str, **parts: Any) -> dict[str, Any]:
@@ -68,45 +109,35 @@ class BatchIdentities:
 
 
 def batch_identities(domain: Domain, config: BatchConfig, keys: BatchKeys) -> BatchIdentities:
-    """The batch-phase stages' identities (see the module docstring)."""
+    """The batch-phase stages' identities: each hashes its :func:`stage_slices` slice, the
+    training side of ``domain``, its keys and its upstream stages' keys."""
+    sl = {stage: cut.fields() for stage, cut in stage_slices(config).items()}
     batch_domain = {
         "env": domain.env.spec,
         "train_params": domain.train_params,
         "normalize_rewards": domain.normalize_rewards,
     }
     experts = _identity(
-        "experts", config=_fields(config, EXPERT_FIELDS), domain=batch_domain,
-        key=key_data(keys.experts),
+        "experts", config=sl["experts"], domain=batch_domain, key=key_data(keys.experts),
     )
     upstream = {"experts": config_key(experts)}
-    bnn = _identity("bnn", config={"bnn": config.bnn}, key=key_data(keys.bnn), upstream=upstream)
-    rollouts = _fields(config, ROLLOUT_FIELDS)
+    bnn = _identity("bnn", config=sl["bnn"], key=key_data(keys.bnn), upstream=upstream)
     distill = _identity(
-        "distill",
-        # pi's relabelling only (pi_PCA's stays held); absent at its default, so the checkpoints
-        # of runs before the option keep their keys
-        config={**rollouts, **({"dagger_refit": config.dagger_refit}
-                               if config.dagger_refit is not None else {})},
+        "distill", config=sl["distill"],
         key={"rollouts": key_data(keys.rollouts), "distill": key_data(keys.distill)},
         upstream={**upstream, "bnn": config_key(bnn)},
     )
     pca = _identity(
-        "pca",
-        config={**rollouts, "pca_components": config.pca_components},
+        "pca", config=sl["pca"],
         key={"rollouts": key_data(keys.rollouts), "pca": key_data(keys.pca)},
         upstream=upstream,
     )
     reuse = _identity(
-        "reuse",
-        config={"reuse_episodes": config.reuse_episodes},
-        key=key_data(reuse_key(keys)),
+        "reuse", config=sl["reuse"], key=key_data(reuse_key(keys)),
         upstream={**upstream, "bnn": config_key(bnn), "distill": config_key(distill)},
     )
     robust = _identity(
-        "robust",
-        config=_fields(config, ("ddqn", "expert_snapshot_episodes")),
-        domain=batch_domain,
-        key=key_data(robust_key(keys)),
+        "robust", config=sl["robust"], domain=batch_domain, key=key_data(robust_key(keys)),
     )
     return BatchIdentities(
         experts=experts, bnn=bnn, distill=distill, pca=pca, reuse=reuse, robust=robust
