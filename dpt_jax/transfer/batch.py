@@ -27,14 +27,14 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 from jax.sharding import Mesh
 
 from dpt_jax import distributed
 from dpt_jax.artifacts import StageCache
 from dpt_jax.envs.core import Trajectory
-from dpt_jax.learn import bnn, pca, policy
+from dpt_jax.learn import bnn, pca
 from dpt_jax.transfer import batch_data, diagnostics, distill, reuse, robust
+from dpt_jax.transfer.batch_artifacts import BatchArtifacts, DistillStage, ExpertStage, PCAStage
 from dpt_jax.transfer.config import BatchConfig
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.experts import dqn_template, snapshot_key, train_dqns
@@ -50,53 +50,6 @@ GREEDY_EVAL_EPISODES = 10
 
 class NumericalFault(RuntimeError):
     """A simulation produced a non-finite or non-physical state where none may be ignored."""
-
-
-@struct.dataclass
-class ExpertStage:
-    """Stage 1's output: the experts and what the later stages need of the batch D."""
-
-    q_params: PyTree
-    episode_returns: jax.Array
-    reward_norm: jax.Array
-    bnn_data: bnn.TransitionData
-    psi: jax.Array
-    faults: jax.Array
-    train_seconds: jax.Array
-
-
-@struct.dataclass
-class DistillStage:
-    """Stage 3's output."""
-
-    policy_state: policy.PolicyState
-    """The distilled members, stacked (leading axis ``distill_members``; see policy.stack)."""
-    greedy_returns: jax.Array
-    accuracy: jax.Array
-
-
-@struct.dataclass
-class PCAStage:
-    """Stage 4's output."""
-
-    embedding: pca.PCAEmbedding
-    latents: jax.Array
-    policy_state: policy.PolicyState
-    """The distilled members of pi_PCA, stacked like :attr:`DistillStage.policy_state`."""
-    accuracy: jax.Array
-
-
-@struct.dataclass
-class BatchArtifacts:
-    """Everything the test phase needs from the batch phase: a pytree of arrays, passed to the
-    test-phase methods as an argument (:mod:`dpt_jax.transfer.methods`)."""
-
-    experts: ExpertStage
-    bnn_state: bnn.BNNState
-    distill: DistillStage
-    pca: PCAStage
-    reuse: reuse.ReuseStage
-    robust: robust.RobustStage
 
 
 def train_experts(

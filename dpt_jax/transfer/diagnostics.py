@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -29,12 +29,10 @@ import jax.numpy as jnp
 from dpt_jax.envs.core import Environment, rollout
 from dpt_jax.learn import bnn, ddqn, policy
 from dpt_jax.transfer import methods
+from dpt_jax.transfer.batch_artifacts import BatchArtifacts
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.methods import distilled_act, greedy, random_method
 from dpt_jax.transfer.reuse import ReuseStage
-
-if TYPE_CHECKING:  # annotations only: the batch phase imports this module
-    from dpt_jax.transfer.batch import BatchArtifacts
 
 
 class TransferGap(NamedTuple):

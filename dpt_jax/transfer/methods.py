@@ -1,9 +1,9 @@
 """Test-phase methods on a new instance's first episode: DPT, HiP-MDP, PCA, the oracle, random.
 
 Each method is a pure function ``episode(artifacts, key, params) -> EpisodeResult`` of the batch
-phase's :class:`~dpt_jax.transfer.batch.BatchArtifacts` (or, for the oracle, its networks), a
-key and one new instance's parameters. The trained weights are an argument, not constants of the
-compiled program, so :func:`episode_fn` builds each method once per (method, environment,
+phase's :class:`~dpt_jax.transfer.batch_artifacts.BatchArtifacts` (or, for the oracle, its
+networks), a key and one new instance's parameters. The trained weights are an argument, not
+constants of the compiled program, so :func:`episode_fn` builds each method once per (method, environment,
 settings) and its jitted forms (:func:`jitted`, :func:`vmapped`) compile once per shape and
 serve every seed, batch size and panel. All adaptive methods share the schedule of
 :func:`dpt_jax.transfer.episode.adaptive_episode` (PCA's blocks may be its own).
@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -42,6 +42,7 @@ import jax.numpy as jnp
 from dpt_jax.envs.core import Environment, index_tree, rollout
 from dpt_jax.learn import bnn, bnn_inference, ddqn, pca, policy
 from dpt_jax.transfer import reuse
+from dpt_jax.transfer.batch_artifacts import BatchArtifacts
 from dpt_jax.transfer.config import EvalConfig
 from dpt_jax.transfer.episode import (
     EpisodeResult,
@@ -51,9 +52,6 @@ from dpt_jax.transfer.episode import (
     schedule_blocks,
 )
 from dpt_jax.transfer.model_env import ModelEnv, ModelParams, ModelReward
-
-if TYPE_CHECKING:  # annotations only: the batch phase imports this module
-    from dpt_jax.transfer.batch import BatchArtifacts
 
 PyTree = Any
 EpisodeFn = Callable[[PyTree, jax.Array, PyTree], EpisodeResult]
