@@ -4,8 +4,8 @@ Each method is a pure function ``episode(artifacts, key, params) -> EpisodeResul
 phase's :class:`~dpt_jax.transfer.batch_artifacts.BatchArtifacts` (or, for the oracle, its
 networks), a key and one new instance's parameters. The trained weights are an argument, not
 constants of the compiled program, so :func:`episode_fn` builds each method once per (method,
-environment, settings) and its jitted forms (:func:`jitted`, :func:`vmapped`) compile once per shape and
-serve every seed, batch size and panel. All adaptive methods share the schedule of
+environment, settings) and its jitted forms (:func:`jitted`, :func:`vmapped`) compile once per
+shape and serve every seed, batch size and panel. All adaptive methods share the schedule of
 :func:`dpt_jax.transfer.episode.adaptive_episode` (PCA's blocks may be its own).
 
 - DPT: ``w_b`` starts at the mean of the training ``w_n``; act with ``pi(s, w_b)``; every
