@@ -301,16 +301,33 @@ class PrimaryWritesCache:
         compute: Callable[[], PyTree],
         template: Callable[[], PyTree],
     ) -> PyTree:
-        """Like ``StageCache.run``: load (on process 0, then broadcast) or compute everywhere."""
-        from jax.experimental import multihost_utils
+        """Like ``StageCache.run``: load (on process 0, then broadcast) or compute everywhere
+        (a read-only cache: :class:`~dpt_jax.artifacts.MissingStage` on every process)."""
+        loaded = self.try_load(name, config, template)
+        if loaded is not None:
+            return loaded
+        if self.mode != "compute":  # a read-only cache: every process stops alike
+            from dpt_jax.artifacts import MissingStage
 
-        loaded = self.cache.try_load(name, config, template) if is_primary() else None
-        hit = multihost_utils.broadcast_one_to_all(np.int32(loaded is not None))
-        if int(hit):
-            zeros = jax.tree_util.tree_map(lambda t: np.zeros(t.shape, t.dtype), template())
-            tree = multihost_utils.broadcast_one_to_all(loaded if is_primary() else zeros)
-            return jax.tree_util.tree_map(jnp.asarray, tree)
+            raise MissingStage(name, self.cache.path(name, config))
         out = compute()
         if is_primary():
             self.cache.store(name, config, out)
         return out
+
+    @property
+    def mode(self) -> str:
+        """The wrapped cache's mode."""
+        return self.cache.mode
+
+    def try_load(self, name: str, config: Any, template: Callable[[], PyTree]) -> PyTree | None:
+        """Like ``StageCache.try_load``, the same answer on every process."""
+        from jax.experimental import multihost_utils
+
+        loaded = self.cache.try_load(name, config, template) if is_primary() else None
+        hit = multihost_utils.broadcast_one_to_all(np.int32(loaded is not None))
+        if not int(hit):
+            return None
+        zeros = jax.tree_util.tree_map(lambda t: np.zeros(t.shape, t.dtype), template())
+        tree = multihost_utils.broadcast_one_to_all(loaded if is_primary() else zeros)
+        return jax.tree_util.tree_map(jnp.asarray, tree)

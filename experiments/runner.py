@@ -5,7 +5,7 @@ Each domain module (``experiments.hiv``, ``.acrobot``, ``.navigation``, ``.gymna
 
     python -m experiments.hiv [--quick] [--out DIR] [--seed N | --seeds 0,1,2] [--runs N]
                               [--num-test N [--test-seed S] | --test-instances FILE]
-                              [--panel N] [--shard] [--replace]
+                              [--panel N] [--artifacts DIR] [--shard] [--replace]
                               [--coordinator HOST:PORT --num-processes N --process-id I]
 """
 
@@ -23,7 +23,7 @@ from typing import Any
 import jax
 
 from dpt_jax import distributed
-from dpt_jax.artifacts import StageCache, atomic_write_json, config_key
+from dpt_jax.artifacts import MissingStage, StageCache, atomic_write_json, config_key
 from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.transfer import pipeline
 from dpt_jax.transfer.config import BatchConfig, EvalConfig, OracleConfig, TransferConfig
@@ -154,6 +154,12 @@ def build_parser(spec: ExperimentSpec) -> argparse.ArgumentParser:
     g.add_argument("--test-instances", type=Path, default=None,
                    help="JSON file of test instances; reuses trained artifacts in --out")
     p.add_argument(
+        "--artifacts", type=Path, default=None, metavar="DIR",
+        help="reuse another run's batch phase, read-only (never written to): its directory (its "
+        "artifacts/, or seed_N/artifacts per seed) or an artifacts folder; a stage it lacks for "
+        "these settings is an error naming it. Everything else goes to --out",
+    )
+    p.add_argument(
         "--test-seed", type=cli.int_at_least(0), default=None,
         help="seed of the --num-test draw (default: the domain's fixed seed), e.g. for a "
         "validation set apart from the reported one",
@@ -180,6 +186,8 @@ def parse_args(spec: ExperimentSpec, argv: list[str] | None) -> tuple[argparse.N
     if args.test_seed is not None and args.num_test is None:
         raise CLIError("--test-seed needs --num-test (it seeds that draw)")
     args.out = cli.output_dir(args.out, Path("runs") / spec.name, args.quick)
+    if args.artifacts is not None and not args.artifacts.is_dir():
+        raise CLIError(f"--artifacts: {args.artifacts} is not a directory")
     instances = None
     if args.test_instances is not None:
         path = args.test_instances
@@ -357,6 +365,25 @@ def _refuse_other_report(out: Path, key: str, replace: bool) -> None:
         )
 
 
+def artifacts_dir(path: Path, seed: int) -> Path:
+    """``--artifacts``' folder for ``seed``: ``DIR/seed_N/artifacts``, ``DIR/artifacts``, or
+    ``DIR`` itself (an artifacts folder)."""
+    for candidate in (path / f"seed_{seed}" / "artifacts", path / "artifacts"):
+        if candidate.is_dir():
+            return candidate
+    return path
+
+
+def _source_cache(args: argparse.Namespace, seed: int, log: Callable) -> Any:
+    """The read-only cache of ``--artifacts`` (None without it)."""
+    if args.artifacts is None:
+        return None
+    source = artifacts_dir(args.artifacts, seed)
+    log(f"batch phase: read-only from {source}")
+    cache = StageCache(source, mode="load", on_event=log)
+    return distributed.PrimaryWritesCache(cache) if jax.process_count() > 1 else cache
+
+
 def _run_one(
     spec: ExperimentSpec, args: argparse.Namespace, instances: Any, seed: int, out: Path
 ) -> dict[str, Any]:
@@ -381,11 +408,22 @@ def _run_one(
     panel_runs = args.panel_runs
     if panel_runs is None:
         panel_runs = min(spec.panel_runs, config.eval.num_runs)
-    result = pipeline.run(
-        domain, config, seed=seed, cache=cache, panel=panel, panel_runs=panel_runs,
-        progress=progress, mesh=mesh, log=log, force=args.force or args.quick,
-        what_to_change=what_to_change(config.batch.ddqn),
-    )
+    source = _source_cache(args, seed, log)
+    try:
+        result = pipeline.run(
+            domain, config, seed=seed, cache=cache, panel=panel, panel_runs=panel_runs,
+            progress=progress, mesh=mesh, log=log, force=args.force or args.quick,
+            what_to_change=what_to_change(config.batch.ddqn), batch_cache=source,
+        )
+    except MissingStage as err:
+        if source is None:
+            raise
+        where = artifacts_dir(args.artifacts, seed)
+        raise CLIError(
+            f"--artifacts: {where} has no valid checkpoint of stage {err.name!r} for these "
+            "settings (another configuration or seed trained it); run the batch phase there "
+            "with these settings first, or leave out --artifacts"
+        ) from None
     doc = {
         "domain": spec.name,
         "seed": seed,

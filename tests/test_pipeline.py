@@ -114,6 +114,38 @@ def test_navigation_quick_end_to_end_and_resume(tmp_path, monkeypatch, capsys):
     assert "bnn: checkpoint" in log and "not used" in log
     assert again["methods"]["DPT"]["returns"] == doc["methods"]["DPT"]["returns"]
     assert again["methods"]["oracle"]["returns"] == doc["methods"]["oracle"]["returns"]
+    # The checks and the test phase are stages too: the re-run replays none of them, and its
+    # results.json is the first one's but for the wall seconds of the whole run.
+    for stage in ("preflight", "oracle", "test", "checks"):
+        assert f"{stage}: reused checkpoint" in log, stage
+    timing = {"batch_phase_s", "total_s"}
+    assert {k: v for k, v in again.items() if k not in timing} == {
+        k: v for k, v in doc.items() if k not in timing
+    }
+
+    # --artifacts: another --out tests its own instances on this run's batch phase, read-only.
+    source = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    mine = tmp_path / "mine.json"
+    mine.write_text(json.dumps([{"name": "mine_0", "theta": 0}, {"name": "mine_1", "theta": 1}]))
+    other_out = tmp_path / "mine"
+    reuse = ["--quick", "--runs", "1", "--no-progress", "--artifacts", str(out)]
+    mine_doc = run_experiment(nav_exp.SPEC, [*reuse, "--out", str(other_out),
+                                             "--test-instances", str(mine)])  # fmt: skip
+    log = capsys.readouterr().out
+    assert "experts: reused checkpoint" in log and "robust: reused checkpoint" in log
+    assert [t["name"] for t in mine_doc["test_instances"]] == ["mine_0", "mine_1"]
+    # the two classes again, under other names: the same numbers
+    assert mine_doc["methods"]["DPT"]["returns"] == doc["methods"]["DPT"]["returns"]
+    kept = {p.name.split("-")[0] for p in (other_out / "artifacts").glob("*.json")}
+    assert kept == {"preflight", "oracle", "test", "checks"}  # the batch phase stays in out
+    # a stage the source lacks (another seed; another PCA) is one line naming it, status 2
+    for extra, stage in ((["--seed", "1"], "experts"),
+                         (["--set", "batch.pca_components=1"], "pca")):  # fmt: skip
+        status = runner.main(nav_exp.SPEC, [*reuse, "--out", str(tmp_path / "x"), *extra])
+        err = capsys.readouterr().err.strip()
+        assert status == 2 and "\n" not in err, err
+        assert err.startswith("error: --artifacts:") and f"stage {stage!r}" in err, err
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == source
 
     # Seeds in one command: seed 0 is this run (reused from its checkpoints), seed 1 is new.
     agg = run_experiment(nav_exp.SPEC, [*argv[:2], str(tmp_path), *argv[3:], "--seeds", "0,1"])

@@ -1,5 +1,6 @@
 """Stage cache keys that cannot go stale: every setting and domain field retrains exactly the stages
-that read it, and a checkpoint of another format is not reused."""
+that read it (the batch phase, the oracle, the checks and the default test set's test phase), and a
+checkpoint of another format is not reused."""
 
 from __future__ import annotations
 
@@ -11,17 +12,22 @@ import numpy as np
 import pytest
 
 from dpt_jax.artifacts import MissingStage, StageCache, config_key
-from dpt_jax.transfer import stages
+from dpt_jax.transfer import preflight, stages
 from dpt_jax.transfer.config import EvalConfig, OracleConfig, TransferConfig
 from dpt_jax.transfer.families import hiv_domain, navigation_domain
-from dpt_jax.transfer.keys import stage_keys
+from dpt_jax.transfer.keys import preflight_key, stage_keys
+from dpt_jax.transfer.methods import METHODS
+from dpt_jax.transfer.pipeline import CHECK_EPISODES
 
-ALL = {"experts", "bnn", "distill", "pca", "reuse", "robust", "oracle"}
-DISTILLED = {"distill", "pca", "reuse"}  # reuse measures pi at the training latents
+ALL = {
+    "experts", "bnn", "distill", "pca", "reuse", "robust", "oracle", "preflight", "checks", "test"
+}
+# reuse measures pi at the training latents; the checks pi at its own; the test phase reads all
+DISTILLED = {"distill", "pca", "reuse", "checks", "test"}
 # What each setting is read by, written out by hand (not derived from stages.py).
 EXPECTED = {
     "batch.ddqn.": ALL,
-    "batch.bnn.": {"bnn", "distill", "reuse"},
+    "batch.bnn.": {"bnn", "distill", "reuse", "checks", "test"},
     "batch.policy.": DISTILLED,
     "batch.expert_snapshot_episodes": ALL,
     "batch.bnn_max_transitions": ALL - {"robust"},  # the robust DDQN keeps no subsample
@@ -32,11 +38,13 @@ EXPECTED = {
     "batch.dagger_episodes": DISTILLED,
     "batch.dagger_steps": DISTILLED,
     "batch.dagger_epsilon": DISTILLED,
-    "batch.pca_components": {"pca"},
-    "batch.reuse_episodes": {"reuse"},
-    "batch.dagger_refit": {"distill", "reuse"},  # pi's relabelling only, not pi_PCA's
-    "eval.": set(),
-    "oracle.": {"oracle"},
+    "batch.pca_components": {"pca", "test"},
+    "batch.reuse_episodes": {"reuse", "test"},
+    # pi's relabelling only, not pi_PCA's
+    "batch.dagger_refit": {"distill", "reuse", "checks", "test"},
+    "eval.": {"test"},
+    "eval.epsilon": {"test", "checks"},  # the checks' pi acts as DPT acts
+    "oracle.": {"oracle", "test"},
 }
 BASE = TransferConfig(oracle=OracleConfig(starts=("expert",)))  # the oracle reads the experts
 REFUSED = {"eval.hipmdp_ddqn.num_steps"}  # must stay 0 (tests/test_step_budget.py)
@@ -85,7 +93,16 @@ def _keys(domain, config, seed=0) -> dict[str, str]:
     ids = stages.batch_identities(domain, config.batch, k.batch)
     oracle = stages.oracle_identity(domain, config.batch, config.oracle, k.default.oracle,
                                     ids.experts)
-    return {**ids.keys(), "oracle": config_key(oracle)}
+    test = stages.evaluation_identity(
+        domain, config.eval, k.default.test, ids, oracle, methods=METHODS, timed=True,
+        sharded=False,
+    )
+    checks = stages.checks_identity(domain, config.eval, CHECK_EPISODES, k.default.test, ids)
+    pre = stages.preflight_identity(
+        domain, config.batch, preflight.EPISODES, preflight_key(k.batch), ids.experts
+    )
+    return {**ids.keys(), "oracle": config_key(oracle), "test": config_key(test),
+            "checks": config_key(checks), "preflight": config_key(pre)}
 
 
 def _retrained(before: dict, after: dict) -> set[str]:
@@ -93,7 +110,9 @@ def _retrained(before: dict, after: dict) -> set[str]:
 
 
 def _expected(path: str) -> set[str]:
-    matches = [k for k in EXPECTED if path == k or (k.endswith(".") and path.startswith(k))]
+    if path in EXPECTED:  # a field named apart from its group
+        return EXPECTED[path]
+    matches = [k for k in EXPECTED if k.endswith(".") and path.startswith(k)]
     assert len(matches) == 1, f"{path}: say in EXPECTED which stages read it"
     return EXPECTED[matches[0]]
 
@@ -117,7 +136,7 @@ def test_every_domain_field_and_the_seed_retrain_what_read_them():
     other_test = jax.tree_util.tree_map(lambda x: x * 1.01, domain.test_params)
     cases = {
         "train_params": (dataclasses.replace(domain, train_params=other_train), ALL),
-        "test_params": (dataclasses.replace(domain, test_params=other_test), {"oracle"}),
+        "test_params": (dataclasses.replace(domain, test_params=other_test), {"oracle", "test"}),
         "normalize_rewards": (dataclasses.replace(domain, normalize_rewards=False), ALL),
         "env": (dataclasses.replace(domain, env=type(domain.env)(integrator="rk4")), ALL),
         "name": (dataclasses.replace(domain, name="renamed"), set()),  # a label only

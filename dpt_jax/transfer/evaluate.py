@@ -14,6 +14,7 @@ from typing import Any
 
 import jax
 import numpy as np
+from flax import struct
 from jax.sharding import Mesh, NamedSharding
 
 from dpt_jax import distributed
@@ -25,7 +26,7 @@ from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.keys import EvalKeys, run_keys
 from dpt_jax.transfer.oracle import OracleStage, oracle_template, train_oracle
 from dpt_jax.transfer.progress import Progress, null_progress
-from dpt_jax.transfer.stages import batch_identities, oracle_identity
+from dpt_jax.transfer.stages import batch_identities, evaluation_identity, oracle_identity
 
 PyTree = Any
 
@@ -103,35 +104,171 @@ def evaluate(
     """The oracle, every method of ``include`` and the diagnostics on ``test_set``'s instances.
 
     ``config.eval.num_runs`` runs per instance; ``keys`` the test set's
-    (:func:`dpt_jax.transfer.keys.stage_keys`); ``batch_key`` the batch phase's key (the oracle's
-    checkpoint identity names the experts it starts from). ``timed`` and ``mesh``: see
-    :func:`test_phase`.
+    (:func:`dpt_jax.transfer.keys.stage_keys`); ``batch_key`` the batch phase's key (the stages'
+    identities name the batch stages they read). ``timed`` and ``mesh``: see :func:`test_phase`.
+
+    Two stages of ``cache``: the oracle, and the test phase (every method's episodes and the
+    transfer gap, :func:`~dpt_jax.transfer.stages.evaluation_identity`), so a re-run with the same
+    settings replays nothing; a reloaded test phase keeps the seconds of the run that computed
+    it. A read-only cache (``mode="load"``) computes a test phase it lacks and keeps nothing.
     """
+    from dpt_jax.transfer.keys import BatchKeys, batch_keys
+
     cache = StageCache(None) if cache is None else cache
+    _check_methods(include)
+    include = tuple(m for m in methods.METHODS + methods.OPTIONS if m in include)
+    bkeys = batch_key if isinstance(batch_key, BatchKeys) else batch_keys(batch_key)
+    batch_ids = batch_identities(test_set, config.batch, bkeys)
+    oracle_id = oracle_identity(test_set, config.batch, config.oracle, keys.oracle,
+                                batch_ids.experts)  # fmt: skip
     log(f"oracle: DDQN on each of {test_set.num_test} test instance(s)")
-    if "HiP-MDP" in include:  # its cost is fixed by the schedule: say it before it is spent
-        plans, steps = methods.hipmdp_cost(test_set.env, config.eval)
-        episodes = test_set.num_test * config.eval.num_runs
-        log(f"HiP-MDP: {episodes} first episode(s), each {plans} plans of "
-            f"{config.eval.hipmdp_ddqn.num_episodes} simulated episodes ({steps:,} model steps)")
     oracle = cached_oracle(
-        test_set, artifacts, config, keys.oracle, batch_key, cache, progress, mesh
+        test_set, artifacts, config, keys.oracle, bkeys, cache, progress, mesh
     )
     episode_keys = run_keys(keys.test, test_set.num_test, config.eval.num_runs)
-    results = test_phase(
-        test_set, artifacts, config, oracle, episode_keys, timed=timed, progress=progress,
-        mesh=mesh, include=include,
+
+    def compute() -> EvaluationStage:
+        if "HiP-MDP" in include:  # its cost is fixed by the schedule: say it before it is spent
+            plans, steps = methods.hipmdp_cost(test_set.env, config.eval)
+            episodes = test_set.num_test * config.eval.num_runs
+            log(f"HiP-MDP: {episodes} first episode(s), each {plans} plans of "
+                f"{config.eval.hipmdp_ddqn.num_episodes} simulated episodes ({steps:,} model "
+                "steps)")
+        results = test_phase(
+            test_set, artifacts, config, oracle, episode_keys, timed=timed, progress=progress,
+            mesh=mesh, include=include,
+        )
+        log("diagnostics: pi(s, w) held at each training latent; each training expert")
+        gap = diagnostics.transfer_gap(
+            test_set, artifacts, config.eval.epsilon, config.batch.ddqn, episode_keys
+        )
+        return evaluation_stage(test_set.env.obs_dim, results, gap)
+
+    identity = evaluation_identity(
+        test_set, config.eval, keys.test, batch_ids, oracle_id, methods=include, timed=timed,
+        sharded=mesh is not None,
     )
-    log("diagnostics: pi(s, w) held at each training latent; each training expert")
-    gap = diagnostics.transfer_gap(
-        test_set, artifacts, config.eval.epsilon, config.batch.ddqn, episode_keys
-    )
+    template = lambda: evaluation_template(test_set, config, include, timed, mesh)  # noqa: E731
+    stage = _stage(cache, identity, compute, template)
     return EvalResults(
-        methods=results,
-        gap=diagnostics.TransferGap(*(np.asarray(x) for x in gap)),
+        methods=method_results(stage),
+        gap=diagnostics.TransferGap(*(np.asarray(x) for x in stage.gap)),
         oracle=jax.device_get(oracle),
         keys=np.asarray(jax.random.key_data(episode_keys)),
     )
+
+
+def _stage(
+    cache: StageCache, identity: dict, compute: Callable[[], EvaluationStage],
+    template: Callable[[], EvaluationStage],
+) -> EvaluationStage:
+    """The test stage from ``cache``: a read-only cache (``load``) computes it and keeps nothing
+    when it lacks it (the test phase is not a trained stage a caller must have)."""
+    if getattr(cache, "mode", "compute") == "load":
+        stage = cache.try_load("test", identity, template)
+        return compute() if stage is None else stage
+    return cache.run("test", identity, compute, template)
+
+
+@struct.dataclass
+class EvaluationStage:
+    """The test phase's checkpoint on one test set: per method (by name) the arrays of its
+    :class:`MethodResults`, and the transfer gap. Paths are stored padded: the first
+    ``path_len[i]`` rows of ``path_obs[i]`` (no rows where observations are not 2-D)."""
+
+    returns: dict
+    compute_s: dict
+    rewards: dict
+    faults: dict
+    compile_s: dict
+    """0-d float64 arrays."""
+    path_obs: dict
+    path_len: dict
+    has_paths: dict
+    """0-d bool: the method's paths are kept (2-D observations)."""
+    gap: diagnostics.TransferGap
+
+
+def evaluation_stage(
+    obs_dim: int, results: dict[str, MethodResults], gap: diagnostics.TransferGap
+) -> EvaluationStage:
+    """``results`` and ``gap`` as the test stage's arrays (lossless: :func:`method_results`)."""
+    fields: dict[str, dict] = {f: {} for f in (
+        "returns", "compute_s", "rewards", "faults", "compile_s", "path_obs", "path_len",
+        "has_paths",
+    )}  # fmt: skip
+    for name, res in results.items():
+        n, _, T = res.rewards.shape
+        keep = all(p is not None for p in res.paths)
+        obs = np.zeros((n, T if keep else 0, obs_dim), np.float32)
+        lens = np.zeros((n,), np.int32)
+        for i, p in enumerate(res.paths if keep else ()):
+            obs[i, : len(p)], lens[i] = p, len(p)
+        for f, v in (("returns", res.returns), ("compute_s", res.compute_s),
+                     ("rewards", res.rewards), ("faults", res.faults),
+                     ("compile_s", np.float64(res.compile_s)), ("path_obs", obs),
+                     ("path_len", lens), ("has_paths", np.bool_(keep))):  # fmt: skip
+            fields[f][name] = np.asarray(v)
+    return EvaluationStage(**fields, gap=diagnostics.TransferGap(*(np.asarray(x) for x in gap)))
+
+
+def method_results(stage: EvaluationStage) -> dict[str, MethodResults]:
+    """The test stage's :class:`MethodResults` by method, in :data:`methods.METHODS` order."""
+    out = {}
+    for name in (m for m in methods.METHODS + methods.OPTIONS if m in stage.returns):
+        obs, lens = np.asarray(stage.path_obs[name]), np.asarray(stage.path_len[name])
+        paths = tuple(
+            obs[i, : lens[i]] if bool(stage.has_paths[name]) else None for i in range(len(lens))
+        )
+        out[name] = MethodResults(
+            returns=np.asarray(stage.returns[name]),
+            compute_s=np.asarray(stage.compute_s[name]),
+            rewards=np.asarray(stage.rewards[name]),
+            faults=np.asarray(stage.faults[name]),
+            compile_s=float(stage.compile_s[name]),
+            paths=paths,
+        )
+    return out
+
+
+def evaluation_template(
+    domain: Domain, config: TransferConfig, include: tuple[str, ...], timed: bool,
+    mesh: Mesh | None,
+) -> EvaluationStage:
+    """The structure, shapes and dtypes of :func:`evaluation_stage`'s output, computed without
+    running (returns of episodes timed one at a time are float64; batched, float32)."""
+    sds = jax.ShapeDtypeStruct
+    n, runs, T = domain.num_test, config.eval.num_runs, domain.env.max_steps
+    d, n_train = domain.env.obs_dim, domain.num_train
+    keep = d <= 2
+    one = lambda shape, dtype: {m: sds(shape, dtype) for m in include}  # noqa: E731
+    returns = {
+        m: sds((n, runs), np.float64 if timed and mesh is None and m != "oracle" else np.float32)
+        for m in include
+    }
+    return EvaluationStage(
+        returns=returns,
+        compute_s=one((n, runs), np.float64),
+        rewards=one((n, runs, T), np.float64),
+        faults=one((n, runs), np.bool_),
+        compile_s=one((), np.float64),
+        path_obs=one((n, T if keep else 0, d), np.float32),
+        path_len=one((n,), np.int32),
+        has_paths=one((), np.bool_),
+        gap=diagnostics.TransferGap(
+            held_returns=sds((n, n_train + 1, runs), np.float32),
+            held_faults=sds((n, n_train + 1, runs), np.bool_),
+            expert_returns=sds((n, n_train, runs), np.float32),
+            expert_faults=sds((n, n_train, runs), np.bool_),
+        ),
+    )
+
+
+def _check_methods(include: tuple[str, ...]) -> None:
+    known = methods.METHODS + methods.OPTIONS
+    unknown = set(include) - set(known)
+    if unknown:
+        raise ValueError(f"include: unknown method(s) {sorted(unknown)}; expected {known}")
 
 
 def test_phase(
@@ -161,9 +298,7 @@ def test_phase(
     compute_s is its training time per test instance.
     """
     known = methods.METHODS + methods.OPTIONS
-    unknown = set(include) - set(known)
-    if unknown:
-        raise ValueError(f"include: unknown method(s) {sorted(unknown)}; expected {known}")
+    _check_methods(include)
     oracle_ddqn = config.oracle.ddqn(config.batch.ddqn)
     n, runs = keys.shape
     results: dict[str, MethodResults] = {}

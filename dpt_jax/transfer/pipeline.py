@@ -9,8 +9,10 @@
 composes :func:`~dpt_jax.transfer.batch.train_batch` (the batch phase, stage by stage,
 checkpointed in ``cache``) and :func:`~dpt_jax.transfer.evaluate.evaluate` (the oracle, the test
 phase of DPT, HiP-MDP, PCA, the oracle and random, and the diagnostics) with the keys of
-:func:`~dpt_jax.transfer.keys.stage_keys`. Documents, tables and figures are the caller's
-(``experiments.document`` for the CLI).
+:func:`~dpt_jax.transfer.keys.stage_keys`. The checks are stages too (the experts' pre-flight
+check, the test phase of each test set, the experts' checks), so a re-run with the same settings
+loads everything and a new test set computes only its oracle and its test phase. Documents,
+tables and figures are the caller's (``experiments.document`` for the CLI).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 from jax.sharding import Mesh
 
 from dpt_jax.artifacts import StageCache
@@ -31,15 +34,16 @@ from dpt_jax.transfer.batch import BatchArtifacts, ExpertStage, train_batch
 from dpt_jax.transfer.config import TransferConfig
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.evaluate import EvalResults, evaluate
-from dpt_jax.transfer.keys import constant_keys, fidelity_keys, preflight_key, stage_keys
+from dpt_jax.transfer.keys import BatchKeys, constant_keys, fidelity_keys, preflight_key, stage_keys
 from dpt_jax.transfer.progress import Progress, null_progress
+from dpt_jax.transfer.stages import batch_identities, checks_identity, preflight_identity
 
 PyTree = Any
 CHECK_EPISODES = 5
 """Episodes per training instance of the experts' checks (constant actions, pi's fidelity)."""
 
 
-@dataclasses.dataclass(frozen=True)
+@struct.dataclass
 class ExpertChecks:
     """On each training instance: the best constant action and pi's fidelity to the expert."""
 
@@ -90,13 +94,17 @@ def run(
     log: Callable[[str], Any] = lambda msg: None,
     force: bool = False,
     what_to_change: str | None = None,
+    batch_cache: StageCache | None = None,
 ) -> RunResult:
     """The whole of Algorithm 1 on ``domain`` (and ``panel``).
 
     ``panel_runs``: test-phase runs per panel instance (default ``config.eval.num_runs``); the
     panel's episodes of a method run in one vmapped call. ``cache``: where the stages are
     checkpointed and resumed from (``StageCache(dir)``); None trains every stage and keeps
-    nothing.
+    nothing. ``batch_cache``: where the batch phase's stages come from instead (e.g. another
+    run's, read-only: ``StageCache(dir, mode="load")``, which raises
+    :class:`~dpt_jax.artifacts.MissingStage` naming a stage it lacks); the rest stays in
+    ``cache``.
 
     Once the experts are trained (and checkpointed), a pre-flight check scores each against
     random and the best constant action on its own instance (:mod:`~.preflight`); if none beats
@@ -112,10 +120,10 @@ def run(
     log(f"batch phase: {domain.num_train} training instances ({', '.join(domain.train_names)})")
     checked: list[preflight.ExpertPreflight] = []
 
+    ids = batch_identities(domain, config.batch, keys.batch)
+
     def check(experts: ExpertStage) -> None:
-        report = preflight.check_experts(
-            domain, experts.q_params, config.batch.ddqn, preflight_key(keys.batch)
-        )
+        report = preflight_stage(domain, config, keys.batch, experts, ids.experts, cache)
         checked.append(report)
         log(f"pre-flight: {report.summary()}")
         if force and not report.learned.any():
@@ -126,12 +134,20 @@ def run(
                 report, what_to_change or f"the experts' budget (config.batch.ddqn.{budget})"
             )
 
-    art = train_batch(domain, config.batch, keys.batch, cache, progress, mesh, check)
+    art = train_batch(
+        domain, config.batch, keys.batch, cache if batch_cache is None else batch_cache,
+        progress, mesh, check,
+    )
     batch_s = time.perf_counter() - started
     common = dict(batch_key=keys.batch, cache=cache, progress=progress, mesh=mesh, log=log)
     default = evaluate(domain, art, config, keys.default, timed=True, **common)
     log("diagnostics: experts against the best constant action; pi on the training instances")
-    checks = expert_checks(domain, art, config, keys.default.test)
+    checks = cache.run(
+        "checks",
+        checks_identity(domain, config.eval, CHECK_EPISODES, keys.default.test, ids),
+        lambda: expert_checks(domain, art, config, keys.default.test),
+        lambda: checks_template(domain),
+    )
     panel_results = None
     if panel is not None:
         log(f"panel: {panel.num_test} more test instances, every episode of a method in one call")
@@ -169,3 +185,62 @@ def expert_checks(
     )
 
 
+
+
+def checks_template(domain: Domain) -> ExpertChecks:
+    """The structure, shapes and dtypes of :func:`expert_checks`' output."""
+    n, a, e = domain.num_train, domain.env.num_actions, CHECK_EPISODES
+    sds = jax.ShapeDtypeStruct
+    pair = lambda: (sds((n, e), np.float32), sds((n, e), np.bool_))  # noqa: E731
+    (own_r, own_f), (mean_r, mean_f) = pair(), pair()
+    return ExpertChecks(
+        constant_returns=sds((n, a, e), np.float32),
+        constant_faults=sds((n, a, e), np.bool_),
+        fidelity=diagnostics.DistillFidelity(own_r, own_f, mean_r, mean_f),
+        greedy_returns=sds((n,), np.float32),
+    )
+
+
+@struct.dataclass
+class _PreflightStage:
+    """:class:`~.preflight.ExpertPreflight`'s arrays (its names are the domain's)."""
+
+    greedy: np.ndarray
+    random: np.ndarray
+    best_constant: np.ndarray
+    best_constant_action: np.ndarray
+
+
+def preflight_stage(
+    domain: Domain, config: TransferConfig, keys: BatchKeys, experts: ExpertStage,
+    experts_identity: dict, cache: StageCache,
+) -> preflight.ExpertPreflight:
+    """The experts' pre-flight check (:func:`~.preflight.check_experts`), a stage of ``cache``."""
+
+    def compute() -> _PreflightStage:
+        r = preflight.check_experts(
+            domain, experts.q_params, config.batch.ddqn, preflight_key(keys)
+        )
+        return _PreflightStage(
+            r.greedy, r.random, r.best_constant, r.best_constant_action.astype(np.int32)
+        )
+
+    n, sds = domain.num_train, jax.ShapeDtypeStruct
+    stage = cache.run(
+        "preflight",
+        preflight_identity(
+            domain, config.batch, preflight.EPISODES, preflight_key(keys), experts_identity
+        ),
+        compute,
+        lambda: _PreflightStage(
+            sds((n,), np.float32), sds((n,), np.float32), sds((n,), np.float64),
+            sds((n,), np.int32),
+        ),
+    )
+    return preflight.ExpertPreflight(
+        names=tuple(domain.train_names),
+        greedy=np.asarray(stage.greedy),
+        random=np.asarray(stage.random),
+        best_constant=np.asarray(stage.best_constant),
+        best_constant_action=np.asarray(stage.best_constant_action).astype(np.int64),
+    )

@@ -20,11 +20,14 @@ import numpy as np
 from flax import struct
 
 from dpt_jax.artifacts import config_key
-from dpt_jax.transfer.config import BatchConfig, OracleConfig
+from dpt_jax.transfer.config import BatchConfig, EvalConfig, OracleConfig
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.keys import BatchKeys, reuse_key, robust_key
 
-FORMAT = {"experts": 3, "bnn": 3, "distill": 3, "pca": 3, "reuse": 1, "robust": 1, "oracle": 3}
+FORMAT = {
+    "experts": 3, "bnn": 3, "distill": 3, "pca": 3, "reuse": 1, "robust": 1, "oracle": 3,
+    "preflight": 1, "test": 1, "checks": 1,
+}
 """Cache format version of each stage (3: the nested configuration and named keys)."""
 BATCH_STAGES = ("experts", "bnn", "distill", "pca", "reuse", "robust")
 """The batch phase's stages, in training order."""
@@ -129,4 +132,58 @@ def oracle_identity(
         },
         key=key_data(key),
         upstream=upstream,
+    )
+
+
+def _batch_domain(domain: Domain) -> dict[str, Any]:
+    return {
+        "env": domain.env.spec,
+        "train_params": domain.train_params,
+        "normalize_rewards": domain.normalize_rewards,
+    }
+
+
+def preflight_identity(
+    domain: Domain, batch: BatchConfig, episodes: int, key: jax.Array, experts: dict
+) -> dict[str, Any]:
+    """The experts' pre-flight check (:mod:`~dpt_jax.transfer.preflight`): ``episodes`` per
+    policy on the training instances, the experts' DDQN, its key and the experts' stage."""
+    return _identity(
+        "preflight", config={"ddqn": batch.ddqn, "episodes": episodes},
+        domain=_batch_domain(domain), key=key_data(key),
+        upstream={"experts": config_key(experts)},
+    )
+
+
+def evaluation_identity(
+    domain: Domain, config: EvalConfig, key: jax.Array, batch: BatchIdentities, oracle: dict,
+    *, methods: tuple[str, ...], timed: bool, sharded: bool,
+) -> dict[str, Any]:
+    """The test phase on ``domain``'s test instances: the methods' first episodes and the
+    transfer gap (:func:`dpt_jax.transfer.evaluate.evaluate`). It reads the test-phase settings
+    (``config``), the test instances, the test set's key, every batch stage (the methods act with
+    their state) and the oracle (``oracle``, its identity); ``timed`` and ``sharded`` choose how
+    the episodes are called (one at a time or batched, one device or a mesh)."""
+    return _identity(
+        "test",
+        config={"eval": config, "methods": list(methods), "timed": timed, "sharded": sharded},
+        domain={
+            "env": domain.env.spec,
+            "test_params": domain.test_params,
+            "normalize_rewards": domain.normalize_rewards,
+        },
+        key=key_data(key),
+        upstream={**batch.keys(), "oracle": config_key(oracle)},
+    )
+
+
+def checks_identity(
+    domain: Domain, config: EvalConfig, episodes: int, key: jax.Array, batch: BatchIdentities
+) -> dict[str, Any]:
+    """The experts' checks on the training instances (``pipeline.expert_checks``): the constant
+    actions and pi at its own and the mean latent, ``episodes`` each with ``config.epsilon``."""
+    return _identity(
+        "checks", config={"epsilon": config.epsilon, "episodes": episodes},
+        domain=_batch_domain(domain), key=key_data(key),
+        upstream={s: config_key(getattr(batch, s)) for s in ("experts", "bnn", "distill")},
     )

@@ -1,0 +1,97 @@
+"""A finished command re-run replays nothing: the test phase's stage keeps every method's results
+bit for bit, and ``--artifacts`` reads another run's batch phase without writing to it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dpt_jax.artifacts import StageCache
+from dpt_jax.transfer import diagnostics
+from dpt_jax.transfer.config import TransferConfig
+from dpt_jax.transfer.evaluate import (
+    MethodResults,
+    evaluation_stage,
+    evaluation_template,
+    method_results,
+)
+from dpt_jax.transfer.families import hiv_domain, navigation_domain
+from experiments import navigation as nav_exp
+from experiments import runner
+from experiments.cli import CLIError
+
+
+def _results(rng, n, runs, T, *, paths: bool, float64: bool) -> MethodResults:
+    rewards = rng.normal(size=(n, runs, T)).astype(np.float32)
+    returns = rewards.sum(axis=-1)
+    return MethodResults(
+        returns=returns.astype(np.float64) if float64 else returns,
+        compute_s=rng.uniform(size=(n, runs)),
+        rewards=rewards.astype(np.float64),
+        faults=rng.uniform(size=(n, runs)) < 0.3,
+        compile_s=float(rng.uniform()) * 7.0,
+        paths=tuple(
+            rng.normal(size=(length, 2)).astype(np.float32) if paths else None
+            for length in rng.integers(1, T + 1, size=n)
+        ),
+    )
+
+
+def _gap(rng, n, n_train, runs) -> diagnostics.TransferGap:
+    held, expert = (n, n_train + 1, runs), (n, n_train, runs)
+    return diagnostics.TransferGap(
+        rng.normal(size=held).astype(np.float32), rng.uniform(size=held) < 0.5,
+        rng.normal(size=expert).astype(np.float32), rng.uniform(size=expert) < 0.5,
+    )
+
+
+@pytest.mark.parametrize("family,timed", [(navigation_domain, True), (hiv_domain, False)])
+def test_evaluation_stage_round_trips_bit_for_bit(tmp_path, family, timed):
+    domain = family()
+    config = TransferConfig().replace(**{"eval.num_runs": 3})
+    n, runs, T = domain.num_test, 3, domain.env.max_steps
+    rng = np.random.default_rng(0)
+    paths = domain.env.obs_dim <= 2  # navigation keeps its paths, HIV none
+    include = ("DPT", "oracle", "random")
+    results = {
+        m: _results(rng, n, runs, T, paths=paths, float64=timed and m != "oracle")
+        for m in include
+    }
+    gap = _gap(rng, n, domain.num_train, runs)
+    cache = StageCache(tmp_path)
+    identity = {"stage": "test", "x": 1}
+    template = lambda: evaluation_template(domain, config, include, timed, None)  # noqa: E731
+    stored = cache.run("test", identity, lambda: evaluation_stage(domain.env.obs_dim, results,
+                                                                  gap), template)  # fmt: skip
+    loaded = StageCache(tmp_path, mode="load").run("test", identity, lambda: None, template)
+    for stage in (stored, loaded):
+        back = method_results(stage)
+        assert list(back) == list(include)
+        for m, want in results.items():
+            got = back[m]
+            for field in ("returns", "compute_s", "rewards", "faults"):
+                a, b = getattr(got, field), getattr(want, field)
+                assert a.dtype == b.dtype and a.shape == b.shape, (m, field)
+                assert a.tobytes() == b.tobytes(), (m, field)
+            assert got.compile_s == want.compile_s and isinstance(got.compile_s, float)
+            assert len(got.paths) == n
+            for p, q in zip(got.paths, want.paths, strict=True):
+                assert (p is None) == (q is None) == (not paths)
+                if p is not None:
+                    assert p.dtype == q.dtype and p.tobytes() == q.tobytes()
+        for a, b in zip(stage.gap, gap, strict=True):
+            assert np.asarray(a).tobytes() == b.tobytes()
+    # the template names the dtypes a multi-process run broadcasts with
+    for name, sds in template().returns.items():
+        assert np.dtype(sds.dtype) == results[name].returns.dtype, name
+
+
+def test_artifacts_flag_resolves_a_run_directory(tmp_path):
+    run_dir = tmp_path / "run"
+    (run_dir / "artifacts").mkdir(parents=True)
+    (run_dir / "seed_2" / "artifacts").mkdir(parents=True)
+    assert runner.artifacts_dir(run_dir, 0) == run_dir / "artifacts"
+    assert runner.artifacts_dir(run_dir, 2) == run_dir / "seed_2" / "artifacts"
+    assert runner.artifacts_dir(run_dir / "artifacts", 0) == run_dir / "artifacts"
+    with pytest.raises(CLIError, match="--artifacts: .* is not a directory"):
+        runner.parse_args(nav_exp.SPEC, ["--artifacts", str(tmp_path / "absent")])
