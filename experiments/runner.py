@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import platform
 from collections.abc import Callable
 from importlib import metadata
@@ -175,8 +176,38 @@ def build_parser(spec: ExperimentSpec) -> argparse.ArgumentParser:
                        help="train on presets only: an error if --num-train asks for more")
     cli.add_overrides(p)
     cli.add_progress(p)
+    p.add_argument(
+        "--no-compile-cache", action="store_true",
+        help="do not keep compiled XLA programs between runs (JAX's persistent compilation "
+        "cache, kept in $XDG_CACHE_HOME/dpt_jax/jax, by default ~/.cache/dpt_jax/jax; "
+        f"also: {NO_COMPILE_CACHE}=1)",
+    )
     cli.add_scale_out(p)
     return p
+
+
+NO_COMPILE_CACHE = "DPT_JAX_NO_COMPILE_CACHE"
+"""Environment variable: set to 1 to run without the persistent compilation cache."""
+COMPILE_CACHE_MIN_SECONDS = 0.1
+"""Programs that compile faster than this are not kept (JAX's default: 1 s)."""
+
+
+def compile_cache_dir(environ: Any, off: bool = False) -> Path | None:
+    """Where the runners keep compiled programs: ``$XDG_CACHE_HOME/dpt_jax/jax`` (default
+    ``~/.cache``), or None when ``off`` or ``DPT_JAX_NO_COMPILE_CACHE`` is set (not 0)."""
+    if off or environ.get(NO_COMPILE_CACHE, "0").strip() not in ("", "0"):
+        return None
+    base = environ.get("XDG_CACHE_HOME") or str(Path("~/.cache").expanduser())
+    return Path(base) / "dpt_jax" / "jax"
+
+
+def use_compile_cache(directory: Path | None) -> None:
+    """Keep compiled programs in ``directory`` (JAX's persistent cache; None: leave it off).
+    A loaded program is the one compiled before, so the numbers are the same."""
+    if directory is None:
+        return
+    jax.config.update("jax_compilation_cache_dir", str(directory))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", COMPILE_CACHE_MIN_SECONDS)
 
 
 def parse_args(spec: ExperimentSpec, argv: list[str] | None) -> tuple[argparse.Namespace, Any]:
@@ -315,6 +346,7 @@ def run_experiment(spec: ExperimentSpec, argv: list[str] | None = None) -> dict[
     """Parse ``argv``, run the whole pipeline (once per seed with ``--seeds``), write the outputs,
     and return results.json's dict (with ``--seeds``: aggregate.json's)."""
     args, instances = parse_args(spec, argv)
+    use_compile_cache(compile_cache_dir(os.environ, args.no_compile_cache))
     cli.initialize_distributed(args)
     if spec.num_train is not None:
         try:  # --presets-only past the presets: the family's one-line error, before any training

@@ -5,7 +5,8 @@ it compiles with LLVM's optimizations off (``--xla_backend_optimization_level=0`
 less time, the same programs, other float rounding. No default test pins bits computed by the
 optimized code; any other selection (``-m slow``: ``test_regression`` compares with the
 README's numbers) compiles as the experiments do. A user's ``XLA_FLAGS`` that sets the level
-wins. Measured in docs/results.md#test-suite-time.
+wins. Measured in docs/results.md#test-suite-time. The runners' persistent compilation cache
+(``experiments.runner.compile_cache_dir``) is off in every test.
 """
 
 from __future__ import annotations
@@ -16,7 +17,10 @@ _LEVEL = "--xla_backend_optimization_level"
 
 
 def pytest_configure(config) -> None:
-    """Set the compile level before JAX starts its CPU backend (subprocesses inherit it)."""
+    """Set the compile level before JAX starts its CPU backend (subprocesses inherit it), and
+    keep the experiment runners' persistent compilation cache off: tests never write to the
+    user's home."""
+    os.environ["DPT_JAX_NO_COMPILE_CACHE"] = "1"
     if config.getoption("markexpr", "") != "not slow":
         return  # any other selection may hold the slow tests: compile as the experiments do
     flags = os.environ.get("XLA_FLAGS", "")

@@ -95,3 +95,17 @@ def test_artifacts_flag_resolves_a_run_directory(tmp_path):
     assert runner.artifacts_dir(run_dir / "artifacts", 0) == run_dir / "artifacts"
     with pytest.raises(CLIError, match="--artifacts: .* is not a directory"):
         runner.parse_args(nav_exp.SPEC, ["--artifacts", str(tmp_path / "absent")])
+
+
+def test_compile_cache_lives_in_the_user_cache_and_turns_off():
+    assert runner.compile_cache_dir({"XDG_CACHE_HOME": "/c"}) == runner.Path("/c/dpt_jax/jax")
+    home = runner.compile_cache_dir({})
+    assert home is not None and home.parts[-3:] == (".cache", "dpt_jax", "jax")
+    assert runner.compile_cache_dir({"XDG_CACHE_HOME": "/c"}, off=True) is None
+    for value, off in (("1", True), ("yes", True), ("0", False), ("", False)):
+        got = runner.compile_cache_dir({"XDG_CACHE_HOME": "/c", runner.NO_COMPILE_CACHE: value})
+        assert (got is None) == off, value
+    # the test session keeps it off (tests/conftest.py), so nothing lands in the user's home
+    assert runner.compile_cache_dir(runner.os.environ) is None
+    args, _ = runner.parse_args(nav_exp.SPEC, ["--no-compile-cache"])
+    assert args.no_compile_cache
