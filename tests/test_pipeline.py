@@ -132,12 +132,13 @@ def test_navigation_quick_end_to_end_and_resume(tmp_path, monkeypatch, capsys):
     mine_doc = run_experiment(nav_exp.SPEC, [*reuse, "--out", str(other_out),
                                              "--test-instances", str(mine)])  # fmt: skip
     log = capsys.readouterr().out
-    assert "experts: reused checkpoint" in log and "robust: reused checkpoint" in log
+    for stage in ("experts", "robust", "preflight", "checks"):  # the checks of its batch too
+        assert f"{stage}: reused checkpoint" in log, stage
     assert [t["name"] for t in mine_doc["test_instances"]] == ["mine_0", "mine_1"]
     # the two classes again, under other names: the same numbers
     assert mine_doc["methods"]["DPT"]["returns"] == doc["methods"]["DPT"]["returns"]
     kept = {p.name.split("-")[0] for p in (other_out / "artifacts").glob("*.json")}
-    assert kept == {"preflight", "oracle", "test", "checks"}  # the batch phase stays in out
+    assert kept == {"oracle", "test"}  # the batch phase and its checks stay in out
     # a stage the source lacks (another seed; another PCA) is one line naming it, status 2
     for extra, stage in ((["--seed", "1"], "experts"),
                          (["--set", "batch.pca_components=1"], "pca")):  # fmt: skip

@@ -123,7 +123,9 @@ def run(
     ids = batch_identities(domain, config.batch, keys.batch)
 
     def check(experts: ExpertStage) -> None:
-        report = preflight_stage(domain, config, keys.batch, experts, ids.experts, cache)
+        report = preflight_stage(
+            domain, config, keys.batch, experts, ids.experts, cache, batch_cache
+        )
         checked.append(report)
         log(f"pre-flight: {report.summary()}")
         if force and not report.learned.any():
@@ -142,8 +144,8 @@ def run(
     common = dict(batch_key=keys.batch, cache=cache, progress=progress, mesh=mesh, log=log)
     default = evaluate(domain, art, config, keys.default, timed=True, **common)
     log("diagnostics: experts against the best constant action; pi on the training instances")
-    checks = cache.run(
-        "checks",
+    checks = _stage(
+        cache, batch_cache, "checks",
         checks_identity(domain, config.eval, CHECK_EPISODES, keys.default.test, ids),
         lambda: expert_checks(domain, art, config, keys.default.test),
         lambda: checks_template(domain),
@@ -187,6 +189,16 @@ def expert_checks(
 
 
 
+def _stage(
+    cache: StageCache, source: StageCache | None, name: str, identity: dict,
+    compute: Callable[[], Any], template: Callable[[], Any],
+) -> Any:
+    """A check of the batch phase: from ``source`` (another run's batch phase) where it holds
+    it, else a stage of ``cache``."""
+    loaded = None if source is None else source.try_load(name, identity, template)
+    return cache.run(name, identity, compute, template) if loaded is None else loaded
+
+
 def checks_template(domain: Domain) -> ExpertChecks:
     """The structure, shapes and dtypes of :func:`expert_checks`' output."""
     n, a, e = domain.num_train, domain.env.num_actions, CHECK_EPISODES
@@ -213,9 +225,10 @@ class _PreflightStage:
 
 def preflight_stage(
     domain: Domain, config: TransferConfig, keys: BatchKeys, experts: ExpertStage,
-    experts_identity: dict, cache: StageCache,
+    experts_identity: dict, cache: StageCache, source: StageCache | None = None,
 ) -> preflight.ExpertPreflight:
-    """The experts' pre-flight check (:func:`~.preflight.check_experts`), a stage of ``cache``."""
+    """The experts' pre-flight check (:func:`~.preflight.check_experts`), a stage of ``cache``
+    (or loaded from ``source``, the batch phase's cache, where it holds it)."""
 
     def compute() -> _PreflightStage:
         r = preflight.check_experts(
@@ -226,8 +239,8 @@ def preflight_stage(
         )
 
     n, sds = domain.num_train, jax.ShapeDtypeStruct
-    stage = cache.run(
-        "preflight",
+    stage = _stage(
+        cache, source, "preflight",
         preflight_identity(
             domain, config.batch, preflight.EPISODES, preflight_key(keys), experts_identity
         ),
