@@ -19,6 +19,7 @@ figures, artifacts/). Everything after the family is :mod:`experiments.runner`'s
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from typing import Any
 
@@ -229,6 +230,8 @@ def spec_from_argv(argv: list[str]) -> ExperimentSpec:
 def main(argv: list[str] | None = None) -> int:
     """CLI entry point: the family's flags, then :func:`experiments.runner.main`."""
     argv = sys.argv[1:] if argv is None else list(argv)
+    # the compilation cache before building the family compiles anything (JAX looks once)
+    runner.use_compile_cache(runner.compile_cache_dir(os.environ, "--no-compile-cache" in argv))
     try:
         spec = spec_from_argv(argv)
     except CLIError as err:

@@ -211,8 +211,11 @@ def use_compile_cache(directory: Path | None) -> None:
 
 
 def parse_args(spec: ExperimentSpec, argv: list[str] | None) -> tuple[argparse.Namespace, Any]:
-    """Parse and validate the CLI; returns (args, parsed test instances or None)."""
+    """Parse and validate the CLI; returns (args, parsed test instances or None). Turns on the
+    compilation cache (unless ``--no-compile-cache``) before anything compiles: JAX looks for
+    its folder once, at a process's first compile."""
     args = build_parser(spec).parse_args(argv)
+    use_compile_cache(compile_cache_dir(os.environ, args.no_compile_cache))
     args.overrides = cli.parse_overrides(args.overrides)
     if args.test_seed is not None and args.num_test is None:
         raise CLIError("--test-seed needs --num-test (it seeds that draw)")
@@ -346,7 +349,6 @@ def run_experiment(spec: ExperimentSpec, argv: list[str] | None = None) -> dict[
     """Parse ``argv``, run the whole pipeline (once per seed with ``--seeds``), write the outputs,
     and return results.json's dict (with ``--seeds``: aggregate.json's)."""
     args, instances = parse_args(spec, argv)
-    use_compile_cache(compile_cache_dir(os.environ, args.no_compile_cache))
     cli.initialize_distributed(args)
     if spec.num_train is not None:
         try:  # --presets-only past the presets: the family's one-line error, before any training

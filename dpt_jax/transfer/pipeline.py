@@ -187,8 +187,6 @@ def expert_checks(
     )
 
 
-
-
 def _stage(
     cache: StageCache, source: StageCache | None, name: str, identity: dict,
     compute: Callable[[], Any], template: Callable[[], Any],
