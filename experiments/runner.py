@@ -5,7 +5,7 @@ Each domain module (``experiments.hiv``, ``.acrobot``, ``.navigation``, ``.gymna
 
     python -m experiments.hiv [--quick] [--out DIR] [--seed N | --seeds 0,1,2] [--runs N]
                               [--num-test N [--test-seed S] | --test-instances FILE]
-                              [--panel N] [--shard] [--replace]
+                              [--panel N] [--artifacts DIR] [--shard] [--replace]
                               [--coordinator HOST:PORT --num-processes N --process-id I]
 """
 
@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import platform
 from collections.abc import Callable
 from importlib import metadata
@@ -23,7 +24,7 @@ from typing import Any
 import jax
 
 from dpt_jax import distributed
-from dpt_jax.artifacts import StageCache, atomic_write_json, config_key
+from dpt_jax.artifacts import MissingStage, StageCache, atomic_write_json, config_key
 from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.transfer import pipeline
 from dpt_jax.transfer.config import BatchConfig, EvalConfig, OracleConfig, TransferConfig
@@ -154,6 +155,12 @@ def build_parser(spec: ExperimentSpec) -> argparse.ArgumentParser:
     g.add_argument("--test-instances", type=Path, default=None,
                    help="JSON file of test instances; reuses trained artifacts in --out")
     p.add_argument(
+        "--artifacts", type=Path, default=None, metavar="DIR",
+        help="reuse another run's batch phase, read-only (never written to): its directory (its "
+        "artifacts/, or seed_N/artifacts per seed) or an artifacts folder; a stage it lacks for "
+        "these settings is an error naming it. Everything else goes to --out",
+    )
+    p.add_argument(
         "--test-seed", type=cli.int_at_least(0), default=None,
         help="seed of the --num-test draw (default: the domain's fixed seed), e.g. for a "
         "validation set apart from the reported one",
@@ -169,17 +176,52 @@ def build_parser(spec: ExperimentSpec) -> argparse.ArgumentParser:
                        help="train on presets only: an error if --num-train asks for more")
     overrides.add_set(p)
     cli.add_progress(p)
+    p.add_argument(
+        "--no-compile-cache", action="store_true",
+        help="do not keep compiled XLA programs between runs (JAX's persistent compilation "
+        "cache, kept in $XDG_CACHE_HOME/dpt_jax/jax, by default ~/.cache/dpt_jax/jax; "
+        f"also: {NO_COMPILE_CACHE}=1)",
+    )
     cli.add_scale_out(p)
     return p
 
 
+NO_COMPILE_CACHE = "DPT_JAX_NO_COMPILE_CACHE"
+"""Environment variable: set to 1 to run without the persistent compilation cache."""
+COMPILE_CACHE_MIN_SECONDS = 0.1
+"""Programs that compile faster than this are not kept (JAX's default: 1 s)."""
+
+
+def compile_cache_dir(environ: Any, off: bool = False) -> Path | None:
+    """Where the runners keep compiled programs: ``$XDG_CACHE_HOME/dpt_jax/jax`` (default
+    ``~/.cache``), or None when ``off`` or ``DPT_JAX_NO_COMPILE_CACHE`` is set (not 0)."""
+    if off or environ.get(NO_COMPILE_CACHE, "0").strip() not in ("", "0"):
+        return None
+    base = environ.get("XDG_CACHE_HOME") or str(Path("~/.cache").expanduser())
+    return Path(base) / "dpt_jax" / "jax"
+
+
+def use_compile_cache(directory: Path | None) -> None:
+    """Keep compiled programs in ``directory`` (JAX's persistent cache; None: leave it off).
+    A loaded program is the one compiled before, so the numbers are the same."""
+    if directory is None:
+        return
+    jax.config.update("jax_compilation_cache_dir", str(directory))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", COMPILE_CACHE_MIN_SECONDS)
+
+
 def parse_args(spec: ExperimentSpec, argv: list[str] | None) -> tuple[argparse.Namespace, Any]:
-    """Parse and validate the CLI; returns (args, parsed test instances or None)."""
+    """Parse and validate the CLI; returns (args, parsed test instances or None). Turns on the
+    compilation cache (unless ``--no-compile-cache``) before anything compiles: JAX looks for
+    its folder once, at a process's first compile."""
     args = build_parser(spec).parse_args(argv)
+    use_compile_cache(compile_cache_dir(os.environ, args.no_compile_cache))
     args.overrides = overrides.split(args.overrides)
     if args.test_seed is not None and args.num_test is None:
         raise CLIError("--test-seed needs --num-test (it seeds that draw)")
     args.out = cli.output_dir(args.out, Path("runs") / spec.name, args.quick)
+    if args.artifacts is not None and not args.artifacts.is_dir():
+        raise CLIError(f"--artifacts: {args.artifacts} is not a directory")
     instances = None
     if args.test_instances is not None:
         path = args.test_instances
@@ -341,6 +383,25 @@ def _refuse_other_report(out: Path, key: str, replace: bool) -> None:
         )
 
 
+def artifacts_dir(path: Path, seed: int) -> Path:
+    """``--artifacts``' folder for ``seed``: ``DIR/seed_N/artifacts``, ``DIR/artifacts``, or
+    ``DIR`` itself (an artifacts folder)."""
+    for candidate in (path / f"seed_{seed}" / "artifacts", path / "artifacts"):
+        if candidate.is_dir():
+            return candidate
+    return path
+
+
+def _source_cache(args: argparse.Namespace, seed: int, log: Callable) -> Any:
+    """The read-only cache of ``--artifacts`` (None without it)."""
+    if args.artifacts is None:
+        return None
+    source = artifacts_dir(args.artifacts, seed)
+    log(f"batch phase: read-only from {source}")
+    cache = StageCache(source, mode="load", on_event=log)
+    return distributed.PrimaryWritesCache(cache) if jax.process_count() > 1 else cache
+
+
 def _run_one(
     spec: ExperimentSpec, args: argparse.Namespace, instances: Any, seed: int, out: Path
 ) -> dict[str, Any]:
@@ -365,11 +426,22 @@ def _run_one(
     panel_runs = args.panel_runs
     if panel_runs is None:
         panel_runs = min(spec.panel_runs, config.eval.num_runs)
-    result = pipeline.run(
-        domain, config, seed=seed, cache=cache, panel=panel, panel_runs=panel_runs,
-        progress=progress, mesh=mesh, log=log, force=args.force or args.quick,
-        what_to_change=what_to_change(config.batch.ddqn),
-    )
+    source = _source_cache(args, seed, log)
+    try:
+        result = pipeline.run(
+            domain, config, seed=seed, cache=cache, panel=panel, panel_runs=panel_runs,
+            progress=progress, mesh=mesh, log=log, force=args.force or args.quick,
+            what_to_change=what_to_change(config.batch.ddqn), batch_cache=source,
+        )
+    except MissingStage as err:
+        if source is None:
+            raise
+        where = artifacts_dir(args.artifacts, seed)
+        raise CLIError(
+            f"--artifacts: {where} has no valid checkpoint of stage {err.name!r} for these "
+            "settings (another configuration or seed trained it); run the batch phase there "
+            "with these settings first, or leave out --artifacts"
+        ) from None
     doc = {
         "domain": spec.name,
         "seed": seed,

@@ -1,5 +1,6 @@
 """Stage cache keys that cannot go stale: every setting and domain field retrains exactly the stages
-that read it, and a checkpoint of another format is not reused."""
+that read it (the batch phase, the oracle, the checks and the default test set's test phase), and a
+checkpoint of another format is not reused."""
 
 from __future__ import annotations
 
@@ -11,16 +12,25 @@ import numpy as np
 import pytest
 
 from dpt_jax.artifacts import MissingStage, StageCache, config_key
-from dpt_jax.transfer import stages
+from dpt_jax.transfer import preflight, stages
 from dpt_jax.transfer.config import EvalConfig, OracleConfig, TransferConfig
 from dpt_jax.transfer.families import hiv_domain, navigation_domain
-from dpt_jax.transfer.keys import stage_keys
+from dpt_jax.transfer.keys import preflight_key, stage_keys
+from dpt_jax.transfer.methods import METHODS
+from dpt_jax.transfer.pipeline import CHECK_EPISODES
 
-ALL = {"experts", "bnn", "distill", "pca", "reuse", "robust", "oracle"}
-DOWNSTREAM = {  # who hashes whose key (the oracle reads the experts when it starts from one)
-    "experts": {"bnn", "distill", "pca", "reuse", "oracle"}, "bnn": {"distill", "reuse"},
-    "distill": {"reuse"}, "pca": set(), "reuse": set(), "robust": set(), "oracle": set(),
+ALL = {
+    "experts", "bnn", "distill", "pca", "reuse", "robust", "oracle", "preflight", "checks", "test"
 }
+DOWNSTREAM = {  # who hashes whose key (the oracle reads the experts when it starts from one)
+    "experts": {"bnn", "distill", "pca", "reuse", "oracle", "preflight", "checks", "test"},
+    "bnn": {"distill", "reuse", "checks", "test"}, "distill": {"reuse", "checks", "test"},
+    "pca": {"test"}, "reuse": {"test"}, "robust": {"test"}, "oracle": {"test"},
+    "preflight": set(), "checks": set(), "test": set(),
+}
+# The test-phase stages hash whole groups: the test phase all of eval and the oracle's key, the
+# checks only the acting epsilon (pi acts there as DPT acts).
+TEST_PHASE = {"eval": {"test"}, "eval.epsilon": {"test", "checks"}, "oracle": {"oracle", "test"}}
 BASE = TransferConfig(oracle=OracleConfig(starts=("expert",)))  # the oracle reads the experts
 REFUSED = {"eval.hipmdp_ddqn.num_steps"}  # must stay 0 (tests/test_step_budget.py)
 CHOICES = {"loss": ("huber", "mse"), "reward_transform": ("none", "symlog")}
@@ -68,7 +78,16 @@ def _keys(domain, config, seed=0) -> dict[str, str]:
     ids = stages.batch_identities(domain, config.batch, k.batch)
     oracle = stages.oracle_identity(domain, config.batch, config.oracle, k.default.oracle,
                                     ids.experts)
-    return {**ids.keys(), "oracle": config_key(oracle)}
+    test = stages.evaluation_identity(
+        domain, config.eval, k.default.test, ids, oracle, methods=METHODS, timed=True,
+        sharded=False,
+    )
+    checks = stages.checks_identity(domain, config.eval, CHECK_EPISODES, k.default.test, ids)
+    pre = stages.preflight_identity(
+        domain, config.batch, preflight.EPISODES, preflight_key(k.batch), ids.experts
+    )
+    return {**ids.keys(), "oracle": config_key(oracle), "test": config_key(test),
+            "checks": config_key(checks), "preflight": config_key(pre)}
 
 
 def _retrained(before: dict, after: dict) -> set[str]:
@@ -79,7 +98,7 @@ def _expected(path: str) -> set[str]:
     """The stages whose slice holds ``path``'s batch field, and every stage downstream."""
     group, field = path.split(".")[:2]
     if group != "batch":
-        return {"oracle"} if group == "oracle" else set()
+        return TEST_PHASE.get(f"{group}.{field}", TEST_PHASE[group])
     out = {stage for stage, names in stages.STAGE_FIELDS.items() if field in names}
     while True:
         more = out | {d for s in out for d in DOWNSTREAM[s]}
@@ -112,7 +131,7 @@ def test_a_stage_reads_only_its_slice_and_one_more_field_changes_its_key(monkeyp
     wider = {**stages.STAGE_FIELDS, "pca": (*stages.STAGE_FIELDS["pca"], "reuse_episodes")}
     monkeypatch.setattr(stages, "STAGE_FIELDS", wider)
     after = _keys(domain, BASE)
-    assert _retrained(before, after) == {"pca"}
+    assert _retrained(before, after) == {"pca", "test"}  # and the test phase downstream
     view = stages.batch_view(hiv_domain())
     assert view.num_test == 0 and view.num_train == hiv_domain().num_train
 
@@ -124,7 +143,7 @@ def test_every_domain_field_and_the_seed_retrain_what_read_them():
     other_test = jax.tree_util.tree_map(lambda x: x * 1.01, domain.test_params)
     cases = {
         "train_params": (dataclasses.replace(domain, train_params=other_train), ALL),
-        "test_params": (dataclasses.replace(domain, test_params=other_test), {"oracle"}),
+        "test_params": (dataclasses.replace(domain, test_params=other_test), {"oracle", "test"}),
         "normalize_rewards": (dataclasses.replace(domain, normalize_rewards=False), ALL),
         "env": (dataclasses.replace(domain, env=type(domain.env)(integrator="rk4")), ALL),
         "name": (dataclasses.replace(domain, name="renamed"), set()),  # a label only
