@@ -146,7 +146,8 @@ def _domains(text: str) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     p = cli.parser("python -m experiments.check", __doc__.splitlines()[0])
-    p.add_argument("--out", type=Path, default=Path("runs/check"), help="output directory")
+    p.add_argument("--out", type=Path, default=Path("runs/check"),
+                   help="output directory (default runs/check)")
     p.add_argument("--only", type=_domains, default=list(PLAN),
                    help=f"comma-separated domains to check (default {','.join(PLAN)})")  # fmt: skip
     cli.add_progress(p)

@@ -98,9 +98,10 @@ def check_output_dir(path: Path) -> None:
 def add_seeds(p: argparse.ArgumentParser) -> None:
     """``--seed N`` and ``--seeds 0,1,2``."""
     p.add_argument("--seed", type=int_at_least(0), default=0,
-                   help="seed of all learning randomness")
+                   help="seed of all learning randomness (default 0)")
     p.add_argument("--seeds", type=int_list(0), default=None,
-                   help="comma-separated seeds, e.g. 0,1,2: one pipeline per seed")
+                   help="comma-separated seeds, e.g. 0,1,2: one pipeline per seed (default: "
+                   "--seed's one)")
 
 
 def seeds(args: argparse.Namespace) -> list[int]:
@@ -108,13 +109,15 @@ def seeds(args: argparse.Namespace) -> list[int]:
     return list(args.seeds) if args.seeds is not None else [args.seed]
 
 
-def add_budgets(p: argparse.ArgumentParser) -> None:
-    """``--quick`` and ``--hipmdp-episodes``."""
+def add_budgets(p: argparse.ArgumentParser, hipmdp_default: str | None = None) -> None:
+    """``--quick`` and ``--hipmdp-episodes`` (``hipmdp_default``: its default for --help, else
+    "the domain's")."""
     p.add_argument("--quick", action="store_true",
                    help="every budget capped (TransferConfig.quick): a smoke test of every code "
                    "path in minutes; its scores mean nothing")
     p.add_argument("--hipmdp-episodes", type=int_at_least(1), default=None,
-                   help="simulated BNN episodes per HiP-MDP plan (default: the domain's)")
+                   help="simulated BNN episodes per HiP-MDP plan (default"
+                   + (": the domain's)" if hipmdp_default is None else f" {hipmdp_default})"))
 
 
 def add_overrides(p: argparse.ArgumentParser) -> None:

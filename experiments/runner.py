@@ -119,7 +119,7 @@ def build_parser(spec: ExperimentSpec) -> argparse.ArgumentParser:
     p.add_argument("--replace", action="store_true",
                    help="write over a report of another configuration in --out")
     cli.add_seeds(p)
-    cli.add_budgets(p)
+    cli.add_budgets(p, _default_text(spec, lambda c: c.eval.hipmdp_ddqn.num_episodes))
     budget = p.add_mutually_exclusive_group()
     budget.add_argument(
         "--expert-episodes", type=cli.int_at_least(1), default=None,
@@ -136,7 +136,7 @@ def build_parser(spec: ExperimentSpec) -> argparse.ArgumentParser:
         help="go on when no expert beats random and the best constant action on its own "
         "instance (the pre-flight check after the experts; implied by --quick, which warns)",
     )
-    cli.add_runs(p, None, "5; 2 with --quick")
+    cli.add_runs(p, None, _default_text(spec, lambda c: c.eval.num_runs))
     p.add_argument(
         "--panel", type=cli.int_at_least(0), default=None,
         help="size of the reported panel drawn from the prior with the domain's fixed panel "
@@ -179,6 +179,15 @@ def parse_args(spec: ExperimentSpec, argv: list[str] | None) -> tuple[argparse.N
     args.overrides = cli.parse_overrides(args.overrides)
     if args.test_seed is not None and args.num_test is None:
         raise CLIError("--test-seed needs --num-test (it seeds that draw)")
+    runs, given = args.runs, f"--runs {args.runs}"
+    if runs is None and isinstance(args.overrides.get("eval.num_runs"), int):
+        runs, given = args.overrides["eval.num_runs"], "--set eval.num_runs={}"
+    if runs is None:
+        runs = (spec.config.quick() if args.quick else spec.config).eval.num_runs
+        given = "--runs (default {})"
+    if args.panel_runs is not None and args.panel_runs > runs:
+        raise CLIError(f"--panel-runs {args.panel_runs} is more than {given.format(runs)}: "
+                       "give --panel-runs at most --runs")
     args.out = cli.output_dir(args.out, Path("runs") / spec.name, args.quick)
     instances = None
     if args.test_instances is not None:
@@ -226,6 +235,12 @@ def build_domain(
         num_test, instances, test_seed=test_seed, num_train=num_train(spec, args),
         prior=not args.presets_only,
     )
+
+
+def _default_text(spec: ExperimentSpec, field: Callable[[TransferConfig], Any]) -> str:
+    """--help's default of a config ``field``: the domain's, and --quick's where it differs."""
+    full, quick = field(spec.config), field(spec.config.quick())
+    return f"{full}" if full == quick else f"{full}; {quick} with --quick"
 
 
 def _budget_text(cfg: DDQNConfig) -> str:
