@@ -47,7 +47,8 @@ def compare(
     """Each figure of this machine's ``docs`` (results.json, one per seed) and their aggregate
     ``agg`` (:func:`experiments.aggregate.aggregate`) against the headline ``entry``."""
     seeds = [d["seed"] for d in docs]
-    index = [entry["seeds"].index(s) for s in seeds]
+    known = all(s in entry["seeds"] for s in seeds)  # else not the README machine's numbers
+    index = [entry["seeds"].index(s) for s in seeds] if known else []
     rows = []
     for part, head in entry["parts"].items():
         if part not in agg["parts"]:
@@ -70,7 +71,7 @@ def compare(
                 "inside": value is not None and predicted is not None
                 and predicted["lo"] <= value <= predicted["hi"],
                 "inside_ci": value is not None and ref["lo"] <= value <= ref["hi"],
-                "same_numbers": all(
+                "same_numbers": known and all(
                     a is not None and b is not None and abs(a - b) <= SAME_DIGITS
                     for a, b in zip(mine_per, theirs, strict=True)
                 ),

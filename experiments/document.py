@@ -6,6 +6,8 @@ beside them, the transfer gap and the experts' checks (the layout ``experiments.
 from __future__ import annotations
 
 import dataclasses
+import subprocess
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -27,6 +29,28 @@ GAP_NOTE = (
     "Returns are means over the test phase's runs (same keys); scores as in 'scores' "
     "(against R_best), null where undefined or an episode faulted."
 )
+
+
+def git_state(where: Path | None = None) -> dict[str, Any]:
+    """The code's git revision (``git rev-parse HEAD``) and whether tracked files differ from it
+    (``git status --porcelain --untracked-files=no`` prints anything), run in ``where`` (default:
+    this package's directory); both None outside a git checkout or without git."""
+    cwd = Path(__file__).parent if where is None else Path(where)
+
+    def git(*args: str) -> str | None:
+        try:
+            out = subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True,
+                                 check=True, timeout=30)  # fmt: skip
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return out.stdout
+
+    rev = git("rev-parse", "HEAD")
+    status = None if rev is None else git("status", "--porcelain", "--untracked-files=no")
+    return {
+        "revision": None if rev is None else rev.strip(),
+        "dirty": None if status is None else bool(status.strip()),
+    }
 
 
 def _floats_or_null(a: np.ndarray) -> list:
@@ -182,6 +206,7 @@ def results_document(
         "env": domain.env.spec,  # what defines the family besides its params (gymnax: --vary)
         "seed": run.seed,
         "config": config_document(run.config),
+        "git": git_state(),
         "devices": [str(d) for d in jax.devices()],
         "process_count": jax.process_count(),
         "sharded": sharded,

@@ -5,8 +5,9 @@
 reads each ``--seeds`` run directory (its ``aggregate.json`` and every ``seed_N/results.json``),
 writes ``headlines.json`` beside this module and prints the README's tables. It is refreshed on
 purpose, with the constraints file, when the numbers change (docs/results.md#headlines-over-seeds).
-A single-seed run prints the spread the seeds measured (:func:`seed_note`), and
-``python -m experiments.check`` compares this machine's figures with it.
+A single-seed run places each of its figures against the interval where one new seed's should
+land (:func:`seed_note`), and ``python -m experiments.check`` compares this machine's figures
+with it.
 """
 
 from __future__ import annotations
@@ -167,20 +168,73 @@ def prediction_interval(per_seed: list[float | None], k: int) -> dict[str, float
     return {"mean": mean, "lo": mean - half, "hi": mean + half, "k": k}
 
 
-def seed_note(doc: dict[str, Any], headlines: dict[str, Any] | None) -> str:
-    """The console's line under a single-seed run: one seed, and the spread over seeds."""
-    head = f"One pipeline seed ({doc['seed']}): the training's own variance is not in these CIs."
+def seed_rows(doc: dict[str, Any], headlines: dict[str, Any] | None) -> list[dict] | None:
+    """A single-seed run's figures (results.json ``doc``) against where one new seed's should
+    land, figure by figure: the rows of :func:`experiments.check.compare` (``value``,
+    ``predicted``, ``inside``) with this seed as the new one. None when the headlines have no
+    entry for its domain, or one of another setting."""
+    from experiments import check
+
     entry = (headlines or {}).get("domains", {}).get(doc["domain"])
     if entry is None or entry["setting"] != setting_key(doc):
-        return head + " Run --seeds 0,1,2 for intervals over seeds."
-    seeds = ", ".join(map(str, entry["seeds"]))
-    spans = []
-    for part, e in entry["parts"].items():
-        per = e["figures"]["DPT"]["per_seed"]
-        where = "default set" if part == "default" else "panel"
-        spans.append(f"{where} {min(per):.3f} to {max(per):.3f} per seed, "
-                     f"{ci_text(e['figures']['DPT'])} over seeds x instances")  # fmt: skip
-    return head + f" Over seeds {seeds} (README) DPT scored: " + "; ".join(spans) + "."
+        return None
+    # a seed's aggregate is its own scores: compare reads each figure's mean
+    parts = {p: aggregate._part(doc, p) for p in entry["parts"]}
+    agg = {"parts": {p: part["scores"] for p, part in parts.items() if part is not None}}
+    return check.compare(entry, [doc], agg)
+
+
+def _verdict(r: dict[str, Any]) -> tuple[str, str, str]:
+    """(this seed's figure, the prediction interval, inside / outside) as text."""
+    value = "-" if r["value"] is None else f"{r['value']:.3f}"
+    pred = r["predicted"]
+    where = "-" if pred is None else f"[{pred['lo']:.3f}, {pred['hi']:.3f}]"
+    return value, where, "inside" if r["inside"] else "outside"
+
+
+def _seed_head(doc: dict[str, Any]) -> str:
+    return f"One pipeline seed ({doc['seed']}): the training's own variance is not in these CIs."
+
+
+def _against(entry_seeds: list[int]) -> str:
+    return (f"Against the README's seeds {', '.join(map(str, entry_seeds))}: where one new seed's "
+            "mean should land 95% of the time (the prediction interval of python -m "
+            "experiments.check)")  # fmt: skip
+
+
+def seed_note(doc: dict[str, Any], headlines: dict[str, Any] | None) -> str:
+    """The console's lines under a single-seed run: one seed, and each of its figures inside or
+    outside the README's 95% prediction interval for one new seed (:func:`seed_rows`)."""
+    rows = seed_rows(doc, headlines)
+    if rows is None:
+        return _seed_head(doc) + " Run --seeds 0,1,2 for intervals over seeds."
+    seeds = headlines["domains"][doc["domain"]]["seeds"]
+    width = max(len(r["figure"]) for r in rows)
+    lines = [_seed_head(doc), _against(seeds) + ":"]
+    for r in rows:
+        value, where, verdict = _verdict(r)
+        lines.append(f"  {r['figure']:<{width}}  {value:>6}  {verdict:<7} {where}")
+    return "\n".join(lines)
+
+
+def seed_lines(doc: dict[str, Any], headlines: dict[str, Any] | None) -> list[str]:
+    """table.md's section of the same comparison (:func:`seed_note`)."""
+    rows = seed_rows(doc, headlines)
+    lines = ["## This seed against the README's seeds", ""]
+    if rows is None:
+        return [*lines, _seed_head(doc) + " The README's headlines are of another setting; run "
+                "--seeds 0,1,2 for intervals over seeds."]  # fmt: skip
+    seeds = headlines["domains"][doc["domain"]]["seeds"]
+    lines += [
+        _seed_head(doc), _against(seeds) + ".", "",
+        "| figure | this seed | README: mean over its seeds | one new seed's 95% prediction "
+        "interval | |", "|---|---|---|---|---|",
+    ]  # fmt: skip
+    for r in rows:
+        value, where, verdict = _verdict(r)
+        lines.append(f"| {r['figure']} | {value} | {r['readme']['mean']:.3f} | {where} | "
+                     f"{verdict} |")  # fmt: skip
+    return lines
 
 
 LABELS = {"hiv": "HIV", "acrobot": "Acrobot", "navigation": "navigation"}

@@ -36,11 +36,27 @@ def _ci(e: dict[str, Any] | None) -> str:
     return f"{e['mean']:.3f} [{e['lo']:.3f}, {e['hi']:.3f}]"
 
 
+NO_INTERVAL = "(one run; no interval)"
+"""What replaces an interval that the bootstrap drew from a single value per resample."""
+
+
+def single_value(e: dict[str, Any] | None, sc: dict[str, Any]) -> bool:
+    """Whether the interval of the score entry ``e`` (of one run's scores ``sc``) resamples a
+    single value: one run per instance, and the instances fixed or only one of them defined
+    (its bounds then equal its mean and say nothing)."""
+    per_run = next(iter(sc.get("methods", {}).values()), {}).get("per_run") or [[]]
+    if not e or e.get("mean") is None or len(per_run[0]) != 1:
+        return False
+    defined = sum(v is not None for v in e.get("per_instance") or [])
+    return sc.get("ci", {}).get("over") == "runs (instances fixed)" or defined <= 1
+
+
 def score_text(e: dict[str, Any] | None, sc: dict[str, Any]) -> str:
     """``mean [lo, hi]`` of a score entry (a method's or a paired difference, with its
-    ``per_instance``) of the scores ``sc``, followed by how many instances the mean leaves out
-    and why: ``0.700 [0.600, 0.800] (1 of 2 instances undefined: nothing beat random)``."""
-    text = _ci(e)
+    ``per_instance``) of the scores ``sc`` (``mean (one run; no interval)`` where the interval
+    resamples one value: :func:`single_value`), followed by how many instances the mean leaves
+    out and why: ``0.700 [0.600, 0.800] (1 of 2 instances undefined: nothing beat random)``."""
+    text = f"{e['mean']:.3f} {NO_INTERVAL}" if single_value(e, sc) else _ci(e)
     per = (e or {}).get("per_instance") or []
     missing = [i for i, v in enumerate(per) if v is None]
     if not missing:
@@ -101,9 +117,22 @@ def _score_lines(doc: dict[str, Any], names: list[str]) -> list[str]:
     return lines
 
 
-def write_table(path: Path, doc: dict[str, Any], paper: dict[str, Any]) -> None:
+def provenance_text(git: dict[str, Any] | None) -> str:
+    """The code a run came from: results.json's ``git`` (``experiments.document.git_state``)."""
+    if not git or git.get("revision") is None:
+        return "Code: not a git checkout (no revision recorded)."
+    dirty = {True: ", with uncommitted changes to tracked files", False: ", no uncommitted changes",
+             None: ""}[git.get("dirty")]  # fmt: skip
+    return f"Code: git revision {git['revision']}{dirty}."
+
+
+def write_table(
+    path: Path, doc: dict[str, Any], paper: dict[str, Any], headlines: dict[str, Any] | None = None
+) -> None:
     """Table 1's layout on the default instances (time and return per method, mean ± std over
-    runs), the scores with intervals and paired differences, the panel, experts and the gap."""
+    runs), the scores with intervals and paired differences, the panel, experts and the gap;
+    with ``headlines`` (:func:`experiments.headlines.load`, for a single-seed run) each figure
+    against where one new seed's should land (:func:`experiments.headlines.seed_lines`)."""
     names = [t["name"] for t in doc["test_instances"]]
     lines = [
         f"# {doc['domain']}: first episode on a new instance"
@@ -114,6 +143,7 @@ def write_table(path: Path, doc: dict[str, Any], paper: dict[str, Any]) -> None:
         "Computation time is wall-clock seconds of the test phase per episode after compilation "
         "(compile time listed apart); for the oracle it is its DDQN training time on the instance.",
         "",
+        *([provenance_text(doc["git"]), ""] if "git" in doc else []),
         SCORE_NOTE.format(over=doc["scores"]["ci"]["over"]),
         "",
     ]
@@ -181,10 +211,15 @@ def write_table(path: Path, doc: dict[str, Any], paper: dict[str, Any]) -> None:
         lines += ["", (
             f"Pre-flight check after the experts ({pf['episodes']} episodes each): "
             f"{pf['learned']} of {len(pf['instances'])} experts beat both random actions and the "
-            "best constant action on their own instance."
+            "best constant action on their own instance"
+            + (" by more than the standard error of each difference." if "rule" in pf else ".")
         )]
     if "transfer_gap" in doc:
         lines += ["", *_gap_lines(doc, names)]
+    if headlines is not None:
+        from experiments.headlines import seed_lines
+
+        lines += ["", *seed_lines(doc, headlines)]
     atomic_write_bytes(Path(path), ("\n".join(lines) + "\n").encode())
 
 

@@ -429,7 +429,8 @@ def write_report(
     from experiments import headlines, report
 
     atomic_write_json(out / "results.json", doc)
-    report.write_table(out / "table.md", doc, spec.paper)
+    head = headlines.load() if one_seed else None
+    report.write_table(out / "table.md", doc, spec.paper, head)
     figures = report.write_curves(out, doc)
     if spec.extra_figures is not None:
         figures += spec.extra_figures(out, doc)
@@ -437,7 +438,7 @@ def write_report(
     log("wrote " + ", ".join(str(p) for p in written))
     print(report.summary(doc), flush=True)
     if one_seed:
-        print(headlines.seed_note(doc, headlines.load()), flush=True)
+        print(headlines.seed_note(doc, head), flush=True)
     for where, part in (("", doc), ("panel: ", doc.get("panel"))):
         for m in METHODS if part else ():
             if any(part["methods"][m]["faults"]):

@@ -97,22 +97,27 @@ def test_prediction_interval_covers_new_means_95_percent(n, k):
     assert headlines.prediction_interval([0.5, None], 3) is None  # under two defined seeds
 
 
-def test_seed_note_names_the_spread(shipped):
-    entry = shipped["domains"]["navigation"]
-    doc = {"domain": "navigation", "seed": 0}
-    note = headlines.seed_note(doc | {"config": {}, "train_instances": [], "test_instances": []},
-                               shipped)  # fmt: skip
+def test_seed_note_places_each_figure_against_one_new_seeds_interval(shipped, monkeypatch):
+    note = headlines.seed_note({"domain": "navigation", "seed": 0, "config": {},
+                                "train_instances": [], "test_instances": []}, shipped)
     assert "One pipeline seed (0)" in note and "--seeds 0,1,2" in note  # another setting
-    matching = {"domain": "navigation", "seed": 0}
-    per = entry["parts"]["default"]["figures"]["DPT"]["per_seed"]
-    fake = {"domains": {"navigation": {**entry, "setting": "k"}}}
-    original = headlines.setting_key
-    try:
-        headlines.setting_key = lambda d: "k"
-        note = headlines.seed_note(matching, fake)
-    finally:
-        headlines.setting_key = original
-    assert f"{min(per):.3f} to {max(per):.3f}" in note
+    monkeypatch.setattr(headlines, "setting_key", lambda d: "x")
+    head = {"domains": {"hiv": _entry()}}  # seed means 0.5, 0.6, 0.7
+    # one new seed: 0.6 +- t(2) 0.1 sqrt(1 + 1/3) = [0.103, 1.097], check.compare's interval
+    for seed, value, verdict in ((0, 0.9, "inside"), (7, 1.2, "outside")):
+        doc = {"domain": "hiv", **_run(seed, value)}
+        rows = headlines.seed_rows(doc, head)
+        assert rows == check.compare(head["domains"]["hiv"], [doc], _agg(value))
+        assert [r["predicted"]["k"] for r in rows] == [1] * len(headlines.FIGURES)
+        lines = headlines.seed_note(doc, head).splitlines()
+        assert f"One pipeline seed ({seed})" in lines[0] and "seeds 0, 1, 2" in lines[1]
+        assert len(lines) == 2 + len(headlines.FIGURES)
+        for line, name in zip(lines[2:], headlines.FIGURES, strict=True):
+            assert line.split() == [*f"default: {name}".split(), f"{value:.3f}", verdict,
+                                    "[0.103,", "1.097]"]  # fmt: skip
+        table = headlines.seed_lines(doc, head)
+        assert f"| default: DPT | {value:.3f} | 0.600 | [0.103, 1.097] | {verdict} |" in table
+    assert not any(r["same_numbers"] for r in rows)  # seed 7 is not one of the README's
 
 
 def test_processor_records_the_isa(monkeypatch):

@@ -1,21 +1,26 @@
-"""The report's outputs for families in and out of the paper, long instance names and undefined
-scores (issue 32, points 5 and 6), from small fabricated results documents: no training."""
+"""The report's outputs for families in and out of the paper, long instance names, undefined
+scores (issue 32, points 5 and 6), intervals over a single value, the code's git revision and a
+single seed against the README's seeds (issue 42), from small fabricated results documents: no
+training."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from dpt_jax.transfer import scores
-from experiments import aggregate, report
+from experiments import aggregate, document, headlines, report
 
 METHODS = ("DPT", "HiP-MDP", "PCA")
 
 
-def _doc(domain: str, names: list[str], returns: dict[str, list[list[float]]]) -> dict:
+def _doc(domain: str, names: list[str], returns: dict[str, list[list[float]]],
+         resample_instances: bool = True) -> dict:
     """A results document with what write_table and summary read; ``returns`` per method
     ``(instances, runs)``, scored as the pipeline scores them."""
     arr = {m: np.asarray(v, dtype=float) for m, v in returns.items()}
-    sc = scores.score_panel(arr, {}, methods=METHODS, names=names)
+    sc = scores.score_panel(arr, {}, methods=METHODS, names=names,
+                            resample_instances=resample_instances)  # fmt: skip
     methods = {
         m: {"returns": v, "compute_s": [0.5] * len(v[0]), "compile_s": 1.0}
         for m, v in returns.items()
@@ -50,9 +55,9 @@ HIV_PAPER = {
 GYMNAX_PAPER = {"unit_note": "Family: gymnax CartPole-v1 ... Not in the paper."}
 
 
-def _table(tmp_path, doc, paper) -> list[str]:
+def _table(tmp_path, doc, paper, head=None) -> list[str]:
     path = tmp_path / "table.md"
-    report.write_table(path, doc, paper)
+    report.write_table(path, doc, paper, head)
     return path.read_text().splitlines()
 
 
@@ -102,7 +107,7 @@ def test_an_undefined_score_says_how_many_instances_it_leaves_out(tmp_path):
     assert doc["scores"]["undefined"] == ["new_1"]
     note = "(1 of 2 instances undefined: nothing beat random)"
     oracle = report.score_text(doc["scores"]["methods"]["oracle"], doc["scores"])
-    assert oracle == "1.000 [1.000, 1.000] " + note
+    assert oracle == "1.000 (one run; no interval) " + note  # one run on its one defined instance
     text = report.summary(doc)
     for line in text.splitlines():
         if line.startswith(("DPT", "PCA", "oracle", "HiP-MDP")):
@@ -139,3 +144,72 @@ def test_aggregate_counts_the_undefined_cells(tmp_path):
     dpt = agg["parts"]["default"]["methods"]["DPT"]
     assert (dpt["undefined_cells"], dpt["cells"]) == (2, 4)
     assert "(2 of 4 seed x instance cells undefined" in aggregate.markdown(agg)
+
+
+def _returns(dpt: list[list[float]]) -> dict[str, list[list[float]]]:
+    """DPT's returns, and references that score them as they are (random 0, oracle 1)."""
+    shape = lambda v: [[v] * len(dpt[0]) for _ in dpt]  # noqa: E731
+    return {"DPT": dpt, "HiP-MDP": shape(0.2), "PCA": shape(0.1), "oracle": shape(1.0),
+            "random": shape(0.0)}  # fmt: skip
+
+
+def test_one_run_on_one_instance_prints_no_interval(tmp_path):
+    doc = _doc("pointmass", ["only"], _returns([[0.368]]))
+    e = doc["scores"]["methods"]["DPT"]
+    assert (e["mean"], e["lo"], e["hi"]) == pytest.approx((0.368,) * 3)  # the collapsed interval
+    assert report.score_text(e, doc["scores"]) == "0.368 (one run; no interval)"
+    dpt = next(line for line in report.summary(doc).splitlines() if line.startswith("DPT "))
+    assert dpt.endswith("0.368 (one run; no interval)") and "[" not in dpt
+    assert "DPT - PCA: 0.268 (one run; no interval)" in report.summary(doc)
+    table = "\n".join(_table(tmp_path, doc, {}))
+    assert "0.368 (one run; no interval)" in table and "[0.368, 0.368]" not in table
+
+
+def test_one_run_on_fixed_instances_prints_no_interval_and_more_runs_do():
+    fixed = _doc("navigation", ["a", "b"], _returns([[0.3], [0.5]]), resample_instances=False)
+    assert report.score_text(fixed["scores"]["methods"]["DPT"], fixed["scores"]) == (
+        "0.400 (one run; no interval)")
+    resampled = _doc("hiv", ["a", "b"], _returns([[0.3], [0.5]]))  # instances are resampled
+    assert report.score_text(resampled["scores"]["methods"]["DPT"], resampled["scores"]) == (
+        "0.400 [0.300, 0.500]")
+    runs = _doc("x", ["a"], _returns([[0.3, 0.5]]))  # one instance, two runs: runs resampled
+    assert report.score_text(runs["scores"]["methods"]["DPT"], runs["scores"]) == (
+        "0.400 [0.300, 0.500]")
+
+
+def test_git_state_and_its_line_in_the_table(tmp_path, monkeypatch):
+    here = document.git_state()
+    if here["revision"] is not None:  # a clone: 40 hex digits, and a dirty flag
+        assert len(here["revision"]) == 40 and int(here["revision"], 16) >= 0
+        assert isinstance(here["dirty"], bool)
+    outside = tmp_path / "not_a_checkout"
+    outside.mkdir()
+    monkeypatch.setenv("GIT_CEILING_DIRECTORIES", str(tmp_path))
+    assert document.git_state(outside) == {"revision": None, "dirty": None}
+    monkeypatch.setenv("PATH", str(outside))  # no git at all: None, no crash
+    assert document.git_state() == {"revision": None, "dirty": None}
+    doc = _cartpole()
+    doc["git"] = {"revision": "ab" * 20, "dirty": True}
+    text = "\n".join(_table(tmp_path, doc, {}))
+    assert f"Code: git revision {'ab' * 20}, with uncommitted changes to tracked files." in text
+    doc["git"] = {"revision": None, "dirty": None}
+    assert "Code: not a git checkout" in "\n".join(_table(tmp_path, doc, {}))
+
+
+def test_table_places_a_seed_against_the_readme_seeds(tmp_path, monkeypatch):
+    doc = _cartpole()
+    dpt = doc["scores"]["methods"]["DPT"]["mean"]
+    figures = {n: {"mean": 0.6, "lo": 0.5, "hi": 0.7, "per_seed": [0.5, 0.6, 0.7]}
+               for n in (*METHODS, "DPT - HiP-MDP", "DPT - PCA")}  # fmt: skip
+    head = {"domains": {"CartPole-v1": {"seeds": [0, 1, 2], "setting": "k",
+                                        "parts": {"default": {"figures": figures}}}}}
+    monkeypatch.setattr(headlines, "setting_key", lambda d: "k")
+    lines = _table(tmp_path, doc, {}, head)
+    start = lines.index("## This seed against the README's seeds")
+    row = next(line for line in lines[start:] if line.startswith("| default: DPT |"))
+    # one new seed lands in 0.6 +- t(2) 0.1 sqrt(1 + 1/3) = [0.103, 1.097]
+    assert row == f"| default: DPT | {dpt:.3f} | 0.600 | [0.103, 1.097] | " + (
+        "inside |" if 0.103 <= dpt <= 1.097 else "outside |")
+    monkeypatch.setattr(headlines, "setting_key", lambda d: "another")
+    assert "another setting" in "\n".join(_table(tmp_path, doc, {}, head))
+    assert not any("README's seeds" in line for line in _table(tmp_path, doc, {}))
