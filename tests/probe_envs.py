@@ -148,3 +148,46 @@ def exact_q(params: ProbeParams, gamma: float, iters: int = 200) -> np.ndarray:
     for _ in range(iters):
         q = r + gamma * cont * q.max(axis=1)[nxt]
     return q
+
+
+@struct.dataclass
+class NoiseParams:
+    """The reward noise's standard deviation of one instance."""
+
+    scale: jax.Array
+
+
+@struct.dataclass
+class NoiseState:
+    t: jax.Array
+
+
+class NoiseProbe(Environment):
+    """No policy can do better than another: each of 10 steps pays N(0, scale^2) whatever the
+    action, and the observation is fresh N(0, 1) noise (a network's greedy action varies). Any
+    policy beating random here beats it by chance."""
+
+    name = "noise_probe"
+    num_actions = NUM_ACTIONS
+    obs_dim = 2
+    max_steps = 10
+
+    @property
+    def default_params(self) -> NoiseParams:
+        return NoiseParams(scale=jnp.asarray(1.0))
+
+    def presets(self) -> NoiseParams:
+        return NoiseParams(scale=jnp.asarray([1.0, 2.0]))
+
+    def sample_params(self, key: jax.Array, n: int) -> NoiseParams:
+        return NoiseParams(scale=jnp.exp(0.3 * jax.random.normal(key, (n,))))
+
+    def reset(self, key, params):
+        return jax.random.normal(key, (2,)), NoiseState(t=jnp.asarray(0, jnp.int32))
+
+    def step(self, key, state, action, params):
+        k_obs, k_rew = jax.random.split(key)
+        t = state.t + 1
+        reward = params.scale * jax.random.normal(k_rew, ())
+        return (jax.random.normal(k_obs, (2,)), NoiseState(t=t), reward, jnp.asarray(False),
+                t >= self.max_steps, {"fault": jnp.asarray(False)})  # fmt: skip

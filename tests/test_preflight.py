@@ -1,7 +1,8 @@
 """The experts' pre-flight check: returns against plain loops on probe instances whose best
-constant action and optimal policy are known, the stop before the BNN with the experts kept,
-``force``, and the CLI's one-line stop (exit status 5) on a gymnax MountainCar family given 200
-transitions per expert."""
+constant action and optimal policy are known, the margin of standard errors, untrained
+experts on a family where no policy beats another stopped at three seeds, the stop before the
+BNN with the experts kept, ``force``, and the CLI's one-line stop (exit status 5) on a gymnax
+MountainCar family given 200 transitions per expert."""
 
 from __future__ import annotations
 
@@ -22,7 +23,8 @@ from dpt_jax.learn import ddqn
 from dpt_jax.transfer import batch, methods, pipeline, preflight
 from dpt_jax.transfer.config import BatchConfig, TransferConfig
 from dpt_jax.transfer.domain import Domain
-from dpt_jax.transfer.keys import preflight_key, stage_keys
+from dpt_jax.transfer.experts import init_networks
+from dpt_jax.transfer.keys import expert_keys, preflight_key, stage_keys
 from dpt_jax.transfer.pipeline import run
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -67,14 +69,50 @@ def test_returns_match_plain_loops_and_learned_needs_both_references():
     # random actions: each episode again, one by one, with the check's keys
     _, k_random, _ = jax.random.split(key, 3)
     keys = jax.random.split(k_random, 2 * 4).reshape(2, 4)
-    episode = jax.jit(methods.random_method(domain.env))
     for i in range(2):
-        p = jax.tree_util.tree_map(lambda x, i=i: x[i], domain.train_params)
-        loop = [float(episode(None, keys[i, e], p).episode_return) for e in range(4)]
-        assert report.random[i] == pytest.approx(np.mean(loop), rel=1e-6)
+        assert report.random[i] == pytest.approx(np.mean(loop_returns(domain, keys, i)), rel=1e-6)
+    # the optimal expert is deterministic (standard error 0) and beats random's mean by more
+    # than random's own standard error over its 4 episodes
+    np.testing.assert_array_equal(report.greedy_se, [0.0, 0.0])
+    assert report.greedy[0] - report.random[0] > report.margin_random[0] > 0
     doc = report.to_json()
     assert doc["learned"] == 1 and [r["learned"] for r in doc["instances"]] == [True, False]
+    assert doc["episodes"] == 4 and doc["instances"][0]["random_se"] == pytest.approx(
+        np.std(loop_returns(domain, keys, 0), ddof=1) / 2, rel=1e-5)
     preflight.require_learned(report)  # one expert learned: no stop
+
+
+def loop_returns(domain: Domain, keys: jax.Array, i: int) -> list[float]:
+    """Random actions' returns on training instance ``i``, episode by episode."""
+    episode = jax.jit(methods.random_method(domain.env))
+    p = jax.tree_util.tree_map(lambda x: x[i], domain.train_params)
+    return [float(episode(None, k, p).episode_return) for k in keys[i]]
+
+
+def _report(greedy, random, const, se=(1.0, 1.0, 1.0)) -> preflight.ExpertPreflight:
+    arr = lambda x: np.atleast_1d(np.asarray(x, dtype=float))  # noqa: E731
+    return preflight.ExpertPreflight(
+        names=("a",), greedy=arr(greedy), random=arr(random), best_constant=arr(const),
+        best_constant_action=np.array([0]), greedy_se=arr(se[0]), random_se=arr(se[1]),
+        best_constant_se=arr(se[2]),
+    )
+
+
+def test_learned_needs_the_standard_error_of_each_difference():
+    # standard errors 1 and 1: the difference's is sqrt(2) = 1.414
+    assert not _report(11.4, 10.0, 0.0).learned[0]  # beats random's mean by 1.4 < 1.414
+    assert _report(11.5, 10.0, 0.0).learned[0]
+    assert not _report(11.4, 0.0, 10.0).learned[0]  # the same against the constant action
+    assert _report(11.5, 0.0, 10.0).learned[0]
+    assert not _report(11.5, 10.0, 0.0, se=(1.0, 2.0, 0.0)).learned[0]  # sqrt(5) = 2.24
+    assert _report(10.6, 10.0, 0.0, se=(0.3, 0.4, 0.0)).learned[0]  # hypot(0.3, 0.4) = 0.5
+    assert not _report(10.4, 10.0, 0.0, se=(0.3, 0.4, 0.0)).learned[0]
+    assert not _report(np.nan, 10.0, 0.0).learned[0]
+    np.testing.assert_allclose(preflight.standard_error(np.array([1.0, 3.0, 5.0, 7.0])),
+                               np.std([1, 3, 5, 7], ddof=1) / 2)  # fmt: skip
+    with pytest.raises(ValueError, match="episodes must be >= 2"):
+        preflight.check_experts(_domain(pe.action_chain()), _tabular_q([OPTIMAL]), CFG,
+                                jax.random.key(0), episodes=1)  # fmt: skip
 
 
 def test_no_expert_beats_the_best_constant_action_stops_with_a_one_line_message():
@@ -143,3 +181,51 @@ def test_cli_stops_after_the_experts_in_one_line_with_status_5(tmp_path):
     assert "--force" in lines[0]
     assert any(out.glob("artifacts/experts-*")) and not any(out.glob("artifacts/bnn-*"))
     assert not (out / "results.json").exists()
+
+
+def _noise_domain(n: int = 4) -> Domain:
+    params = pe.NoiseParams(scale=jnp.linspace(1.0, 2.0, n))
+    names = tuple(f"noise_{i}" for i in range(n))
+    return Domain("noise", pe.NoiseProbe(), params, names, params, names, None)
+
+
+# 10 transitions per expert, under learning_starts: the networks stay as initialized
+UNTRAINED = ddqn.DDQNConfig(hidden=(16,), num_steps=10, learning_starts=50, batch_size=4,
+                            buffer_capacity=64)  # fmt: skip
+
+
+def _untrained_report(domain: Domain, seed: int) -> preflight.ExpertPreflight:
+    """The pipeline's check of ``seed``'s experts, trained on :data:`UNTRAINED`'s budget (their
+    initial networks)."""
+    keys = stage_keys(seed)
+    q = init_networks(domain, expert_keys(keys.batch.experts), domain.train_params, UNTRAINED)
+    return preflight.check_experts(domain, q, UNTRAINED, preflight_key(keys.batch))
+
+
+def _beats_means(r: preflight.ExpertPreflight) -> np.ndarray:
+    """The rule without a margin: the greedy mean above both references' means."""
+    return (r.greedy > r.random) & (r.greedy > r.best_constant)
+
+
+def test_untrained_experts_on_a_noise_family_stop_at_three_seeds(tmp_path):
+    """Where no policy beats another (NoiseProbe), experts given a budget under learning_starts
+    stop the run (status 5) at seeds 1, 3 and 5, though at each some expert's mean beats both
+    references' means. Over seeds 0-19 the rule without a margin let 15 runs through, this one
+    3: one standard error on 4 instances still lets some chance through."""
+    from experiments.cli import exit_status
+
+    domain = _noise_domain()
+    config = TransferConfig(batch=BatchConfig(ddqn=UNTRAINED, bnn_max_transitions=8))
+    for seed in (1, 3, 5):
+        logged: list[str] = []
+        status = exit_status(lambda seed=seed, logged=logged: run(
+            domain, config, seed=seed, cache=StageCache(tmp_path / str(seed)),
+            log=logged.append))  # fmt: skip
+        assert status == 5, logged
+        assert any(m.startswith("pre-flight: 0 of 4 experts") for m in logged), logged
+        report = _untrained_report(domain, seed)  # the experts the run checked, again
+        assert _beats_means(report).any() and not report.learned.any()
+    through = [(_beats_means(r).any(), r.learned.any())
+               for r in (_untrained_report(domain, s) for s in range(20))]  # fmt: skip
+    old, new = (sum(x) for x in zip(*through, strict=True))
+    assert old >= 12 and new <= 4, (old, new)

@@ -4,8 +4,10 @@ Everything after the experts (the BNN's data, pi's labels, PCA's statistics, the
 start) inherits what they learned. A family whose experts never beat a trivial policy gives a
 table of numbers that mean nothing, after the whole run. :func:`check_experts` scores each
 expert greedily on its own training instance against two trivial references on that instance:
-uniformly random actions and the best constant action. :func:`require_learned` stops when no
-expert beats both.
+uniformly random actions and the best constant action. An expert learned when its mean return
+beats each reference's mean by more than the standard error of the difference of the two means
+over the check's episodes (an untrained network beats random by chance often; by that margin
+rarely). :func:`require_learned` stops when no expert learned.
 
     report = check_experts(domain, experts.q_params, config.batch.ddqn, key)
     require_learned(report)  # raises ExpertsDidNotLearn naming what to change
@@ -29,6 +31,10 @@ from dpt_jax.transfer.domain import Domain
 PyTree = Any
 EPISODES = 5
 """Episodes per training instance of each of the check's policies."""
+RULE = (
+    "the expert's mean return beats random's and the best constant action's by more than the "
+    "standard error of the difference of means over the episodes"
+)
 
 
 class ExpertsDidNotLearn(RuntimeError):
@@ -50,12 +56,33 @@ class ExpertPreflight:
     never faulted (-inf when every action faulted)."""
     best_constant_action: np.ndarray
     """(n,) int, that action (-1 when every action faulted)."""
+    greedy_se: np.ndarray
+    """(n,) the standard error of ``greedy`` over the episodes (sample std / sqrt(episodes))."""
+    random_se: np.ndarray
+    """(n,) that of ``random``."""
+    best_constant_se: np.ndarray
+    """(n,) that of ``best_constant`` (0 when every action faulted)."""
+    episodes: int = EPISODES
+    """Episodes of each policy per instance."""
+
+    @property
+    def margin_random(self) -> np.ndarray:
+        """(n,) the standard error of greedy's mean minus random's (independent episodes)."""
+        return np.hypot(self.greedy_se, self.random_se)
+
+    @property
+    def margin_constant(self) -> np.ndarray:
+        """(n,) the standard error of greedy's mean minus the best constant action's."""
+        return np.hypot(self.greedy_se, self.best_constant_se)
 
     @property
     def learned(self) -> np.ndarray:
-        """(n,) bool: the expert's greedy return beats both references (a NaN never does)."""
+        """(n,) bool: the expert's mean return beats both references' by more than the
+        standard error of each difference (:data:`RULE`; a NaN never does)."""
         with np.errstate(invalid="ignore"):
-            return (self.greedy > self.random) & (self.greedy > self.best_constant)
+            return (self.greedy - self.random > self.margin_random) & (
+                self.greedy - self.best_constant > self.margin_constant
+            )
 
     def to_json(self) -> dict[str, Any]:
         """results.json's ``preflight``: one row per instance, non-finite values as null."""
@@ -64,24 +91,36 @@ class ExpertPreflight:
             return float(x) if np.isfinite(x) else None
 
         rows = [
-            {"name": name, "greedy_return": num(g), "random_return": num(r),
-             "best_constant_return": num(c), "best_constant_action": int(a), "learned": bool(ok)}
-            for name, g, r, c, a, ok in zip(
-                self.names, self.greedy, self.random, self.best_constant,
-                self.best_constant_action, self.learned, strict=True,
+            {"name": name, "greedy_return": num(g), "greedy_se": num(gs),
+             "random_return": num(r), "random_se": num(rs), "best_constant_return": num(c),
+             "best_constant_se": num(cs), "best_constant_action": int(a), "learned": bool(ok)}
+            for name, g, gs, r, rs, c, cs, a, ok in zip(
+                self.names, self.greedy, self.greedy_se, self.random, self.random_se,
+                self.best_constant, self.best_constant_se, self.best_constant_action,
+                self.learned, strict=True,
             )
         ]  # fmt: skip
-        return {"episodes": EPISODES, "learned": int(self.learned.sum()), "instances": rows}
+        return {"episodes": self.episodes, "rule": RULE, "learned": int(self.learned.sum()),
+                "instances": rows}  # fmt: skip
 
     def summary(self) -> str:
-        """One line: how many experts learned, and the best one against its references."""
+        """One line: how many experts learned, and the best one against its references (means
+        ± standard errors over the episodes)."""
         n, ok = len(self.names), int(self.learned.sum())
-        margin = self.greedy - np.maximum(self.random, self.best_constant)
+        with np.errstate(invalid="ignore"):  # in margins of standard errors
+            margin = np.minimum(
+                (self.greedy - self.random) - self.margin_random,
+                (self.greedy - self.best_constant) - self.margin_constant,
+            )
         i = int(np.nanargmax(margin)) if np.isfinite(margin).any() else 0
+        pm = lambda m, se: f"{_fmt(m)} ± {_fmt(se)}"  # noqa: E731
         return (
             f"{ok} of {n} experts beat random and the best constant action on their own "
-            f"instance (best margin: {self.names[i]}, greedy {_fmt(self.greedy[i])} vs random "
-            f"{_fmt(self.random[i])}, constant {_fmt(self.best_constant[i])})"
+            f"instance by more than the standard error of the difference (best margin: "
+            f"{self.names[i]}, greedy {pm(self.greedy[i], self.greedy_se[i])} vs random "
+            f"{pm(self.random[i], self.random_se[i])}, constant "
+            f"{pm(self.best_constant[i], self.best_constant_se[i])}; ± standard errors over "
+            f"{self.episodes} episodes)"
         )
 
 
@@ -91,7 +130,10 @@ def check_experts(
 ) -> ExpertPreflight:
     """Each training expert (``q_params``, leading axis n, networks of ``config``) greedy on its
     own instance, random actions and every constant action there: ``episodes`` episodes each,
-    two compiled calls. ``key`` is the check's own (the pipeline's: ``keys.preflight_key``)."""
+    two compiled calls. ``key`` is the check's own (the pipeline's: ``keys.preflight_key``);
+    ``episodes`` at least 2 (a standard error needs two)."""
+    if episodes < 2:
+        raise ValueError(f"episodes must be >= 2 (a standard error needs two), got {episodes}")
     env, n = domain.env, domain.num_train
     k_greedy, k_random, k_const = jax.random.split(key, 3)
     split = lambda k: jax.random.split(k, n * episodes).reshape(n, episodes)  # noqa: E731
@@ -103,17 +145,32 @@ def check_experts(
                                                               domain.train_params))
     best = [best_constant(c[:, i], cf[:, i]) for i in range(n)]  # (A, E) per instance
     mean_or_nan = lambda x, f: np.where(f.any(-1), np.nan, x.mean(-1))  # noqa: E731
+    se_or_nan = lambda x, f: np.where(f.any(-1), np.nan, standard_error(x))  # noqa: E731
+    action = np.array([-1 if a is None else a for _, a, _ in best], np.int64)
+    const_se = np.array([0.0 if a < 0 else standard_error(c[a, i]) for i, a in enumerate(action)])
     return ExpertPreflight(
         names=tuple(domain.train_names),
         greedy=mean_or_nan(g, gf),
         random=mean_or_nan(r, rf),
         best_constant=np.array([-np.inf if v is None else v for v, _, _ in best]),
-        best_constant_action=np.array([-1 if a is None else a for _, a, _ in best], np.int64),
+        best_constant_action=action,
+        greedy_se=se_or_nan(g, gf),
+        random_se=se_or_nan(r, rf),
+        best_constant_se=const_se,
+        episodes=episodes,
     )
 
 
+def standard_error(returns: np.ndarray) -> np.ndarray:
+    """The standard error of the mean over the last axis (episodes): the sample standard
+    deviation (n - 1) over sqrt(n)."""
+    x = np.asarray(returns, dtype=float)
+    return x.std(axis=-1, ddof=1) / np.sqrt(x.shape[-1])
+
+
 def require_learned(report: ExpertPreflight, what_to_change: str = "the experts' budget") -> None:
-    """Raise :class:`ExpertsDidNotLearn` (a one-line message) when no expert learned."""
+    """Raise :class:`ExpertsDidNotLearn` (a one-line message) when no expert learned
+    (:attr:`ExpertPreflight.learned`)."""
     if not report.learned.any():
         raise ExpertsDidNotLearn(
             f"no expert learned: {report.summary()}; raise {what_to_change}, or force the run "
