@@ -82,3 +82,28 @@ def test_readme_pipeline_snippet_runs_and_returns_typed_results():
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "'mean'" in proc.stdout and "policy leaves" in proc.stdout, proc.stdout
+
+
+def _code_commands(text: str) -> list[str]:
+    """The indented ``python -m`` commands of ``text``, continuation lines joined."""
+    joined = text.replace("\\\n", " ")
+    return [" ".join(c.split()) for c in re.findall(r"^    (python -m .+)$", joined, re.M)]
+
+
+def test_the_scaling_options_are_shown_with_the_scaling_command():
+    """--with-bpr and --inference-aware belong to python -m experiments.scaling only: every README
+    command that names them is that one, and its parser takes it as written (issue 42, point 5)."""
+    import shlex
+
+    from experiments.scaling import study
+
+    commands = _code_commands(_section("Does the latent earn its place?"))
+    assert len(commands) == 3, commands
+    assert sum("--with-bpr" in c for c in commands) == 3
+    assert sum("--inference-aware" in c for c in commands) == 1
+    for c in commands:
+        s = study.parse_args(shlex.split(c)[3:])
+        assert s.with_bpr and s.domain == "hiv" and s.seeds == (0, 1, 2)
+    for c in _code_commands(README):  # nowhere beside another command
+        if "--with-bpr" in c or "--inference-aware" in c:
+            assert c.startswith("python -m experiments.scaling "), c
