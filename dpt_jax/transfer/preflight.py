@@ -38,7 +38,8 @@ RULE = (
 
 
 class ExpertsDidNotLearn(RuntimeError):
-    """No training expert beats both random actions and the best constant action."""
+    """No training expert beats both random actions and the best constant action by more than
+    the standard error of each difference (:attr:`ExpertPreflight.learned`)."""
 
 
 @dataclasses.dataclass(frozen=True)
