@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +27,6 @@ from experiments.cli import CLIError
 
 # domain -> the seeds it reruns (the README's first ones): cheap and still the headline.
 PLAN: dict[str, tuple[int, ...]] = {"navigation": (0, 1, 2), "hiv": (0,)}
-SAME_DIGITS = 1e-9  # "the README machine's number": equal up to JSON's float printing
 
 
 def rerun(domain: str, seeds: tuple[int, ...], out: Path, progress: bool) -> list[dict[str, Any]]:
@@ -39,43 +39,6 @@ def rerun(domain: str, seeds: tuple[int, ...], out: Path, progress: bool) -> lis
         argv = ["--seed", str(seed), "--out", str(out / f"seed_{seed}")]
         docs.append(runner.run_experiment(spec, argv + ([] if progress else ["--no-progress"])))
     return docs
-
-
-def compare(
-    entry: dict[str, Any], docs: list[dict[str, Any]], agg: dict[str, Any]
-) -> list[dict[str, Any]]:
-    """Each figure of this machine's ``docs`` (results.json, one per seed) and their aggregate
-    ``agg`` (:func:`experiments.aggregate.aggregate`) against the headline ``entry``."""
-    seeds = [d["seed"] for d in docs]
-    index = [entry["seeds"].index(s) for s in seeds]
-    rows = []
-    for part, head in entry["parts"].items():
-        if part not in agg["parts"]:
-            continue
-        mine = agg["parts"][part]
-        for name, ref in head["figures"].items():
-            paired = name in headlines.PAIRED
-            value = mine["paired" if paired else "methods"][name]["mean"]
-            per_seed = [aggregate._part(d, part) for d in docs]
-            mine_per = [p["scores"]["paired" if paired else "methods"][name]["mean"]
-                        for p in per_seed]  # fmt: skip
-            theirs = [ref["per_seed"][i] for i in index]
-            predicted = headlines.prediction_interval(ref["per_seed"], len(docs))
-            rows.append({
-                "figure": f"{part}: {name}",
-                "readme": ref,
-                "seeds": seeds,
-                "value": value,
-                "predicted": predicted,
-                "inside": value is not None and predicted is not None
-                and predicted["lo"] <= value <= predicted["hi"],
-                "inside_ci": value is not None and ref["lo"] <= value <= ref["hi"],
-                "same_numbers": all(
-                    a is not None and b is not None and abs(a - b) <= SAME_DIGITS
-                    for a, b in zip(mine_per, theirs, strict=True)
-                ),
-            })
-    return rows
 
 
 def markdown(doc: dict[str, Any]) -> str:
@@ -114,13 +77,13 @@ def run_check(args: argparse.Namespace) -> dict[str, Any]:
         entry = head["domains"].get(domain)
         if entry is None:
             raise CLIError(f"--only: {domain} has no headline (have: {sorted(head['domains'])})")
-        if entry["setting"] != headlines.default_setting(domain):
+        if entry["setting"] != default_setting(domain):
             raise CLIError(
                 f"{headlines.PATH.name}: {domain}'s headline was measured on other settings than"
                 " this clone's defaults; refresh it (python -m experiments.headlines)"
             )
         docs = rerun(domain, PLAN[domain], args.out / domain, not args.no_progress)
-        domains[domain] = compare(entry, docs, aggregate.aggregate(docs))
+        domains[domain] = headlines.compare(entry, docs, aggregate.aggregate(docs))
     doc = {
         "machine": machine.processor(),
         "readme_machine": {d: head["domains"][d].get("machine") for d in domains},
@@ -146,7 +109,8 @@ def _domains(text: str) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     p = cli.parser("python -m experiments.check", __doc__.splitlines()[0])
-    p.add_argument("--out", type=Path, default=Path("runs/check"), help="output directory")
+    p.add_argument("--out", type=Path, default=Path("runs/check"),
+                   help="output directory (default runs/check)")
     p.add_argument("--only", type=_domains, default=list(PLAN),
                    help=f"comma-separated domains to check (default {','.join(PLAN)})")  # fmt: skip
     cli.add_progress(p)
@@ -161,3 +125,25 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     shutdown.run_cli(main)
+
+
+def default_setting(domain: str) -> str:
+    """:func:`experiments.headlines.setting_key` of ``python -m experiments.<domain>`` on its
+    defaults, without running it."""
+
+    from dpt_jax.artifacts import config_document
+    from experiments import runner
+
+    spec = importlib.import_module(f"experiments.{domain}").SPEC
+    args = runner.build_parser(spec).parse_args([])
+    built = runner.build_domain(spec, args, None, None)
+    panel = runner.panel_domain(spec, args)
+    config = runner.config_for(spec, False, runner.num_train(spec, args))
+    return headlines.setting_key_of({
+        "domain": spec.name,
+        "config": json.loads(json.dumps(config_document(config))),
+        "train": list(built.train_names),
+        "test": list(built.test_names),
+        "panel": None if panel is None else list(panel.test_names),
+        "quick": False,
+    })
