@@ -1,10 +1,11 @@
 """The processor a run's numbers came from: XLA's CPU code depends on it
-(docs/results.md#numbers-across-machines)."""
+(docs/results.md#numbers-across-machines); and the code's git revision."""
 
 from __future__ import annotations
 
 import os
 import platform
+import subprocess
 from pathlib import Path
 from typing import Any
 
@@ -36,3 +37,21 @@ def processor() -> dict[str, Any]:
         "cores": os.cpu_count(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
     }
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def revision(where: Path = ROOT) -> str | None:
+    """The short hash of the git checkout holding ``where``, with ``+dirty`` when its tracked
+    or unignored files differ from that commit; None outside a git checkout (or without git)."""
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], capture_output=True, text=True, check=True,
+                              cwd=where, timeout=30).stdout.strip()
+
+    try:
+        rev = git("rev-parse", "--short", "HEAD")
+        dirty = git("status", "--porcelain")
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return rev + ("+dirty" if dirty else "")

@@ -10,7 +10,7 @@ from dpt_jax.learn.bnn import BNNConfig
 from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.learn.policy import PolicyConfig
 from dpt_jax.transfer.families import navigation_domain
-from experiments import report, shutdown
+from experiments import shutdown
 from experiments.runner import ExperimentSpec, experiment_config, main
 
 PAPER = {"returns": {"PCA": "317.9", "HiP-MDP": "809.9", "DPT": "891.9"}}
@@ -44,9 +44,8 @@ CONFIG = experiment_config(
 """Navigation's default budgets (``--quick``: ``CONFIG.quick()``)."""
 
 
-SPEC = ExperimentSpec(
-    "navigation", navigation_domain, CONFIG, PAPER,
-    fixed_instances=True, extra_figures=report.write_paths,
+SPEC = ExperimentSpec(  # its paths figure (Figure 1): experiments.figures.DOMAIN_FIGURES
+    "navigation", navigation_domain, CONFIG, PAPER, fixed_instances=True
 )
 
 if __name__ == "__main__":

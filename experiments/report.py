@@ -1,4 +1,5 @@
-"""Reports of an experiment: Table 1 in markdown, Figure 2 as PNG, and a console summary."""
+"""Reports of an experiment: Table 1 in markdown and a console summary (the figures:
+``experiments.figures``)."""
 
 from __future__ import annotations
 
@@ -264,46 +265,6 @@ def _gap_lines(doc: dict[str, Any], names: list[str]) -> list[str]:
     return lines
 
 
-def write_curves(out: Path, doc: dict[str, Any]) -> list[str]:
-    """Figure 2: cumulative reward through the first episode, mean and ±1 std band over runs."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    names = [t["name"] for t in doc["test_instances"]]
-    fig, axes = plt.subplots(1, len(names), figsize=(5 * len(names), 4), squeeze=False)
-    for i, (ax, name) in enumerate(zip(axes[0], names, strict=True)):
-        for m in _rows(doc):
-            e = doc["methods"][m]
-            mean = np.asarray(e["curves"][i])
-            std = np.asarray(e["curves_std"][i])
-            x = np.arange(1, mean.size + 1)
-            ax.plot(x, mean, label=m)
-            ax.fill_between(x, mean - std, mean + std, alpha=0.2)
-        ax.set_title(f"{doc['domain']}: {name}")
-        runs = len(doc["methods"]["DPT"]["returns"][i])
-        ax.set_xlabel("step of the first episode")
-        ax.set_ylabel("cumulative raw reward")
-        if doc["domain"] == "hiv":
-            ax.set_yscale("symlog")
-        ax.grid(alpha=0.3)
-    axes[0][0].legend()
-    fig.suptitle(
-        f"lines: mean over {runs} run(s) of the first episode; bands: ±1 std over runs",
-        fontsize=9,
-    )
-    fig.tight_layout()
-    name = "figure2_cumulative_reward.png"
-    import io
-
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    atomic_write_bytes(Path(out) / name, buf.getvalue())
-    return [name]
-
-
 def summary(doc: dict[str, Any]) -> str:
     """A plain-text table for the console (and the panel's scores, if any)."""
     names = [t["name"] for t in doc["test_instances"]]
@@ -329,44 +290,3 @@ def summary(doc: dict[str, Any]) -> str:
         ))
         rows += [f"panel {name}: {score_text(d, psc)}" for name, d in psc["paired"].items()]
     return "\n".join(rows)
-
-
-def write_paths(out: Path, doc: dict[str, Any]) -> list[str]:
-    """Figure 1 (navigation): the first-run paths of DPT, HiP-MDP and the model-free DDQN."""
-    import io
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    names = [t["name"] for t in doc["test_instances"]]
-    fig, axes = plt.subplots(1, len(names), figsize=(4.5 * len(names), 5.4), squeeze=False)
-    labels = {"DPT": "DPT", "HiP-MDP": "HiP-MDP", "oracle": "model-free DDQN"}
-    for i, (ax, name) in enumerate(zip(axes[0], names, strict=True)):
-        ax.add_patch(plt.Rectangle((0, 0), 2, 2, color="tab:green", alpha=0.15, label="goal"))
-        theta = doc["test_instances"][i]["params"].get("theta", 0)
-        if int(theta) == 0:
-            ax.plot([0, 2], [0, 0], color="k", lw=3, label="wall")
-        else:
-            ax.plot([0, 0], [0, 2], color="k", lw=3, label="wall")
-        for m, label in labels.items():
-            path = doc["methods"][m].get("paths", [None] * len(names))[i]
-            if path:
-                xy = np.asarray(path)
-                ret = doc["methods"][m]["returns"][i][0]
-                ax.plot(xy[:, 0], xy[:, 1], marker=".", ms=3, label=f"{label} ({ret:.0f})")
-        ax.set_xlim(-2, 2)
-        ax.set_ylim(-2, 2)
-        ax.set_aspect("equal")
-        ax.set_title(f"{name}")
-        ax.set_xlabel("x")
-        ax.set_ylabel("y")
-        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2)
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    fname = "figure1_paths.png"
-    atomic_write_bytes(Path(out) / fname, buf.getvalue())
-    return [fname]

@@ -394,6 +394,7 @@ def _run_one(
         "report_key": key,
         "versions": versions(),
         "machine": machine.processor(),
+        "revision": machine.revision(),
         **results_document(
             result, fixed_instances=spec.fixed_instances, sharded=mesh is not None
         ),
@@ -411,11 +412,12 @@ def write_report(
 ) -> None:
     """results.json, table.md, the figures and the console summary of one run (``one_seed``:
     with the spread over seeds that the README's headlines measured)."""
+    from experiments import figures as figs
     from experiments import headlines, report
 
     atomic_write_json(out / "results.json", doc)
     report.write_table(out / "table.md", doc, spec.paper)
-    figures = report.write_curves(out, doc)
+    figures = figs.write_figures(out, doc)
     if spec.extra_figures is not None:
         figures += spec.extra_figures(out, doc)
     written = [out / "results.json", out / "table.md", *(out / f for f in figures)]

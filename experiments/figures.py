@@ -1,0 +1,351 @@
+"""The figures of a run, drawn from its results.json, and the command that redraws them.
+
+    python -m experiments.figures RUN_DIR [RUN_DIR ...] [--out DIR]
+
+Every figure colours a method by :data:`COLORS` (the same colour in every figure, whichever
+methods a run has) and carries a caption with the run's seed, git revision and processor.
+Figure 2 (cumulative reward through the first episode) for every run, the panel's per-instance
+scores where the run has a panel, and the paths (Figure 1) on navigation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import zlib
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dpt_jax.artifacts import atomic_write_bytes
+from experiments import cli
+from experiments.cli import CLIError
+
+COLORS = {
+    "DPT": "#2ca02c",
+    "PCA": "#1f77b4",
+    "HiP-MDP": "#ff7f0e",
+    "robust": "#9467bd",
+    "oracle": "#000000",
+    "random": "#7f7f7f",
+    "DPT-BPR": "#bcbd22",
+    "DPT-select": "#17becf",
+    "pi_at_best_latent": "#8c564b",
+    "best_expert": "#e377c2",
+}
+"""A method's colour in every figure (the scaling study's reference series too)."""
+LINESTYLES = {"oracle": "--", "random": ":"}
+"""The reference policies' line styles (every other method: solid)."""
+_SPARE = ("#d62728", "#aec7e8", "#98df8a", "#c5b0d5", "#c49c94", "#f7b6d2", "#dbdb8d", "#9edae5")
+"""Colours for a method :data:`COLORS` does not name, chosen by its name alone."""
+CURVE_ORDER = ("PCA", "HiP-MDP", "robust", "DPT-select", "DPT-BPR", "DPT", "oracle", "random")
+"""The order Figure 2 draws its lines in (DPT on top of the transfer methods)."""
+
+FIGURE2 = "figure2_cumulative_reward.png"
+PANEL = "panel_scores.png"
+PATHS = "figure1_paths.png"
+PANEL_FLOOR = -1.0
+"""Panel scores below this are drawn at it (a score far below random would squash the rest)."""
+
+
+def color(method: str) -> str:
+    """``method``'s colour: :data:`COLORS`, else a spare colour fixed by the name's CRC-32."""
+    if method in COLORS:
+        return COLORS[method]
+    return _SPARE[zlib.crc32(method.encode()) % len(_SPARE)]
+
+
+def style(method: str) -> dict[str, str]:
+    """Matplotlib keywords of ``method``'s line: its colour and line style."""
+    return {"color": color(method), "linestyle": LINESTYLES.get(method, "-")}
+
+
+def machine_text(m: dict[str, Any] | None) -> str:
+    """The processor as ``experiments.machine.processor`` records it, in one phrase."""
+    if not m:
+        return "processor not recorded"
+    parts = [str(m.get("model") or "unknown processor")]
+    parts += [str(m["machine"])] if m.get("machine") else []
+    parts += [f"{m['cores']} cores"] if m.get("cores") else []
+    parts += [f"up to {m['isa'][-1]}"] if m.get("isa") else []
+    parts += [f"XLA_FLAGS={m['xla_flags']}"] if m.get("xla_flags") else []
+    return ", ".join(parts)
+
+
+def caption(doc: dict[str, Any]) -> str:
+    """``seed 0 · revision cd3affd · <processor>`` of a results document; the revision is left
+    out where the run was outside a git checkout (null) and said unrecorded where the document
+    predates it."""
+    parts = [f"seed {doc['seed']}"]
+    if "revision" not in doc:
+        parts.append("revision not recorded")
+    elif doc["revision"]:
+        parts.append(f"revision {doc['revision']}")
+    parts.append(machine_text(doc.get("machine")))
+    if doc.get("quick"):
+        parts.append("--quick budgets: the scores mean nothing")
+    return " · ".join(parts)
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _finish(fig: Any, doc: dict[str, Any], note: str | None = None) -> None:
+    """The caption (and ``note`` above it) under the axes, and the layout around them."""
+    lines = [note] if note else []
+    lines.append(caption(doc))
+    fig.text(0.5, 0.005, "\n".join(lines), ha="center", va="bottom", fontsize=7.5)
+    fig.tight_layout(rect=(0, 0.035 * len(lines) + 0.01, 1, 1))
+
+
+def _save(fig: Any, path: Path) -> None:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    _pyplot().close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _curve_methods(doc: dict[str, Any]) -> list[str]:
+    """The methods Figure 2 draws, in :data:`CURVE_ORDER` (others after, by name)."""
+    have = [m for m, e in doc["methods"].items() if "curves" in e]
+    return sorted(have, key=lambda m: (CURVE_ORDER.index(m) if m in CURVE_ORDER else 99, m))
+
+
+def curves_figure(doc: dict[str, Any]) -> Any:
+    """Figure 2: cumulative raw reward through the first episode, the mean over runs, and a
+    ±1 std band over runs on each instance with more than one run (one run: no band)."""
+    plt = _pyplot()
+    names = [t["name"] for t in doc["test_instances"]]
+    fig, axes = plt.subplots(1, len(names), figsize=(5 * len(names), 4.4), squeeze=False)
+    runs = [len(doc["methods"]["DPT"]["returns"][i]) for i in range(len(names))]
+    for i, (ax, name) in enumerate(zip(axes[0], names, strict=True)):
+        for m in _curve_methods(doc):
+            e = doc["methods"][m]
+            mean = np.asarray(e["curves"][i], dtype=float)
+            x = np.arange(1, mean.size + 1)
+            ax.plot(x, mean, label=m, **style(m))
+            if runs[i] > 1:
+                std = np.asarray(e["curves_std"][i], dtype=float)
+                ax.fill_between(x, mean - std, mean + std, color=color(m), alpha=0.15, lw=0)
+        ax.set_title(f"{doc['domain']}: {name}")
+        ax.set_xlabel("step of the first episode")
+        ax.set_ylabel("cumulative raw reward")
+        if doc["domain"] == "hiv":
+            ax.set_yscale("symlog")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    if all(r == 1 for r in runs):
+        note = "lines: the one run of the first episode per instance (one run: no band)"
+    else:
+        count = "/".join(sorted({str(r) for r in runs}))
+        note = f"lines: mean over {count} runs of the first episode; bands: ±1 std over runs"
+        if 1 in runs:
+            note += " (no band where an instance has one run)"
+    _finish(fig, doc, note)
+    return fig
+
+
+def _panel_series(panel: dict[str, Any]) -> dict[str, list[float]]:
+    """Each scored method's defined panel scores, ascending."""
+    methods = panel["scores"]["methods"]
+    order = [m for m in COLORS if m in methods] + sorted(set(methods) - set(COLORS))
+    return {m: sorted(v for v in methods[m]["per_instance"] if v is not None) for m in order}
+
+
+def panel_figure(doc: dict[str, Any]) -> Any:
+    """The panel's per-instance scores: each method's instances sorted by its own score (rank 1
+    the worst), so two methods' curves compare their whole spread, not one instance's."""
+    plt = _pyplot()
+    panel = doc["panel"]
+    n = len(panel["test_instances"])
+    runs = len(panel["methods"]["DPT"]["returns"][0])
+    fig, ax = plt.subplots(figsize=(7.5, 4.8))
+    series = _panel_series(panel)
+    floor = min([0.0, *(v for vals in series.values() for v in vals)])
+    floor = max(floor, PANEL_FLOOR)
+    clipped = 0
+    for m, vals in series.items():
+        if not vals:
+            continue
+        arr = np.asarray(vals)
+        clipped += int((arr < PANEL_FLOOR).sum())
+        mean = panel["scores"]["methods"][m].get("mean")
+        label = m if mean is None else f"{m} (mean {mean:.2f})"
+        if len(vals) < n:
+            label += f", {n - len(vals)} undefined"
+        x = np.arange(1, arr.size + 1)
+        ax.plot(x, np.maximum(arr, PANEL_FLOOR), marker="o", ms=3.5, label=label, **style(m))
+        low = arr < PANEL_FLOOR
+        if low.any():  # drawn at the floor: a downward marker says it is below
+            ax.plot(x[low], np.full(low.sum(), PANEL_FLOOR), "v", ms=7, color=color(m))
+    ax.axhline(1.0, color="0.4", lw=0.8, ls="--")
+    ax.axhline(0.0, color="0.4", lw=0.8, ls=":")
+    ax.text(1, 1.0, " best known policy", va="bottom", fontsize=7, color="0.3")
+    ax.text(1, 0.0, " random", va="bottom", fontsize=7, color="0.3")
+    ax.set_ylim(floor - 0.05, 1.08)
+    ax.set_xlim(0.5, n + 0.5)
+    ax.set_xlabel(f"instance rank within each method (1: its worst of {n})")
+    ax.set_ylabel("score against the best known policy")
+    ax.set_title(f"{doc['domain']}: panel of {n} instances (test seed {panel.get('test_seed')}), "
+                 f"{runs} run(s) each", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    note = "each method's per-instance scores, sorted"
+    if clipped:
+        note += f"; {clipped} score(s) below {PANEL_FLOOR:g} drawn at {PANEL_FLOOR:g} (▼)"
+    _finish(fig, doc, note)
+    return fig
+
+
+PATH_LABELS = {"DPT": "DPT", "HiP-MDP": "HiP-MDP", "oracle": "model-free DDQN"}
+
+
+def paths_figure(doc: dict[str, Any]) -> Any:
+    """Figure 1 (navigation): the first-run paths of DPT, HiP-MDP and the model-free DDQN."""
+    plt = _pyplot()
+    names = [t["name"] for t in doc["test_instances"]]
+    fig, axes = plt.subplots(1, len(names), figsize=(4.5 * len(names), 5.8), squeeze=False)
+    for i, (ax, name) in enumerate(zip(axes[0], names, strict=True)):
+        ax.add_patch(plt.Rectangle((0, 0), 2, 2, color="#e6c200", alpha=0.2, label="goal"))
+        theta = doc["test_instances"][i]["params"].get("theta", 0)
+        if int(theta) == 0:
+            ax.plot([0, 2], [0, 0], color="k", lw=3, label="wall")
+        else:
+            ax.plot([0, 0], [0, 2], color="k", lw=3, label="wall")
+        for m, label in PATH_LABELS.items():
+            path = doc["methods"].get(m, {}).get("paths", [None] * len(names))[i]
+            if path:
+                xy = np.asarray(path)
+                ret = doc["methods"][m]["returns"][i][0]
+                ax.plot(xy[:, 0], xy[:, 1], marker=".", ms=3, label=f"{label} ({ret:.0f})",
+                        **style(m))
+        ax.set_xlim(-2, 2)
+        ax.set_ylim(-2, 2)
+        ax.set_aspect("equal")
+        ax.set_title(f"{name}")
+        ax.set_xlabel("x")
+        ax.set_ylabel("y")
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2)
+    _finish(fig, doc, "each method's first run (its return in brackets)")
+    return fig
+
+
+DOMAIN_FIGURES: dict[str, tuple[tuple[str, Callable[[dict[str, Any]], Any]], ...]] = {
+    "navigation": ((PATHS, paths_figure),),
+}
+"""A domain's own figures beside Figure 2 and the panel's: ``(file name, figure)``."""
+
+
+def figures_for(doc: dict[str, Any]) -> list[tuple[str, Callable[[dict[str, Any]], Any]]]:
+    """The ``(file name, figure function)`` pairs a run of ``doc`` writes."""
+    out = [(FIGURE2, curves_figure)]
+    if doc.get("panel"):
+        out.append((PANEL, panel_figure))
+    return out + list(DOMAIN_FIGURES.get(doc["domain"], ()))
+
+
+def write_figures(out: Path, doc: dict[str, Any]) -> list[str]:
+    """Every figure of the run ``doc`` into ``out``; returns their file names."""
+    names = []
+    for name, make in figures_for(doc):
+        _save(make(doc), Path(out) / name)
+        names.append(name)
+    return names
+
+
+REQUIRED = ("domain", "seed", "test_instances", "methods", "scores", "machine")
+"""What the figures read; a results.json without one is of an older format."""
+
+
+def check_format(doc: Any) -> None:
+    """A ValueError naming what an older (or foreign) results document lacks."""
+    if not isinstance(doc, dict):
+        raise ValueError("not a results document (a JSON object)")
+    missing = [k for k in REQUIRED if k not in doc]
+    if missing:
+        raise ValueError(f"an older format (no {', '.join(map(repr, missing))})")
+    for part, where in ((doc, ""), (doc.get("panel"), "panel ")):
+        for m, e in (part or {}).get("methods", {}).items():
+            lacks = [k for k in ("returns", "curves", "curves_std") if k not in e]
+            if lacks:
+                raise ValueError(f"an older format ({where}{m} has no {', '.join(lacks)})")
+    if "DPT" not in doc["methods"]:
+        raise ValueError("no DPT results")
+
+
+def load_run(run_dir: Path) -> dict[str, Any]:
+    """``run_dir``'s results.json, checked; a CLIError of one line if missing or older."""
+    path = Path(run_dir) / "results.json"
+    if not path.is_file():
+        hint = ""
+        if any(Path(run_dir).glob("seed_*/results.json")):
+            hint = " (a --seeds directory: give its seed_N directories)"
+        raise CLIError(f"{path}: no such file: not a finished run{hint}")
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise CLIError(f"{path}: unreadable ({err})") from err
+    try:
+        check_format(doc)
+    except ValueError as err:
+        raise CLIError(f"{path}: {err}; rerun the run with this revision") from err
+    return doc
+
+
+def output_dirs(run_dirs: list[Path], out: Path | None) -> list[Path]:
+    """Where each run's figures go: beside its results.json; ``out`` for one run; with several,
+    ``out/<run directory's name>`` (a CLIError if two runs share a name)."""
+    if out is None:
+        return list(run_dirs)
+    if len(run_dirs) == 1:
+        return [out]
+    names = [Path(d).resolve().name for d in run_dirs]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise CLIError(f"--out: runs share the directory name {dup[0]!r}; give them one by one")
+    return [out / n for n in names]
+
+
+def draw(run_dirs: list[Path], out: Path | None) -> list[Path]:
+    """Every run's figures (all runs checked before any is drawn); returns the files written."""
+    docs = [load_run(d) for d in run_dirs]
+    written = []
+    for doc, where in zip(docs, output_dirs(run_dirs, out), strict=True):
+        where.mkdir(parents=True, exist_ok=True)
+        written += [where / name for name in write_figures(where, doc)]
+    return written
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI entry point (errors: one line on stderr, status 2)."""
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.figures",
+        description="Draw the figures of finished runs from their results.json.",
+    )
+    p.add_argument("dirs", type=Path, nargs="+", metavar="RUN_DIR",
+                   help="run directories (each with results.json)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output directory (default: each run's own; with several runs, one "
+                   "subdirectory per run)")
+    args = p.parse_args(argv)
+
+    def run() -> None:
+        for path in draw(args.dirs, args.out):
+            print(f"wrote {path}", flush=True)
+
+    return cli.exit_status(run)
+
+
+if __name__ == "__main__":
+    from experiments import shutdown
+
+    shutdown.run_cli(main)

@@ -1,0 +1,180 @@
+"""The figures (issue 42, points 1 and 10): one colour per method whichever methods a run has,
+the caption's seed, revision and processor, no band from one run, and the figure command, all
+on small fabricated results documents: no training."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+import numpy as np
+import pytest
+from matplotlib.collections import PolyCollection
+from matplotlib.colors import to_hex
+
+from dpt_jax.transfer import scores
+from experiments import figures, machine
+
+MACHINE = {"model": "Test CPU @ 1.00GHz", "machine": "x86_64", "isa": ["sse4_2", "avx2"],
+           "cores": 2, "xla_flags": ""}
+
+
+def _part(methods: tuple[str, ...], n: int, runs: int, T: int = 6) -> dict:
+    """One test set's results: method k returns k + instance on every run, its curves a ramp."""
+    returns = {m: [[float(k + i)] * runs for i in range(n)] for k, m in enumerate(methods)}
+    scored = {"oracle": [[9.0] * runs] * n, "random": [[-1.0] * runs] * n, **returns}
+    sc = scores.score_panel(
+        {m: np.asarray(v) for m, v in scored.items()}, {},
+        methods=[m for m in methods if m in ("DPT", "PCA", "HiP-MDP", "robust")],
+        names=[f"new_{i}" for i in range(n)],
+    )
+    ramp = lambda k, i: list(np.linspace(0, k + i, T))  # noqa: E731
+    entries = {
+        m: {"returns": returns[m], "compute_s": [[0.1] * runs] * n, "compile_s": 1.0,
+            "curves": [ramp(k, i) for i in range(n)],
+            "curves_std": [[0.5] * T for _ in range(n)]}
+        for k, m in enumerate(methods)
+    }
+    return {"test_instances": [{"name": f"new_{i}", "params": {}} for i in range(n)],
+            "methods": entries, "scores": sc}
+
+
+def _doc(methods=("random", "PCA", "DPT", "oracle"), runs=3, panel=0, **extra) -> dict:
+    doc = {"domain": "pointmass", "seed": 4, "quick": False, "machine": MACHINE,
+           "revision": "abc1234", **_part(methods, 2, runs), **extra}
+    if panel:
+        doc["panel"] = {"test_seed": 77, "role": "reported", **_part(methods, panel, 1)}
+    return doc
+
+
+def _line_colors(fig) -> dict[str, str]:
+    return {line.get_label(): to_hex(line.get_color()) for ax in fig.axes
+            for line in ax.get_lines() if not line.get_label().startswith("_")}
+
+
+def _texts(fig) -> str:
+    return "\n".join(t.get_text() for t in fig.texts)
+
+
+def test_a_methods_colour_does_not_depend_on_the_runs_methods():
+    few = _line_colors(figures.curves_figure(_doc(("DPT", "random"))))
+    many = _line_colors(figures.curves_figure(
+        _doc(("robust", "HiP-MDP", "PCA", "DPT-BPR", "random", "DPT", "oracle"))
+    ))
+    assert few["DPT"] == many["DPT"] == figures.COLORS["DPT"] == "#2ca02c"
+    assert few["random"] == many["random"] == "#7f7f7f"
+    assert len(set(many.values())) == len(many)  # seven methods, seven colours
+    panel = figures.panel_figure(_doc(("PCA", "DPT", "HiP-MDP", "random"), panel=5))
+    by_method = {k.split(" (")[0]: v for k, v in _line_colors(panel).items()}
+    assert by_method == {"DPT": "#2ca02c", "PCA": "#1f77b4", "HiP-MDP": "#ff7f0e",
+                         "oracle": "#000000"}
+
+
+def test_an_unnamed_method_gets_a_colour_by_its_name_alone():
+    assert figures.color("my-method") == figures.color("my-method")
+    assert figures.color("my-method") not in figures.COLORS.values()
+    doc = _doc(("DPT", "my-method", "random"))
+    assert _line_colors(figures.curves_figure(doc))["my-method"] == figures.color("my-method")
+
+
+def test_the_caption_names_seed_revision_and_processor():
+    fig = figures.curves_figure(_doc(revision="abc1234+dirty"))
+    assert ("seed 4 · revision abc1234+dirty · Test CPU @ 1.00GHz, x86_64, 2 cores, up to avx2"
+            in _texts(fig))
+    assert "revision" not in figures.caption(_doc(revision=None))  # outside a git checkout
+    older = _doc()
+    del older["revision"]
+    assert "revision not recorded" in figures.caption(older)
+    assert "XLA_FLAGS=--xla_cpu_max_isa=AVX2" in figures.machine_text(
+        {**MACHINE, "xla_flags": "--xla_cpu_max_isa=AVX2"}
+    )
+
+
+def test_revision_of_a_checkout_clean_dirty_and_outside(tmp_path):
+    repo = tmp_path / "repo"
+    repo.mkdir()
+    git = lambda *a: subprocess.run(["git", *a], cwd=repo, check=True, capture_output=True,  # noqa: E731
+                                    text=True).stdout.strip()
+    git("init", "-q")
+    (repo / "a.txt").write_text("1")
+    git("add", "a.txt")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "one")
+    short = git("rev-parse", "--short", "HEAD")
+    assert machine.revision(repo) == short
+    (repo / "a.txt").write_text("2")
+    assert machine.revision(repo) == short + "+dirty"
+    outside = tmp_path / "plain"
+    outside.mkdir()
+    assert machine.revision(outside) is None
+
+
+def _bands(fig) -> int:
+    return sum(isinstance(c, PolyCollection) for ax in fig.axes for c in ax.collections)
+
+
+def test_one_run_draws_no_band_and_says_so():
+    one = figures.curves_figure(_doc(runs=1))
+    assert _bands(one) == 0
+    assert "one run: no band" in _texts(one)
+    three = figures.curves_figure(_doc(runs=3))
+    assert _bands(three) == 2 * 4  # two instances x four methods
+    assert "mean over 3 runs" in _texts(three) and "no band" not in _texts(three)
+
+
+def test_panel_figure_sorts_each_methods_instances():
+    doc = _doc(("random", "PCA", "DPT", "oracle"), panel=6)
+    per = np.asarray(doc["panel"]["scores"]["methods"]["DPT"]["per_instance"], dtype=float)
+    per = per[::-1].copy()  # the instances out of order: the figure sorts them
+    doc["panel"]["scores"]["methods"]["DPT"]["per_instance"] = per.tolist()
+    fig = figures.panel_figure(doc)
+    dpt = next(line for line in fig.axes[0].get_lines() if line.get_label().startswith("DPT"))
+    assert list(dpt.get_xdata()) == [1, 2, 3, 4, 5, 6]
+    assert np.allclose(dpt.get_ydata(), np.sort(per))
+    assert "panel of 6 instances (test seed 77)" in fig.axes[0].get_title()
+
+
+def test_command_draws_every_figure_of_each_run(tmp_path, capsys):
+    runs = []
+    for name, doc in (("a", _doc(panel=4)), ("b", _doc(runs=1))):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "results.json").write_text(json.dumps(doc))
+        runs.append(str(tmp_path / name))
+    assert figures.main([*runs, "--out", str(tmp_path / "figs")]) == 0
+    assert sorted(p.name for p in (tmp_path / "figs" / "a").iterdir()) == [
+        figures.FIGURE2, figures.PANEL]
+    assert [p.name for p in (tmp_path / "figs" / "b").iterdir()] == [figures.FIGURE2]
+    assert (tmp_path / "figs" / "a" / figures.PANEL).stat().st_size > 10_000
+    assert capsys.readouterr().out.count("wrote ") == 3
+    assert figures.main([runs[1]]) == 0  # default: beside results.json
+    assert (tmp_path / "b" / figures.FIGURE2).is_file()
+
+
+@pytest.mark.parametrize("content, message", [
+    (None, "results.json: no such file: not a finished run"),
+    ("{", "results.json: unreadable"),
+    ({"domain": "hiv", "seed": 0}, "an older format (no 'test_instances'"),
+])
+def test_command_refuses_missing_or_older_results_in_one_line(tmp_path, capsys, content,
+                                                              message):
+    if content is not None:
+        text = content if isinstance(content, str) else json.dumps(content)
+        (tmp_path / "results.json").write_text(text)
+    assert figures.main([str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1 and err.startswith("error: ")
+
+
+def test_command_refuses_results_without_the_curves_std(tmp_path, capsys):
+    doc = _doc()
+    del doc["methods"]["PCA"]["curves_std"]
+    (tmp_path / "results.json").write_text(json.dumps(doc))
+    assert figures.main([str(tmp_path)]) == 2
+    assert "an older format (PCA has no curves_std)" in capsys.readouterr().err
+    assert not (tmp_path / figures.FIGURE2).exists()
+
+
+def test_command_names_a_seeds_directory(tmp_path, capsys):
+    (tmp_path / "seed_0").mkdir()
+    (tmp_path / "seed_0" / "results.json").write_text(json.dumps(_doc()))
+    assert figures.main([str(tmp_path)]) == 2
+    assert "give its seed_N directories" in capsys.readouterr().err
