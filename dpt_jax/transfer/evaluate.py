@@ -8,6 +8,7 @@ them into documents, tables and figures is the caller's (``experiments.document`
 from __future__ import annotations
 
 import dataclasses
+import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -99,13 +100,14 @@ def evaluate(
     mesh: Mesh | None = None,
     include: tuple[str, ...] = methods.METHODS,
     log: Callable[[str], Any] = lambda msg: None,
+    per_episode_s: dict[str, float] | None = None,
 ) -> EvalResults:
     """The oracle, every method of ``include`` and the diagnostics on ``test_set``'s instances.
 
     ``config.eval.num_runs`` runs per instance; ``keys`` the test set's
     (:func:`dpt_jax.transfer.keys.stage_keys`); ``batch_key`` the batch phase's key (the oracle's
-    checkpoint identity names the experts it starts from). ``timed`` and ``mesh``: see
-    :func:`test_phase`.
+    checkpoint identity names the experts it starts from). ``timed``, ``mesh`` and
+    ``per_episode_s``: see :func:`test_phase`.
     """
     cache = StageCache(None) if cache is None else cache
     log(f"oracle: DDQN on each of {test_set.num_test} test instance(s)")
@@ -120,7 +122,7 @@ def evaluate(
     episode_keys = run_keys(keys.test, test_set.num_test, config.eval.num_runs)
     results = test_phase(
         test_set, artifacts, config, oracle, episode_keys, timed=timed, progress=progress,
-        mesh=mesh, include=include,
+        mesh=mesh, include=include, per_episode_s=per_episode_s,
     )
     log("diagnostics: pi(s, w) held at each training latent; each training expert")
     gap = diagnostics.transfer_gap(
@@ -145,6 +147,7 @@ def test_phase(
     progress: Progress = null_progress,
     mesh: Mesh | None = None,
     include: tuple[str, ...] = methods.METHODS,
+    per_episode_s: dict[str, float] | None = None,
 ) -> dict[str, MethodResults]:
     """Every method's first episode on every test instance, ``keys`` ``(num_test, runs)``.
 
@@ -158,7 +161,9 @@ def test_phase(
     call, sharded over ``mesh`` when given; batched code sums in another order than one episode's,
     so HiP-MDP's DDQN planning can turn the last bits into other actions (docs/architecture.md).
     Episodes of the batched paths get the call's time divided by the episode count. The oracle's
-    compute_s is its training time per test instance.
+    compute_s is its training time per test instance. A batched call shows its time so far on
+    its bar, and the time ``per_episode_s[name]`` (seconds per episode, e.g. the default set's)
+    predicts for it (:func:`_with_clock`).
     """
     known = methods.METHODS + methods.OPTIONS
     unknown = set(include) - set(known)
@@ -182,11 +187,52 @@ def test_phase(
         elif timed and mesh is None:
             out = _time_episodes(fn, art, keys, domain, bar)
         else:
-            out = _batched_episodes(fn, art, keys, domain.test_params, mesh, one_at_a_time=timed)
+            rate = (per_episode_s or {}).get(name)
+            out = _with_clock(
+                bar, None if rate is None else (rate, n * runs), _batched_episodes,
+                fn, art, keys, domain.test_params, mesh, one_at_a_time=timed,
+            )
             bar.update(n * runs)
         results[name] = out
         bar.close()
     return results
+
+
+def clock_text(elapsed_s: float, estimate: tuple[float, int] | None) -> str:
+    """The bar's note during one batched call: its time so far, and what ``estimate``, (seconds
+    per episode, episodes), predicts for the call."""
+    text = f"one batched call, {elapsed_s:.0f} s so far"
+    if estimate is None:
+        return text
+    rate, episodes = estimate
+    total = rate * episodes
+    when = "past" if elapsed_s > total else "of"
+    return f"{text} ({when} ~{total:.0f} s at the default set's {rate:.3g} s per episode)"
+
+
+def _with_clock(bar: Any, estimate: tuple[float, int] | None, call: Callable[..., Any],
+                *args: Any, every_s: float = 1.0, **kwargs: Any) -> Any:
+    """``call(*args, **kwargs)``, while a thread refreshes ``bar``'s note (:func:`clock_text`)
+    every ``every_s`` seconds: one batched call has no steps to count, so without it the bar sits
+    at 0 and looks hung. A bar without ``set_postfix_str`` (or a disabled one) is left alone."""
+    note = getattr(bar, "set_postfix_str", None)
+    if note is None or getattr(bar, "disable", False):
+        return call(*args, **kwargs)
+    start, stop = time.perf_counter(), threading.Event()
+
+    def beat() -> None:
+        while not stop.wait(every_s):
+            note(clock_text(time.perf_counter() - start, estimate))
+
+    note(clock_text(0.0, estimate))
+    thread = threading.Thread(target=beat, daemon=True)
+    thread.start()
+    try:
+        return call(*args, **kwargs)
+    finally:
+        stop.set()
+        thread.join()
+        note(clock_text(time.perf_counter() - start, estimate))
 
 
 _COMPILED: dict[tuple, Any] = {}

@@ -136,9 +136,10 @@ def run(
     if panel is not None:
         log(f"panel: {panel.num_test} more test instances, every episode of a method in one call")
         runs = config.eval.num_runs if panel_runs is None else panel_runs
-        panel_results = evaluate(
+        rates = {m: float(np.mean(r.compute_s)) for m, r in default.methods.items()}
+        panel_results = evaluate(  # its bars: each call's time against the default set's rate
             panel, art, config.replace(**{"eval.num_runs": runs}), keys.panel, timed=False,
-            **common,
+            per_episode_s=rates, **common,
         )
     return RunResult(
         domain=domain, config=config, seed=seed, artifacts=art, default=default,
