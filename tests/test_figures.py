@@ -178,3 +178,21 @@ def test_command_names_a_seeds_directory(tmp_path, capsys):
     (tmp_path / "seed_0" / "results.json").write_text(json.dumps(_doc()))
     assert figures.main([str(tmp_path)]) == 2
     assert "give its seed_N directories" in capsys.readouterr().err
+
+
+def test_the_scaling_figure_colours_its_methods_the_same(tmp_path, monkeypatch):
+    import matplotlib.pyplot as plt
+
+    from experiments.scaling import report as scaling_report
+
+    e = lambda m: {"mean": m, "lo": m - 0.1, "hi": m + 0.1}  # noqa: E731
+    doc = {"domain": "hiv", "panel": {"num_test": 20, "role": "reported"}, "rows": [
+        {"num_train": n, "seeds": [0], "scores": {"DPT": e(0.7), "PCA": e(0.5),
+                                                  "best_expert": e(0.9)}}
+        for n in (10, 20)]}
+    drawn = []
+    monkeypatch.setattr(plt, "close", drawn.append)
+    scaling_report.write_figure(tmp_path / "s.png", doc)
+    colors = {line.get_label(): to_hex(line.get_color()) for line in drawn[0].axes[0].get_lines()}
+    assert colors == {"DPT": figures.COLORS["DPT"], "PCA": figures.COLORS["PCA"],
+                      "best training expert (hindsight)": figures.COLORS["best_expert"]}

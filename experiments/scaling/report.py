@@ -9,9 +9,11 @@ from typing import Any
 import numpy as np
 
 from dpt_jax.transfer.stages import BATCH_STAGES
+from experiments.figures import color
 from experiments.report import _ci
 
-SERIES = (  # (score, label, line style, marker) of the figure, in the table's order
+SERIES = (  # (score, label, line style, marker) of the figure, in the table's order; colours:
+    # experiments.figures.COLORS
     ("DPT", "DPT", "-", "o"),
     ("PCA", "PCA", "-", "s"),
     ("HiP-MDP", "HiP-MDP", "-", "^"),
@@ -110,8 +112,10 @@ def write_figure(path: Path, doc: dict[str, Any]) -> None:
         entries = [row["scores"].get(key) for row in doc["rows"]]
         if any(e is None or e["mean"] is None for e in entries):
             continue
-        ax.plot(ns, [e["mean"] for e in entries], style, marker=marker, label=label)
-        ax.fill_between(ns, [e["lo"] for e in entries], [e["hi"] for e in entries], alpha=0.15)
+        ax.plot(ns, [e["mean"] for e in entries], style, marker=marker, label=label,
+                color=color(key))
+        ax.fill_between(ns, [e["lo"] for e in entries], [e["hi"] for e in entries],
+                        color=color(key), alpha=0.15)
     ax.set_xscale("log", base=2)
     ax.set_xticks(ns, [str(n) for n in ns])
     ax.set_xlabel("training instances N")
