@@ -315,15 +315,16 @@ def run_experiment(spec: ExperimentSpec, argv: list[str] | None = None) -> dict[
             raise CLIError(f"--num-train: {err}") from err
     if distributed.is_primary():
         cli.check_output_dir(args.out)
+    revision = machine.revision()  # the code as the run starts: later edits are not its code
     if args.seeds is None:
-        return _run_one(spec, args, instances, args.seed, args.out)
+        return _run_one(spec, args, instances, args.seed, args.out, revision)
     from experiments import aggregate
 
     dirs = []
     for i, seed in enumerate(args.seeds):
         if distributed.is_primary():
             print(f"[{spec.name}] seed {seed} ({i + 1} of {len(args.seeds)})", flush=True)
-        _run_one(spec, args, instances, seed, args.out / f"seed_{seed}")
+        _run_one(spec, args, instances, seed, args.out / f"seed_{seed}", revision)
         dirs.append(args.out / f"seed_{seed}")
     if not distributed.is_primary():
         return {}
@@ -358,9 +359,10 @@ def _refuse_other_report(out: Path, key: str, replace: bool) -> None:
 
 
 def _run_one(
-    spec: ExperimentSpec, args: argparse.Namespace, instances: Any, seed: int, out: Path
+    spec: ExperimentSpec, args: argparse.Namespace, instances: Any, seed: int, out: Path,
+    revision: str | None = None,
 ) -> dict[str, Any]:
-    """One seed's pipeline into ``out``."""
+    """One seed's pipeline into ``out`` (``revision``: the code's, for results.json)."""
     mesh = distributed.make_mesh() if args.shard or jax.process_count() > 1 else None
     primary = distributed.is_primary()
     config = config_for(
@@ -394,7 +396,7 @@ def _run_one(
         "report_key": key,
         "versions": versions(),
         "machine": machine.processor(),
-        "revision": machine.revision(),
+        "revision": revision,
         **results_document(
             result, fixed_instances=spec.fixed_instances, sharded=mesh is not None
         ),
