@@ -1,10 +1,11 @@
 """The processor a run's numbers came from: XLA's CPU code depends on it
-(docs/results.md#numbers-across-machines)."""
+(docs/results.md#numbers-across-machines); and the code's git revision."""
 
 from __future__ import annotations
 
 import os
 import platform
+import subprocess
 from pathlib import Path
 from typing import Any
 
@@ -36,3 +37,30 @@ def processor() -> dict[str, Any]:
         "cores": os.cpu_count(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
     }
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def git_state(where: Path | None = None) -> dict[str, Any]:
+    """The code's git revision (``git rev-parse HEAD``) and whether tracked files differ from it
+    (``git status --porcelain --untracked-files=no`` prints anything), run in ``where`` (default:
+    this package's directory); both None outside a git checkout or without git."""
+    cwd = Path(__file__).parent if where is None else Path(where)
+
+    def git(*args: str) -> str | None:
+        try:
+            out = subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True,
+                                 check=True, timeout=30)  # fmt: skip
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return out.stdout
+
+    rev = git("rev-parse", "HEAD")
+    status = None if rev is None else git("status", "--porcelain", "--untracked-files=no")
+    return {
+        "revision": None if rev is None else rev.strip(),
+        "dirty": None if status is None else bool(status.strip()),
+    }
+
+

@@ -356,15 +356,16 @@ def run_experiment(spec: ExperimentSpec, argv: list[str] | None = None) -> dict[
             raise CLIError(f"--num-train: {err}") from err
     if distributed.is_primary():
         cli.check_output_dir(args.out)
+    git = machine.git_state()  # the code as the run starts: later edits are not its code
     if args.seeds is None:
-        return _run_one(spec, args, instances, args.seed, args.out)
+        return _run_one(spec, args, instances, args.seed, args.out, git)
     from experiments import aggregate
 
     dirs = []
     for i, seed in enumerate(args.seeds):
         if distributed.is_primary():
             print(f"[{spec.name}] seed {seed} ({i + 1} of {len(args.seeds)})", flush=True)
-        _run_one(spec, args, instances, seed, args.out / f"seed_{seed}")
+        _run_one(spec, args, instances, seed, args.out / f"seed_{seed}", git)
         dirs.append(args.out / f"seed_{seed}")
     if not distributed.is_primary():
         return {}
@@ -418,9 +419,10 @@ def _source_cache(args: argparse.Namespace, seed: int, log: Callable) -> Any:
 
 
 def _run_one(
-    spec: ExperimentSpec, args: argparse.Namespace, instances: Any, seed: int, out: Path
+    spec: ExperimentSpec, args: argparse.Namespace, instances: Any, seed: int, out: Path,
+    git: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """One seed's pipeline into ``out``."""
+    """One seed's pipeline into ``out`` (``git``: the code's revision, for results.json)."""
     mesh = distributed.make_mesh() if args.shard or jax.process_count() > 1 else None
     primary = distributed.is_primary()
     config = config_for(
@@ -466,7 +468,7 @@ def _run_one(
         "versions": versions(),
         "machine": machine.processor(),
         **results_document(
-            result, fixed_instances=spec.fixed_instances, sharded=mesh is not None
+            result, fixed_instances=spec.fixed_instances, sharded=mesh is not None, git=git,
         ),
     }
     if panel is not None:
@@ -482,12 +484,13 @@ def write_report(
 ) -> None:
     """results.json, table.md, the figures and the console summary of one run (``one_seed``:
     with the spread over seeds that the README's headlines measured)."""
+    from experiments import figures as figs
     from experiments import headlines, report
 
     atomic_write_json(out / "results.json", doc)
     head = headlines.load() if one_seed else None
     report.write_table(out / "table.md", doc, spec.paper, head)
-    figures = report.write_curves(out, doc)
+    figures = figs.write_figures(out, doc)
     if spec.extra_figures is not None:
         figures += spec.extra_figures(out, doc)
     written = [out / "results.json", out / "table.md", *(out / f for f in figures)]

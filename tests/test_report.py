@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from dpt_jax.transfer import scores
-from experiments import aggregate, document, headlines, report
+from experiments import aggregate, headlines, machine, report
 
 METHODS = ("DPT", "HiP-MDP", "PCA")
 
@@ -178,16 +178,16 @@ def test_one_run_on_fixed_instances_prints_no_interval_and_more_runs_do():
 
 
 def test_git_state_and_its_line_in_the_table(tmp_path, monkeypatch):
-    here = document.git_state()
+    here = machine.git_state()
     if here["revision"] is not None:  # a clone: 40 hex digits, and a dirty flag
         assert len(here["revision"]) == 40 and int(here["revision"], 16) >= 0
         assert isinstance(here["dirty"], bool)
     outside = tmp_path / "not_a_checkout"
     outside.mkdir()
     monkeypatch.setenv("GIT_CEILING_DIRECTORIES", str(tmp_path))
-    assert document.git_state(outside) == {"revision": None, "dirty": None}
+    assert machine.git_state(outside) == {"revision": None, "dirty": None}
     monkeypatch.setenv("PATH", str(outside))  # no git at all: None, no crash
-    assert document.git_state() == {"revision": None, "dirty": None}
+    assert machine.git_state() == {"revision": None, "dirty": None}
     doc = _cartpole()
     doc["git"] = {"revision": "ab" * 20, "dirty": True}
     text = "\n".join(_table(tmp_path, doc, {}))
