@@ -41,7 +41,8 @@ def _part(methods: tuple[str, ...], n: int, runs: int, T: int = 6) -> dict:
 
 def _doc(methods=("random", "PCA", "DPT", "oracle"), runs=3, panel=0, **extra) -> dict:
     doc = {"domain": "pointmass", "seed": 4, "quick": False, "machine": MACHINE,
-           "git": {"revision": "abc1234" + "0" * 33, "dirty": False}, **_part(methods, 2, runs), **extra}
+           "git": {"revision": "abc1234" + "0" * 33, "dirty": False},
+           **_part(methods, 2, runs), **extra}
     if panel:
         doc["panel"] = {"test_seed": 77, "role": "reported", **_part(methods, panel, 1)}
     return doc
