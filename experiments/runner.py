@@ -219,12 +219,15 @@ def parse_args(spec: ExperimentSpec, argv: list[str] | None) -> tuple[argparse.N
     args.overrides = overrides.split(args.overrides)
     if args.test_seed is not None and args.num_test is None:
         raise CLIError("--test-seed needs --num-test (it seeds that draw)")
-    runs, given = args.runs, f"--runs {args.runs}"
-    if runs is None and isinstance(args.overrides.get("eval.num_runs"), int):
-        runs, given = args.overrides["eval.num_runs"], "--set eval.num_runs={}"
-    if runs is None:
-        runs = (spec.config.quick() if args.quick else spec.config).eval.num_runs
-        given = "--runs (default {})"
+    # the configuration as it will run: a bad --set is a one-line error before any work
+    config = config_for(
+        spec, args.quick, num_train(spec, args), args.runs, args.hipmdp_episodes,
+        args.expert_episodes, args.expert_steps, args.overrides,
+    )
+    runs = config.eval.num_runs
+    set_runs = any(path == "eval.num_runs" for path, _ in args.overrides)
+    given = ("--set eval.num_runs={}" if set_runs else
+             f"--runs {args.runs}" if args.runs is not None else "--runs (default {})")
     if args.panel_runs is not None and args.panel_runs > runs:
         raise CLIError(f"--panel-runs {args.panel_runs} is more than {given.format(runs)}: "
                        "give --panel-runs at most --runs")
