@@ -96,7 +96,7 @@ def test_pipeline_stops_before_the_bnn_with_the_experts_kept_and_force_goes_on(
     with pytest.raises(preflight.ExpertsDidNotLearn):
         run(domain, config, seed=0, cache=StageCache(tmp_path), log=logged.append)
     stages = {p.name.split("-")[0] for p in tmp_path.glob("*.json")}
-    assert stages == {"experts"}, stages  # checkpointed; nothing after it ran
+    assert stages == {"experts", "preflight"}, stages  # checkpointed; nothing after them ran
     assert any(m.startswith("pre-flight: 0 of 1") for m in logged)
     # force: the same experts (reloaded), a warning, and the batch phase goes on past the check
     logged.clear()
