@@ -220,6 +220,9 @@ class _PreflightStage:
     random: np.ndarray
     best_constant: np.ndarray
     best_constant_action: np.ndarray
+    greedy_se: np.ndarray
+    random_se: np.ndarray
+    best_constant_se: np.ndarray
 
 
 def preflight_stage(
@@ -234,7 +237,8 @@ def preflight_stage(
             domain, experts.q_params, config.batch.ddqn, preflight_key(keys)
         )
         return _PreflightStage(
-            r.greedy, r.random, r.best_constant, r.best_constant_action.astype(np.int32)
+            r.greedy, r.random, r.best_constant, r.best_constant_action.astype(np.int32),
+            *(np.asarray(x, np.float64) for x in (r.greedy_se, r.random_se, r.best_constant_se)),
         )
 
     n, sds = domain.num_train, jax.ShapeDtypeStruct
@@ -246,7 +250,7 @@ def preflight_stage(
         compute,
         lambda: _PreflightStage(
             sds((n,), np.float32), sds((n,), np.float32), sds((n,), np.float64),
-            sds((n,), np.int32),
+            sds((n,), np.int32), *(sds((n,), np.float64) for _ in range(3)),
         ),
     )
     return preflight.ExpertPreflight(
@@ -255,4 +259,8 @@ def preflight_stage(
         random=np.asarray(stage.random),
         best_constant=np.asarray(stage.best_constant),
         best_constant_action=np.asarray(stage.best_constant_action).astype(np.int64),
+        greedy_se=np.asarray(stage.greedy_se),
+        random_se=np.asarray(stage.random_se),
+        best_constant_se=np.asarray(stage.best_constant_se),
+        episodes=preflight.EPISODES,
     )

@@ -27,7 +27,7 @@ from dpt_jax.transfer.keys import BatchKeys, reuse_key, robust_key
 
 FORMAT = {
     "experts": 4, "bnn": 4, "distill": 4, "pca": 4, "reuse": 2, "robust": 2, "oracle": 3,
-    "preflight": 1, "test": 1, "checks": 1,
+    "preflight": 2, "test": 1, "checks": 1,
 }
 """Cache format version of each stage (4: the stage slices of :data:`STAGE_FIELDS`)."""
 BATCH_STAGES = ("experts", "bnn", "distill", "pca", "reuse", "robust")
