@@ -193,6 +193,7 @@ def panel_figure(doc: dict[str, Any]) -> Any:
     ax.text(1, 0.0, " random", va="bottom", fontsize=7, color="0.3")
     ax.set_ylim(floor - 0.05, 1.08)
     ax.set_xlim(0.5, n + 0.5)
+    ax.set_xticks(range(1, n + 1, max(1, n // 10)))
     ax.set_xlabel(f"instance rank within each method (1: its worst of {n})")
     ax.set_ylabel("score against the best known policy")
     ax.set_title(f"{doc['domain']}: panel of {n} instances (test seed {panel.get('test_seed')}), "
