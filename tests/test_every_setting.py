@@ -4,8 +4,9 @@ crashed the test phase).
 
 The leaves are enumerated from the dataclasses themselves, so a new field is exercised without
 editing this file; its non-default value is derived from its type and default. Leaves that can
-share a configuration are grouped: the batch phase's run whole tiny navigation pipelines, the test
-phase's and the oracle's (both read by ``evaluate``) reuse one shared batch phase.
+share a configuration are grouped: the batch phase's run whole tiny navigation pipelines (``-m
+slow``), the test phase's and the oracle's (both read by ``evaluate``) reuse one shared batch
+phase (the default suite).
 """
 
 from __future__ import annotations
@@ -185,6 +186,7 @@ def test_every_test_phase_and_oracle_leaf_runs(shared_batch, index):
     _finite_results(results)
 
 
+@pytest.mark.slow  # a whole tiny pipeline per group: about 1 to 2 minutes on a 2-core CPU
 @pytest.mark.parametrize("index", range(len(_groups(("batch",))[0])))
 def test_every_batch_leaf_runs(index):
     """Each batch-phase group runs a whole tiny pipeline (pre-flight forced: the experts of a
