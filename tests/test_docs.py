@@ -118,8 +118,18 @@ def anchors(markdown: str) -> set[str]:
 
 
 def _files(*suffixes: str) -> list[Path]:
+    """The repository's own files with these suffixes: git's tracked and unignored ones (a
+    virtual environment inside the clone, as CI's, is not the project's), else a walk."""
+    try:
+        out = subprocess.run(
+            ["git", "ls-files", "--cached", "--others", "--exclude-standard"], cwd=ROOT,
+            capture_output=True, text=True, check=True, timeout=60,
+        ).stdout.splitlines()
+        paths = [ROOT / line for line in out]
+    except (OSError, subprocess.SubprocessError):
+        paths = list(ROOT.rglob("*"))
     return sorted(
-        p for p in ROOT.rglob("*")
+        p for p in paths
         if p.suffix in suffixes and p.is_file()
         and not _SKIP_DIRS.intersection(p.relative_to(ROOT).parts)
     )
