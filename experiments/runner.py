@@ -306,7 +306,7 @@ def config_for(
     spec: ExperimentSpec, quick: bool, batch: int | None, runs: int | None = None,
     hipmdp_episodes: int | None = None, expert_episodes: int | None = None,
     expert_steps: int | None = None,
-    set_leaves: list[tuple[str, Any]] | dict[str, Any] | None = None,
+    set_leaves: list[tuple[str, Any]] | tuple[tuple[str, Any], ...] = (),
 ) -> TransferConfig:
     """The domain's budgets (``--quick``: derived by ``TransferConfig.quick``) for a training
     batch of ``batch``, with the CLI's overrides (the experts' budget in episodes or in
@@ -326,8 +326,7 @@ def config_for(
                    ("batch.ddqn.eps_anneal_steps", 0)]
     if expert_steps is not None:  # epsilon over the first half of the new budget
         leaves += [("batch.ddqn.num_steps", expert_steps), ("batch.ddqn.eps_anneal_steps", 0)]
-    pairs = list(set_leaves.items()) if isinstance(set_leaves, dict) else list(set_leaves or [])
-    return overrides.apply(config, leaves + pairs)
+    return overrides.apply(config, leaves + list(set_leaves))
 
 
 def panel_domain(spec: ExperimentSpec, args: argparse.Namespace) -> Domain | None:

@@ -95,19 +95,6 @@ def _alternatives(path: str, value: Any, kind: Any) -> list[Any]:
     raise AssertionError(f"{path}: no rule for a {type(value).__name__} leaf; add one here")
 
 
-def _with(config: TransferConfig, changes: dict[str, Any]) -> TransferConfig:
-    """``config`` with dotted leaves replaced at any depth (validated again)."""
-    def rebuild(obj: Any, parts: list[str], value: Any) -> Any:
-        if len(parts) == 1:
-            return dataclasses.replace(obj, **{parts[0]: value})
-        child = getattr(obj, parts[0])
-        return dataclasses.replace(obj, **{parts[0]: rebuild(child, parts[1:], value)})
-
-    for path, value in changes.items():
-        config = rebuild(config, path.split("."), value)
-    return config
-
-
 @functools.cache
 def _groups(prefixes: tuple[str, ...]) -> tuple[list[dict[str, Any]], set[str]]:
     """The leaves under ``prefixes`` in as few valid configurations as greedy packing finds, and
@@ -120,7 +107,7 @@ def _groups(prefixes: tuple[str, ...]) -> tuple[list[dict[str, Any]], set[str]]:
             for combo in [*combos, {}]:
                 for candidate in _alternatives(path, value, kind):
                     try:
-                        _with(BASE, {**combo, path: candidate})
+                        BASE.replace(**{**combo, path: candidate})
                     except ValueError:
                         continue
                     combo[path] = candidate
@@ -148,7 +135,7 @@ def test_every_leaf_has_a_non_default_value_or_a_reason():
     covered = {p for c in batch + test for p in c}
     assert covered | set(NOT_EXERCISED) == _all_leaves()
     for combo in batch + test:
-        cfg = _with(BASE, combo)
+        cfg = BASE.replace(**combo)
         for path, value in combo.items():
             leaf = cfg
             for part in path.split("."):
@@ -179,7 +166,7 @@ def test_every_test_phase_and_oracle_leaf_runs(shared_batch, index):
     from the shared batch phase."""
     domain, keys, art = shared_batch
     combo = _groups(("eval", "oracle"))[0][index]
-    cfg = _with(BASE, combo)
+    cfg = BASE.replace(**combo)
     # a group of oracle leaves alone needs the oracle only (the methods read no oracle field)
     include = METHODS + OPTIONS if any(p.startswith("eval.") for p in combo) else ("oracle",)
     results = evaluate(domain, art, cfg, keys.default, batch_key=keys.batch, include=include)
@@ -192,5 +179,5 @@ def test_every_batch_leaf_runs(index):
     """Each batch-phase group runs a whole tiny pipeline (pre-flight forced: the experts of a
     tiny budget need not learn)."""
     combo = _groups(("batch",))[0][index]
-    out = pipeline.run(navigation_domain(), _with(BASE, combo), seed=0, force=True)
+    out = pipeline.run(navigation_domain(), BASE.replace(**combo), seed=0, force=True)
     _finite_results(out.default)
