@@ -57,6 +57,11 @@ def test_experiments_and_benchmarks_still_run_from_the_clone():
         )
         assert proc.returncode == 0, proc.stderr
         assert proc.stdout.startswith("usage:")
+    # a bad flag as a program: one line and status 2 (the in-process cases: test_pipeline.py)
+    proc = subprocess.run([sys.executable, "-m", "experiments.navigation", "--runs", "0"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [
+        "error: argument --runs: must be >= 1, got 0"], proc.stderr
 
 
 def _name(requirement: str) -> str:

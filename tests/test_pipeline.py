@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import subprocess
-import sys
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -29,8 +27,6 @@ from experiments import hiv as hiv_exp
 from experiments import navigation as nav_exp
 from experiments import runner
 from experiments.runner import run_experiment
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _check_results(doc: dict, domain: str, num_test: int, runs: int) -> None:
@@ -195,14 +191,12 @@ def test_quick_end_to_end(tmp_path, spec, domain):
     assert panel["test_instances"][0]["params"] != doc["test_instances"][0]["params"]
 
 
-def _cli(module: str, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", module, *args],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+def _main(capsys, spec: runner.ExperimentSpec, *args: str) -> tuple[int, list[str]]:
+    """A runner's CLI in process (``main(spec, argv)``, as ``python -m`` calls it): its exit
+    status and the lines it wrote to stderr. tests/test_packaging.py runs the programs."""
+    capsys.readouterr()
+    status = runner.main(spec, list(args))
+    return status, capsys.readouterr().err.strip().splitlines()
 
 
 @pytest.mark.parametrize(
@@ -224,11 +218,10 @@ def _cli(module: str, *args: str) -> subprocess.CompletedProcess:
         (["--set", "model.x=1"], "the configuration has the fields batch, eval, oracle"),
     ],
 )
-def test_cli_bad_flags_one_line(args, needle):
-    proc = _cli("experiments.navigation", *args)
-    assert proc.returncode == 2
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and needle in lines[0], proc.stderr
+def test_cli_bad_flags_one_line(args, needle, capsys):
+    status, lines = _main(capsys, nav_exp.SPEC, *args)
+    assert status == 2
+    assert len(lines) == 1 and needle in lines[0], lines
 
 
 def test_set_overrides_config_fields():
@@ -243,16 +236,16 @@ def test_set_overrides_config_fields():
     )
 
 
-def test_cli_bad_instance_file_fails_before_training(tmp_path):
+def test_cli_bad_instance_file_fails_before_training(tmp_path, capsys):
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps([{"name": "p", "perturbation": {"k2": 0.1, "zz": 0.3}}]))
-    proc = _cli("experiments.hiv", "--test-instances", str(bad), "--out", str(tmp_path / "o"))
-    assert proc.returncode == 2
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and "zz" in lines[0] and "bad.json" in lines[0], proc.stderr
+    status, lines = _main(capsys, hiv_exp.SPEC, "--test-instances", str(bad), "--out",
+                          str(tmp_path / "o"))  # fmt: skip
+    assert status == 2
+    assert len(lines) == 1 and "zz" in lines[0] and "bad.json" in lines[0], lines
     assert not (tmp_path / "o").exists()
-    proc = _cli("experiments.hiv", "--test-instances", str(tmp_path / "missing.json"))
-    assert proc.returncode == 2 and "does not exist" in proc.stderr
+    status, lines = _main(capsys, hiv_exp.SPEC, "--test-instances", str(tmp_path / "x.json"))
+    assert status == 2 and "does not exist" in lines[0]
 
 
 def _same_tree(a, b) -> bool:
@@ -434,7 +427,7 @@ def test_transfer_config_validation():
     assert (refit.num_runs, refit.epsilon) == (EvalConfig().num_runs, EvalConfig().epsilon)
 
 
-def test_cli_out_problems_are_one_line_and_status_2(tmp_path):
+def test_cli_out_problems_are_one_line_and_status_2(tmp_path, capsys):
     a_file = tmp_path / "file"
     a_file.write_text("x")
     other = tmp_path / "other"
@@ -446,9 +439,8 @@ def test_cli_out_problems_are_one_line_and_status_2(tmp_path):
         (["--out", str(other)], "holds the report of another configuration"),
     ]
     for args, needle in cases:
-        proc = _cli("experiments.navigation", "--quick", *args)
-        lines = proc.stderr.strip().splitlines()
-        assert proc.returncode == 2 and len(lines) == 1 and needle in lines[0], (args, proc.stderr)
+        status, lines = _main(capsys, nav_exp.SPEC, "--quick", *args)
+        assert status == 2 and len(lines) == 1 and needle in lines[0], (args, lines)
     assert json.loads((other / "results.json").read_text()) == {
         "report_key": "another configuration"
     }  # the old report is untouched
