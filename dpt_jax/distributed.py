@@ -31,7 +31,6 @@ devices.
 
 from __future__ import annotations
 
-import argparse
 import functools
 import inspect
 import math
@@ -128,36 +127,6 @@ def initialize(
         )
     jax.distributed.initialize(**kwargs)
     return True
-
-
-def add_cli_flags(parser: argparse.ArgumentParser) -> None:
-    """Add ``--coordinator``, ``--num-processes``, ``--process-id`` (JAX's standard settings)."""
-    parser.add_argument(
-        "--coordinator",
-        default=None,
-        help=f"HOST:PORT of process 0's coordinator (multi-host; default ${ENV_COORDINATOR})",
-    )
-    parser.add_argument(
-        "--num-processes",
-        type=int,
-        default=None,
-        help=f"number of processes of a multi-host run (default ${ENV_NUM_PROCESSES})",
-    )
-    parser.add_argument(
-        "--process-id",
-        type=int,
-        default=None,
-        help=f"this process's index in [0, num-processes) (default ${ENV_PROCESS_ID})",
-    )
-
-
-def initialize_from_argv(argv: list[str]) -> bool:
-    """:func:`initialize` from the ``--coordinator/--num-processes/--process-id`` in ``argv``
-    (other arguments are ignored), falling back to the environment."""
-    parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
-    add_cli_flags(parser)
-    known, _ = parser.parse_known_args(argv)
-    return initialize(known.coordinator, known.num_processes, known.process_id)
 
 
 def is_primary() -> bool:

@@ -135,7 +135,19 @@ def add_scale_out(p: argparse.ArgumentParser) -> None:
     p.add_argument("--shard", action="store_true",
                    help="shard the instance axis over all devices (implied with several "
                    "processes)")
-    distributed.add_cli_flags(p)
+    add_distributed_flags(p)
+
+
+def add_distributed_flags(parser: argparse.ArgumentParser) -> None:
+    """``--coordinator``, ``--num-processes``, ``--process-id``: the settings of
+    :func:`dpt_jax.distributed.initialize` (JAX's standard ones)."""
+    env = distributed
+    parser.add_argument("--coordinator", default=None, help="HOST:PORT of process 0's "
+                        f"coordinator (multi-host; default ${env.ENV_COORDINATOR})")
+    parser.add_argument("--num-processes", type=int, default=None, help="number of processes "
+                        f"of a multi-host run (default ${env.ENV_NUM_PROCESSES})")
+    parser.add_argument("--process-id", type=int, default=None, help="this process's index in "
+                        f"[0, num-processes) (default ${env.ENV_PROCESS_ID})")
 
 
 def initialize_distributed(args: argparse.Namespace) -> None:

@@ -30,10 +30,10 @@ from dpt_jax.transfer.families import (
     FAMILY_PANEL_SEED,
     FAMILY_TEST_SEED,
     make_domain,
-    parse_instances,
 )
 from experiments import acrobot, cli, runner, shutdown
 from experiments.cli import CLIError
+from experiments.instances import parse_instances
 from experiments.runner import ExperimentSpec
 
 PROG = "python -m experiments.gymnax"

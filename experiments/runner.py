@@ -29,11 +29,11 @@ from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.transfer import pipeline
 from dpt_jax.transfer.config import BatchConfig, EvalConfig, OracleConfig, TransferConfig
 from dpt_jax.transfer.domain import Domain
-from dpt_jax.transfer.families import parse_instances
 from dpt_jax.transfer.methods import METHODS
 from experiments import cli, machine, overrides
 from experiments.cli import CLIError
 from experiments.document import results_document
+from experiments.instances import parse_instances
 
 PyTree = Any
 # Three DAgger rounds in every domain: cloning never shows pi(s, w) the states a transfer episode
@@ -58,7 +58,7 @@ class ExperimentSpec:
     """The paper's Table 1 figures for this domain, for the report ({} for a family not in it)."""
     parse_instances: Callable[[Any], list[dict]] | None = None
     """Validate a --test-instances JSON document; raises ValueError naming the bad entry
-    (default: ``families.parse_instances(doc, name)``)."""
+    (default: ``experiments.instances.parse_instances(doc, name)``)."""
     extra_figures: Callable[..., list[str]] | None = None
     """Optional ``(out_dir, results document) -> [png names]`` for domain figures."""
     panel_size: int = 20

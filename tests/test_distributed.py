@@ -107,14 +107,6 @@ def test_initialize_without_settings_is_single_process_and_late_call_is_refused(
         dist.initialize("127.0.0.1:1", 2, 0, environ={})
 
 
-def test_initialize_from_argv_ignores_other_flags():
-    with pytest.raises(ValueError, match="process_id must be in"):
-        dist.initialize_from_argv(
-            "--quick --coordinator h:1 --num-processes 1 --process-id 3 --out x".split()
-        )
-    assert dist.initialize_from_argv(["--quick", "--co", "x"]) is False  # no prefix matching
-
-
 _TWO_DEVICES = """
 import sys
 import jax, jax.numpy as jnp, numpy as np

@@ -20,12 +20,13 @@ from dpt_jax.transfer import batch as training
 from dpt_jax.transfer import batch_data, methods, stages
 from dpt_jax.transfer.config import EvalConfig, TransferConfig
 from dpt_jax.transfer.episode import SeenTransitions
-from dpt_jax.transfer.families import navigation_domain, parse_instances
+from dpt_jax.transfer.families import navigation_domain
 from dpt_jax.transfer.methods import METHODS
 from experiments import acrobot as acrobot_exp
 from experiments import hiv as hiv_exp
 from experiments import navigation as nav_exp
 from experiments import runner
+from experiments.instances import parse_instances
 from experiments.runner import run_experiment
 
 

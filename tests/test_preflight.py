@@ -6,9 +6,6 @@ MountainCar family given 200 transitions per expert."""
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import jax
@@ -163,20 +160,20 @@ def test_pipeline_stops_before_the_bnn_with_the_experts_kept_and_force_goes_on(
     )
 
 
-def test_cli_stops_after_the_experts_in_one_line_with_status_5(tmp_path):
+def test_cli_stops_after_the_experts_in_one_line_with_status_5(tmp_path, capsys):
     pytest.importorskip("gymnax")
-    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
+    from experiments import gymnax as gymnax_exp
+
     out = tmp_path / "mountaincar"
     # MountainCar's reward is -1 a step until the goal: 200 transitions (one episode) miss it,
     # so greedy, random and constant all score -200 (a CartPole net at init already beats random).
-    proc = subprocess.run(
-        [sys.executable, "-m", "experiments.gymnax", "--env", "MountainCar-v0", "--vary",
-         "gravity=0.1", "--expert-steps", "200", "--out", str(out), "--no-progress"],
-        cwd=ROOT, env=env, capture_output=True, text=True, timeout=300,
-    )
-    assert proc.returncode == 5, proc.stderr[-3000:]
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr[-3000:]
+    capsys.readouterr()
+    status = gymnax_exp.main(["--env", "MountainCar-v0", "--vary", "gravity=0.1", "--expert-steps",
+                              "200", "--out", str(out), "--no-progress"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert status == 5, err[-3000:]
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err[-3000:]
     assert "no expert learned" in lines[0] and "--expert-steps (now 200)" in lines[0]
     assert "--force" in lines[0]
     assert any(out.glob("artifacts/experts-*")) and not any(out.glob("artifacts/bnn-*"))

@@ -14,7 +14,7 @@ from :func:`dpt_jax.envs.gymnax_family`) in one call; see docs/new_family.md.
 Instances are fixed by the constants below, not by the learning seed, so different ``--seed``
 values compare learning randomness on the same patients. ``num_test`` draws that many new test
 instances from the prior instead (with the domain's fixed seed, or ``test_seed``); ``instances``
-gives them explicitly (see :func:`parse_instances`).
+gives them explicitly (``experiments.instances.parse_instances``).
 
 Model rewards (for the HiP-MDP baseline's simulated episodes) score predicted observations with the
 known reward function: HIV's exactly (the observation is invertible); Acrobot's with the nominal
@@ -25,7 +25,7 @@ not observable: a predicted displacement shorter than ``NAV_STUCK`` counts as an
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import jax
@@ -78,61 +78,6 @@ def _env(kind: type) -> Environment:
 def _seed(test_seed: int | None, default: int) -> int:
     """The seed of a ``num_test`` draw: ``test_seed`` when given, else the domain's fixed one."""
     return default if test_seed is None else int(test_seed)
-
-
-def parse_instances(
-    doc: Any, kind: str, perturb: Callable[[dict[str, float]], Any] | None = None
-) -> list[dict[str, Any]]:
-    """Validate a ``--test-instances`` document: a non-empty JSON list of instances.
-
-    HIV and Acrobot entries (and any family's, given its ``perturb(deltas) -> params``) are
-    ``{"name": str, "perturbation": {field: delta}}``; navigation entries are ``{"name": str,
-    "theta": 0 | 1}``. Raises ``ValueError`` naming the bad entry and field; builds each instance's
-    parameters, so every check the parameter classes make applies.
-    """
-    if not isinstance(doc, list) or not doc:
-        raise ValueError("expected a non-empty JSON list of instances")
-    out = []
-    for i, entry in enumerate(doc):
-        where = f"instance {i}"
-        if not isinstance(entry, dict):
-            raise ValueError(f"{where}: expected an object, got {type(entry).__name__}")
-        name = entry.get("name", f"instance_{i}")
-        if not isinstance(name, str) or not name:
-            raise ValueError(f"{where}: 'name' must be a non-empty string")
-        where = f"instance {i} ({name!r})"
-        if kind == "navigation":
-            extra = set(entry) - {"name", "theta"}
-            if extra:
-                raise ValueError(f"{where}: unknown field(s) {sorted(extra)}; expected 'theta'")
-            if "theta" not in entry:
-                raise ValueError(f"{where}: missing field 'theta'")
-            try:
-                navigation.NavParams(theta=entry["theta"])
-            except (ValueError, TypeError) as err:
-                raise ValueError(f"{where}: {err}") from err
-            out.append({"name": name, "theta": int(entry["theta"])})
-            continue
-        extra = set(entry) - {"name", "perturbation"}
-        if extra:
-            raise ValueError(f"{where}: unknown field(s) {sorted(extra)}; expected 'perturbation'")
-        pert = entry.get("perturbation", {})
-        if not isinstance(pert, dict):
-            raise ValueError(f"{where}: 'perturbation' must be an object of field: delta")
-        if perturb is None:
-            perturb = (hiv.HIVParams() if kind == "hiv" else acrobot.AcrobotParams()).perturb
-        try:
-            for field, value in pert.items():
-                if isinstance(value, bool) or not isinstance(value, (int, float)):
-                    raise ValueError(f"perturbation of {field} must be a number, got {value!r}")
-            perturb(pert)
-        except (ValueError, TypeError) as err:
-            raise ValueError(f"{where}: {err}") from err
-        out.append({"name": name, "perturbation": dict(pert)})
-    names = [e["name"] for e in out]
-    if len(set(names)) != len(names):
-        raise ValueError("instance names must be unique")
-    return out
 
 
 def _stack(rows: list[Any]) -> Any:
