@@ -263,6 +263,7 @@ def test_validation_names_the_field():
     assert float(out) == -2.0
 
 
+@pytest.mark.pipeline
 def test_jit_equals_eager_and_no_retrace():
     params = ENV.preset(4)
     _, state = ENV.reset(jax.random.key(0), params)
@@ -280,6 +281,7 @@ def test_jit_equals_eager_and_no_retrace():
         _, state, *_ = step(jax.random.key(i), state, jnp.int32(i % 3), ENV.preset(i))
 
 
+@pytest.mark.pipeline
 def test_vmap_over_instances_equals_loop():
     presets = ENV.presets()
     params = index_tree(presets, jnp.arange(8))
@@ -296,6 +298,7 @@ def random_policy(key, obs):
     return jax.random.randint(key, (), 0, 3)
 
 
+@pytest.mark.pipeline
 def test_rollout_matches_python_loop_and_is_reproducible():
     params = ENV.preset(1)
     run = jax.jit(lambda k: rollout(ENV, random_policy, k, params, num_steps=40))

@@ -6,6 +6,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from dpt_jax.envs.core import Trajectory
 from dpt_jax.learn import pca
@@ -36,6 +37,7 @@ def _chunked(key, chunks, per):
     return batch_data.finish_summary(s)
 
 
+@pytest.mark.pipeline
 def test_running_sums_give_the_whole_batch_psi_and_rows_are_valid_distinct_and_ordered():
     chunks = [_chunk(s) for s in range(3)]
     whole = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=1), *chunks)
@@ -65,6 +67,7 @@ def test_running_sums_give_the_whole_batch_psi_and_rows_are_valid_distinct_and_o
     assert int(np.asarray(everything.valid).sum()) == int(ok.sum())
 
 
+@pytest.mark.pipeline
 def test_sample_is_uniform_over_chunks():
     """Every valid transition of every chunk is kept with probability per / valid count."""
     chunks = [_chunk(10 + s, valid_rate=1.0) for s in range(2)]

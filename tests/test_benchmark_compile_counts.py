@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from benchmarks import compile_counts
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -24,6 +26,7 @@ def test_log_lines_are_read_by_function_and_seconds():
     assert float(found[1].group(2)) == 0.15
 
 
+@pytest.mark.pipeline
 def test_the_worker_counts_a_child_programs_compiles(tmp_path):
     """The worker wraps any module: a tiny one that compiles one named function twice."""
     pkg = tmp_path / "experiments"

@@ -7,11 +7,13 @@ import json
 
 import jax
 import numpy as np
+import pytest
 
 from benchmarks import envs
 from dpt_jax.envs import acrobot
 
 
+@pytest.mark.pipeline
 def test_each_instance_steps_with_its_own_parameters():
     env = acrobot.Acrobot()
     run = jax.jit(envs._jax_chunk(env, 20))
@@ -30,6 +32,7 @@ def test_bad_sizes_exit_with_one_line(capsys):
     assert err.startswith("error: argument --sizes") and err.count("\n") == 1
 
 
+@pytest.mark.pipeline
 def test_quick_benchmark_writes_schema(tmp_path, capsys):
     out = tmp_path / "sub" / "envs.json"
     assert envs.main(["--quick", "--sizes", "2", "--out", str(out)]) == 0

@@ -104,6 +104,7 @@ def _np_energy(alpha, n_data, prior_var, treedef, means, rhos, x, y, mask, noise
     return -log_zq + log_zp - data
 
 
+@pytest.mark.pipeline
 @pytest.mark.parametrize("rho_mode", ["moderate", "init"])
 @pytest.mark.parametrize("alpha,prior_var", [(0.5, 1.0), (1.0, 2.0)])
 def test_energy_matches_numpy_formula(rho_mode, alpha, prior_var):
@@ -219,6 +220,7 @@ def family():
     )
 
 
+@pytest.mark.pipeline
 def test_fit_compiles_once_per_chunk(family):
     assert bnn._fit_jit._cache_size() == family["cache_after_first"]
     hist1, hist2 = family["hist"]
@@ -232,6 +234,7 @@ def test_fit_compiles_once_per_chunk(family):
     assert int(family["state"].dataset_size) == TRAIN_C.size * 160
 
 
+@pytest.mark.pipeline
 def test_same_key_same_fit(family):
     a, ha = bnn.fit(jax.random.key(1), FAMILY, family["state0"], family["train"], CHUNK)
     chex.assert_trees_all_equal(a, family["state1"])
@@ -240,6 +243,7 @@ def test_same_key_same_fit(family):
     assert not np.allclose(np.asarray(b.latents), np.asarray(a.latents))
 
 
+@pytest.mark.pipeline
 def test_fit_one_alternation_at_a_time_equals_one_call(family):
     """What the batch phase does for a per-alternation progress bar: the same numbers."""
     keys = jax.random.split(jax.random.key(1), CHUNK)
@@ -251,6 +255,7 @@ def test_fit_one_alternation_at_a_time_equals_one_call(family):
         bnn.fit_alternations(keys[:0], FAMILY, state, family["train"])
 
 
+@pytest.mark.pipeline
 def test_heldout_prediction_error_falls(family):
     test = family["test"]
     mse1 = _mse(family["state1"], test, jax.random.key(5))
@@ -263,6 +268,7 @@ def test_heldout_prediction_error_falls(family):
     assert mse2 < 3 * 0.01**2  # the noise floor is 1e-4 per dimension
 
 
+@pytest.mark.pipeline
 def test_latents_order_instances(family):
     w = np.asarray(family["state"].latents, np.float64)
     centred = w - w.mean(0)
@@ -281,6 +287,7 @@ def _padded(obs, act, nxt, n_valid, fill):
     return obs_p, act_p, nxt_p, np.arange(rows) < n_valid
 
 
+@pytest.mark.pipeline
 def test_infer_latent_heldout_instance(family):
     state = family["state"]
     obs, act, nxt = _family_data(HELDOUT_C, 64, 3)
@@ -299,6 +306,7 @@ def test_infer_latent_heldout_instance(family):
     np.testing.assert_array_equal(np.asarray(w_none), np.asarray(w0))
 
 
+@pytest.mark.pipeline
 def test_infer_latent_traces_once_and_vmaps(family):
     state = family["state"]
     counted = jax.jit(
@@ -318,6 +326,7 @@ def test_infer_latent_traces_once_and_vmaps(family):
     np.testing.assert_allclose(np.asarray(ws[1]), np.asarray(one), rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.pipeline
 def test_predict_shapes_and_mean(family):
     state, test = family["state"], family["test"]
     key = jax.random.key(3)
@@ -406,6 +415,7 @@ def test_config_validation(field, value):
         bnn.BNNConfig(**{field: value})
 
 
+@pytest.mark.pipeline
 def test_init_and_fit_validation(family):
     data = _flat_data(*_family_data(TRAIN_C[:2], 4, 0))
     with pytest.raises(ValueError, match="data.action"):
@@ -435,6 +445,7 @@ def test_default_config_fit_improves():
     assert float(hist["energy"][-1]) < float(hist["energy"][0])
 
 
+@pytest.mark.pipeline
 def test_latent_log_likelihoods_find_the_instance_and_drive_the_return_aware_choice(family):
     """DPT-BPR's signal model on a family whose best latent is known: transitions of training
     instance i are likeliest at w_i, and the choice then acts with the candidate that scored best

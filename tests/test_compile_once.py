@@ -8,6 +8,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from flax import struct
 
 from dpt_jax.envs.core import batch_rollout
@@ -48,6 +49,7 @@ def _artifacts(domain, seed: int) -> _Art:
     return _Art(bnn_state=state, distill=_Distill(policy_state=members))
 
 
+@pytest.mark.pipeline
 def test_one_compiled_dpt_episode_serves_every_seed():
     domain = navigation_domain()
     fn = methods.episode_fn("DPT", domain.env, EVAL, BNN, DDQNConfig(), domain.model_reward)

@@ -43,6 +43,7 @@ def _untrained_experts():
     return domain, cfg, trainer, q_params
 
 
+@pytest.mark.pipeline
 def test_student_rollouts_act_with_pi_at_a_test_phase_latent_and_carry_expert_labels():
     domain, cfg, trainer, q_params = _untrained_experts()
     env = domain.env
@@ -78,6 +79,7 @@ def test_student_rollouts_act_with_pi_at_a_test_phase_latent_and_carry_expert_la
     assert len(used) >= 2  # the latent is drawn per episode
 
 
+@pytest.mark.pipeline
 def test_relabelling_rounds_teach_the_states_cloning_never_saw():
     """Cloning on x > 0 labelled 0 says 0 everywhere; one round labelling x < 0 as 1 fixes it."""
     rng = np.random.default_rng(0)
@@ -123,6 +125,7 @@ def test_dagger_config_validation_and_defaults():
             BatchConfig(**{field: bad})
 
 
+@pytest.mark.pipeline
 def test_ensemble_member_zero_is_the_single_distillation_and_members_differ():
     rng = np.random.default_rng(1)
     n, e, t = 2, 3, 20
@@ -149,6 +152,7 @@ def test_ensemble_member_zero_is_the_single_distillation_and_members_differ():
         BatchConfig(distill_members=0)
 
 
+@pytest.mark.pipeline
 def test_inference_rollouts_are_dpts_own_episodes_at_the_latents_its_refits_produce():
     """Inference-aware relabelling: each episode is DPT's first episode on the training instance
     (same states as methods.dpt with the same key and network), each step carries the w_b the

@@ -159,6 +159,7 @@ def test_loss_asserts_ranks():
         )
 
 
+@pytest.mark.pipeline
 @pytest.mark.parametrize("transform", ["none", "symlog"])
 def test_one_update_matches_numpy_forward_pass(transform):
     cfg = dataclasses.replace(
@@ -222,6 +223,7 @@ def test_one_update_matches_numpy_forward_pass(transform):
     assert all(jax.tree_util.tree_leaves(changed))
 
 
+@pytest.mark.pipeline
 def test_hard_target_copies_online_after_every_kth_update():
     cfg = dataclasses.replace(CONFIG, hidden=(8,), batch_size=8, buffer_capacity=32,
                               target_every=3)  # fmt: skip
@@ -276,6 +278,7 @@ def _row(out, name):
     return jax.tree_util.tree_map(lambda x: x[i], out), i
 
 
+@pytest.mark.pipeline
 def test_probe_q_values_match_exact(probe_run):
     trainer, _, _, (state, _, _) = probe_run
     obs = jnp.eye(pe.NUM_STATES)
@@ -292,6 +295,7 @@ def test_probe_q_values_match_exact(probe_run):
     assert abs(pe.exact_q(pe.truncated_loop(1.0), GAMMA)[0, 0] - 2.0) < 1e-9
 
 
+@pytest.mark.pipeline
 def test_probe_bookkeeping_and_raw_returns(probe_run):
     _, _, _, (state, returns, traj) = probe_run
     n, e = len(PROBES), EPISODES
@@ -323,6 +327,7 @@ def test_probe_bookkeeping_and_raw_returns(probe_run):
     assert state.episodes.tolist() == [e] * n
 
 
+@pytest.mark.pipeline
 def test_faults_are_kept_in_trajectory_and_masked_from_buffer(probe_run):
     _, _, _, (state, _, traj) = probe_run
     (st, i), (tr, _) = _row(state, "faulty"), _row(traj, "faulty")
@@ -336,6 +341,7 @@ def test_faults_are_kept_in_trajectory_and_masked_from_buffer(probe_run):
     assert not others.any()
 
 
+@pytest.mark.pipeline
 def test_same_seed_same_run_other_seed_differs(probe_run):
     _, train, (keys, params, norms), (state, returns, traj) = probe_run
     again = train(keys, params, norms)
@@ -349,6 +355,7 @@ def test_same_seed_same_run_other_seed_differs(probe_run):
     assert max(jax.tree_util.tree_leaves(diff)) > 1e-3
 
 
+@pytest.mark.pipeline
 def test_vmap_equals_separate_runs_and_single_trace(probe_run):
     trainer, _, (keys, params, norms), (state, returns, traj) = probe_run
     single = jax.jit(chex.assert_max_traces(trainer.train, n=1))
@@ -364,6 +371,7 @@ def test_vmap_equals_separate_runs_and_single_trace(probe_run):
         )
 
 
+@pytest.mark.pipeline
 def test_greedy_policy_with_core_rollout(probe_run):
     trainer, _, _, (state, _, _) = probe_run
     (st, _), params = _row(state, "one_step_action_reward"), pe.one_step_action_reward((-1, 0.5, 1))
@@ -386,6 +394,7 @@ def test_greedy_policy_with_core_rollout(probe_run):
 # --------------------------------------------------------------------------------- reward stats
 
 
+@pytest.mark.pipeline
 def test_reward_stats_exact_chain_random_actions_and_vmap():
     params = stack_trees(
         [pe.two_step_chain(1.0), pe.two_step_chain(4.0), pe.one_step_action_reward((0.0, 2.0, 4.0))]

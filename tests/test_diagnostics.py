@@ -49,6 +49,7 @@ def _navigation_setup():
     return domain, domain.env, ddqn_cfg, _fake_artifacts(domain.env, domain.num_train, 3, ddqn_cfg)
 
 
+@pytest.mark.pipeline
 def test_transfer_gap_matches_plain_loops():
     domain, env, cfg, art = _navigation_setup()
     runs = 2
@@ -89,6 +90,7 @@ def test_transfer_gap_matches_plain_loops():
         diagnostics.transfer_gap(domain, art, EPSILON, cfg, keys[:1])
 
 
+@pytest.mark.pipeline
 def test_distillation_fidelity_matches_plain_loops():
     domain, env, cfg, art = _navigation_setup()
     episodes = 3

@@ -21,6 +21,7 @@ def _section(title: str) -> str:
     return README[start : end if end > 0 else None]
 
 
+@pytest.mark.pipeline
 def test_readme_library_snippet_runs_and_prints():
     blocks = re.findall(r"```python\n(.*?)```", _section("The library"), re.S)
     assert blocks, "the README's library section has no python block"
@@ -42,6 +43,7 @@ def _commands() -> list[str]:
     return out
 
 
+@pytest.mark.pipeline
 def test_every_command_the_readme_names_answers_help():
     commands = _commands()
     assert "-m experiments.hiv" in commands and "-m experiments.aggregate" in commands

@@ -63,6 +63,7 @@ def _loop(key, params, update_every, max_updates):
     return rewards, astate
 
 
+@pytest.mark.pipeline
 @pytest.mark.parametrize("update_every,max_updates", [(5, 4), (7, 100), (10, 0)])
 def test_adaptive_episode_matches_python_loop(update_every, max_updates):
     params = navigation.NavParams(theta=1)

@@ -160,6 +160,7 @@ def shared_batch():
     return domain, keys, train_batch(domain, BASE.batch, keys.batch)
 
 
+@pytest.mark.pipeline
 @pytest.mark.parametrize("index", range(len(_groups(("eval", "oracle"))[0])))
 def test_every_test_phase_and_oracle_leaf_runs(shared_batch, index):
     """Each test-phase and oracle group runs the oracle and every method (and the options)

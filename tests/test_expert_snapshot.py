@@ -40,6 +40,7 @@ def _greedy_return(q_params, params) -> float:
     return float(rollout(ENV, pol, jax.random.key(3), params).episode_return)
 
 
+@pytest.mark.pipeline
 def test_keeper_keeps_the_best_scoring_network_per_instance():
     keep = training._snapshot_keeper(ENV, CONFIG, 2)
     rewards = stack_trees([pe.one_step_action_reward((1.0, 0.0, -1.0))] * 2)
@@ -77,6 +78,7 @@ def probe_experts():
     return probes, run(0), run(1)
 
 
+@pytest.mark.pipeline
 def test_snapshot_leaves_training_unchanged_and_never_keeps_a_worse_network(probe_experts):
     probes, last, kept = probe_experts
     np.testing.assert_array_equal(last.episode_returns, kept.episode_returns)

@@ -135,6 +135,7 @@ def test_panel_figure_sorts_each_methods_instances():
     assert "panel of 6 instances (test seed 77)" in fig.axes[0].get_title()
 
 
+@pytest.mark.pipeline
 def test_command_draws_every_figure_of_each_run(tmp_path, capsys):
     runs = []
     for name, doc in (("a", _doc(panel=4)), ("b", _doc(runs=1))):

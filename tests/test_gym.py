@@ -47,6 +47,7 @@ def test_check_env_passes(env_id):
     assert info["fault"] is False
 
 
+@pytest.mark.pipeline
 def test_hiv_check_env_and_instance_forwarding():
     hiv = hiv_module()
     env = gymnasium.make("dpt_jax/HIV-v0", instance=3)
@@ -68,6 +69,7 @@ def _raw(family: str, state) -> np.ndarray:
                        "Navigation": lambda: state.pos}[family]())  # fmt: skip
 
 
+@pytest.mark.pipeline
 @pytest.mark.parametrize(
     "env_id, actions",
     [
@@ -193,6 +195,7 @@ def test_make_vec_sync():
     nav_envs.close()
 
 
+@pytest.mark.pipeline
 def test_vector_env_matches_single_envs():
     params = index_tree(ACRO.presets(), jnp.arange(4))
     venv = JaxVectorEnv(ACRO, params)

@@ -90,6 +90,7 @@ def compare_with_gymnax(env: GymnaxFamily, params, key: jax.Array, actions) -> d
 # Import and construction
 
 
+@pytest.mark.pipeline
 def test_importing_dpt_jax_does_not_import_gymnax_and_a_missing_gymnax_says_how_to_install():
     code = (
         "import sys\n"
@@ -134,6 +135,7 @@ def test_sizes_and_nominal_match_gymnax():
 # Parity with gymnax
 
 
+@pytest.mark.pipeline
 @pytest.mark.parametrize("env_id", sorted(FAMILIES))
 def test_transitions_equal_gymnax_at_nominal_and_perturbed_params(env_id):
     env = FAMILIES[env_id]
@@ -155,6 +157,7 @@ def test_transitions_equal_gymnax_at_nominal_and_perturbed_params(env_id):
         assert runs["nominal"]["terminated"] and 5 < runs["nominal"]["steps"] < 60
 
 
+@pytest.mark.pipeline
 def test_cartpole_public_default_params_give_the_same_transitions():
     """gymnax at its own (Python float) defaults and the family at its nominal step alike."""
     env = CARTPOLE
@@ -190,6 +193,7 @@ def test_step_does_not_auto_reset_and_follows_step_env_after_the_end():
     assert abs(float(obs[2])) > float(env.default_params.theta_threshold_radians)  # never reset
 
 
+@pytest.mark.pipeline
 def test_time_limit_is_truncation_not_termination():
     env = gymnax_family("MountainCar-v0", {"force": 0.1}, nominal={"max_steps_in_episode": 15})
     assert env.max_steps == 15
@@ -208,6 +212,7 @@ def test_time_limit_is_truncation_not_termination():
 # The prior and batches
 
 
+@pytest.mark.pipeline
 def test_vmap_over_sampled_params_equals_stepping_each_instance():
     env = ACROBOT
     n = 6
@@ -342,6 +347,7 @@ def test_bad_nominal_override_names_the_field():
 # Model rewards
 
 
+@pytest.mark.pipeline
 @pytest.mark.parametrize("env_id", sorted(FAMILIES))
 def test_model_reward_equals_the_true_reward_on_real_transitions(env_id):
     env = FAMILIES[env_id]
@@ -403,6 +409,7 @@ def test_envs_without_a_builtin_model_reward_ask_for_one():
 # Rollouts under jit
 
 
+@pytest.mark.pipeline
 def test_jitted_rollout_does_not_recompile_across_params():
     env = CARTPOLE
 

@@ -22,6 +22,7 @@ def shipped():
     return doc
 
 
+@pytest.mark.pipeline
 @pytest.mark.parametrize("domain", ["hiv", "acrobot", "navigation"])
 def test_headlines_are_of_the_defaults(shipped, domain):
     """A changed default budget or instance set must come with refreshed headlines."""

@@ -135,6 +135,7 @@ def preset_dicts() -> list[dict]:
     return [as_dict(ENV.presets(), i) for i in range(6)]
 
 
+@pytest.mark.pipeline
 @pytest.mark.parametrize("integrate", [hiv.integrate, hiv.integrate_rk4], ids=["etdrk4", "rk4"])
 def test_integrate_matches_lsoda_representative(integrate):
     pols = policies()
@@ -195,6 +196,7 @@ def test_schemes_agree_on_100_prior_patients():
     assert np.all(diff[well] <= LOG10_TOL)
 
 
+@pytest.mark.pipeline
 @pytest.mark.parametrize(
     "action,expected,start",
     [(0, 3.432e6, UNHEALTHY), (3, 7.022e6, UNHEALTHY), (0, 7.06e10, HEALTHY)],
@@ -209,6 +211,7 @@ def test_reference_returns(action, expected, start):
     assert ret == pytest.approx(expected, rel=2e-3)
 
 
+@pytest.mark.pipeline
 def test_env_rollout_returns_and_truncation():
     traj = jax.jit(lambda p: rollout(ENV, lambda k, o: jnp.asarray(3), jax.random.key(0), p))(
         ENV.default_params
@@ -318,6 +321,7 @@ def test_presets_match_json():
     assert ENV.preset(2).m1 == pytest.approx(1e-5 * (1 - 0.805283), rel=1e-6)
 
 
+@pytest.mark.pipeline
 def test_jit_vmap_and_no_retrace():
     presets = ENV.presets()
     _, state = ENV.reset(jax.random.key(0), ENV.default_params)
@@ -346,6 +350,7 @@ def test_jit_vmap_and_no_retrace():
     assert not np.any(np.asarray(f_v["fault"]))
 
 
+@pytest.mark.pipeline
 def test_integrator_choice():
     with pytest.raises(ValueError, match="integrator"):
         hiv.HIV(integrator="euler")
@@ -367,6 +372,7 @@ def test_integrator_choice():
     np.testing.assert_array_equal(s_rk4.x, hiv.integrate_rk4(one, hiv.UNHEALTHY, 3))
 
 
+@pytest.mark.pipeline
 def test_fault_flag():
     params = ENV.default_params
     for bad in (-1.0, math.nan, 0.0, math.inf):

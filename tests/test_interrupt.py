@@ -131,6 +131,7 @@ def _as_from_a_shell() -> None:
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
 
+@pytest.mark.pipeline
 @pytest.mark.parametrize("install", [True, False])
 def test_an_interrupt_dropped_in_a_gc_callback_is_delivered_again(install):
     code = _GC_CALLBACK_SWALLOWS.format(install="shutdown.handle_interrupts()" if install else "")

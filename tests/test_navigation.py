@@ -219,6 +219,7 @@ def scripted_rollouts(keys, params, assumed_theta):
     )
 
 
+@pytest.mark.pipeline
 def test_rollouts_reach_goal_and_stop():
     params = index_tree(ENV.presets(), jnp.array([0, 1, 0, 1]))
     assumed = jnp.array([0, 1, 1, 0])  # right class, right class, wrong class, wrong class

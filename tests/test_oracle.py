@@ -29,6 +29,7 @@ def _greedy(domain, q, i, key):
     return float(np.where(np.asarray(res.valid), np.asarray(res.reward), 0.0).sum())
 
 
+@pytest.mark.pipeline
 def test_expert_start_is_the_best_expert_and_never_lost():
     domain = navigation_domain()
     experts = _experts(domain.env, 5)  # five random networks as the "experts"
@@ -56,6 +57,7 @@ def test_expert_start_is_the_best_expert_and_never_lost():
         assert int(stage.warm_start_expert[i]) == expected
 
 
+@pytest.mark.pipeline
 def test_fresh_start_matches_train_experts_and_template():
     domain = navigation_domain()
     cfg = TransferConfig(batch=BatchConfig(ddqn=DDQN))

@@ -49,6 +49,7 @@ def test_the_install_holds_dpt_jax_alone():
     assert (ROOT / "dpt_jax" / "data").is_dir() and cfg["package-data"]["dpt_jax"]
 
 
+@pytest.mark.pipeline
 def test_experiments_and_benchmarks_still_run_from_the_clone():
     for module in ("experiments.hiv", "benchmarks.dpt_vs_hipmdp"):
         proc = subprocess.run(

@@ -126,6 +126,7 @@ def _family_rollouts(rng, theta, n_steps):
     return s.astype(np.float32), a, s_next.astype(np.float32), expert
 
 
+@pytest.mark.pipeline
 def test_pi_pca_distils_a_latent_dependent_policy():
     rng = np.random.default_rng(2)
     theta_train = np.concatenate([rng.uniform(-1, -0.3, 6), rng.uniform(0.3, 1, 6)])

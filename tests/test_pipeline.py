@@ -75,6 +75,7 @@ def _stage_files(out: Path) -> set[str]:
     return {p.name for p in (out / "artifacts").glob("*.json")}
 
 
+@pytest.mark.pipeline
 def test_navigation_quick_end_to_end_and_resume(tmp_path, monkeypatch, capsys):
     out = tmp_path / "seed_0"
     argv = ["--quick", "--out", str(out), "--runs", "1", "--no-progress"]
@@ -237,6 +238,7 @@ def test_set_overrides_config_fields():
     )
 
 
+@pytest.mark.pipeline
 def test_cli_bad_instance_file_fails_before_training(tmp_path, capsys):
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps([{"name": "p", "perturbation": {"k2": 0.1, "zz": 0.3}}]))
@@ -286,6 +288,7 @@ def test_parse_instances_validation():
             parse_instances(doc, kind)
 
 
+@pytest.mark.pipeline
 def test_dpt_latent_inference_finds_the_right_class():
     """On navigation, w_b inferred from a new episode lands nearer its own class's w_n."""
     domain = navigation_domain()
@@ -361,6 +364,7 @@ def test_dpt_latent_inference_finds_the_right_class():
         np.testing.assert_array_equal(np.asarray(snap), w[cls])
 
 
+@pytest.mark.pipeline
 def test_pca_keeps_its_own_schedule():
     """``eval.pca_update_every`` / ``pca_max_updates`` give PCA the blocks of a shared schedule
     with those values, whatever DPT's schedule is; unset, PCA follows the shared one."""
@@ -428,6 +432,7 @@ def test_transfer_config_validation():
     assert (refit.num_runs, refit.epsilon) == (EvalConfig().num_runs, EvalConfig().epsilon)
 
 
+@pytest.mark.pipeline
 def test_cli_out_problems_are_one_line_and_status_2(tmp_path, capsys):
     a_file = tmp_path / "file"
     a_file.write_text("x")

@@ -48,6 +48,7 @@ def test_config_validation():
     assert P.PolicyConfig(hidden=[8, 8]).hidden == (8, 8)  # lists become hashable tuples
 
 
+@pytest.mark.pipeline
 def test_fits_sign_flipping_rule_held_out(fitted):
     state, losses = fitted
     xt, yt = _data(1, 4096)
@@ -65,6 +66,7 @@ def test_fits_sign_flipping_rule_held_out(fitted):
     np.testing.assert_array_equal(a_neg, [1, 3])
 
 
+@pytest.mark.pipeline
 def test_act_vmaps_over_obs_and_instances(fitted):
     state, _ = fitted
     rng = np.random.default_rng(2)
@@ -77,6 +79,7 @@ def test_act_vmaps_over_obs_and_instances(fitted):
     np.testing.assert_array_equal(np.asarray(P.act(state, obs[1], ws[1])), want[1])  # broadcast
 
 
+@pytest.mark.pipeline
 def test_first_loss_is_cross_entropy_of_the_only_valid_row():
     x = np.random.default_rng(3).normal(size=(5, 3)).astype(np.float32)
     y = np.array([0, 1, 2, 1, 0])
@@ -91,6 +94,7 @@ def test_first_loss_is_cross_entropy_of_the_only_valid_row():
     np.testing.assert_allclose(float(losses[0]), ce, rtol=1e-5)
 
 
+@pytest.mark.pipeline
 def test_padding_rows_are_ignored():
     x, y = _data(4, 512)
     cfg = P.PolicyConfig(num_steps=50, batch_size=64)
@@ -113,6 +117,7 @@ def test_padding_rows_are_ignored():
     chex.assert_trees_all_close(s_clean.params, s_pad.params, rtol=1e-4, atol=1e-6)
 
 
+@pytest.mark.pipeline
 def test_same_key_same_result_and_chunks_compile_once():
     x, y = _data(6, 256)
     valid = np.ones(256, bool)
@@ -138,6 +143,7 @@ def test_same_key_same_result_and_chunks_compile_once():
     assert P._fit_jit._cache_size() - before <= 1
 
 
+@pytest.mark.pipeline
 def test_weight_decay_changes_the_fit():
     x, y = _data(8, 256)
     valid = np.ones(256, bool)
@@ -151,6 +157,7 @@ def test_weight_decay_changes_the_fit():
     assert norm(b.params) < norm(a.params)
 
 
+@pytest.mark.pipeline
 def test_distillation_data_layout():
     rng = np.random.default_rng(9)
     n, e, t, d, k = 3, 2, 4, 5, 2
@@ -193,6 +200,7 @@ def _two_latent_data(seed: int, n: int, w_noise: float = 0.0) -> tuple[np.ndarra
     return np.concatenate([s, w], axis=1).astype(np.float32), _rule(s, w)
 
 
+@pytest.mark.pipeline
 def test_latent_noise_makes_the_policy_robust_near_the_training_latents():
     x, y = _two_latent_data(0, 4096)
     valid = np.ones(len(y), bool)
@@ -207,6 +215,7 @@ def test_latent_noise_makes_the_policy_robust_near_the_training_latents():
         P.init(jax.random.key(0), cfg, x, 4, latent_dim=5)
 
 
+@pytest.mark.pipeline
 def test_latent_noise_leaves_state_columns_alone():
     x, y = _data(3, 512)
     valid = np.ones(len(y), bool)
@@ -223,6 +232,7 @@ def test_latent_noise_leaves_state_columns_alone():
     )
 
 
+@pytest.mark.pipeline
 def test_ensemble_acts_on_the_mean_log_probabilities(fitted):
     state, _ = fitted
     # A second member that prefers action 3 everywhere by a margin set through its output bias.

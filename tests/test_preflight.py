@@ -55,6 +55,7 @@ WORST = np.array([[0, 0, 1], [0, 0, 0], [0, 0, 0]], np.float32)
 FIRST = np.array([[1, 0, 0], [0, 0, 0], [0, 0, 0]], np.float32)
 
 
+@pytest.mark.pipeline
 def test_returns_match_plain_loops_and_learned_needs_both_references():
     domain = _domain(pe.action_chain(), pe.one_step_action_reward((1.0, 0.0, -1.0)))
     key = jax.random.key(3)
@@ -112,6 +113,7 @@ def test_learned_needs_the_standard_error_of_each_difference():
                                 jax.random.key(0), episodes=1)  # fmt: skip
 
 
+@pytest.mark.pipeline
 def test_no_expert_beats_the_best_constant_action_stops_with_a_one_line_message():
     # A one-step instance: no policy beats the best constant action, whatever it learned.
     domain = _domain(pe.one_step_action_reward((1.0, 0.0, -1.0)))
@@ -122,6 +124,7 @@ def test_no_expert_beats_the_best_constant_action_stops_with_a_one_line_message(
     assert "\n" not in str(err.value) and "--expert-episodes (now 4)" in str(err.value)
 
 
+@pytest.mark.pipeline
 def test_pipeline_stops_before_the_bnn_with_the_experts_kept_and_force_goes_on(
     tmp_path, monkeypatch
 ):
@@ -160,6 +163,7 @@ def test_pipeline_stops_before_the_bnn_with_the_experts_kept_and_force_goes_on(
     )
 
 
+@pytest.mark.pipeline
 def test_cli_stops_after_the_experts_in_one_line_with_status_5(tmp_path, capsys):
     pytest.importorskip("gymnax")
     from experiments import gymnax as gymnax_exp
@@ -204,6 +208,7 @@ def _beats_means(r: preflight.ExpertPreflight) -> np.ndarray:
     return (r.greedy > r.random) & (r.greedy > r.best_constant)
 
 
+@pytest.mark.pipeline
 def test_untrained_experts_on_a_noise_family_stop_at_three_seeds(tmp_path):
     """Where no policy beats another (NoiseProbe), experts given a budget under learning_starts
     stop the run (status 5) at seeds 1, 3 and 5, though at each some expert's mean beats both

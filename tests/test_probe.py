@@ -45,6 +45,7 @@ def _revealing_model(latents: list[float], log_noise_var: float = np.log(0.01)) 
     )
 
 
+@pytest.mark.pipeline
 def test_simulate_follows_the_model_and_its_noise():
     cfg, state = _revealing_model([1.0, 2.0, 3.0])
     obs, nxt = probe.simulate(jax.random.key(3), cfg, state, jnp.zeros(1),
@@ -54,6 +55,7 @@ def test_simulate_follows_the_model_and_its_noise():
     assert not np.allclose(np.asarray(nxt - obs)[:, 0], [2.0, 0.0, 2.0], atol=1e-4)  # noise
 
 
+@pytest.mark.pipeline
 def test_the_plan_that_reveals_the_instance_wins_when_the_best_candidates_differ():
     cfg, state = _revealing_model([1.0, 2.0, 3.0])
     # candidate c is best on instance c; a wrong choice scores 0.2.
@@ -73,6 +75,7 @@ def test_the_plan_that_reveals_the_instance_wins_when_the_best_candidates_differ
     np.testing.assert_array_equal(np.asarray(chosen), [0, 0, 1, 1])  # the first of the best
 
 
+@pytest.mark.pipeline
 def test_plan_values_match_a_plain_loop():
     cfg, state = _revealing_model([0.5, 1.0, 2.5, 3.0], log_noise_var=np.log(0.5))
     scores = jnp.asarray(np.random.default_rng(0).uniform(size=(4, 9)), jnp.float32)
@@ -97,6 +100,7 @@ def test_plan_values_match_a_plain_loop():
         np.testing.assert_allclose(got[p], total / 12, rtol=1e-5)
 
 
+@pytest.mark.pipeline
 def test_the_episode_takes_the_probe_plan_first_and_records_it():
     env = Navigation()
     params = env.default_params

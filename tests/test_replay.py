@@ -46,6 +46,7 @@ def test_ring_buffer_overwrites_oldest_like_python_reference():
     np.testing.assert_array_equal(np.asarray(buf.terminated), np.asarray(ref) % 2 == 0)
 
 
+@pytest.mark.pipeline
 def test_invalid_write_is_noop_and_vmaps():
     buf = _add(replay_init(3, 2), 1)
     chex.assert_trees_all_equal(_add(buf, 5, valid=False), buf)
@@ -56,6 +57,7 @@ def test_invalid_write_is_noop_and_vmaps():
     chex.assert_trees_all_equal(jax.tree_util.tree_map(lambda x: x[1], out), buf)
 
 
+@pytest.mark.pipeline
 def test_sample_uniform_over_filled_part_only():
     buf = replay_init(10, 2)
     for i in (1, 2, 3):

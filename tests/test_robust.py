@@ -40,6 +40,7 @@ def _domain() -> Domain:
     )
 
 
+@pytest.mark.pipeline
 def test_mixture_draws_every_instance_evenly_and_steps_the_one_it_drew():
     env = Mixture(ENV)
     params = MixtureParams(instances=INSTANCES)
@@ -71,6 +72,7 @@ def test_budget_rule_is_the_whole_batchs_with_the_experts_exploration_curve():
     assert rs.num_steps == 8000 and rs.anneal_steps == 4000 and rs.buffer_capacity == 512 * n
 
 
+@pytest.mark.pipeline
 def test_robust_learns_the_mean_q_over_the_batch_and_acts_on_it():
     domain = _domain()
     config = BatchConfig(ddqn=CONFIG)

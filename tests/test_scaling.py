@@ -155,6 +155,7 @@ def _study(**changes):
     return dataclasses.replace(study, **changes)
 
 
+@pytest.mark.pipeline
 def test_point_keys_follow_the_batch_stages_they_load(tmp_path):
     """A stored point is re-evaluated when a stage it loads would be another checkpoint."""
     from experiments.scaling.evaluation import point_key
@@ -249,6 +250,7 @@ def test_quick_scaling_study_end_to_end(tmp_path):
     assert redo["rows"] == json.loads(json.dumps(doc["rows"]))
 
 
+@pytest.mark.pipeline
 def test_dpt_select_model_returns_match_a_plain_loop():
     """DPT-select's scan of pi in the BNN model, per candidate latent, against a Python loop."""
     from dpt_jax.learn import bnn, policy

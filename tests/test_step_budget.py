@@ -33,6 +33,7 @@ def _train(cfg: ddqn.DDQNConfig):
     return jax.jit(jax.vmap(trainer.train))(keys, stack_trees(list(PROBES)), norm)
 
 
+@pytest.mark.pipeline
 def test_an_episode_that_ends_early_consumes_fewer_transitions():
     state, returns, traj = _train(CFG)
     assert ddqn.num_units(CFG, ENV) == 3  # 7 transitions in segments of 3, the last one masked
@@ -54,6 +55,7 @@ def test_an_episode_that_ends_early_consumes_fewer_transitions():
     np.testing.assert_allclose(returns, [[1, 1, 1], [1, 1, 0], [3, 3, 1]])
 
 
+@pytest.mark.pipeline
 @pytest.mark.parametrize("anneal, expected", [(0, 0.1), (10, 1.0 - 0.9 * 0.7)])
 def test_epsilon_follows_the_transitions_not_the_episodes(anneal, expected):
     # 0: over half the budget (3 of 7 transitions), floored at eps_min
@@ -66,6 +68,7 @@ def test_epsilon_follows_the_transitions_not_the_episodes(anneal, expected):
     np.testing.assert_array_equal(state.total_steps, [2, 4, 6])
 
 
+@pytest.mark.pipeline
 def test_segments_compile_once_and_a_budget_in_episodes_has_no_carry():
     trainer = ddqn.make_train(CFG, ENV)
     step = jax.jit(jax.vmap(functools.partial(trainer.train_segments, num_segments=1)))

@@ -106,6 +106,7 @@ def test_a_directory_without_a_finished_run_is_refused(tmp_path, capsys):
                                        "seed_N/results.json)\n")  # fmt: skip
 
 
+@pytest.mark.pipeline
 def test_the_module_is_the_command(tmp_path):
     """``python -m experiments.variants`` runs :func:`variants.main` (one subprocess: its JAX
     import is the cost)."""
