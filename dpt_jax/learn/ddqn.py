@@ -253,6 +253,15 @@ def num_units(config: DDQNConfig, env: Environment) -> int:
     return config.num_episodes
 
 
+def epsilon_greedy(key: jax.Array, greedy_action: jax.Array, epsilon: Any, num_actions: int):
+    """With probability ``epsilon`` a uniform action, else ``greedy_action`` (any shape, each
+    entry drawn apart): every epsilon-greedy choice of the package."""
+    explore_key, action_key = jax.random.split(key)
+    random_action = jax.random.randint(action_key, jnp.shape(greedy_action), 0, num_actions)
+    explore = jax.random.uniform(explore_key, jnp.shape(greedy_action)) < epsilon
+    return jnp.where(explore, random_action, greedy_action).astype(jnp.int32)
+
+
 def make_train(config: DDQNConfig, env: Environment) -> DDQNTrainer:
     """Build the Double-DQN functions for ``env`` (any :class:`Environment`)."""
     num_actions = int(env.num_actions)
@@ -269,11 +278,7 @@ def make_train(config: DDQNConfig, env: Environment) -> DDQNTrainer:
         return network.apply(net_params, obs)
 
     def act(net_params: PyTree, key: jax.Array, obs: jax.Array, eps: jax.Array) -> jax.Array:
-        explore_key, action_key = jax.random.split(key)
-        greedy = jnp.argmax(qv(net_params, obs), axis=-1)
-        random = jax.random.randint(action_key, greedy.shape, 0, num_actions)
-        explore = jax.random.uniform(explore_key, greedy.shape) < eps
-        return jnp.where(explore, random, greedy).astype(jnp.int32)
+        return epsilon_greedy(key, jnp.argmax(qv(net_params, obs), axis=-1), eps, num_actions)
 
     def greedy_policy(state: DDQNState) -> Callable[[jax.Array, jax.Array], jax.Array]:
         return lambda key, obs: act(state.online_params, key, obs, jnp.float32(0.0))

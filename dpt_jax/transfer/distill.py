@@ -14,12 +14,12 @@ import jax.numpy as jnp
 
 from dpt_jax.envs.core import Trajectory, batch_rollout, rollout
 from dpt_jax.learn import bnn, ddqn, policy
+from dpt_jax.learn.ddqn import epsilon_greedy
 from dpt_jax.transfer.config import EvalConfig
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.episode import (
     EpisodeResult,
     adaptive_episode,
-    epsilon_greedy,
     refit_latent,
     schedule_blocks,
 )

@@ -170,14 +170,6 @@ def adaptive_episode(
     return result, carry[-1]
 
 
-def epsilon_greedy(key: jax.Array, greedy_action: jax.Array, epsilon: float, num_actions: int):
-    """With probability ``epsilon`` a uniform action, else ``greedy_action``."""
-    explore_key, action_key = jax.random.split(key)
-    random_action = jax.random.randint(action_key, (), 0, num_actions)
-    explore = jax.random.uniform(explore_key) < epsilon
-    return jnp.where(explore, random_action, greedy_action).astype(jnp.int32)
-
-
 def refit_latent(
     key: jax.Array, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig, bnn_state: bnn.BNNState, seen, w
 ) -> jax.Array:

@@ -41,13 +41,13 @@ import jax.numpy as jnp
 
 from dpt_jax.envs.core import Environment, index_tree, rollout
 from dpt_jax.learn import bnn, bnn_inference, ddqn, pca, policy
+from dpt_jax.learn.ddqn import epsilon_greedy
 from dpt_jax.transfer import probe, reuse
 from dpt_jax.transfer.batch_artifacts import BatchArtifacts
 from dpt_jax.transfer.config import EvalConfig
 from dpt_jax.transfer.episode import (
     EpisodeResult,
     adaptive_episode,
-    epsilon_greedy,
     refit_latent,
     schedule_blocks,
 )
