@@ -18,7 +18,8 @@ The yardstick is this command's own: ``R_best`` per instance is the best mean re
 variant, pi held at each training latent and each training expert (no oracle is trained);
 ``R_random`` the random policy's.
 Printed and saved (``--json``): each variant's score over seeds x instances x runs with its 95%
-interval, per seed, and its paired difference from the first variant.
+interval, per seed, and its paired difference from the first variant; the JSON also holds every
+score (seeds x instances x runs, NaN where undefined), so any two variants can be paired.
 """
 
 from __future__ import annotations
@@ -172,7 +173,7 @@ def run(argv: list[str]) -> dict[str, Any]:
         m = scores.bootstrap_mean(s)
         row = {"mean": float(m["mean"]), "lo": float(m["lo"]), "hi": float(m["hi"]),
                "per_seed": [float(x) for x in np.nanmean(s, axis=(1, 2))],
-               "returns": raw[label]}  # fmt: skip
+               "returns": raw[label], "scores": s.tolist()}  # fmt: skip
         if label != labels[0]:
             d = scores.paired_difference(s, first)
             row["minus_first"] = {k: float(d[k]) for k in ("mean", "lo", "hi")}
