@@ -119,12 +119,6 @@ class EvalConfig:
     instances (1: Bayes' rule; below 1 a flatter posterior; 0: the prior, so the candidate best
     on average over the batch)."""
 
-    probe_steps: int = dataclasses.field(default=0, metadata=OMIT_AT_DEFAULT)
-    """DPT and DPT-BPR (an option): first decisions taken by a probe plan chosen from the batch
-    to tell the training instances apart (0: none; :mod:`dpt_jax.transfer.probe`)."""
-    probe_simulations: int = dataclasses.field(default=4, metadata=OMIT_AT_DEFAULT)
-    """BNN simulations per training instance that score each probe plan."""
-
     REFIT_FIELDS = (
         "update_every", "max_updates", "infer_steps", "infer_multistart", "infer_num_samples",
         "infer_learning_rate",
@@ -169,8 +163,6 @@ class EvalConfig:
         check_int("eval.select_horizon", self.select_horizon, 0)
         check_int("eval.num_runs", self.num_runs, 1)
         check_range("eval.bpr_power", self.bpr_power, 0.0, float("inf"))
-        check_int("eval.probe_steps", self.probe_steps, 0, 50)
-        check_int("eval.probe_simulations", self.probe_simulations, 1)
 
 
 ORACLE_STARTS = ("fresh", "expert")

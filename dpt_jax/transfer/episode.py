@@ -32,8 +32,6 @@ ActFn = Callable[[PyTree, jax.Array, jax.Array], jax.Array]
 """``(adapt_state, key, obs) -> action``."""
 AdaptFn = Callable[[PyTree, jax.Array, "SeenTransitions"], PyTree]
 """``(adapt_state, key, seen) -> adapt_state``."""
-ProbeFn = Callable[[jax.Array, jax.Array], jax.Array]
-"""``(key, first_obs) -> (K,) actions`` taken before the method acts (:mod:`.probe`)."""
 
 
 @struct.dataclass
@@ -92,25 +90,18 @@ def adaptive_episode(
     adapt: AdaptFn,
     update_every: int,
     max_updates: int,
-    probe: ProbeFn | None = None,
 ) -> tuple[EpisodeResult, PyTree]:
-    """Run the first episode on instance ``params``; return its record and the final adapt state.
-    With ``probe``, its plan for the first observation replaces ``act``'s first actions."""
+    """Run the first episode on instance ``params``; return its record and the final adapt state."""
     T = env.max_steps
     blocks, remaining = schedule_blocks(T, update_every, max_updates)
     capacity = seen_capacity(blocks, update_every)
     reset_key, block_key, tail_key = jax.random.split(key, 3)
-    if probe is not None:
-        reset_key, probe_key = jax.random.split(reset_key)
     obs0, env_state0 = env.reset(reset_key, params)
-    plan = None if probe is None else probe(probe_key, obs0)
 
     def step(carry, step_key, record: bool):
         obs, env_state, done, t, seen, astate = carry
         act_key, env_key = jax.random.split(step_key)
         action = act(astate, act_key, obs)
-        if plan is not None:
-            action = jnp.where(t < plan.shape[0], plan[jnp.minimum(t, plan.shape[0] - 1)], action)
         next_obs, next_env_state, reward, terminated, truncated, info = env.step(
             env_key, env_state, action, params
         )

@@ -42,7 +42,7 @@ import jax.numpy as jnp
 from dpt_jax.envs.core import Environment, index_tree, rollout
 from dpt_jax.learn import bnn, bnn_inference, ddqn, pca, policy
 from dpt_jax.learn.ddqn import epsilon_greedy
-from dpt_jax.transfer import probe, reuse
+from dpt_jax.transfer import reuse
 from dpt_jax.transfer.batch_artifacts import BatchArtifacts
 from dpt_jax.transfer.config import EvalConfig
 from dpt_jax.transfer.episode import (
@@ -88,21 +88,8 @@ def distilled_act(env: Environment, epsilon: float, members: policy.PolicyState)
     return act
 
 
-def probe_fn(env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig, art: BatchArtifacts):
-    """The probe of ``cfg.probe_steps`` first decisions (:mod:`dpt_jax.transfer.probe`), or None."""
-    if cfg.probe_steps == 0:
-        return None
-    scores = reuse.candidate_scores(art.reuse)
-    steps = min(cfg.probe_steps, env.max_steps)
-    return lambda k, obs0: probe.choose_plan(
-        k, bnn_cfg, art.bnn_state, scores, obs0, env.num_actions, steps, cfg.probe_simulations,
-        cfg.infer_num_samples,
-    )
-
-
 def dpt(env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig) -> EpisodeFn:
-    """DPT: act with the distilled ``pi(s, w_b)``, re-fitting ``w_b`` on schedule (after the
-    probe's first decisions, with ``cfg.probe_steps``)."""
+    """DPT: act with the distilled ``pi(s, w_b)``, re-fitting ``w_b`` on schedule."""
 
     def dpt_episode(art: BatchArtifacts, key, params):
         act = distilled_act(env, cfg.epsilon, art.distill.policy_state)
@@ -112,8 +99,7 @@ def dpt(env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig) -> EpisodeFn:
 
         w0 = bnn.latent_mean(art.bnn_state)
         result, _ = adaptive_episode(
-            env, key, params, w0, act, adapt, cfg.update_every, cfg.max_updates,
-            probe_fn(env, cfg, bnn_cfg, art),
+            env, key, params, w0, act, adapt, cfg.update_every, cfg.max_updates
         )
         return result
 
@@ -212,8 +198,7 @@ def dpt_bpr(env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig,
     BNN log-likelihoods of the transitions so far at each ``w_i``
     (:func:`dpt_jax.learn.bnn_inference.latent_log_likelihoods`, ``cfg.infer_num_samples``
     networks) raised to ``cfg.bpr_power``, and the choice is
-    :func:`dpt_jax.transfer.reuse.choose`. No ``w_b`` is fitted. ``cfg.probe_steps``: a probe
-    takes the first decisions.
+    :func:`dpt_jax.transfer.reuse.choose`. No ``w_b`` is fitted.
     """
     trainer = ddqn.make_train(ddqn_cfg, env)
 
@@ -242,8 +227,7 @@ def dpt_bpr(env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig,
 
         first = reuse.choose(jnp.zeros((n,), jnp.float32), scores)
         result, _ = adaptive_episode(
-            env, key, params, first, act, adapt, cfg.update_every, cfg.max_updates,
-            probe_fn(env, cfg, bnn_cfg, art),
+            env, key, params, first, act, adapt, cfg.update_every, cfg.max_updates
         )
         return result
 
