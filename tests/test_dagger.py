@@ -43,7 +43,7 @@ def _untrained_experts():
     return domain, cfg, trainer, q_params
 
 
-@pytest.mark.pipeline
+@pytest.mark.slow  # moved out of the default suite to keep it under 10 minutes
 def test_student_rollouts_act_with_pi_at_a_test_phase_latent_and_carry_expert_labels():
     domain, cfg, trainer, q_params = _untrained_experts()
     env = domain.env
@@ -152,7 +152,7 @@ def test_ensemble_member_zero_is_the_single_distillation_and_members_differ():
         BatchConfig(distill_members=0)
 
 
-@pytest.mark.pipeline
+@pytest.mark.slow  # moved out of the default suite to keep it under 10 minutes
 def test_inference_rollouts_are_dpts_own_episodes_at_the_latents_its_refits_produce():
     """Inference-aware relabelling: each episode is DPT's first episode on the training instance
     (same states as methods.dpt with the same key and network), each step carries the w_b the

@@ -136,7 +136,10 @@ def preset_dicts() -> list[dict]:
 
 
 @pytest.mark.pipeline
-@pytest.mark.parametrize("integrate", [hiv.integrate, hiv.integrate_rk4], ids=["etdrk4", "rk4"])
+@pytest.mark.parametrize(  # rk4 is the default integrator; etdrk4 in -m slow
+    "integrate", [pytest.param(hiv.integrate, marks=pytest.mark.slow), hiv.integrate_rk4],
+    ids=["etdrk4", "rk4"],
+)
 def test_integrate_matches_lsoda_representative(integrate):
     pols = policies()
     cases = [(BASELINE, pols[k]) for k in ("always_0", "always_3", "random", "treat3_76_stop")]

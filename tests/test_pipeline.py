@@ -146,6 +146,12 @@ def test_navigation_quick_end_to_end_and_resume(tmp_path, monkeypatch, capsys):
         assert err.startswith("error: --artifacts:") and f"stage {stage!r}" in err, err
     assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == source
 
+
+@pytest.mark.slow  # two more quick pipelines; the default suite runs one above
+def test_seeds_in_one_command_reuse_a_finished_seed_and_aggregate(tmp_path, capsys):
+    argv = ["--quick", "--out", str(tmp_path / "seed_0"), "--runs", "1", "--no-progress"]
+    doc = run_experiment(nav_exp.SPEC, argv)
+    capsys.readouterr()
     # Seeds in one command: seed 0 is this run (reused from its checkpoints), seed 1 is new.
     agg = run_experiment(nav_exp.SPEC, [*argv[:2], str(tmp_path), *argv[3:], "--seeds", "0,1"])
     log = capsys.readouterr().out
@@ -288,7 +294,7 @@ def test_parse_instances_validation():
             parse_instances(doc, kind)
 
 
-@pytest.mark.pipeline
+@pytest.mark.slow  # moved out of the default suite to keep it under 10 minutes
 def test_dpt_latent_inference_finds_the_right_class():
     """On navigation, w_b inferred from a new episode lands nearer its own class's w_n."""
     domain = navigation_domain()

@@ -208,7 +208,7 @@ def _beats_means(r: preflight.ExpertPreflight) -> np.ndarray:
     return (r.greedy > r.random) & (r.greedy > r.best_constant)
 
 
-@pytest.mark.pipeline
+@pytest.mark.slow  # moved out of the default suite to keep it under 10 minutes
 def test_untrained_experts_on_a_noise_family_stop_at_three_seeds(tmp_path):
     """Where no policy beats another (NoiseProbe), experts given a budget under learning_starts
     stop the run (status 5) at seeds 1, 3 and 5, though at each some expert's mean beats both

@@ -250,7 +250,7 @@ def test_quick_scaling_study_end_to_end(tmp_path):
     assert redo["rows"] == json.loads(json.dumps(doc["rows"]))
 
 
-@pytest.mark.pipeline
+@pytest.mark.slow  # moved out of the default suite to keep it under 10 minutes
 def test_dpt_select_model_returns_match_a_plain_loop():
     """DPT-select's scan of pi in the BNN model, per candidate latent, against a Python loop."""
     from dpt_jax.learn import bnn, policy

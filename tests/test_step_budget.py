@@ -56,7 +56,8 @@ def test_an_episode_that_ends_early_consumes_fewer_transitions():
 
 
 @pytest.mark.pipeline
-@pytest.mark.parametrize("anneal, expected", [(0, 0.1), (10, 1.0 - 0.9 * 0.7)])
+@pytest.mark.parametrize("anneal, expected", [  # the annealed case in -m slow
+    (0, 0.1), pytest.param(10, 1.0 - 0.9 * 0.7, marks=pytest.mark.slow)])
 def test_epsilon_follows_the_transitions_not_the_episodes(anneal, expected):
     # 0: over half the budget (3 of 7 transitions), floored at eps_min
     state, _, _ = _train(dataclasses.replace(CFG, eps_anneal_steps=anneal))
