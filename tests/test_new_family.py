@@ -270,7 +270,7 @@ def test_cli_spec_instances_out_dir_and_panel():
     np.testing.assert_array_equal(np.sign(flipped_domain.train_params.force_mag), [1, -1] * 4)
 
 
-@pytest.mark.pipeline
+@pytest.mark.slow  # moved out of the default suite to keep it under 10 minutes
 @pytest.mark.skipif(not HAS_GYMNAX, reason=NO_GYMNAX)
 def test_cli_help_and_errors_as_a_program():
     run = lambda *a: subprocess.run(  # noqa: E731

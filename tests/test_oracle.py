@@ -57,7 +57,7 @@ def test_expert_start_is_the_best_expert_and_never_lost():
         assert int(stage.warm_start_expert[i]) == expected
 
 
-@pytest.mark.pipeline
+@pytest.mark.slow  # moved out of the default suite to keep it under 10 minutes
 def test_fresh_start_matches_train_experts_and_template():
     domain = navigation_domain()
     cfg = TransferConfig(batch=BatchConfig(ddqn=DDQN))

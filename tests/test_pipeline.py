@@ -370,7 +370,7 @@ def test_dpt_latent_inference_finds_the_right_class():
         np.testing.assert_array_equal(np.asarray(snap), w[cls])
 
 
-@pytest.mark.pipeline
+@pytest.mark.slow  # moved out of the default suite to keep it under 10 minutes
 def test_pca_keeps_its_own_schedule():
     """``eval.pca_update_every`` / ``pca_max_updates`` give PCA the blocks of a shared schedule
     with those values, whatever DPT's schedule is; unset, PCA follows the shared one."""
