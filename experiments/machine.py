@@ -39,9 +39,6 @@ def processor() -> dict[str, Any]:
     }
 
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
 def git_state(where: Path | None = None) -> dict[str, Any]:
     """The code's git revision (``git rev-parse HEAD``) and whether tracked files differ from it
     (``git status --porcelain --untracked-files=no`` prints anything), run in ``where`` (default:
@@ -62,5 +59,3 @@ def git_state(where: Path | None = None) -> dict[str, Any]:
         "revision": None if rev is None else rev.strip(),
         "dirty": None if status is None else bool(status.strip()),
     }
-
-

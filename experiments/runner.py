@@ -219,12 +219,13 @@ def parse_args(spec: ExperimentSpec, argv: list[str] | None) -> tuple[argparse.N
     args.overrides = overrides.split(args.overrides)
     if args.test_seed is not None and args.num_test is None:
         raise CLIError("--test-seed needs --num-test (it seeds that draw)")
-    # the configuration as it will run: a bad --set is a one-line error before any work
-    config = config_for(
+    # the configuration as it will run (args.config): a bad --set is a one-line error before any
+    # work
+    args.config = config_for(
         spec, args.quick, num_train(spec, args), args.runs, args.hipmdp_episodes,
         args.expert_episodes, args.expert_steps, args.overrides,
     )
-    runs = config.eval.num_runs
+    runs = args.config.eval.num_runs
     set_runs = any(path == "eval.num_runs" for path, _ in args.overrides)
     given = ("--set eval.num_runs={}" if set_runs else
              f"--runs {args.runs}" if args.runs is not None else "--runs (default {})")
@@ -427,10 +428,7 @@ def _run_one(
     """One seed's pipeline into ``out`` (``git``: the code's revision, for results.json)."""
     mesh = distributed.make_mesh() if args.shard or jax.process_count() > 1 else None
     primary = distributed.is_primary()
-    config = config_for(
-        spec, args.quick, num_train(spec, args), args.runs, args.hipmdp_episodes,
-        args.expert_episodes, args.expert_steps, args.overrides,
-    )
+    config = args.config
     domain = build_domain(spec, args, args.num_test, instances, test_seed=args.test_seed)
     panel = panel_domain(spec, args)
     key = report_key(spec, config, seed, args.quick, domain, panel)

@@ -137,9 +137,7 @@ def run(argv: list[str]) -> dict[str, Any]:
                            f"{opts.run_dir} (finished: {list(dirs)})")  # fmt: skip
         dirs = {seed: d for seed, d in dirs.items() if seed in opts.only_seeds}
     seeds = list(dirs)
-    base = runner.config_for(spec, args.quick, runner.num_train(spec, args), args.runs,
-                             args.hipmdp_episodes, args.expert_episodes, args.expert_steps,
-                             args.overrides)  # fmt: skip
+    base = args.config  # the experiment's configuration, as parse_args built it
     configs = {label: _config_with(base, text, changes)
                for text, (label, _, changes) in zip(opts.variant, variants, strict=True)}
     per_seed: dict[str, list[np.ndarray]] = {label: [] for label in labels}

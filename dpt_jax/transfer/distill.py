@@ -14,7 +14,6 @@ import jax.numpy as jnp
 
 from dpt_jax.envs.core import Trajectory, batch_rollout, rollout
 from dpt_jax.learn import bnn, ddqn, policy
-from dpt_jax.learn.ddqn import epsilon_greedy
 from dpt_jax.transfer.config import EvalConfig
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.episode import (
@@ -109,7 +108,8 @@ def _student_rollouts_fn(env: Any, config: ddqn.DDQNConfig, episodes: int, epsil
         w = starts[jax.random.randint(pick_key, (), 0, starts.shape[0])]
 
         def pol(pk, obs):
-            return epsilon_greedy(pk, policy.act(policy_state, obs, w), epsilon, env.num_actions)
+            greedy = policy.act(policy_state, obs, w)
+            return ddqn.epsilon_greedy(pk, greedy, epsilon, env.num_actions)
 
         traj = rollout(env, pol, run_key, p)
         return _with_expert_labels(trainer, qp, traj)
@@ -171,7 +171,7 @@ def _inference_rollouts_fn(
     def per_episode(k, policy_state, bnn_state, qp, p):
         def act(astate, kk, obs):
             greedy = policy.act(policy_state, obs, astate[0])
-            return epsilon_greedy(kk, greedy, epsilon, env.num_actions)
+            return ddqn.epsilon_greedy(kk, greedy, epsilon, env.num_actions)
 
         def adapt(astate, kk, seen):
             w, history, done = astate

@@ -41,7 +41,6 @@ import jax.numpy as jnp
 
 from dpt_jax.envs.core import Environment, index_tree, rollout
 from dpt_jax.learn import bnn, bnn_inference, ddqn, pca, policy
-from dpt_jax.learn.ddqn import epsilon_greedy
 from dpt_jax.transfer import reuse
 from dpt_jax.transfer.batch_artifacts import BatchArtifacts
 from dpt_jax.transfer.config import EvalConfig
@@ -83,7 +82,7 @@ def distilled_act(env: Environment, epsilon: float, members: policy.PolicyState)
 
     def act(w, key, obs):
         greedy = policy.ensemble_act(members, obs, w)
-        return epsilon_greedy(key, greedy, epsilon, env.num_actions)
+        return ddqn.epsilon_greedy(key, greedy, epsilon, env.num_actions)
 
     return act
 
@@ -215,7 +214,7 @@ def dpt_bpr(env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig,
             q = index_tree(art.experts.q_params, jnp.clip(choice - n - 1, 0, n - 1))
             from_expert = trainer.act(q, pick_key, obs, jnp.asarray(0.0))
             greedy_action = jnp.where(choice <= n, from_pi, from_expert)
-            return epsilon_greedy(explore_key, greedy_action, cfg.epsilon, env.num_actions)
+            return ddqn.epsilon_greedy(explore_key, greedy_action, cfg.epsilon, env.num_actions)
 
         def adapt(choice, k, seen):
             del choice
@@ -295,7 +294,7 @@ def hipmdp(
         def act(astate, k, obs):
             _, q_state = astate
             greedy = trainer.act(q_state.online_params, k, obs, jnp.asarray(0.0))
-            return epsilon_greedy(k, greedy, cfg.epsilon, env.num_actions)
+            return ddqn.epsilon_greedy(k, greedy, cfg.epsilon, env.num_actions)
 
         def adapt(astate, k, seen):
             w, q_state = astate
