@@ -31,7 +31,8 @@ from dpt_jax.transfer import families
 from dpt_jax.transfer.config import BatchConfig
 from experiments import cli
 from experiments import hiv as hiv_experiment
-from experiments.runner import config_for, versions
+from experiments.machine import versions
+from experiments.runner import config_for
 
 DEFAULT_OUT = Path("runs/benchmarks/batch_scaling.json")
 TRANSITIONS_PER_INSTANCE = 2_000

@@ -25,7 +25,7 @@ from typing import Any
 
 from benchmarks.timing import machine_info
 from experiments import cli
-from experiments.runner import versions
+from experiments.machine import versions
 
 ROOT = Path(__file__).resolve().parents[1]
 DOMAINS = ("hiv", "acrobot", "navigation")

@@ -30,7 +30,7 @@ from benchmarks import timing
 from dpt_jax.envs import acrobot, hiv
 from dpt_jax.envs.core import Environment
 from experiments import cli
-from experiments.runner import versions
+from experiments.machine import versions
 
 DEFAULT_OUT = Path("runs/benchmarks/envs.json")
 

@@ -31,7 +31,6 @@ devices.
 
 from __future__ import annotations
 
-import functools
 import inspect
 import math
 import os
@@ -42,6 +41,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from dpt_jax import compile_cache
 
 PyTree = Any
 AXIS = "instances"
@@ -219,7 +220,7 @@ def _shard_map() -> tuple[Callable, dict[str, bool]]:
     return smap, ({"check_vma": False} if "check_vma" in names else {"check_rep": False})
 
 
-@functools.lru_cache(maxsize=64)
+@compile_cache.builder
 def map_sharded(
     fn: Callable[..., PyTree], mesh: Mesh, num_shared: int = 0
 ) -> Callable[..., PyTree]:

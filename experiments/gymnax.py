@@ -31,7 +31,7 @@ from dpt_jax.transfer.families import (
     FAMILY_TEST_SEED,
     make_domain,
 )
-from experiments import acrobot, cli, runner, shutdown
+from experiments import acrobot, cli, machine, runner, shutdown
 from experiments.cli import CLIError
 from experiments.instances import parse_instances
 from experiments.runner import ExperimentSpec
@@ -231,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
     """CLI entry point: the family's flags, then :func:`experiments.runner.main`."""
     argv = sys.argv[1:] if argv is None else list(argv)
     # the compilation cache before building the family compiles anything (JAX looks once)
-    runner.use_compile_cache(runner.compile_cache_dir(os.environ, "--no-compile-cache" in argv))
+    machine.use_compile_cache(machine.compile_cache_dir(os.environ, "--no-compile-cache" in argv))
     try:
         spec = spec_from_argv(argv)
     except CLIError as err:

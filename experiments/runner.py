@@ -15,22 +15,19 @@ import argparse
 import dataclasses
 import json
 import os
-import platform
 from collections.abc import Callable
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 import jax
 
 from dpt_jax import distributed
-from dpt_jax.artifacts import MissingStage, StageCache, atomic_write_json, config_key
+from dpt_jax.artifacts import MissingStage, StageCache
 from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.transfer import pipeline
 from dpt_jax.transfer.config import BatchConfig, EvalConfig, OracleConfig, TransferConfig
 from dpt_jax.transfer.domain import Domain
-from dpt_jax.transfer.methods import METHODS
-from experiments import cli, machine, overrides
+from experiments import cli, machine, outputs, overrides
 from experiments.cli import CLIError
 from experiments.document import results_document
 from experiments.instances import parse_instances
@@ -41,7 +38,6 @@ PyTree = Any
 DAGGER_ROUNDS = 3
 INFER_NUM_SAMPLES = 10
 """Sampled networks per w_b re-fit in every domain (fixed for its steps)."""
-REPORT_FILES = ("results.json", "table.md")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -180,34 +176,10 @@ def build_parser(spec: ExperimentSpec) -> argparse.ArgumentParser:
         "--no-compile-cache", action="store_true",
         help="do not keep compiled XLA programs between runs (JAX's persistent compilation "
         "cache, kept in $XDG_CACHE_HOME/dpt_jax/jax, by default ~/.cache/dpt_jax/jax; "
-        f"also: {NO_COMPILE_CACHE}=1)",
+        f"also: {machine.NO_COMPILE_CACHE}=1)",
     )
     cli.add_scale_out(p)
     return p
-
-
-NO_COMPILE_CACHE = "DPT_JAX_NO_COMPILE_CACHE"
-"""Environment variable: set to 1 to run without the persistent compilation cache."""
-COMPILE_CACHE_MIN_SECONDS = 0.1
-"""Programs that compile faster than this are not kept (JAX's default: 1 s)."""
-
-
-def compile_cache_dir(environ: Any, off: bool = False) -> Path | None:
-    """Where the runners keep compiled programs: ``$XDG_CACHE_HOME/dpt_jax/jax`` (default
-    ``~/.cache``), or None when ``off`` or ``DPT_JAX_NO_COMPILE_CACHE`` is set (not 0)."""
-    if off or environ.get(NO_COMPILE_CACHE, "0").strip() not in ("", "0"):
-        return None
-    base = environ.get("XDG_CACHE_HOME") or str(Path("~/.cache").expanduser())
-    return Path(base) / "dpt_jax" / "jax"
-
-
-def use_compile_cache(directory: Path | None) -> None:
-    """Keep compiled programs in ``directory`` (JAX's persistent cache; None: leave it off).
-    A loaded program is the one compiled before, so the numbers are the same."""
-    if directory is None:
-        return
-    jax.config.update("jax_compilation_cache_dir", str(directory))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", COMPILE_CACHE_MIN_SECONDS)
 
 
 def parse_args(spec: ExperimentSpec, argv: list[str] | None) -> tuple[argparse.Namespace, Any]:
@@ -215,7 +187,7 @@ def parse_args(spec: ExperimentSpec, argv: list[str] | None) -> tuple[argparse.N
     compilation cache (unless ``--no-compile-cache``) before anything compiles: JAX looks for
     its folder once, at a process's first compile."""
     args = build_parser(spec).parse_args(argv)
-    use_compile_cache(compile_cache_dir(os.environ, args.no_compile_cache))
+    machine.use_compile_cache(machine.compile_cache_dir(os.environ, args.no_compile_cache))
     args.overrides = overrides.split(args.overrides)
     if args.test_seed is not None and args.num_test is None:
         raise CLIError("--test-seed needs --num-test (it seeds that draw)")
@@ -250,17 +222,6 @@ def parse_args(spec: ExperimentSpec, argv: list[str] | None) -> tuple[argparse.N
         except ValueError as err:
             raise CLIError(f"--test-instances: {path}: {err}") from err
     return args, instances
-
-
-def versions(extra: tuple[str, ...] = ()) -> dict[str, str]:
-    """Versions of Python, the numerical stack and the ``extra`` packages."""
-    out = {"python": platform.python_version()}
-    for pkg in ("jax", "jaxlib", "flax", "optax", "gymnasium", "numpy", "chex", "dpt_jax", *extra):
-        try:
-            out[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            out[pkg] = "not installed"
-    return out
 
 
 def num_train(spec: ExperimentSpec, args: argparse.Namespace) -> int | None:
@@ -375,52 +336,6 @@ def run_experiment(spec: ExperimentSpec, argv: list[str] | None = None) -> dict[
     return aggregate.write(args.out, dirs)
 
 
-def report_key(spec: ExperimentSpec, config: TransferConfig, seed: int, quick: bool,
-               domain: Domain, panel: Domain | None) -> str:
-    """What identifies a report: another one in the same --out is not written over silently."""
-    return config_key({
-        "domain": spec.name, "config": config, "seed": seed, "quick": quick,
-        "train": domain.train_params, "test": domain.test_params,
-        "test_names": domain.test_names,
-        "panel": None if panel is None else panel.test_params,
-    })
-
-
-def _refuse_other_report(out: Path, key: str, replace: bool) -> None:
-    """A CLIError when ``out`` holds the report of another configuration (unless ``replace``)."""
-    path = out / "results.json"
-    if replace or not path.exists():
-        return
-    try:
-        old = json.loads(path.read_text()).get("report_key")
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError, AttributeError):
-        old = None
-    if old != key:
-        raise CLIError(
-            f"--out: {out} holds the report of another configuration ({', '.join(REPORT_FILES)}"
-            "); choose another --out, or pass --replace to write over it"
-        )
-
-
-def artifacts_dir(path: Path, seed: int) -> Path:
-    """``--artifacts``' folder for ``seed``: ``DIR/seed_N/artifacts``, ``DIR/artifacts``, or
-    ``DIR`` itself (an artifacts folder)."""
-    for candidate in (path / f"seed_{seed}" / "artifacts", path / "artifacts"):
-        if candidate.is_dir():
-            return candidate
-    return path
-
-
-def _source_cache(args: argparse.Namespace, seed: int, log: Callable) -> Any:
-    """The read-only cache of ``--artifacts`` (None without it)."""
-    if args.artifacts is None:
-        return None
-    source = artifacts_dir(args.artifacts, seed)
-    log(f"batch phase: read-only from {source}")
-    cache = StageCache(source, mode="load", on_event=log)
-    return distributed.PrimaryWritesCache(cache) if jax.process_count() > 1 else cache
-
-
 def _run_one(
     spec: ExperimentSpec, args: argparse.Namespace, instances: Any, seed: int, out: Path,
     git: dict[str, Any] | None = None,
@@ -431,9 +346,9 @@ def _run_one(
     config = args.config
     domain = build_domain(spec, args, args.num_test, instances, test_seed=args.test_seed)
     panel = panel_domain(spec, args)
-    key = report_key(spec, config, seed, args.quick, domain, panel)
+    key = outputs.report_key(spec.name, config, seed, args.quick, domain, panel)
     if primary:
-        _refuse_other_report(out, key, args.replace)
+        outputs.refuse_other_report(out, key, args.replace)
         out.mkdir(parents=True, exist_ok=True)
     progress = cli.progress_factory(not args.no_progress and primary)
     log = lambda msg: primary and print(f"[{spec.name}] {msg}", flush=True)  # noqa: E731
@@ -443,7 +358,7 @@ def _run_one(
     panel_runs = args.panel_runs
     if panel_runs is None:
         panel_runs = min(spec.panel_runs, config.eval.num_runs)
-    source = _source_cache(args, seed, log)
+    source = outputs.source_cache(args.artifacts, seed, log)
     try:
         result = pipeline.run(
             domain, config, seed=seed, cache=cache, panel=panel, panel_runs=panel_runs,
@@ -453,7 +368,7 @@ def _run_one(
     except MissingStage as err:
         if source is None:
             raise
-        where = artifacts_dir(args.artifacts, seed)
+        where = outputs.artifacts_dir(args.artifacts, seed)
         raise CLIError(
             f"--artifacts: {where} has no valid checkpoint of stage {err.name!r} for these "
             "settings (another configuration or seed trained it); run the batch phase there "
@@ -465,7 +380,7 @@ def _run_one(
         "test_seed": args.test_seed,
         "quick": bool(args.quick),
         "report_key": key,
-        "versions": versions(),
+        "versions": machine.versions(),
         "machine": machine.processor(),
         **results_document(
             result, fixed_instances=spec.fixed_instances, sharded=mesh is not None, git=git,
@@ -475,33 +390,8 @@ def _run_one(
         doc["panel"] = {"test_seed": spec.panel_seed, "role": "reported", **doc["panel"]}
     if not primary:
         return doc
-    write_report(spec, out, doc, log, one_seed=args.seeds is None)
+    outputs.write_report(spec, out, doc, log, one_seed=args.seeds is None)
     return doc
-
-
-def write_report(
-    spec: ExperimentSpec, out: Path, doc: dict[str, Any], log: Callable, one_seed: bool = True
-) -> None:
-    """results.json, table.md, the figures and the console summary of one run (``one_seed``:
-    with the spread over seeds that the README's headlines measured)."""
-    from experiments import figures as figs
-    from experiments import headlines, report
-
-    atomic_write_json(out / "results.json", doc)
-    head = headlines.load() if one_seed else None
-    report.write_table(out / "table.md", doc, spec.paper, head)
-    figures = figs.write_figures(out, doc)
-    if spec.extra_figures is not None:
-        figures += spec.extra_figures(out, doc)
-    written = [out / "results.json", out / "table.md", *(out / f for f in figures)]
-    log("wrote " + ", ".join(str(p) for p in written))
-    print(report.summary(doc), flush=True)
-    if one_seed:
-        print(headlines.seed_note(doc, head), flush=True)
-    for where, part in (("", doc), ("panel: ", doc.get("panel"))):
-        for m in METHODS if part else ():
-            if any(part["methods"][m]["faults"]):
-                log(f"WARNING: {where}{m} hit numerical faults in some runs (see 'faults')")
 
 
 def main(spec: ExperimentSpec, argv: list[str] | None = None) -> int:

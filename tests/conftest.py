@@ -11,7 +11,7 @@ float rounding. No such test pins bits computed by the optimized code; any other
 (``-m slow``: ``test_regression`` compares with the README's numbers) compiles as the
 experiments do. A user's ``XLA_FLAGS`` that sets the level wins. Measured in
 docs/results.md#test-suite-time. The runners' persistent compilation cache
-(``experiments.runner.compile_cache_dir``) is off in every test.
+(``experiments.machine.compile_cache_dir``) is off in every test.
 """
 
 from __future__ import annotations

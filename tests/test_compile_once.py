@@ -11,12 +11,13 @@ import numpy as np
 import pytest
 from flax import struct
 
+from dpt_jax import compile_cache
 from dpt_jax.envs.core import batch_rollout
 from dpt_jax.learn import bnn, policy
 from dpt_jax.learn.bnn import BNNConfig
 from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.learn.policy import PolicyConfig
-from dpt_jax.transfer import evaluate, methods
+from dpt_jax.transfer import methods
 from dpt_jax.transfer.config import EvalConfig
 from dpt_jax.transfer.families import navigation_domain
 
@@ -64,7 +65,7 @@ def test_one_compiled_dpt_episode_serves_every_seed():
     returns = []
     for seed in range(3):
         art = _artifacts(domain, seed)
-        exe, compile_s = evaluate.compiled(jitted, art, key, params)
+        exe, compile_s = compile_cache.executable(jitted, art, key, params)
         assert (compile_s > 0) == (seed == 0), (seed, compile_s)  # compiled for the first only
         returns.append(float(exe(art, key, params).episode_return))
         assert float(jitted(art, key, params).episode_return) == returns[-1]
@@ -74,9 +75,9 @@ def test_one_compiled_dpt_episode_serves_every_seed():
 
 def test_compiled_keys_on_shapes():
     f = jax.jit(lambda x: x * 2)
-    a, s_a = evaluate.compiled(f, np.ones(3, np.float32))
-    b, s_b = evaluate.compiled(f, np.zeros(3, np.float32))
-    c, s_c = evaluate.compiled(f, np.ones(4, np.float32))
+    a, s_a = compile_cache.executable(f, np.ones(3, np.float32))
+    b, s_b = compile_cache.executable(f, np.zeros(3, np.float32))
+    c, s_c = compile_cache.executable(f, np.ones(4, np.float32))
     assert a is b and s_b == 0.0 and s_a > 0 and c is not a and s_c > 0
 
 
@@ -105,3 +106,25 @@ def test_equal_environments_built_apart_share_every_compile():
     for d in (first, second):
         reset(d.env, jax.random.key(0), d.test_instance(0))
     assert len(traces) == 1  # the second domain's equal env hit the first one's compile
+
+
+def test_builders_share_equal_arguments_and_clear_forgets_both_kinds():
+    """One cache: a builder runs once for equal arguments built apart, and ``clear`` makes the
+    next builder call and the next executable compile again."""
+    from dpt_jax.envs import navigation
+
+    built = []
+
+    @compile_cache.builder
+    def build(env):
+        built.append(env)
+        return jax.jit(lambda x: x + 1)
+
+    first = build(navigation.Navigation())
+    assert build(navigation.Navigation()) is first and len(built) == 1
+    f = jax.jit(lambda x: x - 1)
+    _, compile_s = compile_cache.executable(f, np.ones(5, np.float32))
+    assert compile_s > 0 and compile_cache.executable(f, np.ones(5, np.float32))[1] == 0.0
+    compile_cache.clear()
+    assert build(navigation.Navigation()) is not first and len(built) == 2
+    assert compile_cache.executable(f, np.ones(5, np.float32))[1] > 0

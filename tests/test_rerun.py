@@ -16,8 +16,8 @@ from dpt_jax.transfer.evaluate import (
     method_results,
 )
 from dpt_jax.transfer.families import hiv_domain, navigation_domain
+from experiments import machine, outputs, runner
 from experiments import navigation as nav_exp
-from experiments import runner
 from experiments.cli import CLIError
 
 
@@ -90,22 +90,22 @@ def test_artifacts_flag_resolves_a_run_directory(tmp_path):
     run_dir = tmp_path / "run"
     (run_dir / "artifacts").mkdir(parents=True)
     (run_dir / "seed_2" / "artifacts").mkdir(parents=True)
-    assert runner.artifacts_dir(run_dir, 0) == run_dir / "artifacts"
-    assert runner.artifacts_dir(run_dir, 2) == run_dir / "seed_2" / "artifacts"
-    assert runner.artifacts_dir(run_dir / "artifacts", 0) == run_dir / "artifacts"
+    assert outputs.artifacts_dir(run_dir, 0) == run_dir / "artifacts"
+    assert outputs.artifacts_dir(run_dir, 2) == run_dir / "seed_2" / "artifacts"
+    assert outputs.artifacts_dir(run_dir / "artifacts", 0) == run_dir / "artifacts"
     with pytest.raises(CLIError, match="--artifacts: .* is not a directory"):
         runner.parse_args(nav_exp.SPEC, ["--artifacts", str(tmp_path / "absent")])
 
 
 def test_compile_cache_lives_in_the_user_cache_and_turns_off():
-    assert runner.compile_cache_dir({"XDG_CACHE_HOME": "/c"}) == runner.Path("/c/dpt_jax/jax")
-    home = runner.compile_cache_dir({})
+    assert machine.compile_cache_dir({"XDG_CACHE_HOME": "/c"}) == runner.Path("/c/dpt_jax/jax")
+    home = machine.compile_cache_dir({})
     assert home is not None and home.parts[-3:] == (".cache", "dpt_jax", "jax")
-    assert runner.compile_cache_dir({"XDG_CACHE_HOME": "/c"}, off=True) is None
+    assert machine.compile_cache_dir({"XDG_CACHE_HOME": "/c"}, off=True) is None
     for value, off in (("1", True), ("yes", True), ("0", False), ("", False)):
-        got = runner.compile_cache_dir({"XDG_CACHE_HOME": "/c", runner.NO_COMPILE_CACHE: value})
+        got = machine.compile_cache_dir({"XDG_CACHE_HOME": "/c", machine.NO_COMPILE_CACHE: value})
         assert (got is None) == off, value
     # the test session keeps it off (tests/conftest.py), so nothing lands in the user's home
-    assert runner.compile_cache_dir(runner.os.environ) is None
+    assert machine.compile_cache_dir(runner.os.environ) is None
     args, _ = runner.parse_args(nav_exp.SPEC, ["--no-compile-cache"])
     assert args.no_compile_cache

@@ -16,7 +16,7 @@ from benchmarks.dpt_vs_hipmdp.artifacts import HIPMDP_ORIGINAL_EPISODES, prepare
 from benchmarks.timing import machine_info, write_report
 from dpt_jax.transfer.keys import run_keys, stage_keys
 from experiments import cli, shutdown
-from experiments.runner import versions
+from experiments.machine import versions
 
 DOMAINS = ("hiv", "acrobot", "navigation")
 

@@ -34,6 +34,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from dpt_jax import compile_cache
 from dpt_jax.envs.core import Environment, PyTree
 from dpt_jax.validation import check_int
 
@@ -51,7 +52,7 @@ def key_from_seed(seed: int) -> jax.Array:
     return key
 
 
-@functools.cache
+@compile_cache.builder
 def _compiled(env: Environment) -> tuple[Any, Any]:
     """Jitted ``(reset, step)`` for ``env`` (shared by every adapter over the same object)."""
 
@@ -242,7 +243,7 @@ class NavigationGymEnv(JaxGymEnv):
         super().__init__(env, _choose_params(env, instance, params), render_mode)
 
 
-@functools.cache
+@compile_cache.builder
 def _compiled_vector(env: Environment) -> tuple[Any, Any]:
     """Jitted, vmapped ``(reset, step)`` over a batch of instances, with next-step autoreset."""
     def reset_one(key, params):

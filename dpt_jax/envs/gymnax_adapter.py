@@ -27,17 +27,12 @@ an episode ends equals ``gymnax_env.step``'s. ``terminated`` is the env's own en
 ``info`` is gymnax's plus ``"fault"`` (a non-finite observation or state). Needs gymnax >= 1.0.1
 (older releases fold the time limit into ``terminated``).
 
-Model rewards (``(obs, action, next_obs) -> (reward, terminated)``, for the HiP-MDP baseline's
-simulated episodes) are built in where gymnax's reward is a function of the observation:
-CartPole-v1 (+1 a step, terminated past the nominal x / angle thresholds), Acrobot-v1 (-1 a step,
-0 and terminated once the tip is above the line, from the cos/sin observations), MountainCar-v0
-(-1 a step, terminated at the nominal goal position and velocity). They use nominal thresholds, so
-varying a threshold makes them approximate. Other envs need ``model_reward=fn``.
+Model rewards for the HiP-MDP baseline are built in for CartPole-v1, Acrobot-v1 and MountainCar-v0
+(``gymnax_params.py``); other envs need ``model_reward=fn``.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Callable, Mapping, Sequence
 from importlib import metadata
@@ -58,6 +53,19 @@ except ImportError as err:  # gymnax is an optional extra
     ) from err
 
 from dpt_jax.envs.core import Environment, stack_trees
+from dpt_jax.envs.gymnax_params import (
+    DERIVED,
+    MODEL_REWARDS,
+    TIME_LIMIT_FIELD,
+    EnvParams,
+    ModelReward,
+    as_leaf,
+    checked_vary,
+    is_float,
+    kind_of,
+    leaf_fields,
+    strong,
+)
 from dpt_jax.validation import check_int, perturbed_fields
 
 if not hasattr(_gymnax_environment.Environment, "is_truncated"):  # gymnax < 1.0
@@ -66,138 +74,17 @@ if not hasattr(_gymnax_environment.Environment, "is_truncated"):  # gymnax < 1.0
         'out of termination: pip install -U "gymnax>=1.0.1"'
     )
 
-EnvParams = Any
-"""A gymnax ``EnvParams`` dataclass (each env defines its own)."""
-ModelReward = Callable[[jax.Array, jax.Array, jax.Array], tuple[jax.Array, jax.Array]]
-"""``(obs, action, next_obs) -> (reward, terminated)``, as ``dpt_jax.transfer.model_env``'s."""
-
 MIN_DELTA = -0.9
 """Sampled perturbations are clipped below at this value, so values keep their nominal's sign."""
 PRESET_SEED = 20185
 """Seed of the default presets: ``sample_params(jax.random.key(PRESET_SEED), num_presets)``."""
 NUM_PRESETS = 10
 """Number of default presets."""
-TIME_LIMIT_FIELD = "max_steps_in_episode"
-"""gymnax's time limit: sets ``max_steps``; never a hidden parameter."""
 MODEL_REWARD_HELP = (
     "pass gymnax_family(..., model_reward=fn) with fn(obs, action, next_obs) -> (reward, "
     "terminated): a pure JAX function of one transition's observations returning a float32 "
     "scalar reward and a bool scalar"
 )
-
-
-# ---------------------------------------------------------------------------------------------
-# Built-in derived fields and model rewards
-
-
-def _cartpole_derive(p: EnvParams) -> EnvParams:
-    """gymnax's CartPole stores these products as fields instead of computing them."""
-    return p.replace(total_mass=p.masscart + p.masspole, polemass_length=p.masspole * p.length)
-
-
-DERIVED: dict[str, tuple[Callable[[EnvParams], EnvParams], tuple[str, ...]]] = {
-    "CartPole-v1": (_cartpole_derive, ("total_mass", "polemass_length")),
-}
-"""Per env id: the function recomputing derived fields, and the fields it writes."""
-
-
-def _cartpole_model_reward(nominal: EnvParams) -> ModelReward:
-    x_limit, theta_limit = nominal.x_threshold, nominal.theta_threshold_radians
-
-    def failed(o: jax.Array) -> jax.Array:
-        return (jnp.abs(o[0]) > x_limit) | (jnp.abs(o[2]) > theta_limit)
-
-    def model_reward(obs: jax.Array, action: jax.Array, next_obs: jax.Array):
-        """CartPole-v1: 1 unless ``obs`` already failed; terminated when ``next_obs`` fails."""
-        del action
-        # gymnax pays 1 - (previous state terminal), so a terminating step still pays 1
-        return (1.0 - failed(obs)).astype(jnp.float32), failed(next_obs)
-
-    return model_reward
-
-
-def _acrobot_model_reward(nominal: EnvParams) -> ModelReward:
-    del nominal  # gymnax's target height (1) ignores the link lengths
-
-    def model_reward(obs: jax.Array, action: jax.Array, next_obs: jax.Array):
-        """Acrobot-v1: -1 a step, 0 and terminated once -cos t1 - cos(t1 + t2) > 1."""
-        del obs, action
-        c1, s1, c2, s2 = next_obs[0], next_obs[1], next_obs[2], next_obs[3]
-        done = -c1 - (c1 * c2 - s1 * s2) > 1.0
-        return jnp.where(done, 0.0, -1.0).astype(jnp.float32), done
-
-    return model_reward
-
-
-def _mountain_car_model_reward(nominal: EnvParams) -> ModelReward:
-    goal_position, goal_velocity = nominal.goal_position, nominal.goal_velocity
-
-    def model_reward(obs: jax.Array, action: jax.Array, next_obs: jax.Array):
-        """MountainCar-v0: -1 a step; terminated at the goal position and velocity."""
-        del obs, action
-        done = (next_obs[0] >= goal_position) & (next_obs[1] >= goal_velocity)
-        return jnp.asarray(-1.0, jnp.float32), done
-
-    return model_reward
-
-
-MODEL_REWARDS: dict[str, Callable[[EnvParams], ModelReward]] = {
-    "CartPole-v1": _cartpole_model_reward,
-    "Acrobot-v1": _acrobot_model_reward,
-    "MountainCar-v0": _mountain_car_model_reward,
-}
-"""Per env id: a factory building the model reward from the nominal parameters."""
-
-
-# ---------------------------------------------------------------------------------------------
-# Parameter handling
-
-
-def _leaf_fields(params: EnvParams) -> list[str]:
-    """Names of the fields of ``params`` that are pytree leaves (not static metadata)."""
-    return [f.name for f in dataclasses.fields(params) if f.metadata.get("pytree_node", True)]
-
-
-def _is_float(value: Any) -> bool:
-    """A scalar float (Python, NumPy or a 0-d floating array); bools and ints are not."""
-    if isinstance(value, (bool, np.bool_, int, np.integer)):
-        return False
-    if isinstance(value, (float, np.floating)):
-        return True
-    return bool(
-        hasattr(value, "dtype") and np.ndim(value) == 0 and np.issubdtype(value.dtype, np.floating)
-    )
-
-
-def _as_leaf(name: str, value: Any) -> jax.Array:
-    """``value`` as a strongly typed JAX array (float32, int32 or bool for Python scalars)."""
-    if isinstance(value, (bool, np.bool_)):
-        return jnp.asarray(value, jnp.bool_)
-    if isinstance(value, (int, np.integer)):
-        return jnp.asarray(value, jnp.int32)
-    if isinstance(value, (float, np.floating)):
-        return jnp.asarray(value, jnp.float32)
-    try:
-        arr = jnp.asarray(value)
-    except TypeError as err:
-        raise ValueError(f"EnvParams field {name!r} is not numeric: {value!r}") from err
-    return jnp.asarray(arr, arr.dtype)  # an explicit dtype drops weak typing
-
-
-def _strong(tree: Any) -> Any:
-    """Every leaf strongly typed, so scan carries and jit signatures never change type."""
-    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.asarray(x).dtype), tree)
-
-
-def _kind(value: Any) -> str:
-    """A short description of a non-float field's value for error messages."""
-    if isinstance(value, (bool, np.bool_)):
-        return "a bool"
-    if isinstance(value, (int, np.integer)):
-        return "an int"
-    if hasattr(value, "shape") and np.ndim(value) > 0:
-        return f"an array of shape {tuple(np.shape(value))}"
-    return f"a {type(value).__name__}"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -240,9 +127,9 @@ class GymnaxFamily(Environment):
         # out of vary
         self._derive, derived = DERIVED.get(env_id, (None, ())) if derive is None else (derive, ())
 
-        fields = _leaf_fields(base)
+        fields = leaf_fields(base)
         self.overrides = dict(nominal or {})
-        params = base.replace(**{f: _as_leaf(f, getattr(base, f)) for f in fields})
+        params = base.replace(**{f: as_leaf(f, getattr(base, f)) for f in fields})
         params = params.replace(**self._checked_overrides(base, fields, params))
         if self._derive is not None:
             params = self._derive(params)
@@ -257,10 +144,10 @@ class GymnaxFamily(Environment):
             for f in fields
             if f != TIME_LIMIT_FIELD
             and f not in derived
-            and _is_float(getattr(base, f))
+            and is_float(getattr(base, f))
             and float(getattr(params, f)) != 0.0
         )
-        self.vary = self._checked_vary(vary, base, fields, derived)
+        self.vary = checked_vary(env_id, vary, base, fields, derived, self.float_fields)
         self.vary_fields = tuple(self.vary)
         self._stds = jnp.asarray([self.vary[f] for f in self.vary_fields], jnp.float32)
         if isinstance(flip, str) or not all(f in self.vary for f in flip):
@@ -294,8 +181,8 @@ class GymnaxFamily(Environment):
             exact = jnp.issubdtype(old.dtype, jnp.inexact) or np.array_equal(new, value)
             if new.shape != old.shape or not exact:  # no silent rounding of ints and bools
                 raise ValueError(
-                    f"nominal: {f!r} must be {_kind(getattr(base, f))} like {getattr(base, f)!r}, "
-                    f"got {value!r}"
+                    f"nominal: {f!r} must be {kind_of(getattr(base, f))} like "
+                    f"{getattr(base, f)!r}, got {value!r}"
                 )
             out[f] = new
         return out
@@ -328,45 +215,6 @@ class GymnaxFamily(Environment):
             raise ValueError(f"{TIME_LIMIT_FIELD} must be a whole number >= 1, got {value!r}")
         return int(value)
 
-    def _checked_vary(
-        self, vary: Mapping[str, float], base: EnvParams, fields: list[str], derived: tuple
-    ) -> dict[str, float]:
-        """``vary`` as ``{field: std}``, or a one-line ValueError naming the bad field."""
-        allowed = list(self.float_fields)
-        if not isinstance(vary, Mapping) or not vary:
-            raise ValueError(
-                f"vary must map at least one {self.env_id} EnvParams field to its prior std; "
-                f"float fields: {allowed}"
-            )
-        out = {}
-        for f, std in vary.items():
-            where = f"vary[{f!r}]"
-            if f not in fields:
-                raise ValueError(
-                    f"{where}: unknown field of {self.env_id}'s EnvParams; float fields: {allowed}"
-                )
-            if f == TIME_LIMIT_FIELD:
-                raise ValueError(f"{where}: the time limit is not a hidden parameter")
-            if f in derived:
-                raise ValueError(
-                    f"{where}: derived from other fields (recomputed after a perturbation); "
-                    f"vary those instead: {allowed}"
-                )
-            if not _is_float(getattr(base, f)):
-                raise ValueError(
-                    f"{where}: {_kind(getattr(base, f))} field, not a float; float fields: "
-                    f"{allowed}"
-                )
-            if f not in allowed:
-                raise ValueError(
-                    f"{where}: nominal value is 0, which a multiplicative perturbation cannot move"
-                )
-            if isinstance(std, bool) or not isinstance(std, (int, float, np.integer, np.floating)):
-                raise ValueError(f"{where}: prior std must be a number > 0, got {std!r}")
-            if not (math.isfinite(float(std)) and float(std) > 0):
-                raise ValueError(f"{where}: prior std must be finite and > 0, got {std!r}")
-            out[f] = float(std)
-        return out
 
     def _build_presets(
         self, presets: int | Sequence[Mapping[str, float]] | Mapping[str, Mapping[str, float]]
@@ -462,7 +310,7 @@ class GymnaxFamily(Environment):
     def reset(self, key: jax.Array, params: EnvParams) -> tuple[jax.Array, Any]:
         """gymnax's ``reset_env`` (as its ``reset``), the observation as float32."""
         obs, state = self.gymnax_env.reset_env(key, params)
-        return jnp.asarray(obs, jnp.float32), _strong(state)
+        return jnp.asarray(obs, jnp.float32), strong(state)
 
     def step(
         self, key: jax.Array, state: Any, action: jax.Array, params: EnvParams
@@ -474,7 +322,7 @@ class GymnaxFamily(Environment):
         )
         truncated = self.gymnax_env.is_truncated(next_state, params)
         obs = jnp.asarray(obs, jnp.float32)
-        next_state = _strong(next_state)
+        next_state = strong(next_state)
         finite = [jnp.all(jnp.isfinite(obs))] + [
             jnp.all(jnp.isfinite(x))
             for x in jax.tree_util.tree_leaves(next_state)

@@ -14,21 +14,23 @@ import jax.numpy as jnp
 import optax
 
 from dpt_jax.learn.bnn import (
-    _LOG_2PI,
-    BNNConfig,
     BNNState,
     TransitionData,
-    _forward_rest,
-    _log_lik,
-    _reduced_log_site,
-    _std_obs,
-    _unflat_samples,
+    make_inputs,
+    make_targets,
+    standardize_obs,
+)
+from dpt_jax.learn.bnn_model import (
+    LOG_2PI,
+    BNNConfig,
     energy,
     flat_weights,
     forward,
-    make_inputs,
-    make_targets,
+    forward_rest,
+    log_likelihood,
+    reduced_log_site,
     sample_noise,
+    unflat_samples,
     weights_from_noise,
 )
 
@@ -69,10 +71,11 @@ def infer_latent(
     k = num_samples or config.num_samples
     noise = sample_noise(key, state.posterior, k)
     flat_w = flat_weights(config, state.posterior, noise)
-    weights = _unflat_samples(state.posterior.mean, flat_w)
+    weights = unflat_samples(state.posterior.mean, flat_w)
     n = jnp.asarray(state.dataset_size, jnp.float32)
-    lf = _reduced_log_site(config, flat_w, noise, n)
-    sa = jnp.concatenate([_std_obs(state, obs), jax.nn.one_hot(action, state.num_actions)], -1)
+    lf = reduced_log_site(config, flat_w, noise, n)
+    one_hot = jax.nn.one_hot(action, state.num_actions)
+    sa = jnp.concatenate([standardize_obs(state, obs), one_hot], -1)
     y = make_targets(state, obs, next_obs)
     mask = valid.astype(jnp.float32)
     a = config.alpha
@@ -84,8 +87,8 @@ def infer_latent(
 
     def objective(w):
         h = pre + jnp.einsum("l,klh->kh", w, w1_latent)[:, None, :]
-        pred = _forward_rest(weights[1:], h)
-        ll = jnp.sum(-0.5 * (_LOG_2PI + lnv) - 0.5 * (y[None] - pred) ** 2 * jnp.exp(-lnv), -1)
+        pred = forward_rest(weights[1:], h)
+        ll = jnp.sum(-0.5 * (LOG_2PI + lnv) - 0.5 * (y[None] - pred) ** 2 * jnp.exp(-lnv), -1)
         rows = (jax.nn.logsumexp(a * (ll - lf[:, None]), axis=0) - math.log(k)) / a
         return -jnp.sum(rows * mask)
 
@@ -128,7 +131,8 @@ def latent_log_likelihoods(
     mask = valid.astype(jnp.float32)
 
     def one(w):
-        ll = _log_lik(state.posterior, weights, make_inputs(state, obs, action, w), y)  # (K, M)
+        x = make_inputs(state, obs, action, w)
+        ll = log_likelihood(state.posterior, weights, x, y)  # (K, M)
         return jnp.sum((jax.nn.logsumexp(ll, axis=0) - math.log(k)) * mask)
 
     return jax.vmap(one)(jnp.asarray(latents, jnp.float32))

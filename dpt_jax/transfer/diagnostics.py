@@ -20,12 +20,12 @@ latent do there)? If it does, a gap on a test instance is one of generalization,
 from __future__ import annotations
 
 import dataclasses
-import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
+from dpt_jax import compile_cache
 from dpt_jax.envs.core import Environment, rollout
 from dpt_jax.learn import bnn, ddqn, policy
 from dpt_jax.transfer import methods
@@ -80,7 +80,7 @@ def transfer_gap(
     return TransferGap(held_returns=hr, held_faults=hf, expert_returns=er, expert_faults=ef)
 
 
-@functools.lru_cache(maxsize=32)
+@compile_cache.builder
 def _gap_fn(env: Environment, epsilon: float, ddqn_cfg: ddqn.DDQNConfig):
     held = _held_episode(env, epsilon)
     expert_episode = greedy(env, ddqn_cfg)
@@ -122,7 +122,7 @@ def performance_matrix(
     )
 
 
-@functools.lru_cache(maxsize=32)
+@compile_cache.builder
 def _random_fn(env: Environment):
     episode = random_method(env)
 
@@ -148,7 +148,7 @@ def distillation_fidelity(
     )
 
 
-@functools.lru_cache(maxsize=32)
+@compile_cache.builder
 def _fidelity_fn(env: Environment, epsilon: float):
     held = _held_episode(env, epsilon)
 

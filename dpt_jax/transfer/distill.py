@@ -5,13 +5,13 @@ relabelling rounds and an ensemble of members fitted with their own keys."""
 from __future__ import annotations
 
 import dataclasses
-import functools
 from collections.abc import Callable
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 
+from dpt_jax import compile_cache
 from dpt_jax.envs.core import Trajectory, batch_rollout, rollout
 from dpt_jax.learn import bnn, ddqn, policy
 from dpt_jax.transfer.config import EvalConfig
@@ -52,7 +52,7 @@ def expert_rollouts(
     return run(jax.random.split(key, domain.num_train), q_params, domain.train_params)
 
 
-@functools.lru_cache(maxsize=32)
+@compile_cache.builder
 def _expert_rollouts_fn(env: Any, config: ddqn.DDQNConfig, episodes: int, epsilon: float):
     trainer = ddqn.make_train(config, env)
     eps = jnp.asarray(epsilon, jnp.float32)
@@ -99,7 +99,7 @@ def make_student_rollouts(
     return rollouts
 
 
-@functools.lru_cache(maxsize=32)
+@compile_cache.builder
 def _student_rollouts_fn(env: Any, config: ddqn.DDQNConfig, episodes: int, epsilon: float):
     trainer = ddqn.make_train(config, env)
 
@@ -159,7 +159,7 @@ def make_inference_rollouts(
     return rollouts
 
 
-@functools.lru_cache(maxsize=32)
+@compile_cache.builder
 def _inference_rollouts_fn(
     env: Any, config: ddqn.DDQNConfig, bnn_cfg: bnn.BNNConfig, episodes: int, refit: EvalConfig,
     epsilon: float,

@@ -9,7 +9,6 @@ need of them), so the batch D is never held whole nor copied to the host.
 
 from __future__ import annotations
 
-import functools
 import time
 from collections.abc import Callable
 from typing import Any
@@ -20,7 +19,7 @@ import numpy as np
 from flax import struct
 from jax.sharding import Mesh
 
-from dpt_jax import distributed
+from dpt_jax import compile_cache, distributed
 from dpt_jax.envs.core import Trajectory
 from dpt_jax.learn import ddqn
 from dpt_jax.learn.reward_stats import random_policy_reward_stats
@@ -68,12 +67,12 @@ def reward_normalization(
     return jnp.asarray(distributed.to_host(stats(*placed), n))
 
 
-@functools.lru_cache(maxsize=32)
+@compile_cache.builder
 def _reward_stats_fn(env: Any) -> Callable:
     return jax.jit(jax.vmap(lambda k, p: random_policy_reward_stats(env, k, p)))
 
 
-@functools.lru_cache(maxsize=32)
+@compile_cache.builder
 def _init_fn(config: ddqn.DDQNConfig, env: Any) -> Callable:
     return jax.jit(jax.vmap(ddqn.make_train(config, env).init))
 
@@ -184,7 +183,7 @@ def train_dqns(
     )
 
 
-@functools.lru_cache(maxsize=64)
+@compile_cache.builder
 def _train_chunk(config: ddqn.DDQNConfig, env: Any, episodes: int) -> Callable:
     """The jitted, vmapped ``train_units`` of ``episodes`` episodes (or segments), built once per
     (configuration, environment, size): later seeds and batches reuse its compilations."""
@@ -192,7 +191,7 @@ def _train_chunk(config: ddqn.DDQNConfig, env: Any, episodes: int) -> Callable:
     return jax.jit(jax.vmap(lambda s, k, p, r: trainer.train_units(s, k, p, r, episodes)))
 
 
-@functools.lru_cache(maxsize=32)
+@compile_cache.builder
 def _snapshot_keeper(env: Any, config: ddqn.DDQNConfig, episodes: int):
     """Jitted ``(best, best_score, online, keys, params) -> (best, best_score)``, per instance."""
     play = ddqn.greedy_episode(config, env)

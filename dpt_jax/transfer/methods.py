@@ -32,13 +32,13 @@ shape and serve every seed, batch size and panel. All adaptive methods share the
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 
+from dpt_jax import compile_cache
 from dpt_jax.envs.core import Environment, index_tree, rollout
 from dpt_jax.learn import bnn, bnn_inference, ddqn, pca, policy
 from dpt_jax.transfer import reuse
@@ -346,7 +346,7 @@ def constant(env: Environment) -> EpisodeFn:
     return constant_episode
 
 
-@functools.lru_cache(maxsize=128)
+@compile_cache.builder
 def episode_fn(
     method: str,
     env: Environment,
@@ -373,13 +373,13 @@ def episode_fn(
     return builders[method]()
 
 
-@functools.lru_cache(maxsize=256)
+@compile_cache.builder
 def jitted(fn: EpisodeFn) -> Callable:
     """``jax.jit(fn)``, one object per episode function (its compilations are reused)."""
     return jax.jit(fn)
 
 
-@functools.lru_cache(maxsize=256)
+@compile_cache.builder
 def vmapped(fn: EpisodeFn, shared_artifacts: bool = True) -> Callable:
     """``jax.jit(jax.vmap(fn))`` over keys and instances; the artifacts shared by every episode
     (``shared_artifacts``) or one per episode."""

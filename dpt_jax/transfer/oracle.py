@@ -17,7 +17,6 @@ of defaults and what each lever buys are measured in docs/studies/oracle_study.m
 
 from __future__ import annotations
 
-import functools
 import time
 from typing import Any
 
@@ -27,6 +26,7 @@ import numpy as np
 from flax import struct
 from jax.sharding import Mesh
 
+from dpt_jax import compile_cache
 from dpt_jax.learn import ddqn
 from dpt_jax.transfer.config import TransferConfig
 from dpt_jax.transfer.domain import Domain
@@ -64,7 +64,7 @@ def _greedy_episode(env: Any, config: ddqn.DDQNConfig):
     return episode
 
 
-@functools.lru_cache(maxsize=32)
+@compile_cache.builder
 def _all_pairs_fn(env: Any, config: ddqn.DDQNConfig):
     episode = _greedy_episode(env, config)
     per_net = lambda ks, p, qp: jax.vmap(lambda k: episode(k, p, qp))(ks)  # noqa: E731
@@ -72,7 +72,7 @@ def _all_pairs_fn(env: Any, config: ddqn.DDQNConfig):
     return jax.jit(jax.vmap(per_instance, in_axes=(None, 0, 0)))
 
 
-@functools.lru_cache(maxsize=32)
+@compile_cache.builder
 def _paired_fn(env: Any, config: ddqn.DDQNConfig):
     episode = _greedy_episode(env, config)
     per_pair = lambda ks, p, qp: jax.vmap(lambda k: episode(k, p, qp))(ks)  # noqa: E731

@@ -16,7 +16,6 @@ rarely). :func:`require_learned` stops when no expert learned.
 from __future__ import annotations
 
 import dataclasses
-import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -24,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dpt_jax import compile_cache
 from dpt_jax.learn import ddqn
 from dpt_jax.transfer import methods
 from dpt_jax.transfer.domain import Domain
@@ -179,7 +179,7 @@ def require_learned(report: ExpertPreflight, what_to_change: str = "the experts'
         )
 
 
-@functools.lru_cache(maxsize=32)
+@compile_cache.builder
 def _check_fn(env: Any, config: ddqn.DDQNConfig) -> Callable:
     """Jitted ``(q_params, greedy keys, random keys, params)`` -> the expert's and random
     actions' ``(returns, faults)``, keys ``(n, E)``."""
@@ -197,7 +197,7 @@ def _check_fn(env: Any, config: ddqn.DDQNConfig) -> Callable:
     return jax.jit(run)
 
 
-@functools.lru_cache(maxsize=32)
+@compile_cache.builder
 def constant_returns_fn(env: Any) -> Callable:
     """Jitted ``(keys (A, n, E), actions, params) -> (returns, faults)`` of always-``a``."""
     episode = methods.constant(env)

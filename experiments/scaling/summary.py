@@ -13,7 +13,7 @@ import numpy as np
 
 from dpt_jax.transfer import scores
 from dpt_jax.transfer.methods import OPTIONS
-from experiments.runner import versions
+from experiments.machine import versions
 from experiments.scaling.study import Study
 
 SCORE = (
