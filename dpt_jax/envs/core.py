@@ -135,6 +135,35 @@ class Trajectory:
         return jnp.any(self.fault & self.valid, axis=-1)
 
 
+
+def step_unless_done(
+    env: Environment,
+    key: jax.Array,
+    obs: jax.Array,
+    state: PyTree,
+    done: jax.Array,
+    action: jax.Array,
+    params: PyTree,
+) -> tuple[jax.Array, PyTree, jax.Array, Trajectory]:
+    """``env.step``, with ``(obs, state)`` kept as they were once the episode is ``done``: the one
+    done-mask of every fixed-length episode. Returns the next ``(obs, state, done)`` and the
+    step's :class:`Trajectory` row (``valid = ~done``; ``fault`` as the env reported it)."""
+    next_obs, next_state, reward, terminated, truncated, info = env.step(key, state, action, params)
+    keep = lambda new, old: jnp.where(done, old, new)  # noqa: E731
+    row = Trajectory(
+        obs=obs,
+        action=action,
+        reward=reward,
+        next_obs=next_obs,
+        terminated=terminated,
+        truncated=truncated,
+        valid=~done,
+        fault=info["fault"],
+    )
+    next_state = jax.tree_util.tree_map(keep, next_state, state)
+    return keep(next_obs, obs), next_state, done | terminated | truncated, row
+
+
 def rollout(
     env: Environment,
     policy: Policy,
@@ -156,28 +185,8 @@ def rollout(
         obs, state, done = carry
         policy_key, env_key = jax.random.split(step_key)
         action = policy(policy_key, obs)
-        next_obs, next_state, reward, terminated, truncated, info = env.step(
-            env_key, state, action, params
-        )
-        valid = ~done
-        new_done = done | terminated | truncated
-        keep = lambda new, old: jnp.where(done, old, new)  # noqa: E731
-        carry = (
-            keep(next_obs, obs),
-            jax.tree_util.tree_map(keep, next_state, state),
-            new_done,
-        )
-        out = Trajectory(
-            obs=obs,
-            action=action,
-            reward=reward,
-            next_obs=next_obs,
-            terminated=terminated,
-            truncated=truncated,
-            valid=valid,
-            fault=info["fault"],
-        )
-        return carry, out
+        obs, state, done, out = step_unless_done(env, env_key, obs, state, done, action, params)
+        return (obs, state, done), out
 
     _, traj = jax.lax.scan(
         body, (obs0, state0, jnp.asarray(False)), jax.random.split(scan_key, steps)

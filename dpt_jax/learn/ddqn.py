@@ -52,7 +52,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from dpt_jax.envs.core import Environment, Trajectory
+from dpt_jax.envs.core import Environment, Trajectory, step_unless_done
 from dpt_jax.learn.double_q import (
     DDQNConfig,
     QNetwork,
@@ -285,24 +285,16 @@ def make_train(config: DDQNConfig, env: Environment) -> DDQNTrainer:
             t, step_key = inp
             act_key, env_key = jax.random.split(step_key)
             action = act(ls.online_params, act_key, obs, epsilon_at(ls, eps))
-            next_obs, next_env_state, reward, terminated, truncated, info = env.step(
-                env_key, env_state, action, env_params
+            next_obs, next_env_state, next_done, row = step_unless_done(
+                env, env_key, obs, env_state, done, action, env_params
             )
-            valid = (~done) & (t < max_steps)
-            ls, fault = store(ls, obs, action, reward, next_obs, terminated, valid, info)
-            new_done = done | terminated | truncated | (t + 1 >= max_steps)
-            keep = lambda new, old: jnp.where(done, old, new)  # noqa: E731
-            carry = (
-                ls,
-                keep(next_obs, obs),
-                jax.tree_util.tree_map(keep, next_env_state, env_state),
-                new_done,
+            valid = row.valid & (t < max_steps)  # the last block's padding steps are masked
+            ls, fault = store(
+                ls, obs, action, row.reward, row.next_obs, row.terminated, valid,
+                {"fault": row.fault},
             )
-            out = Trajectory(
-                obs=obs, action=action, reward=reward, next_obs=next_obs, terminated=terminated,
-                truncated=truncated, valid=valid, fault=fault,
-            )
-            return carry, out
+            carry = (ls, next_obs, next_env_state, next_done | (t + 1 >= max_steps))
+            return carry, row.replace(valid=valid, fault=fault)
 
         carry0 = (state, obs0, env_state0, jnp.asarray(False))
         (state, *_), traj = scan_blocks(env_step, carry0, blocks_key, reward_norm)

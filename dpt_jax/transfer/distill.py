@@ -16,20 +16,14 @@ from dpt_jax.envs.core import Trajectory, batch_rollout, rollout
 from dpt_jax.learn import bnn, ddqn, policy
 from dpt_jax.transfer.config import EvalConfig
 from dpt_jax.transfer.domain import Domain
-from dpt_jax.transfer.episode import (
-    EpisodeResult,
-    adaptive_episode,
-    refit_latent,
-    schedule_blocks,
-)
+from dpt_jax.transfer.episode import adaptive_episode, refit_latent, schedule_blocks
 from dpt_jax.transfer.progress import Progress, null_progress
 
 PyTree = Any
 
 
 def _with_expert_labels(trainer: ddqn.DDQNTrainer, q_params: PyTree, traj: Any):
-    """``traj`` (a Trajectory or an EpisodeResult) with ``action`` replaced by the expert's greedy
-    action in every visited state."""
+    """``traj`` with ``action`` replaced by the expert's greedy action in every visited state."""
     greedy = jnp.argmax(trainer.q_values(q_params, traj.obs), axis=-1).astype(jnp.int32)
     return traj.replace(action=greedy)
 
@@ -140,7 +134,7 @@ def make_inference_rollouts(
     episodes: int,
     refit: EvalConfig,
     epsilon: float = 0.0,
-) -> Callable[[jax.Array, policy.PolicyState], tuple[EpisodeResult, jax.Array]]:
+) -> Callable[[jax.Array, policy.PolicyState], tuple[Trajectory, jax.Array]]:
     """``rollouts(key, policy_state) -> (episodes, latents)``: DPT's own first episodes on each
     training instance, labelled by its expert (inference-aware distillation, as SEPT, VariBAD
     and UP-OSI train on the latents their inference produces).

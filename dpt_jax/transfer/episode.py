@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from dpt_jax.envs.core import Environment
+from dpt_jax.envs.core import Environment, Trajectory, step_unless_done
 from dpt_jax.learn import bnn, bnn_inference
 from dpt_jax.transfer.config import EvalConfig
 
@@ -54,22 +54,6 @@ class SeenTransitions:
         )
 
 
-@struct.dataclass
-class EpisodeResult:
-    """Per-step record of one episode (time axis last-but-feature; invalid after it ended)."""
-
-    reward: jax.Array
-    action: jax.Array
-    obs: jax.Array
-    valid: jax.Array
-    fault: jax.Array
-
-    @property
-    def episode_return(self) -> jax.Array:
-        """Raw return: the sum of rewards over valid steps."""
-        return jnp.sum(jnp.where(self.valid, self.reward, 0.0), axis=-1)
-
-
 def schedule_blocks(max_steps: int, update_every: int, max_updates: int) -> tuple[int, int]:
     """``(adaptive_blocks, remaining_steps)`` for an episode of ``max_steps`` steps."""
     blocks = min(max_updates, max_steps // update_every)
@@ -90,8 +74,9 @@ def adaptive_episode(
     adapt: AdaptFn,
     update_every: int,
     max_updates: int,
-) -> tuple[EpisodeResult, PyTree]:
-    """Run the first episode on instance ``params``; return its record and the final adapt state."""
+) -> tuple[Trajectory, PyTree]:
+    """Run the first episode on instance ``params``; return its trajectory (faults only on valid
+    steps) and the final adapt state."""
     T = env.max_steps
     blocks, remaining = schedule_blocks(T, update_every, max_updates)
     capacity = seen_capacity(blocks, update_every)
@@ -102,30 +87,21 @@ def adaptive_episode(
         obs, env_state, done, t, seen, astate = carry
         act_key, env_key = jax.random.split(step_key)
         action = act(astate, act_key, obs)
-        next_obs, next_env_state, reward, terminated, truncated, info = env.step(
-            env_key, env_state, action, params
+        next_obs, next_env_state, next_done, row = step_unless_done(
+            env, env_key, obs, env_state, done, action, params
         )
-        valid = ~done
+        valid = row.valid
         if record:
             seen = SeenTransitions(
                 obs=seen.obs.at[t].set(jnp.where(valid, obs, seen.obs[t])),
                 action=seen.action.at[t].set(jnp.where(valid, action, seen.action[t])),
-                next_obs=seen.next_obs.at[t].set(jnp.where(valid, next_obs, seen.next_obs[t])),
-                valid=seen.valid.at[t].set(valid & ~info["fault"]),
+                next_obs=seen.next_obs.at[t].set(
+                    jnp.where(valid, row.next_obs, seen.next_obs[t])
+                ),
+                valid=seen.valid.at[t].set(valid & ~row.fault),
             )
-        keep = lambda new, old: jnp.where(done, old, new)  # noqa: E731
-        new_carry = (
-            keep(next_obs, obs),
-            jax.tree_util.tree_map(keep, next_env_state, env_state),
-            done | terminated | truncated,
-            t + 1,
-            seen,
-            astate,
-        )
-        record = EpisodeResult(
-            reward=reward, action=action, obs=obs, valid=valid, fault=info["fault"] & valid
-        )
-        return new_carry, record
+        new_carry = (next_obs, next_env_state, next_done, t + 1, seen, astate)
+        return new_carry, row.replace(fault=row.fault & valid)
 
     def record_step(carry, step_key):
         return step(carry, step_key, record=True)

@@ -1,6 +1,6 @@
 """Test-phase methods on a new instance's first episode: DPT, HiP-MDP, PCA, the oracle, random.
 
-Each method is a pure function ``episode(artifacts, key, params) -> EpisodeResult`` of the batch
+Each method is a pure function ``episode(artifacts, key, params) -> Trajectory`` of the batch
 phase's :class:`~dpt_jax.transfer.batch_artifacts.BatchArtifacts` (or, for the oracle, its
 networks), a key and one new instance's parameters. The trained weights are an argument, not
 constants of the compiled program, so :func:`episode_fn` builds each method once per (method,
@@ -39,36 +39,26 @@ import jax
 import jax.numpy as jnp
 
 from dpt_jax import compile_cache
-from dpt_jax.envs.core import Environment, index_tree, rollout
+from dpt_jax.envs.core import Environment, Trajectory, index_tree, rollout
 from dpt_jax.learn import bnn, bnn_inference, ddqn, pca, policy
 from dpt_jax.transfer import reuse
 from dpt_jax.transfer.batch_artifacts import BatchArtifacts
 from dpt_jax.transfer.config import EvalConfig
-from dpt_jax.transfer.episode import (
-    EpisodeResult,
-    adaptive_episode,
-    refit_latent,
-    schedule_blocks,
-)
+from dpt_jax.transfer.episode import adaptive_episode, refit_latent, schedule_blocks
 from dpt_jax.transfer.model_env import ModelEnv, ModelParams, ModelReward
 
 PyTree = Any
-EpisodeFn = Callable[[PyTree, jax.Array, PyTree], EpisodeResult]
-"""``episode(artifacts, key, params) -> EpisodeResult``."""
+EpisodeFn = Callable[[PyTree, jax.Array, PyTree], Trajectory]
+"""``episode(artifacts, key, params) -> Trajectory``."""
 METHODS = ("DPT", "HiP-MDP", "PCA", "robust", "oracle", "random")
 """Every policy of the test phase, in results.json's order."""
 OPTIONS = ("DPT-select", "DPT-BPR")
 """Methods run only when asked: not the paper's."""
 
 
-def _from_trajectory(traj) -> EpisodeResult:
-    return EpisodeResult(
-        reward=traj.reward,
-        action=traj.action,
-        obs=traj.obs,
-        valid=traj.valid,
-        fault=traj.fault & traj.valid,
-    )
+def _from_trajectory(traj: Trajectory) -> Trajectory:
+    """A rollout as a method's episode: faults only on valid steps, as ``adaptive_episode``'s."""
+    return traj.replace(fault=traj.fault & traj.valid)
 
 
 def held_latents(bnn_state: bnn.BNNState) -> jax.Array:
