@@ -28,7 +28,7 @@ def main(quick: bool) -> RunResult:
     for method, res in out.default.methods.items():
         print(f"{method:8} mean first-episode return {np.mean(res.returns):8.2f}")
     scores = score(domain, out.default)
-    for name, e in {**scores["methods"], **scores["paired"]}.items():
+    for name, e in {**scores.methods, **scores.paired}.items():
         print(f"{name:14} score {score_text(e, scores)}")
     return out
 

@@ -95,11 +95,11 @@ def main(quick: bool) -> RunResult:
     for method, res in out.default.methods.items():
         print(f"{method:8} mean first-episode return {np.mean(res.returns):8.2f}")
     scores, names = score(domain, out.default), domain.test_names
-    for name, e in {**scores["methods"], **scores["paired"]}.items():
-        value = "-" if e["mean"] is None else f"{e['mean']:.3f} [{e['lo']:.3f}, {e['hi']:.3f}]"
-        missing = {n for n, v in zip(names, e["per_instance"], strict=True) if v is None}
+    for name, e in {**scores.methods, **scores.paired}.items():
+        value = "-" if e.mean is None else f"{e.mean:.3f} [{e.lo:.3f}, {e.hi:.3f}]"
+        missing = {n for n, v in zip(names, e.per_instance, strict=True) if v is None}
         if missing:
-            why = missing <= set(scores["undefined"])  # else: no finite return there
+            why = missing <= set(scores.undefined)  # else: no finite return there
             why = "nothing beat random" if why else "nothing beat random or no finite return"
             value += f" ({len(missing)} of {len(names)} instances undefined: {why})"
         print(f"{name:14} score {value}")

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +24,10 @@ import numpy as np
 from dpt_jax.artifacts import atomic_write_bytes, atomic_write_json
 from dpt_jax.transfer import scores
 from dpt_jax.transfer.evaluate import SCORED
+from dpt_jax.transfer.score_types import scores_of
 from experiments import shutdown
+from experiments.cli import CLIError
+from experiments.document import check_results_format
 
 PARTS = ("default", "panel")
 """The test sets of a run: its default instances and, where it has one, its panel."""
@@ -34,16 +38,19 @@ class AggregateError(ValueError):
 
 
 def load(dirs: list[Path]) -> list[dict[str, Any]]:
-    """Each directory's results.json; raises AggregateError naming the bad one."""
+    """Each directory's results.json; raises AggregateError naming the bad one (a CLIError if
+    one is of another format: :func:`experiments.document.check_results_format`)."""
     docs = []
     for d in dirs:
         path = Path(d) / "results.json"
         try:
-            docs.append(json.loads(path.read_text()))
+            doc = json.loads(path.read_text())
         except FileNotFoundError as err:
             raise AggregateError(f"{path} does not exist (run the experiment there first)") from err
         except json.JSONDecodeError as err:
             raise AggregateError(f"{path} is not valid JSON ({err})") from err
+        check_results_format(doc, path)
+        docs.append(doc)
     return docs
 
 
@@ -75,13 +82,11 @@ def aggregate(docs: list[dict[str, Any]], names: list[str] | None = None) -> dic
         inst = [[t["name"] for t in s["test_instances"]] for s in sets]
         if any(i != inst[0] for i in inst):
             raise AggregateError(f"{part}: the runs were not on the same test instances")
-        resample = sets[0]["scores"]["ci"]["over"] != "runs (instances fixed)"
+        sc = [scores_of(s) for s in sets]
+        resample = not sc[0].ci.instances_fixed
         # a method every seed ran (results of an older revision have no robust row)
-        scored = [m for m in SCORED if all(m in s["scores"]["methods"] for s in sets)]
-        per_run = {
-            m: _stack([s["scores"]["methods"][m]["per_run"] for s in sets])
-            for m in (*scored, "oracle")
-        }
+        scored = [m for m in SCORED if all(m in s.methods for s in sc)]
+        per_run = {m: _stack([s.methods[m].per_run for s in sc]) for m in (*scored, "oracle")}
         entry: dict[str, Any] = {
             "test_instances": inst[0],
             "test_seed": sets[0].get("test_seed", docs[0].get("test_seed")),
@@ -93,32 +98,32 @@ def aggregate(docs: list[dict[str, Any]], names: list[str] | None = None) -> dic
             "diagnostics": {},
         }
         for m, v in per_run.items():
-            entry["methods"][m] = scores.bootstrap_mean(v, resample_instances=resample)
-            # (seed, instance) cells without a score (nothing beat random, or no finite return)
-            entry["methods"][m]["undefined_cells"] = int((~np.isfinite(v).any(axis=-1)).sum())
-            entry["methods"][m]["cells"] = int(v.shape[0] * v.shape[1])
-            entry["per_seed"][m] = [s["scores"]["methods"][m]["mean"] for s in sets]
+            entry["methods"][m] = {
+                **scores.bootstrap_mean(v, resample_instances=resample).to_json(),
+                # (seed, instance) cells without a score (nothing beat random, or no finite return)
+                "undefined_cells": int((~np.isfinite(v).any(axis=-1)).sum()),
+                "cells": int(v.shape[0] * v.shape[1]),
+            }
+            entry["per_seed"][m] = [s.methods[m].mean for s in sc]
         for m in scored:
-            ratios = [s["scores"]["oracle_ratio"][m]["mean"] for s in sets]
-            entry["oracle_ratio"][m] = _mean_or_none(ratios)
+            entry["oracle_ratio"][m] = _mean_or_none([s.oracle_ratio[m].mean for s in sc])
             if m != "DPT":
                 entry["paired"][f"DPT - {m}"] = scores.paired_difference(
                     per_run["DPT"], per_run[m], resample_instances=resample
-                )
+                ).to_json()
         for k in ("held_at_mean", "held_at_best_latent", "best_expert"):
             entry["diagnostics"][k] = _mean_or_none(
                 [s["transfer_gap"]["summary"][k] for s in sets]
             )
-        checks = [s["scores"]["oracle_check"] for s in sets]
         entry["oracle_check"] = {
-            "within_5pct": sum(c["within_5pct"] for c in checks),
-            "defined": sum(c["defined"] for c in checks),
+            "within_5pct": sum(s.oracle_check.within_5pct for s in sc),
+            "defined": sum(s.oracle_check.defined for s in sc),
         }
         out["parts"][part] = entry
     return out
 
 
-def _stack(rows: list[list[list[float | None]]]) -> np.ndarray:
+def _stack(rows: list[Sequence[Sequence[float | None]]]) -> np.ndarray:
     return np.asarray(
         [[[np.nan if v is None else v for v in run] for run in inst] for inst in rows], float
     )
@@ -206,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     try:
         write(args.out or args.dirs[0].parent, args.dirs)
-    except AggregateError as err:
+    except (AggregateError, CLIError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     return 0

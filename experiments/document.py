@@ -1,11 +1,13 @@
 """results.json from a :class:`~dpt_jax.transfer.pipeline.RunResult`: raw returns, scores against
 the best known policy with bootstrap intervals and paired differences, the oracle-ratio score
 beside them, the transfer gap and the experts' checks (the layout ``experiments.report`` and
-``experiments.aggregate`` read)."""
+``experiments.aggregate`` read), and the check of its format version (:data:`RESULTS_FORMAT`)."""
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -18,7 +20,15 @@ from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.evaluate import EvalResults, MethodResults, score
 from dpt_jax.transfer.pipeline import ExpertChecks, RunResult
 from dpt_jax.transfer.preflight import best_constant
+from dpt_jax.transfer.score_types import PanelScores
 from experiments import machine
+from experiments.cli import CLIError
+
+RESULTS_FORMAT = 1
+"""results.json's format version (its ``results_format``); bump it when its layout changes."""
+READABLE_FORMATS = (0, RESULTS_FORMAT)
+"""The formats this revision reads: 0 (no ``results_format``: written before the key existed,
+the same layout otherwise) and :data:`RESULTS_FORMAT`."""
 
 UNITS = "raw environment returns (sum of per-step rewards of the first episode)"
 ORACLE_NOTE = "compute_s is the oracle's DDQN training time per test instance (amortized)"
@@ -54,13 +64,13 @@ def method_entry(res: MethodResults) -> dict[str, Any]:
 
 
 def gap_entry(
-    domain: Domain, gap: TransferGap, results: EvalResults, panel_scores: dict[str, Any]
+    domain: Domain, gap: TransferGap, results: EvalResults, panel_scores: PanelScores
 ) -> dict[str, Any]:
     """results.json's ``transfer_gap``: the diagnostics' references as mean raw returns over
     runs, scored like the methods (against ``R_best``; null where undefined or faulted)."""
     rand = results.methods["random"].returns.astype(float).mean(axis=1)
     r_best = np.asarray(
-        [np.nan if v is None else v for v in panel_scores["r_best"]], dtype=float
+        [np.nan if v is None else v for v in panel_scores.r_best], dtype=float
     )
 
     def scored(returns, faults):
@@ -90,7 +100,7 @@ def gap_entry(
         "expert_scores": _floats_or_null(expert_score),
         "expert_faults": expert_bad.tolist(),
         "summary": {
-            "DPT": panel_scores["methods"]["DPT"]["mean"],
+            "DPT": panel_scores.methods["DPT"].mean,
             "held_at_mean": mean_of(held_score[:, -1]),
             "held_at_best_latent": mean_of(best(held_score[:, :-1])),
             "best_expert": mean_of(best(expert_score)),
@@ -158,7 +168,7 @@ def evaluation_document(
     return {
         "test_instances": instance_docs(domain),
         "methods": entries,
-        "scores": panel_scores,
+        "scores": panel_scores.to_json(),
         "transfer_gap": gap_entry(domain, results.gap, results, panel_scores),
         "oracle": {
             "train_s": float(oracle.train_seconds),
@@ -181,6 +191,7 @@ def results_document(
     :func:`experiments.machine.git_state`, by default read now)."""
     domain = run.domain
     doc = {
+        "results_format": RESULTS_FORMAT,
         "domain": domain.name,
         "env": domain.env.spec,  # what defines the family besides its params (gymnax: --vary)
         "seed": run.seed,
@@ -200,3 +211,16 @@ def results_document(
         doc["panel"] = evaluation_document(run.panel_domain, run.panel, resample_instances=True)
     doc["total_s"] = run.total_s
     return doc
+
+
+def check_results_format(doc: Any, path: Path | str) -> None:
+    """A one-line CLIError naming ``path`` unless ``doc`` is a results document of a format in
+    :data:`READABLE_FORMATS`; one without ``results_format`` is format 0 and is read."""
+    if not isinstance(doc, Mapping):
+        raise CLIError(f"{path}: not a results document (a JSON object)")
+    found = doc.get("results_format", 0)
+    if type(found) is int and found in READABLE_FORMATS:
+        return
+    shown = "none" if found is None else repr(found)
+    raise CLIError(f"{path}: results format {shown}, expected {RESULTS_FORMAT} (written by "
+                   "another revision: rerun it with this one, or read it with its own)")

@@ -21,8 +21,10 @@ from typing import Any
 import numpy as np
 
 from dpt_jax.artifacts import atomic_write_bytes
+from dpt_jax.transfer.score_types import PanelScores, scores_of
 from experiments import cli
 from experiments.cli import CLIError
+from experiments.document import check_results_format
 
 COLORS = {
     "DPT": "#2ca02c",
@@ -155,11 +157,11 @@ def curves_figure(doc: dict[str, Any]) -> Any:
     return fig
 
 
-def _panel_series(panel: dict[str, Any]) -> dict[str, list[float]]:
-    """Each scored method's defined panel scores, ascending."""
-    methods = panel["scores"]["methods"]
+def _panel_series(sc: PanelScores) -> dict[str, list[float]]:
+    """Each scored method's defined panel scores (of the panel's scores ``sc``), ascending."""
+    methods = sc.methods
     order = [m for m in COLORS if m in methods] + sorted(set(methods) - set(COLORS))
-    return {m: sorted(v for v in methods[m]["per_instance"] if v is not None) for m in order}
+    return {m: sorted(v for v in methods[m].per_instance if v is not None) for m in order}
 
 
 def panel_figure(doc: dict[str, Any]) -> Any:
@@ -170,7 +172,8 @@ def panel_figure(doc: dict[str, Any]) -> Any:
     n = len(panel["test_instances"])
     runs = len(panel["methods"]["DPT"]["returns"][0])
     fig, ax = plt.subplots(figsize=(7.5, 4.8))
-    series = _panel_series(panel)
+    sc = scores_of(panel)
+    series = _panel_series(sc)
     floor = min([0.0, *(v for vals in series.values() for v in vals)])
     floor = max(floor, PANEL_FLOOR)
     clipped = 0
@@ -179,7 +182,7 @@ def panel_figure(doc: dict[str, Any]) -> Any:
             continue
         arr = np.asarray(vals)
         clipped += int((arr < PANEL_FLOOR).sum())
-        mean = panel["scores"]["methods"][m].get("mean")
+        mean = sc.methods[m].mean
         label = m if mean is None else f"{m} (mean {mean:.2f})"
         if len(vals) < n:
             label += f", {n - len(vals)} undefined"
@@ -280,6 +283,13 @@ def check_format(doc: Any) -> None:
             lacks = [k for k in ("returns", "curves", "curves_std") if k not in e]
             if lacks:
                 raise ValueError(f"an older format ({where}{m} has no {', '.join(lacks)})")
+        if part is not None:
+            try:
+                scores_of(part)
+            except KeyError as err:
+                raise ValueError(f"an older format ({where}scores: no {err})") from None
+            except (TypeError, ValueError) as err:
+                raise ValueError(f"unreadable {where}scores ({err})") from None
     if "DPT" not in doc["methods"]:
         raise ValueError("no DPT results")
 
@@ -296,6 +306,7 @@ def load_run(run_dir: Path) -> dict[str, Any]:
         doc = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError, UnicodeDecodeError) as err:
         raise CLIError(f"{path}: unreadable ({err})") from err
+    check_results_format(doc, path)
     try:
         check_format(doc)
     except ValueError as err:

@@ -22,7 +22,9 @@ from typing import Any
 
 from dpt_jax.artifacts import atomic_write_json
 from dpt_jax.transfer.evaluate import SCORED
+from dpt_jax.transfer.score_types import MethodScore, PairedDifference, PanelScores, scores_of
 from experiments import aggregate, shutdown
+from experiments.cli import CLIError
 
 PATH = Path(__file__).with_name("headlines.json")
 PAIRED = tuple(f"DPT - {m}" for m in SCORED if m != "DPT")
@@ -50,15 +52,20 @@ def setting_key(doc: dict[str, Any]) -> str:
     })
 
 
+def _entry(sc: PanelScores, name: str) -> MethodScore | PairedDifference:
+    """Figure ``name`` (a method's score or a paired difference) of one seed's scores."""
+    return sc.paired[name] if name in PAIRED else sc.methods[name]
+
+
 def _figures(agg_part: dict[str, Any], seed_parts: list[dict[str, Any]]) -> dict[str, Any]:
     out = {}
+    seed_scores = [scores_of(s) for s in seed_parts]
     for name in FIGURES:
         paired = name in PAIRED
         e = agg_part["paired" if paired else "methods"].get(name)
         if e is None:  # a method these seeds did not run (an older revision's results)
             continue
-        per_seed = [s["scores"]["paired" if paired else "methods"][name]["mean"]
-                    for s in seed_parts]  # fmt: skip
+        per_seed = [_entry(sc, name).mean for sc in seed_scores]
         out[name] = {"mean": e["mean"], "lo": e["lo"], "hi": e["hi"], "per_seed": per_seed}
         if paired:
             out[name].update(wins=e["wins"], losses=e["losses"])
@@ -158,8 +165,14 @@ def seed_rows(doc: dict[str, Any], headlines: dict[str, Any] | None) -> list[dic
         return None
     # a seed's aggregate is its own scores: compare reads each figure's mean
     parts = {p: aggregate._part(doc, p) for p in entry["parts"]}
-    agg = {"parts": {p: part["scores"] for p, part in parts.items() if part is not None}}
+    agg = {"parts": {p: _means(scores_of(part)) for p, part in parts.items() if part is not None}}
     return compare(entry, [doc], agg)
+
+
+def _means(sc: PanelScores) -> dict[str, Any]:
+    """One seed's scores as an aggregate part of means (what :func:`compare` reads)."""
+    return {"methods": {m: {"mean": e.mean} for m, e in sc.methods.items()},
+            "paired": {n: {"mean": d.mean} for n, d in sc.paired.items()}}
 
 
 def _verdict(r: dict[str, Any]) -> tuple[str, str, str]:
@@ -262,7 +275,7 @@ def main(argv: list[str] | None = None) -> int:
             if keep is None:
                 raise OSError(f"--update: {args.out} is missing or unreadable")
         doc = build(args.dirs, keep)
-    except (aggregate.AggregateError, OSError, KeyError) as err:
+    except (aggregate.AggregateError, CLIError, OSError, KeyError) as err:
         p.exit(2, f"error: {err}\n")
     atomic_write_json(args.out, doc)
     print(markdown(doc), flush=True)
@@ -287,12 +300,11 @@ def compare(
         if part not in agg["parts"]:
             continue
         mine = agg["parts"][part]
+        seed_scores = [scores_of(aggregate._part(d, part)) for d in docs]
         for name, ref in head["figures"].items():
             paired = name in PAIRED
             value = mine["paired" if paired else "methods"][name]["mean"]
-            per_seed = [aggregate._part(d, part) for d in docs]
-            mine_per = [p["scores"]["paired" if paired else "methods"][name]["mean"]
-                        for p in per_seed]  # fmt: skip
+            mine_per = [_entry(sc, name).mean for sc in seed_scores]
             theirs = [ref["per_seed"][i] for i in index]
             predicted = prediction_interval(ref["per_seed"], len(docs))
             rows.append({

@@ -9,6 +9,13 @@ from typing import Any
 import numpy as np
 
 from dpt_jax.artifacts import atomic_write_bytes
+from dpt_jax.transfer.score_types import (
+    Interval,
+    MethodScore,
+    PairedDifference,
+    PanelScores,
+    scores_of,
+)
 
 ROWS = ("PCA", "HiP-MDP", "robust", "DPT", "oracle", "random")
 
@@ -30,39 +37,44 @@ def paper_columns(domain: str, paper: dict[str, Any]) -> dict[str, dict[str, str
     return {k: v for k, v in cols.items() if v}
 
 
-def _ci(e: dict[str, Any] | None) -> str:
+Entry = MethodScore | PairedDifference
+"""A score entry with an interval and per-instance values: a method's, or a paired difference."""
+
+
+def _ci(e: Entry | Interval | None) -> str:
     """``mean [lo, hi]`` of a bootstrap entry, or ``-``."""
-    if not e or e.get("mean") is None:
+    if e is None or e.mean is None:
         return "-"
-    return f"{e['mean']:.3f} [{e['lo']:.3f}, {e['hi']:.3f}]"
+    return f"{e.mean:.3f} [{e.lo:.3f}, {e.hi:.3f}]"
 
 
 NO_INTERVAL = "(one run; no interval)"
 """What replaces an interval that the bootstrap drew from a single value per resample."""
 
 
-def single_value(e: dict[str, Any] | None, sc: dict[str, Any]) -> bool:
+def single_value(e: Entry | None, sc: PanelScores) -> bool:
     """Whether the interval of the score entry ``e`` (of one run's scores ``sc``) resamples a
     single value: one run per instance, and the instances fixed or only one of them defined
     (its bounds then equal its mean and say nothing)."""
-    per_run = next(iter(sc.get("methods", {}).values()), {}).get("per_run") or [[]]
-    if not e or e.get("mean") is None or len(per_run[0]) != 1:
+    first = next(iter(sc.methods.values()), None)
+    per_run = (first.per_run if first is not None else ()) or ((),)
+    if e is None or e.mean is None or len(per_run[0]) != 1:
         return False
-    defined = sum(v is not None for v in e.get("per_instance") or [])
-    return sc.get("ci", {}).get("over") == "runs (instances fixed)" or defined <= 1
+    defined = sum(v is not None for v in e.per_instance)
+    return sc.ci.instances_fixed or defined <= 1
 
 
-def score_text(e: dict[str, Any] | None, sc: dict[str, Any]) -> str:
+def score_text(e: Entry | None, sc: PanelScores) -> str:
     """``mean [lo, hi]`` of a score entry (a method's or a paired difference, with its
     ``per_instance``) of the scores ``sc`` (``mean (one run; no interval)`` where the interval
     resamples one value: :func:`single_value`), followed by how many instances the mean leaves
     out and why: ``0.700 [0.600, 0.800] (1 of 2 instances undefined: nothing beat random)``."""
-    text = f"{e['mean']:.3f} {NO_INTERVAL}" if single_value(e, sc) else _ci(e)
-    per = (e or {}).get("per_instance") or []
+    text = f"{e.mean:.3f} {NO_INTERVAL}" if single_value(e, sc) else _ci(e)
+    per = e.per_instance if e is not None else ()
     missing = [i for i, v in enumerate(per) if v is None]
     if not missing:
         return text
-    r_best, r_random = sc.get("r_best") or [], sc.get("r_random") or []
+    r_best, r_random = sc.r_best, sc.r_random
 
     def beaten(i: int) -> bool:  # some policy beat random there: the score is defined
         if i >= len(r_best) or i >= len(r_random):
@@ -98,24 +110,29 @@ SCORE_NOTE = (
 )
 
 
-def _score_lines(doc: dict[str, Any], names: list[str]) -> list[str]:
+def _score_lines(sc: PanelScores, names: list[str]) -> list[str]:
     """Paired differences, the oracle's check, and the instances without a score."""
-    sc = doc["scores"]
     lines = ["", "| comparison (paired per instance) | mean difference [95% CI] | won / lost |",
              "|---|---|---|"]
-    for name, d in sc["paired"].items():
-        lines.append(f"| {name} | {score_text(d, sc)} | {d['wins']} / {d['losses']} |")
-    chk = sc["oracle_check"]
+    for name, d in sc.paired.items():
+        lines.append(f"| {name} | {score_text(d, sc)} | {d.wins} / {d.losses} |")
+    chk = sc.oracle_check
     lines += [
         "",
-        f"Oracle within 5% of R_best on {chk['within_5pct']} of {chk['defined']} instances. "
+        f"Oracle within 5% of R_best on {chk.within_5pct} of {chk.defined} instances. "
         "R_best came from: "
-        + ", ".join(f"{n}: {b}" for n, b in zip(names, sc["best_policy"], strict=True))
+        + ", ".join(f"{n}: {b}" for n, b in zip(names, sc.best_policy, strict=True))
         + ".",
     ]
-    if sc["undefined"]:
-        lines.append(f"No score (nothing beats random): {', '.join(sc['undefined'])}.")
+    if sc.undefined:
+        lines.append(f"No score (nothing beats random): {', '.join(sc.undefined)}.")
     return lines
+
+
+def _ratio_text(sc: PanelScores, m: str) -> str:
+    """Method ``m``'s oracle-ratio score, or ``-``."""
+    ratio = sc.oracle_ratio.get(m)
+    return "-" if ratio is None or ratio.mean is None else f"{ratio.mean:.3f}"
 
 
 def provenance_text(git: dict[str, Any] | None) -> str:
@@ -135,6 +152,7 @@ def write_table(
     with ``headlines`` (:func:`experiments.headlines.load`, for a single-seed run) each figure
     against where one new seed's should land (:func:`experiments.headlines.seed_lines`)."""
     names = [t["name"] for t in doc["test_instances"]]
+    sc = scores_of(doc)
     lines = [
         f"# {doc['domain']}: first episode on a new instance"
         + (" (--quick budgets)" if doc.get("quick") else ""),
@@ -145,7 +163,7 @@ def write_table(
         "(compile time listed apart); for the oracle it is its DDQN training time on the instance.",
         "",
         *([provenance_text(doc["git"]), ""] if "git" in doc else []),
-        SCORE_NOTE.format(over=doc["scores"]["ci"]["over"]),
+        SCORE_NOTE.format(over=sc.ci.over),
         "",
     ]
     if paper.get("unit_note"):
@@ -158,7 +176,6 @@ def write_table(
     head += [ours["returns"]] if "returns" in theirs else []
     head += ["score [95% CI]", "oracle-ratio score"]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    sc = doc["scores"]
     for m in _rows(doc):
         e = doc["methods"][m]
         t_mean, t_std = _mean_std(e["compute_s"])
@@ -170,10 +187,9 @@ def write_table(
             row.append(f"{_fmt(mu)} ± {_fmt(sd)}")
         if "returns" in theirs:
             row.append(theirs["returns"].get(m, "-"))
-        ratio = sc["oracle_ratio"].get(m, {}).get("mean")
-        row += [score_text(sc["methods"].get(m), sc), "-" if ratio is None else f"{ratio:.3f}"]
+        row += [score_text(sc.methods.get(m), sc), _ratio_text(sc, m)]
         lines.append("| " + " | ".join(row) + " |")
-    lines += _score_lines(doc, names)
+    lines += _score_lines(sc, names)
     if "times" in theirs:
         lines += [
             "",
@@ -216,7 +232,7 @@ def write_table(
             + (" by more than the standard error of each difference." if "rule" in pf else ".")
         )]
     if "transfer_gap" in doc:
-        lines += ["", *_gap_lines(doc, names)]
+        lines += ["", *_gap_lines(doc, sc, names)]
     if headlines is not None:
         from experiments.headlines import seed_lines
 
@@ -227,25 +243,21 @@ def write_table(
 def _panel_lines(panel: dict[str, Any]) -> list[str]:
     """The panel: each method's score with its interval, the comparisons, the diagnostics."""
     names = [t["name"] for t in panel["test_instances"]]
-    sc = panel["scores"]
+    sc = scores_of(panel)
     lines = [
         f"## Panel: {len(names)} instances from the prior (test seed {panel.get('test_seed')}, "
         f"{panel.get('role', 'reported')}: no setting is chosen on it)",
         "",
         f"{len(panel['methods']['DPT']['returns'][0])} run(s) per instance; every episode of a "
-        "method in one vmapped call. Intervals over " + sc["ci"]["over"] + ".",
+        "method in one vmapped call. Intervals over " + sc.ci.over + ".",
         "",
         "| method | score [95% CI] | oracle-ratio score | per-instance scores |",
         "|---|---|---|---|",
     ]
-    for m, e in sc["methods"].items():
-        ratio = sc["oracle_ratio"].get(m, {}).get("mean")
-        per = " ".join("-" if v is None else f"{v:.2f}" for v in e["per_instance"])
-        lines.append(
-            f"| {m} | {score_text(e, sc)} | {'-' if ratio is None else f'{ratio:.3f}'} "
-            f"| {per} |"
-        )
-    lines += _score_lines(panel, names)
+    for m, e in sc.methods.items():
+        per = " ".join("-" if v is None else f"{v:.2f}" for v in e.per_instance)
+        lines.append(f"| {m} | {score_text(e, sc)} | {_ratio_text(sc, m)} | {per} |")
+    lines += _score_lines(sc, names)
     s = panel["transfer_gap"]["summary"]
     fmt = lambda x: "-" if x is None else f"{x:.3f}"  # noqa: E731
     lines += [
@@ -266,10 +278,11 @@ def _best_cell(scores: list, names: list[str]) -> str:
     return f"{v:.2f} ({n})"
 
 
-def _gap_lines(doc: dict[str, Any], names: list[str]) -> list[str]:
-    """Where the gap is: DPT against pi held at fixed latents and the training experts."""
+def _gap_lines(doc: dict[str, Any], sc: PanelScores, names: list[str]) -> list[str]:
+    """Where the gap is: DPT against pi held at fixed latents and the training experts (``sc``:
+    the scores of ``doc``)."""
     gap = doc["transfer_gap"]
-    dpt = doc["scores"]["methods"]["DPT"]["per_instance"]
+    dpt = sc.methods["DPT"].per_instance
     cell = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
     lines = [
         "## Where the gap is (scores against R_best, default instances)",
@@ -306,22 +319,22 @@ def summary(doc: dict[str, Any]) -> str:
     widths = [max(16, len(n)) for n in names]  # names in full: gymnax's share a long prefix
     heads = " ".join(f"{n:>{w}}" for n, w in zip(names, widths, strict=True))
     rows = [f"{'method':<8} {'time s':>9} {heads}  score [95% CI]"]
-    sc = doc["scores"]
+    sc = scores_of(doc)
     for m in _rows(doc):
         e = doc["methods"][m]
         t = np.mean(e["compute_s"])
         rets = " ".join(
             f"{_fmt(np.mean(e['returns'][i])):>{w}}" for i, w in enumerate(widths)
         )
-        score = score_text(sc["methods"].get(m), sc)
+        score = score_text(sc.methods.get(m), sc)
         rows.append(f"{m:<8} {t:>9.3g} {rets}  {score}".rstrip())
-    for name, d in sc["paired"].items():
+    for name, d in sc.paired.items():
         rows.append(f"{name}: {score_text(d, sc)}")
     panel = doc.get("panel")
     if panel:
-        psc = panel["scores"]
+        psc = scores_of(panel)
         rows.append(f"panel of {len(panel['test_instances'])}: " + ", ".join(
-            f"{m} {score_text(e, psc)}" for m, e in psc["methods"].items()
+            f"{m} {score_text(e, psc)}" for m, e in psc.methods.items()
         ))
-        rows += [f"panel {name}: {score_text(d, psc)}" for name, d in psc["paired"].items()]
+        rows += [f"panel {name}: {score_text(d, psc)}" for name, d in psc.paired.items()]
     return "\n".join(rows)

@@ -41,6 +41,7 @@ from dpt_jax.transfer.evaluate import _reference_candidates, test_phase
 from dpt_jax.transfer.keys import run_keys, stage_keys
 from experiments import cli, overrides, runner, shutdown
 from experiments.cli import CLIError
+from experiments.document import check_results_format
 
 PROG = "python -m experiments.variants"
 EXPERIMENTS = ("gymnax", "hiv", "acrobot", "navigation")
@@ -85,11 +86,15 @@ def parse_variant(text: str) -> tuple[str, str, dict]:
 
 def seed_dirs(run_dir: Path) -> dict[int, Path]:
     """The finished runs in ``run_dir`` by seed: a ``--seeds`` run's ``seed_N/`` with a
-    results.json, or a single-seed run's directory itself."""
+    results.json, or a single-seed run's directory itself (a CLIError if its results.json is of
+    another format: :func:`experiments.document.check_results_format`)."""
     found = {int(d.name.split("_")[1]): d for d in run_dir.glob("seed_*")
              if (d / "results.json").exists()}  # fmt: skip
     if not found and (run_dir / "results.json").exists():
-        found = {int(json.loads((run_dir / "results.json").read_text())["seed"]): run_dir}
+        path = run_dir / "results.json"
+        doc = json.loads(path.read_text())
+        check_results_format(doc, path)
+        found = {int(doc["seed"]): run_dir}
     return dict(sorted(found.items()))
 
 
@@ -169,13 +174,13 @@ def run(argv: list[str]) -> dict[str, Any]:
     for label in labels:
         s = np.stack(per_seed[label])  # (seeds, instances, runs)
         m = scores.bootstrap_mean(s)
-        row = {"mean": float(m["mean"]), "lo": float(m["lo"]), "hi": float(m["hi"]),
+        row = {"mean": float(m.mean), "lo": float(m.lo), "hi": float(m.hi),
                "per_seed": [float(x) for x in np.nanmean(s, axis=(1, 2))],
                "returns": raw[label], "scores": s.tolist()}  # fmt: skip
         if label != labels[0]:
             d = scores.paired_difference(s, first)
-            row["minus_first"] = {k: float(d[k]) for k in ("mean", "lo", "hi")}
-            row["minus_first"].update(wins=int(d["wins"]), losses=int(d["losses"]))
+            row["minus_first"] = {"mean": float(d.mean), "lo": float(d.lo), "hi": float(d.hi),
+                                  "wins": d.wins, "losses": d.losses}
         table[label] = row
     print(f"\n{test_set.num_test} instances x {base.eval.num_runs} runs, seeds {seeds}; "
           f"R_best: the best of every variant, pi at each training latent, each expert")

@@ -144,8 +144,8 @@ def test_gap_entry_scores_against_r_best_nulls_and_summary():
     )
     results = EvalResults(methods=methods_results, gap=gap, oracle=None, keys=None)
     sc = score(domain, results)
-    assert sc["r_best"] == [100.0, 100.0, 100.0]  # expert "a" everywhere, not the weak oracle
-    assert sc["best_policy"][1] == "expert a" and sc["undefined"] == []
+    assert sc.r_best == (100.0, 100.0, 100.0)  # expert "a" everywhere, not the weak oracle
+    assert sc.best_policy[1] == "expert a" and sc.undefined == ()
     entry = gap_entry(domain, gap, results, sc)
     assert entry["held_latents"] == ["a", "b", "mean"]
     assert entry["held_scores"][0] == pytest.approx([0.8, 0.2, 0.4])
@@ -158,7 +158,7 @@ def test_gap_entry_scores_against_r_best_nulls_and_summary():
     assert s["held_at_best_latent"] == pytest.approx((0.8 + 70 / 90 + 0.05) / 3)  # 0.08 faulted
     assert s["best_expert"] == pytest.approx(1.0)
     json.dumps(entry, allow_nan=False)
-    json.dumps(sc, allow_nan=False)
+    json.dumps(sc.to_json(), allow_nan=False)
 
 
 def test_best_constant_skips_faulted_actions():

@@ -4,6 +4,7 @@ on small fabricated results documents: no training."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 
@@ -13,6 +14,7 @@ from matplotlib.collections import PolyCollection
 from matplotlib.colors import to_hex
 
 from dpt_jax.transfer import scores
+from dpt_jax.transfer.score_types import scores_of
 from experiments import figures, machine
 
 MACHINE = {"model": "Test CPU @ 1.00GHz", "machine": "x86_64", "isa": ["sse4_2", "avx2"],
@@ -36,7 +38,7 @@ def _part(methods: tuple[str, ...], n: int, runs: int, T: int = 6) -> dict:
         for k, m in enumerate(methods)
     }
     return {"test_instances": [{"name": f"new_{i}", "params": {}} for i in range(n)],
-            "methods": entries, "scores": sc}
+            "methods": entries, "scores": sc.to_json()}
 
 
 def _doc(methods=("random", "PCA", "DPT", "oracle"), runs=3, panel=0, **extra) -> dict:
@@ -125,9 +127,11 @@ def test_one_run_draws_no_band_and_says_so():
 
 def test_panel_figure_sorts_each_methods_instances():
     doc = _doc(("random", "PCA", "DPT", "oracle"), panel=6)
-    per = np.asarray(doc["panel"]["scores"]["methods"]["DPT"]["per_instance"], dtype=float)
+    sc = scores_of(doc["panel"])
+    per = np.asarray(sc.methods["DPT"].per_instance, dtype=float)
     per = per[::-1].copy()  # the instances out of order: the figure sorts them
-    doc["panel"]["scores"]["methods"]["DPT"]["per_instance"] = per.tolist()
+    dpt = dataclasses.replace(sc.methods["DPT"], per_instance=tuple(per.tolist()))
+    doc["panel"]["scores"] = dataclasses.replace(sc, methods={**sc.methods, "DPT": dpt}).to_json()
     fig = figures.panel_figure(doc)
     dpt = next(line for line in fig.axes[0].get_lines() if line.get_label().startswith("DPT"))
     assert list(dpt.get_xdata()) == [1, 2, 3, 4, 5, 6]
@@ -156,6 +160,9 @@ def test_command_draws_every_figure_of_each_run(tmp_path, capsys):
     (None, "results.json: no such file: not a finished run"),
     ("{", "results.json: unreadable"),
     ({"domain": "hiv", "seed": 0}, "an older format (no 'test_instances'"),
+    ({"results_format": 99, "domain": "hiv"}, "results.json: results format 99, expected 1"),
+    ({**_doc(), "results_format": "1"}, "results.json: results format '1', expected 1"),
+    ({**_doc(), "scores": {"methods": {}}}, "an older format (scores: no 'definition')"),
 ])
 def test_command_refuses_missing_or_older_results_in_one_line(tmp_path, capsys, content,
                                                               message):

@@ -10,6 +10,13 @@ import numpy as np
 import pytest
 
 from benchmarks import determinism
+from dpt_jax.transfer.score_types import (
+    IntervalSpec,
+    MethodScore,
+    OracleCheck,
+    PairedDifference,
+    PanelScores,
+)
 from experiments import check, headlines, machine
 
 README = Path(__file__).resolve().parents[1] / "README.md"
@@ -50,9 +57,17 @@ def _entry(dpt=(0.5, 0.6, 0.7), lo=0.4, hi=0.8):
 
 
 def _run(seed, value):
-    methods = {n: {"mean": value} for n in headlines.FIGURES if n not in headlines.PAIRED}
-    paired = {n: {"mean": value} for n in headlines.PAIRED}
-    return {"seed": seed, "scores": {"methods": methods, "paired": paired}}
+    """A one-instance, one-run results document whose every figure is ``value``."""
+    e = MethodScore((value,), ((value,),), value, value, value)
+    d = PairedDifference(value, value, value, (value,), 0, 0)
+    sc = PanelScores(
+        definition="", r_best=(1.0,), best_policy=("oracle",), r_random=(0.0,), undefined=(),
+        ci=IntervalSpec(0.95, 2000, "instances and runs"),
+        methods={n: e for n in headlines.FIGURES if n not in headlines.PAIRED},
+        paired=dict.fromkeys(headlines.PAIRED, d), oracle_ratio={},
+        oracle_check=OracleCheck(within_5pct=1, defined=1, fraction=1.0),
+    )
+    return {"seed": seed, "scores": sc.to_json()}
 
 
 def _agg(value):

@@ -19,6 +19,7 @@ import pytest
 from dpt_jax.envs.core import index_tree
 from dpt_jax.transfer.families import FAMILY_PANEL_SEED, FAMILY_TEST_SEED, make_domain
 from dpt_jax.transfer.methods import METHODS
+from dpt_jax.transfer.score_types import scores_of
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "examples"
@@ -60,12 +61,12 @@ def _check_doc(doc: dict, num_test: int, runs: int) -> None:
         returns = np.asarray(doc["methods"][m]["returns"], dtype=float)
         assert returns.shape == (num_test, runs) and np.all(np.isfinite(returns)), m
         assert not any(doc["methods"][m]["faults"]), m
-    scores = doc["scores"]
-    assert {"DPT", "HiP-MDP", "PCA", "oracle"} <= set(scores["methods"])
-    dpt = scores["methods"]["DPT"]
-    assert dpt["mean"] is not None and np.isfinite(dpt["mean"])
-    assert dpt["lo"] <= dpt["mean"] <= dpt["hi"]
-    assert set(scores["paired"]) == {"DPT - HiP-MDP", "DPT - PCA", "DPT - robust"}
+    scores = scores_of(doc)
+    assert {"DPT", "HiP-MDP", "PCA", "oracle"} <= set(scores.methods)
+    dpt = scores.methods["DPT"]
+    assert dpt.mean is not None and np.isfinite(dpt.mean)
+    assert dpt.lo <= dpt.mean <= dpt.hi
+    assert set(scores.paired) == {"DPT - HiP-MDP", "DPT - PCA", "DPT - robust"}
 
 
 # About two minutes of compiling: outside the default suite, which must stay under 10 minutes;

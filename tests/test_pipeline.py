@@ -22,6 +22,7 @@ from dpt_jax.transfer.config import EvalConfig, TransferConfig
 from dpt_jax.transfer.episode import SeenTransitions
 from dpt_jax.transfer.families import navigation_domain
 from dpt_jax.transfer.methods import METHODS
+from dpt_jax.transfer.score_types import scores_of
 from experiments import acrobot as acrobot_exp
 from experiments import hiv as hiv_exp
 from experiments import navigation as nav_exp
@@ -60,15 +61,17 @@ def _check_results(doc: dict, domain: str, num_test: int, runs: int) -> None:
     assert np.asarray(gap["held_returns"]).shape == (num_test, n_train + 1)
     assert np.asarray(gap["expert_returns"]).shape == (num_test, n_train)
     assert np.all(np.isfinite(gap["held_returns"])) and np.all(np.isfinite(gap["expert_returns"]))
-    assert gap["summary"]["DPT"] == doc["scores"]["methods"]["DPT"]["mean"]
+    assert doc["results_format"] == 1
+    sc = scores_of(doc)
+    assert gap["summary"]["DPT"] == sc.methods["DPT"].mean
     # R_best is the best candidate's mean: the instance's best-scoring policy scores exactly 1.
-    for i, best in enumerate(doc["scores"]["best_policy"]):
-        if best in doc["scores"]["methods"]:
-            assert doc["scores"]["methods"][best]["per_instance"][i] == pytest.approx(1.0), i
-    for m, e in doc["scores"]["methods"].items():
-        assert e["mean"] is None or e["lo"] <= e["mean"] <= e["hi"], m
-    assert set(doc["scores"]["paired"]) == {"DPT - HiP-MDP", "DPT - PCA", "DPT - robust"}
-    assert set(doc["scores"]["oracle_ratio"]) == {"DPT", "HiP-MDP", "PCA", "robust"}
+    for i, best in enumerate(sc.best_policy):
+        if best in sc.methods:
+            assert sc.methods[best].per_instance[i] == pytest.approx(1.0), i
+    for m, e in sc.methods.items():
+        assert e.mean is None or e.lo <= e.mean <= e.hi, m
+    assert set(sc.paired) == {"DPT - HiP-MDP", "DPT - PCA", "DPT - robust"}
+    assert set(sc.oracle_ratio) == {"DPT", "HiP-MDP", "PCA", "robust"}
 
 
 def _stage_files(out: Path) -> set[str]:
@@ -162,7 +165,7 @@ def test_seeds_in_one_command_reuse_a_finished_seed_and_aggregate(tmp_path, caps
     assert other["experts"] != doc["experts"]
     assert agg["seeds"] == [0, 1] and (tmp_path / "aggregate.md").exists()
     part = json.loads((tmp_path / "aggregate.json").read_text())["parts"]["default"]
-    per_seed = [doc["scores"]["methods"]["DPT"]["mean"], other["scores"]["methods"]["DPT"]["mean"]]
+    per_seed = [scores_of(doc).methods["DPT"].mean, scores_of(other).methods["DPT"].mean]
     assert part["per_seed"]["DPT"] == per_seed
     dpt = part["methods"]["DPT"]
     assert dpt["mean"] == pytest.approx(np.mean(per_seed)) and dpt["lo"] <= dpt["mean"] <= dpt["hi"]
@@ -193,8 +196,9 @@ def test_quick_end_to_end(tmp_path, spec, domain):
     assert len(panel["test_instances"]) == 2 and panel["role"] == "reported"
     for m in METHODS:
         assert np.asarray(panel["methods"][m]["returns"]).shape == (2, 1), m
-    assert set(panel["scores"]["paired"]) == {"DPT - HiP-MDP", "DPT - PCA", "DPT - robust"}
-    assert panel["transfer_gap"]["summary"]["DPT"] == panel["scores"]["methods"]["DPT"]["mean"]
+    panel_scores = scores_of(panel)
+    assert set(panel_scores.paired) == {"DPT - HiP-MDP", "DPT - PCA", "DPT - robust"}
+    assert panel["transfer_gap"]["summary"]["DPT"] == panel_scores.methods["DPT"].mean
     # The panel's instances are the domain's fixed panel draw, not the --num-test ones.
     assert panel["test_instances"][0]["params"] != doc["test_instances"][0]["params"]
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from dpt_jax.transfer.score_types import scores_of
 from experiments import navigation
 from experiments.runner import run_experiment
 
@@ -18,10 +19,10 @@ from experiments.runner import run_experiment
 @pytest.mark.slow  # the default navigation run: 3 to 7 minutes on a 2-core CPU
 def test_default_navigation_run_dpt_transfers_and_beats_hipmdp_and_random(tmp_path):
     doc = run_experiment(navigation.SPEC, ["--out", str(tmp_path), "--no-progress"])
-    sc = doc["scores"]
-    assert sc["methods"]["DPT"]["mean"] >= 0.85, sc["methods"]["DPT"]
-    diff = sc["paired"]["DPT - HiP-MDP"]
-    assert diff["mean"] >= 0.2 and diff["lo"] > 0.0, diff
+    sc = scores_of(doc)
+    assert sc.methods["DPT"].mean >= 0.85, sc.methods["DPT"]
+    diff = sc.paired["DPT - HiP-MDP"]
+    assert diff.mean >= 0.2 and diff.lo > 0.0, diff
     dpt = np.mean(doc["methods"]["DPT"]["returns"], axis=1)
     random = np.mean(doc["methods"]["random"]["returns"], axis=1)
     assert np.all(dpt - random >= 500.0), (dpt, random)  # the goal's +1000 against wandering

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from dpt_jax.transfer import scores
+from dpt_jax.transfer.score_types import scores_of
 from experiments import aggregate, headlines, machine, report
 
 METHODS = ("DPT", "HiP-MDP", "PCA")
@@ -28,7 +29,7 @@ def _doc(domain: str, names: list[str], returns: dict[str, list[list[float]]],
     return {
         "domain": domain, "seed": 0, "quick": True,
         "test_instances": [{"name": n} for n in names],
-        "methods": methods, "scores": sc, "experts": [],
+        "methods": methods, "scores": sc.to_json(), "experts": [],
     }
 
 
@@ -104,9 +105,10 @@ def test_summary_prints_instance_names_in_full():
 
 def test_an_undefined_score_says_how_many_instances_it_leaves_out(tmp_path):
     doc = _one_undefined()
-    assert doc["scores"]["undefined"] == ["new_1"]
+    sc = scores_of(doc)
+    assert sc.undefined == ("new_1",)
     note = "(1 of 2 instances undefined: nothing beat random)"
-    oracle = report.score_text(doc["scores"]["methods"]["oracle"], doc["scores"])
+    oracle = report.score_text(sc.methods["oracle"], sc)
     assert oracle == "1.000 (one run; no interval) " + note  # one run on its one defined instance
     text = report.summary(doc)
     for line in text.splitlines():
@@ -120,14 +122,15 @@ def test_an_undefined_score_says_how_many_instances_it_leaves_out(tmp_path):
 def test_a_fully_defined_score_has_no_note():
     doc = _cartpole()
     assert "undefined" not in report.summary(doc)
-    e = doc["scores"]["methods"]["DPT"]
-    assert report.score_text(e, doc["scores"]) == report._ci(e)
+    sc = scores_of(doc)
+    e = sc.methods["DPT"]
+    assert report.score_text(e, sc) == report._ci(e)
 
 
 def test_every_instance_undefined_prints_no_number():
     doc = _doc("pointmass", ["a", "b"], {m: [[1.0], [2.0]] for m in (*METHODS, "oracle", "random")})
-    e = doc["scores"]["methods"]["DPT"]
-    assert report.score_text(e, doc["scores"]) == (
+    sc = scores_of(doc)
+    assert report.score_text(sc.methods["DPT"], sc) == (
         "- (2 of 2 instances undefined: nothing beat random)"
     )
 
@@ -155,9 +158,10 @@ def _returns(dpt: list[list[float]]) -> dict[str, list[list[float]]]:
 
 def test_one_run_on_one_instance_prints_no_interval(tmp_path):
     doc = _doc("pointmass", ["only"], _returns([[0.368]]))
-    e = doc["scores"]["methods"]["DPT"]
-    assert (e["mean"], e["lo"], e["hi"]) == pytest.approx((0.368,) * 3)  # the collapsed interval
-    assert report.score_text(e, doc["scores"]) == "0.368 (one run; no interval)"
+    sc = scores_of(doc)
+    e = sc.methods["DPT"]
+    assert (e.mean, e.lo, e.hi) == pytest.approx((0.368,) * 3)  # the collapsed interval
+    assert report.score_text(e, sc) == "0.368 (one run; no interval)"
     dpt = next(line for line in report.summary(doc).splitlines() if line.startswith("DPT "))
     assert dpt.endswith("0.368 (one run; no interval)") and "[" not in dpt
     assert "DPT - PCA: 0.268 (one run; no interval)" in report.summary(doc)
@@ -167,14 +171,12 @@ def test_one_run_on_one_instance_prints_no_interval(tmp_path):
 
 def test_one_run_on_fixed_instances_prints_no_interval_and_more_runs_do():
     fixed = _doc("navigation", ["a", "b"], _returns([[0.3], [0.5]]), resample_instances=False)
-    assert report.score_text(fixed["scores"]["methods"]["DPT"], fixed["scores"]) == (
-        "0.400 (one run; no interval)")
+    dpt = lambda doc: (scores_of(doc).methods["DPT"], scores_of(doc))  # noqa: E731
+    assert report.score_text(*dpt(fixed)) == "0.400 (one run; no interval)"
     resampled = _doc("hiv", ["a", "b"], _returns([[0.3], [0.5]]))  # instances are resampled
-    assert report.score_text(resampled["scores"]["methods"]["DPT"], resampled["scores"]) == (
-        "0.400 [0.300, 0.500]")
+    assert report.score_text(*dpt(resampled)) == "0.400 [0.300, 0.500]"
     runs = _doc("x", ["a"], _returns([[0.3, 0.5]]))  # one instance, two runs: runs resampled
-    assert report.score_text(runs["scores"]["methods"]["DPT"], runs["scores"]) == (
-        "0.400 [0.300, 0.500]")
+    assert report.score_text(*dpt(runs)) == "0.400 [0.300, 0.500]"
 
 
 def test_git_state_and_its_line_in_the_table(tmp_path, monkeypatch):
@@ -198,7 +200,7 @@ def test_git_state_and_its_line_in_the_table(tmp_path, monkeypatch):
 
 def test_table_places_a_seed_against_the_readme_seeds(tmp_path, monkeypatch):
     doc = _cartpole()
-    dpt = doc["scores"]["methods"]["DPT"]["mean"]
+    dpt = scores_of(doc).methods["DPT"].mean
     figures = {n: {"mean": 0.6, "lo": 0.5, "hi": 0.7, "per_seed": [0.5, 0.6, 0.7]}
                for n in (*METHODS, "DPT - HiP-MDP", "DPT - PCA")}  # fmt: skip
     head = {"domains": {"CartPole-v1": {"seeds": [0, 1, 2], "setting": "k",
@@ -213,3 +215,24 @@ def test_table_places_a_seed_against_the_readme_seeds(tmp_path, monkeypatch):
     monkeypatch.setattr(headlines, "setting_key", lambda d: "another")
     assert "another setting" in "\n".join(_table(tmp_path, doc, {}, head))
     assert not any("README's seeds" in line for line in _table(tmp_path, doc, {}))
+
+
+def test_aggregate_refuses_results_of_another_format_in_one_line(tmp_path, capsys):
+    import json
+
+    for seed, fmt in ((0, None), (1, 99)):
+        d = _one_undefined()
+        d["seed"] = seed
+        d["transfer_gap"] = {"summary": dict.fromkeys(
+            ("held_at_mean", "held_at_best_latent", "best_expert"), 0.5)}
+        if fmt is not None:
+            d["results_format"] = fmt
+        (tmp_path / f"s{seed}").mkdir()
+        (tmp_path / f"s{seed}" / "results.json").write_text(json.dumps(d))
+    assert aggregate.main([str(tmp_path / "s0")]) == 0  # no results_format: format 0, read
+    capsys.readouterr()
+    assert aggregate.main([str(tmp_path / "s0"), str(tmp_path / "s1")]) == 2
+    err = capsys.readouterr().err
+    assert err == (f"error: {tmp_path / 's1' / 'results.json'}: results format 99, expected 1 "
+                   "(written by another revision: rerun it with this one, or read it with its "
+                   "own)\n")  # fmt: skip

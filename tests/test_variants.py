@@ -106,6 +106,15 @@ def test_a_directory_without_a_finished_run_is_refused(tmp_path, capsys):
                                        "seed_N/results.json)\n")  # fmt: skip
 
 
+def test_a_run_of_another_results_format_is_refused(tmp_path, capsys):
+    (tmp_path / "results.json").write_text(json.dumps({"seed": 0, "results_format": 99}))
+    assert variants.main([str(tmp_path), "--variant", "DPT", "--", "--experiment",
+                          "navigation"]) == 2  # fmt: skip
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {tmp_path / 'results.json'}: results format 99, expected 1 ")
+    assert err.count("\n") == 1, err
+
+
 @pytest.mark.pipeline
 def test_the_module_is_the_command(tmp_path):
     """``python -m experiments.variants`` runs :func:`variants.main` (one subprocess: its JAX

@@ -30,6 +30,7 @@ from dpt_jax.transfer.episode_runs import (
 from dpt_jax.transfer.keys import EvalKeys, run_keys
 from dpt_jax.transfer.oracle import OracleStage, oracle_template, train_oracle
 from dpt_jax.transfer.progress import Progress, null_progress
+from dpt_jax.transfer.score_types import PanelScores
 from dpt_jax.transfer.stages import batch_identities, evaluation_identity, oracle_identity
 
 PyTree = Any
@@ -340,10 +341,11 @@ def _reference_candidates(train_names: tuple[str, ...], gap: diagnostics.Transfe
 
 def score(
     test_set: Domain, results: EvalResults, *, resample_instances: bool = True, seed: int = 0
-) -> dict[str, Any]:
+) -> PanelScores:
     """Scores of one test set's results against the best known policy
     (:func:`dpt_jax.transfer.scores.score_panel`: per-instance scores, means with bootstrap
-    intervals, paired differences, the oracle-ratio score; NaN-free, None where undefined).
+    intervals, paired differences, the oracle-ratio score; NaN-free, None where undefined; its
+    ``to_json()`` is results.json's ``"scores"``).
     ``resample_instances=False`` for a fixed set of instances (intervals over runs only)."""
     ref, ref_faults = _reference_candidates(test_set.train_names, results.gap)
     names = [m for m in methods.METHODS if m in results.methods]

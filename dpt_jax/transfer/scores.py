@@ -15,7 +15,8 @@ Means over a panel come with a 95% percentile-bootstrap interval; comparisons ar
 instance (:func:`paired_difference`). Arrays are ``(seeds, instances, runs)``: seeds and instances
 are crossed (the same instances on every seed), so each resample draws seeds and instances
 independently and then the runs within every (seed, instance) cell. All randomness comes from a
-seeded :class:`numpy.random.Generator`, so the same inputs give the same interval.
+seeded :class:`numpy.random.Generator`, so the same inputs give the same interval. The results
+are typed (:mod:`dpt_jax.transfer.score_types`); their ``to_json`` is results.json's layout.
 """
 
 from __future__ import annotations
@@ -26,10 +27,26 @@ from typing import Any
 
 import numpy as np
 
+from dpt_jax.transfer.score_types import (
+    ORACLE_CHECK_NOTE,
+    Interval,
+    IntervalSpec,
+    MethodScore,
+    OracleCheck,
+    OracleRatio,
+    PairedDifference,
+    PanelScores,
+)
+
 LEVEL = 0.95
 """Coverage of every reported interval."""
 RESAMPLES = 2000
 """Bootstrap resamples per interval."""
+DEFINITION = (
+    "(R - R_random) / (R_best - R_random); R_best: the best mean return of any policy evaluated "
+    "on the instance (oracle, training experts, pi held at each training latent, the methods)"
+)
+"""The score's definition, as results.json states it."""
 
 
 def best_reference(
@@ -84,19 +101,19 @@ def bootstrap_mean(
     seed: int = 0,
     resamples: int = RESAMPLES,
     level: float = LEVEL,
-) -> dict[str, float | None]:
+) -> Interval:
     """Mean and percentile-bootstrap interval of ``values`` ``(seeds, instances, runs)``.
 
     NaN cells (undefined instances) are left out of every mean. Seeds are resampled when there is
     more than one, instances when ``resample_instances`` (set it False for a fixed pair of
     instances such as navigation's two classes: then only runs are resampled), runs always.
-    Returns ``{"mean", "lo", "hi"}``; all None when no cell is defined.
+    Returns an :class:`Interval`; all None when no cell is defined.
     """
     v = np.asarray(values, dtype=float)
     if v.ndim != 3:
         raise ValueError(f"values must be (seeds, instances, runs), got shape {v.shape}")
     if not np.isfinite(v).any():
-        return {"mean": None, "lo": None, "hi": None}
+        return Interval(None, None, None)
     s, n, r = v.shape
     rng = np.random.default_rng(seed)
     si = rng.integers(0, s, (resamples, s)) if s > 1 else np.zeros((resamples, 1), int)
@@ -109,16 +126,16 @@ def bootstrap_mean(
     means = nanmean(cells.reshape(resamples, -1), axis=1)
     means = means[np.isfinite(means)]
     tail = (1.0 - level) / 2.0
-    return {
-        "mean": float(np.nanmean(v)),
-        "lo": float(np.quantile(means, tail)),
-        "hi": float(np.quantile(means, 1.0 - tail)),
-    }
+    return Interval(
+        mean=float(np.nanmean(v)),
+        lo=float(np.quantile(means, tail)),
+        hi=float(np.quantile(means, 1.0 - tail)),
+    )
 
 
 def paired_difference(
     a: np.ndarray, b: np.ndarray, *, resample_instances: bool = True, seed: int = 0
-) -> dict[str, Any]:
+) -> PairedDifference:
     """``a - b`` per (seed, instance), paired, with the mean's bootstrap interval.
 
     ``a`` and ``b`` are ``(seeds, instances, runs)`` scores of two methods on the same instances
@@ -129,14 +146,14 @@ def paired_difference(
     if a.shape != b.shape:
         raise ValueError(f"paired scores must have the same shape, got {a.shape} and {b.shape}")
     diff = a - b
-    out: dict[str, Any] = dict(
-        bootstrap_mean(diff, resample_instances=resample_instances, seed=seed)
-    )
+    ci = bootstrap_mean(diff, resample_instances=resample_instances, seed=seed)
     per = nanmean(nanmean(diff, axis=2), axis=0) if np.isfinite(diff).any() else None
-    out["per_instance"] = _json_floats(per) if per is not None else [None] * a.shape[1]
-    out["wins"] = int(np.sum(per > 0)) if per is not None else 0
-    out["losses"] = int(np.sum(per < 0)) if per is not None else 0
-    return out
+    return PairedDifference(
+        mean=ci.mean, lo=ci.lo, hi=ci.hi,
+        per_instance=tuple(_json_floats(per)) if per is not None else (None,) * a.shape[1],
+        wins=int(np.sum(per > 0)) if per is not None else 0,
+        losses=int(np.sum(per < 0)) if per is not None else 0,
+    )
 
 
 def score_panel(
@@ -148,7 +165,7 @@ def score_panel(
     names: Sequence[str] | None = None,
     resample_instances: bool = True,
     seed: int = 0,
-) -> dict[str, Any]:
+) -> PanelScores:
     """Both scores of every method on one panel, with intervals and paired differences.
 
     ``returns`` holds ``(instances, runs)`` returns of the methods, ``"oracle"`` and ``"random"``;
@@ -165,49 +182,49 @@ def score_panel(
     defined = np.isfinite(r_best) & (r_best > rand)
     oracle_defined = r_oracle > rand
     per_run = {m: normalize(returns[m], rand, r_best) for m in (*methods, "oracle")}
-    out: dict[str, Any] = {
-        "definition": "(R - R_random) / (R_best - R_random); R_best: the best mean return of any "
-        "policy evaluated on the instance (oracle, training experts, pi held at each training "
-        "latent, the methods)",
-        "r_best": _json_floats(np.where(np.isfinite(r_best), r_best, np.nan)),
-        "best_policy": best_by,
-        "r_random": _json_floats(rand),
-        "undefined": [names[i] for i in np.flatnonzero(~defined)],
-        "ci": {"level": LEVEL, "resamples": RESAMPLES, "over": _over(resample_instances)},
-        "methods": {},
-        "paired": {},
-        "oracle_ratio": {},
-    }
+    scored = {}
     for m, s in per_run.items():
-        per_instance = nanmean(s, axis=-1)
-        out["methods"][m] = {
-            "per_instance": _json_floats(per_instance),
-            "per_run": [_json_floats(row) for row in s],
-            **bootstrap_mean(s[None], resample_instances=resample_instances, seed=seed),
-        }
+        ci = bootstrap_mean(s[None], resample_instances=resample_instances, seed=seed)
+        scored[m] = MethodScore(
+            per_instance=tuple(_json_floats(nanmean(s, axis=-1))),
+            per_run=tuple(tuple(_json_floats(row)) for row in s),
+            mean=ci.mean, lo=ci.lo, hi=ci.hi,
+        )
+    ratios = {}
     for m in methods:
         ratio = normalize(returns[m], rand, r_oracle)
-        out["oracle_ratio"][m] = {
-            "per_instance": _json_floats(nanmean(ratio, axis=-1)),
-            "mean": _nanmean(ratio),
-            "undefined": [names[i] for i in np.flatnonzero(~oracle_defined)],
-        }
+        ratios[m] = OracleRatio(
+            per_instance=tuple(_json_floats(nanmean(ratio, axis=-1))),
+            mean=_nanmean(ratio),
+            undefined=tuple(names[i] for i in np.flatnonzero(~oracle_defined)),
+        )
+    paired = {}
     if "DPT" in methods:
         for other in methods:
             if other != "DPT":
-                out["paired"][f"DPT - {other}"] = paired_difference(
+                paired[f"DPT - {other}"] = paired_difference(
                     per_run["DPT"][None], per_run[other][None],
                     resample_instances=resample_instances, seed=seed,
                 )
     oracle_score = nanmean(per_run["oracle"], axis=-1)
     near = defined & (oracle_score >= 0.95)
-    out["oracle_check"] = {
-        "note": "instances where the oracle is within 5% of R_best, i.e. its score >= 0.95",
-        "within_5pct": int(near.sum()),
-        "defined": int(defined.sum()),
-        "fraction": float(near.sum() / defined.sum()) if defined.any() else None,
-    }
-    return out
+    return PanelScores(
+        definition=DEFINITION,
+        r_best=tuple(_json_floats(np.where(np.isfinite(r_best), r_best, np.nan))),
+        best_policy=tuple(best_by),
+        r_random=tuple(_json_floats(rand)),
+        undefined=tuple(names[i] for i in np.flatnonzero(~defined)),
+        ci=IntervalSpec(level=LEVEL, resamples=RESAMPLES, over=_over(resample_instances)),
+        methods=scored,
+        paired=paired,
+        oracle_ratio=ratios,
+        oracle_check=OracleCheck(
+            within_5pct=int(near.sum()),
+            defined=int(defined.sum()),
+            fraction=float(near.sum() / defined.sum()) if defined.any() else None,
+            note=ORACLE_CHECK_NOTE,
+        ),
+    )
 
 
 def _over(resample_instances: bool) -> str:

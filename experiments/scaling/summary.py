@@ -54,7 +54,8 @@ def _floats(x: Any) -> list[float | None]:
 
 
 def _paired(a: np.ndarray, b: np.ndarray) -> dict[str, Any]:
-    out = scores.paired_difference(a, b)
+    """scaling.json's paired difference: :func:`scores.paired_difference` without per instance."""
+    out = scores.paired_difference(a, b).to_json()
     out.pop("per_instance")
     return out
 
@@ -86,7 +87,7 @@ def _row(study: Study, n: int, pts: list[dict], r_random, r_best, costs: dict) -
         "num_train": n,
         "seeds": seeds,
         "scores": {
-            m: {**scores.bootstrap_mean(v),
+            m: {**scores.bootstrap_mean(v).to_json(),
                 "per_seed": _floats(scores.nanmean(v.reshape(v.shape[0], -1), axis=1))}
             for m, v in {**per_run, **diag}.items()
         },
