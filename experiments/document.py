@@ -19,16 +19,16 @@ from dpt_jax.transfer.diagnostics import TransferGap
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.evaluate import EvalResults, MethodResults, score
 from dpt_jax.transfer.pipeline import ExpertChecks, RunResult
-from dpt_jax.transfer.preflight import best_constant
 from dpt_jax.transfer.score_types import PanelScores
 from experiments import machine
 from experiments.cli import CLIError
 
-RESULTS_FORMAT = 1
-"""results.json's format version (its ``results_format``); bump it when its layout changes."""
-READABLE_FORMATS = (0, RESULTS_FORMAT)
-"""The formats this revision reads: 0 (no ``results_format``: written before the key existed,
-the same layout otherwise) and :data:`RESULTS_FORMAT`."""
+RESULTS_FORMAT = 2
+"""results.json's format version (its ``results_format``); bump it when its layout changes (2:
+the best constant action only in ``preflight``, no longer in ``experts``)."""
+READABLE_FORMATS = (0, 1, RESULTS_FORMAT)
+"""The formats this revision reads: 0 (no ``results_format``: written before the key existed),
+1 and 2; their scores and methods share one layout, which is all the readers use."""
 
 UNITS = "raw environment returns (sum of per-step rewards of the first episode)"
 ORACLE_NOTE = "compute_s is the oracle's DDQN training time per test instance (amortized)"
@@ -109,9 +109,9 @@ def gap_entry(
 
 
 def expert_entries(domain: Domain, checks: ExpertChecks) -> list[dict[str, Any]]:
-    """results.json's ``experts``: each training expert's greedy return, the best constant-action
-    policy's, and pi held at the instance's own latent and at the mean latent (``null`` where an
-    episode faulted), each a mean over the checks' episodes."""
+    """results.json's ``experts``: each training expert's greedy return and pi held at the
+    instance's own latent and at the mean latent (``null`` where an episode faulted), each a mean
+    over the checks' episodes; the best constant action is in ``preflight``."""
     fid = checks.fidelity
 
     def mean_or_null(returns, faults) -> list[float | None]:
@@ -122,15 +122,9 @@ def expert_entries(domain: Domain, checks: ExpertChecks) -> list[dict[str, Any]]
     at_mean = mean_or_null(fid.mean_returns, fid.mean_faults)
     entries = []
     for i, name in enumerate(domain.train_names):
-        const, action, faulted = best_constant(
-            checks.constant_returns[i], checks.constant_faults[i]
-        )
         entries.append({
             "name": name,
             "greedy_return": float(checks.greedy_returns[i]),
-            "best_constant_return": const,
-            "best_constant_action": action,
-            "constant_faulted_actions": faulted,
             "distilled_return": own[i],
             "distilled_at_mean_return": at_mean[i],
         })

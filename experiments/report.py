@@ -201,7 +201,8 @@ def write_table(
         "",
         "## Experts (batch phase)",
         "",
-        "Each expert's greedy return, the best constant-action policy's, and the distilled "
+        "Each expert's greedy return, the best constant-action policy's (the pre-flight "
+        "check's), and the distilled "
         "pi(s, w) on the same instance, held at that instance's own latent and at the mean "
         "latent, acting as DPT acts (how well distillation kept each expert; - where an "
         "episode faulted).",
@@ -211,19 +212,21 @@ def write_table(
         "|---|---|---|---|---|",
     ]
     opt = lambda x: "-" if x is None else _fmt(x)  # noqa: E731
+    pf = doc.get("preflight")
+    constants = {row["name"]: row for row in (pf or {}).get("instances", [])}
     for e in doc["experts"]:
+        c = constants.get(e["name"], {})
         const = (
             "- (every action faulted)"
-            if e["best_constant_return"] is None
-            else f"{_fmt(e['best_constant_return'])} (action {e['best_constant_action']})"
+            if c.get("best_constant_return") is None
+            else f"{_fmt(c['best_constant_return'])} (action {c['best_constant_action']})"
         )
-        if e.get("constant_faulted_actions"):
-            const += f"; faulted: {e['constant_faulted_actions']}"
+        if c.get("constant_faulted_actions"):
+            const += f"; faulted: {c['constant_faulted_actions']}"
         lines.append(
             f"| {e['name']} | {_fmt(e['greedy_return'])} | {const} "
             f"| {opt(e.get('distilled_return'))} | {opt(e.get('distilled_at_mean_return'))} |"
         )
-    pf = doc.get("preflight")
     if pf:
         lines += ["", (
             f"Pre-flight check after the experts ({pf['episodes']} episodes each): "

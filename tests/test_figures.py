@@ -160,8 +160,8 @@ def test_command_draws_every_figure_of_each_run(tmp_path, capsys):
     (None, "results.json: no such file: not a finished run"),
     ("{", "results.json: unreadable"),
     ({"domain": "hiv", "seed": 0}, "an older format (no 'test_instances'"),
-    ({"results_format": 99, "domain": "hiv"}, "results.json: results format 99, expected 1"),
-    ({**_doc(), "results_format": "1"}, "results.json: results format '1', expected 1"),
+    ({"results_format": 99, "domain": "hiv"}, "results.json: results format 99, expected 2"),
+    ({**_doc(), "results_format": "1"}, "results.json: results format '1', expected 2"),
     ({**_doc(), "scores": {"methods": {}}}, "an older format (scores: no 'definition')"),
 ])
 def test_command_refuses_missing_or_older_results_in_one_line(tmp_path, capsys, content,

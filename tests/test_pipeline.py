@@ -51,8 +51,10 @@ def _check_results(doc: dict, domain: str, num_test: int, runs: int) -> None:
         )
     assert len(doc["experts"]) == len(doc["train_instances"])
     for e in doc["experts"]:
-        assert {"name", "greedy_return", "best_constant_return"} <= set(e)
-        assert np.isfinite(e["best_constant_return"]) and e["constant_faulted_actions"] == []
+        assert {"name", "greedy_return", "distilled_return"} <= set(e)
+        assert "best_constant_return" not in e  # written once, in preflight
+    for row in doc["preflight"]["instances"]:
+        assert np.isfinite(row["best_constant_return"]) and row["constant_faulted_actions"] == []
         for field in ("distilled_return", "distilled_at_mean_return"):
             assert e[field] is None or np.isfinite(e[field]), (e["name"], field)
     gap = doc["transfer_gap"]
@@ -61,7 +63,7 @@ def _check_results(doc: dict, domain: str, num_test: int, runs: int) -> None:
     assert np.asarray(gap["held_returns"]).shape == (num_test, n_train + 1)
     assert np.asarray(gap["expert_returns"]).shape == (num_test, n_train)
     assert np.all(np.isfinite(gap["held_returns"])) and np.all(np.isfinite(gap["expert_returns"]))
-    assert doc["results_format"] == 1
+    assert doc["results_format"] == 2
     sc = scores_of(doc)
     assert gap["summary"]["DPT"] == sc.methods["DPT"].mean
     # R_best is the best candidate's mean: the instance's best-scoring policy scores exactly 1.

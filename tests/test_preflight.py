@@ -92,7 +92,7 @@ def _report(greedy, random, const, se=(1.0, 1.0, 1.0)) -> preflight.ExpertPrefli
     return preflight.ExpertPreflight(
         names=("a",), greedy=arr(greedy), random=arr(random), best_constant=arr(const),
         best_constant_action=np.array([0]), greedy_se=arr(se[0]), random_se=arr(se[1]),
-        best_constant_se=arr(se[2]),
+        best_constant_se=arr(se[2]), constant_faulted=np.zeros((1, 2), bool),
     )
 
 

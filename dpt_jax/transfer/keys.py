@@ -133,17 +133,10 @@ def run_keys(key: jax.Array, num_test: int, runs: int) -> jax.Array:
     return jax.random.split(key, num_test * runs).reshape(num_test, runs)
 
 
-def constant_keys(key: jax.Array, num_actions: int, n: int, episodes: int) -> jax.Array:
-    """The experts' checks: ``(num_actions, n, episodes)`` keys of the constant-action episodes
-    (``fold_in(key, a)`` for action ``a``)."""
-    return jax.vmap(lambda a: jax.random.split(jax.random.fold_in(key, a), n * episodes))(
-        jax.numpy.arange(num_actions, dtype=jax.numpy.int32)
-    ).reshape(num_actions, n, episodes)
-
-
 def fidelity_keys(key: jax.Array, num_actions: int, n: int, episodes: int) -> jax.Array:
-    """The experts' checks: ``(n, episodes)`` keys of pi's fidelity episodes (a fresh branch,
-    ``fold_in(key, num_actions)``, past the constant actions')."""
+    """The experts' checks: ``(n, episodes)`` keys of pi's fidelity episodes (the branch
+    ``fold_in(key, num_actions)``, kept where it was when the branches below it drew the
+    checks' constant-action episodes, so pi's fidelity numbers did not change)."""
     return jax.random.split(jax.random.fold_in(key, num_actions), n * episodes).reshape(
         n, episodes
     )

@@ -23,7 +23,6 @@ from collections.abc import Callable
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from flax import struct
 from jax.sharding import Mesh
@@ -34,23 +33,20 @@ from dpt_jax.transfer.batch import BatchArtifacts, ExpertStage, train_batch
 from dpt_jax.transfer.config import TransferConfig
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.evaluate import EvalResults, evaluate
-from dpt_jax.transfer.keys import BatchKeys, constant_keys, fidelity_keys, preflight_key, stage_keys
+from dpt_jax.transfer.keys import BatchKeys, fidelity_keys, preflight_key, stage_keys
 from dpt_jax.transfer.progress import Progress, null_progress
 from dpt_jax.transfer.stages import batch_identities, checks_identity, preflight_identity
 
 PyTree = Any
 CHECK_EPISODES = 5
-"""Episodes per training instance of the experts' checks (constant actions, pi's fidelity)."""
+"""Episodes per training instance of the experts' checks (pi's fidelity)."""
 
 
 @struct.dataclass
 class ExpertChecks:
-    """On each training instance: the best constant action and pi's fidelity to the expert."""
+    """On each training instance: pi's fidelity to the expert (the best constant action is the
+    pre-flight check's, :class:`~.preflight.ExpertPreflight`)."""
 
-    constant_returns: np.ndarray
-    """(n_train, num_actions, episodes) returns of always taking each action."""
-    constant_faults: np.ndarray
-    """Same shape, True where the episode faulted."""
     fidelity: diagnostics.DistillFidelity
     """pi at the instance's own latent and at the mean latent (numpy arrays)."""
     greedy_returns: np.ndarray
@@ -169,20 +165,13 @@ def run(
 def expert_checks(
     domain: Domain, art: BatchArtifacts, config: TransferConfig, key: jax.Array
 ) -> ExpertChecks:
-    """Each training expert against the constant-action policies, and pi held at the
-    instance's own latent and at the mean latent (acting as DPT acts), ``CHECK_EPISODES`` keys
-    each (keys: :func:`~dpt_jax.transfer.keys.constant_keys`, ``fidelity_keys``)."""
+    """pi held at each training instance's own latent and at the mean latent (acting as DPT
+    acts), ``CHECK_EPISODES`` keys each (:func:`~dpt_jax.transfer.keys.fidelity_keys`)."""
     env, n = domain.env, domain.num_train
-    actions = jnp.arange(env.num_actions, dtype=jnp.int32)
-    keys = constant_keys(key, env.num_actions, n, CHECK_EPISODES)
-    const = preflight.constant_returns_fn(env)(keys, actions, domain.train_params)
-    returns, faults = (np.asarray(x).swapaxes(0, 1) for x in const)  # (n_train, A, episodes)
     fid = diagnostics.distillation_fidelity(
         domain, art, config.eval.epsilon, fidelity_keys(key, env.num_actions, n, CHECK_EPISODES)
     )
     return ExpertChecks(
-        constant_returns=returns,
-        constant_faults=faults,
         fidelity=diagnostics.DistillFidelity(*(np.asarray(x) for x in fid)),
         greedy_returns=np.asarray(art.distill.greedy_returns),
     )
@@ -200,13 +189,11 @@ def _stage(
 
 def checks_template(domain: Domain) -> ExpertChecks:
     """The structure, shapes and dtypes of :func:`expert_checks`' output."""
-    n, a, e = domain.num_train, domain.env.num_actions, CHECK_EPISODES
+    n, e = domain.num_train, CHECK_EPISODES
     sds = jax.ShapeDtypeStruct
     pair = lambda: (sds((n, e), np.float32), sds((n, e), np.bool_))  # noqa: E731
     (own_r, own_f), (mean_r, mean_f) = pair(), pair()
     return ExpertChecks(
-        constant_returns=sds((n, a, e), np.float32),
-        constant_faults=sds((n, a, e), np.bool_),
         fidelity=diagnostics.DistillFidelity(own_r, own_f, mean_r, mean_f),
         greedy_returns=sds((n,), np.float32),
     )
@@ -223,6 +210,7 @@ class _PreflightStage:
     greedy_se: np.ndarray
     random_se: np.ndarray
     best_constant_se: np.ndarray
+    constant_faulted: np.ndarray
 
 
 def preflight_stage(
@@ -239,6 +227,7 @@ def preflight_stage(
         return _PreflightStage(
             r.greedy, r.random, r.best_constant, r.best_constant_action.astype(np.int32),
             *(np.asarray(x, np.float64) for x in (r.greedy_se, r.random_se, r.best_constant_se)),
+            np.asarray(r.constant_faulted, np.bool_),
         )
 
     n, sds = domain.num_train, jax.ShapeDtypeStruct
@@ -251,6 +240,7 @@ def preflight_stage(
         lambda: _PreflightStage(
             sds((n,), np.float32), sds((n,), np.float32), sds((n,), np.float64),
             sds((n,), np.int32), *(sds((n,), np.float64) for _ in range(3)),
+            sds((n, domain.env.num_actions), np.bool_),
         ),
     )
     return preflight.ExpertPreflight(
@@ -262,5 +252,6 @@ def preflight_stage(
         greedy_se=np.asarray(stage.greedy_se),
         random_se=np.asarray(stage.random_se),
         best_constant_se=np.asarray(stage.best_constant_se),
+        constant_faulted=np.asarray(stage.constant_faulted),
         episodes=preflight.EPISODES,
     )

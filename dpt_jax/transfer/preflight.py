@@ -63,6 +63,8 @@ class ExpertPreflight:
     """(n,) that of ``random``."""
     best_constant_se: np.ndarray
     """(n,) that of ``best_constant`` (0 when every action faulted)."""
+    constant_faulted: np.ndarray
+    """(n, num_actions) bool: the constant actions with a faulted episode (left out of the best)."""
     episodes: int = EPISODES
     """Episodes of each policy per instance."""
 
@@ -94,11 +96,12 @@ class ExpertPreflight:
         rows = [
             {"name": name, "greedy_return": num(g), "greedy_se": num(gs),
              "random_return": num(r), "random_se": num(rs), "best_constant_return": num(c),
-             "best_constant_se": num(cs), "best_constant_action": int(a), "learned": bool(ok)}
-            for name, g, gs, r, rs, c, cs, a, ok in zip(
+             "best_constant_se": num(cs), "best_constant_action": int(a),
+             "constant_faulted_actions": [int(b) for b in np.flatnonzero(f)], "learned": bool(ok)}
+            for name, g, gs, r, rs, c, cs, a, f, ok in zip(
                 self.names, self.greedy, self.greedy_se, self.random, self.random_se,
                 self.best_constant, self.best_constant_se, self.best_constant_action,
-                self.learned, strict=True,
+                self.constant_faulted, self.learned, strict=True,
             )
         ]  # fmt: skip
         return {"episodes": self.episodes, "rule": RULE, "learned": int(self.learned.sum()),
@@ -158,6 +161,7 @@ def check_experts(
         greedy_se=se_or_nan(g, gf),
         random_se=se_or_nan(r, rf),
         best_constant_se=const_se,
+        constant_faulted=cf.any(axis=-1).T,
         episodes=episodes,
     )
 

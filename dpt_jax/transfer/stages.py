@@ -27,9 +27,10 @@ from dpt_jax.transfer.keys import BatchKeys, reuse_key, robust_key
 
 FORMAT = {
     "experts": 4, "bnn": 4, "distill": 4, "pca": 4, "reuse": 2, "robust": 2, "oracle": 3,
-    "preflight": 2, "test": 1, "checks": 1,
+    "preflight": 3, "test": 1, "checks": 2,
 }
-"""Cache format version of each stage (4: the stage slices of :data:`STAGE_FIELDS`)."""
+"""Cache format version of each stage (4: the stage slices of :data:`STAGE_FIELDS`; preflight 3
+and checks 2: the best constant action is the pre-flight check's alone)."""
 BATCH_STAGES = ("experts", "bnn", "distill", "pca", "reuse", "robust")
 """The batch phase's stages, in training order."""
 
@@ -211,8 +212,8 @@ def evaluation_identity(
 def checks_identity(
     domain: Domain, config: EvalConfig, episodes: int, key: jax.Array, batch: BatchIdentities
 ) -> dict[str, Any]:
-    """The experts' checks on the training instances (``pipeline.expert_checks``): the constant
-    actions and pi at its own and the mean latent, ``episodes`` each with ``config.epsilon``."""
+    """The experts' checks on the training instances (``pipeline.expert_checks``): pi at its own
+    and the mean latent, ``episodes`` each with ``config.epsilon``."""
     return _identity(
         "checks", config={"epsilon": config.epsilon, "episodes": episodes},
         domain=_batch_domain(domain), key=key_data(key),
