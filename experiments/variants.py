@@ -7,7 +7,7 @@ family acts on a validation panel without retraining anything.
         --num-test 10 --test-seed 777
 
 Each ``--variant`` is ``[LABEL=]METHOD[,FIELD=VALUE...]``: a test-phase method
-(``dpt_jax.transfer.methods``: DPT, PCA, robust, DPT-BPR, DPT-select, ...; not the oracle, which
+(``dpt_jax.transfer.methods``: DPT, PCA, robust, DPT-BPR, ...; not the oracle, which
 is not trained here) and overrides of the run's ``TransferConfig`` as dotted fields
 (``eval.infer_steps=0``). After ``--`` come the experiment's own flags (``experiments.gymnax``'s;
 ``--experiment NAME`` first for ``experiments.NAME``), with the test set to use: the default

@@ -41,7 +41,7 @@ BASE = TransferConfig(
         reuse_episodes=1,
     ),
     eval=EvalConfig(
-        update_every=10, max_updates=2, infer_steps=2, hipmdp_model_samples=2, select_horizon=5,
+        update_every=10, max_updates=2, infer_steps=2, hipmdp_model_samples=2,
         num_runs=1, hipmdp_ddqn=DDQNConfig(hidden=(8,), num_episodes=1, buffer_capacity=200,
                                            batch_size=16, learning_starts=20),
     ),

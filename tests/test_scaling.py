@@ -212,8 +212,8 @@ def test_cli_rejects_bad_batch_sizes_in_one_line(module, args, message, capsys, 
 @pytest.mark.slow
 def test_quick_scaling_study_end_to_end(tmp_path):
     out = tmp_path / "scaling"
-    argv = ["--domain", "hiv", "--quick", "--num-train", "3,6", "--num-test", "2", "--with-select",
-            "--with-bpr", "--out", str(out), "--no-progress"]
+    argv = ["--domain", "hiv", "--quick", "--num-train", "3,6", "--num-test", "2", "--with-bpr",
+            "--out", str(out), "--no-progress"]
     proc = _cli("experiments.scaling", *argv)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
     doc = json.loads((out / "scaling.json").read_text())
@@ -221,7 +221,7 @@ def test_quick_scaling_study_end_to_end(tmp_path):
     assert doc["panel"] == {"num_test": 2, "test_seed": 20190, "role": "reported", "runs": 1}
     assert [row["num_train"] for row in doc["rows"]] == [3, 6]
     for row in doc["rows"]:
-        for name in ("DPT", "PCA", "robust", "DPT-select", "DPT-BPR", "best_expert",
+        for name in ("DPT", "PCA", "robust", "DPT-BPR", "best_expert",
                      "pi_at_best_latent", "oracle"):
             entry = row["scores"][name]
             if entry["mean"] is not None:
@@ -230,9 +230,9 @@ def test_quick_scaling_study_end_to_end(tmp_path):
         assert set(cost["stage_s"]) == set(BATCH_STAGES)
         assert all(v > 0 for v in cost["stage_s"].values())
         assert cost["peak_rss_mb"] > 100
-        assert {"DPT - PCA", "DPT - robust", "DPT-select - DPT", "DPT-BPR - DPT",
+        assert {"DPT - PCA", "DPT - robust", "DPT-BPR - DPT",
                 "DPT-BPR - robust"} <= set(row["paired"])
-        assert set(row["inference_gap_by_method"]) == {"DPT", "DPT-select", "DPT-BPR"}
+        assert set(row["inference_gap_by_method"]) == {"DPT", "DPT-BPR"}
     for n in (3, 6):
         point = json.loads((out / "points" / f"N{n}_seed0.json").read_text())
         assert len(point["train_instances"]) == n
@@ -248,44 +248,3 @@ def test_quick_scaling_study_end_to_end(tmp_path):
     assert "reused checkpoint" in again.stdout and "panel: N=" not in again.stdout
     redo = json.loads((out / "scaling.json").read_text())
     assert redo["rows"] == json.loads(json.dumps(doc["rows"]))
-
-
-@pytest.mark.slow  # moved out of the default suite to keep it under 10 minutes
-def test_dpt_select_model_returns_match_a_plain_loop():
-    """DPT-select's scan of pi in the BNN model, per candidate latent, against a Python loop."""
-    from dpt_jax.learn import bnn, policy
-    from dpt_jax.transfer import methods
-    from dpt_jax.transfer.families import hiv_model_reward
-
-    rng = np.random.default_rng(0)
-    d, actions, n_inst = 6, 3, 4
-    data = bnn.TransitionData(
-        obs=jax.numpy.asarray(rng.normal(size=(64, d)), jax.numpy.float32),
-        action=jax.numpy.asarray(rng.integers(0, actions, 64), jax.numpy.int32),
-        next_obs=jax.numpy.asarray(rng.normal(size=(64, d)), jax.numpy.float32),
-        instance=jax.numpy.asarray(rng.integers(0, n_inst, 64), jax.numpy.int32),
-        valid=jax.numpy.ones(64, bool),
-    )
-    cfg = bnn.BNNConfig(hidden=(8,), latent_dim=2, init_latent_std=1.0)
-    state = bnn.init(jax.random.key(1), cfg, data, actions, n_inst)
-    inputs = jax.numpy.asarray(rng.normal(size=(32, d + 2)), jax.numpy.float32)
-    members = policy.stack([policy.init(jax.random.key(2), policy.PolicyConfig(hidden=(8,)),
-                                        inputs, actions, latent_dim=2)])
-    noise = bnn.sample_noise(jax.random.key(3), state.posterior, 5)
-    weights = bnn.weights_from_noise(cfg, state.posterior, noise)
-    obs0 = data.obs[0]
-    w_dyn = state.latents[0]
-    got = methods.model_returns(state, members, hiv_model_reward, weights, obs0, w_dyn,
-                                state.latents, 7)
-    for c in range(n_inst):
-        obs, ret = obs0, 0.0
-        for _ in range(7):
-            a = policy.ensemble_act(members, obs, state.latents[c])
-            out = bnn.forward(weights, bnn.make_inputs(state, obs, a, w_dyn))
-            nxt = obs + np.mean(np.asarray(out * state.delta_std + state.delta_mean), axis=0)
-            r, term = hiv_model_reward(obs, a, nxt)
-            ret += float(r)
-            obs = nxt
-            if bool(term):
-                break
-        np.testing.assert_allclose(float(got[c]), ret, rtol=2e-4)

@@ -107,11 +107,7 @@ class EvalConfig:
     hipmdp_ddqn: DDQNConfig = DDQNConfig(num_episodes=50)
     """HiP-MDP baseline: its DDQN; ``num_episodes`` simulated BNN episodes after each w_b update."""
     hipmdp_model_samples: int = 10
-    """HiP-MDP baseline (and DPT-select): sampled networks averaged per simulated transition."""
-    select_horizon: int = 20
-    """DPT-select (an option): model steps scoring each candidate policy latent (0: the
-    episode's length; 20 scored as 200 on HIV validation patients at a tenth of the cost,
-    docs/results.md#scaling-the-batch)."""
+    """HiP-MDP baseline: sampled networks averaged per simulated transition."""
     num_runs: int = 5
     """Independent runs (keys) per test instance."""
     bpr_power: float = dataclasses.field(default=1.0, metadata=OMIT_AT_DEFAULT)
@@ -160,7 +156,6 @@ class EvalConfig:
                 "eval.hipmdp_ddqn.num_steps must be 0: HiP-MDP's plans count simulated episodes "
                 f"(hipmdp_ddqn.num_episodes), got {self.hipmdp_ddqn.num_steps}"
             )
-        check_int("eval.select_horizon", self.select_horizon, 0)
         check_int("eval.num_runs", self.num_runs, 1)
         check_range("eval.bpr_power", self.bpr_power, 0.0, float("inf"))
 
@@ -237,7 +232,6 @@ QUICK_CAPS = {
     "hipmdp_ddqn.buffer_capacity": 2_000,
     "hipmdp_ddqn.hidden": 64,
     "hipmdp_model_samples": 5,
-    "select_horizon": 20,
     "num_runs": 2,
     "oracle.episodes": 6,
     "oracle.steps": 2_000,
@@ -376,7 +370,6 @@ class TransferConfig:
             infer_num_samples=None if samples is None else min(samples, cap["infer_num_samples"]),
             hipmdp_ddqn=_cap_ddqn(e.hipmdp_ddqn, "hipmdp_ddqn"),
             hipmdp_model_samples=min(e.hipmdp_model_samples, cap["hipmdp_model_samples"]),
-            select_horizon=min(e.select_horizon or cap["select_horizon"], cap["select_horizon"]),
             num_runs=min(e.num_runs, cap["num_runs"]),
         )
         if o.steps or (b.ddqn.num_steps and not o.episodes):  # the oracle counts transitions

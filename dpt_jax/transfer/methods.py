@@ -12,8 +12,6 @@ shape and serve every seed, batch size and panel. All adaptive methods share the
   ``update_every`` transitions re-fit ``w_b`` (posterior fixed), starting from the current ``w_b``
   or, with ``infer_multistart``, from whichever of it and the training ``w_n`` fits the
   transitions best.
-- DPT-select (an option, not the paper's): DPT's re-fits, with pi acting at whichever of the
-  fitted ``w_b`` and the training ``w_n`` scores the best return of pi in the BNN model.
 - HiP-MDP: the same ``w_b`` updates; before the first action and after each update, train a DDQN
   (warm-started, ``hipmdp_ddqn.num_episodes`` simulated BNN episodes) and act with it greedily.
 - DPT-BPR (an option): no latent re-fit; after each block, the BNN likelihood of the transitions
@@ -52,7 +50,7 @@ EpisodeFn = Callable[[PyTree, jax.Array, PyTree], Trajectory]
 """``episode(artifacts, key, params) -> Trajectory``."""
 METHODS = ("DPT", "HiP-MDP", "PCA", "robust", "oracle", "random")
 """Every policy of the test phase, in results.json's order."""
-OPTIONS = ("DPT-select", "DPT-BPR")
+OPTIONS = ("DPT-BPR",)
 """Methods run only when asked: not the paper's."""
 
 
@@ -93,88 +91,6 @@ def dpt(env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig) -> EpisodeFn:
         return result
 
     return dpt_episode
-
-
-def model_returns(
-    bnn_state: bnn.BNNState,
-    members: policy.PolicyState,
-    model_reward: ModelReward,
-    weights: PyTree,
-    obs0: jax.Array,
-    w_dyn: jax.Array,
-    candidates: jax.Array,
-    horizon: int,
-) -> jax.Array:
-    """Return of ``pi(s, w_c)`` for each row of ``candidates`` over ``horizon`` model steps.
-
-    The model is the mean next observation of the sampled networks ``weights`` (from
-    :func:`dpt_jax.learn.bnn.weights_from_noise`) at latent ``w_dyn``, from ``obs0``; an
-    episode stops adding reward once the model reward says terminated or a prediction is not
-    finite. Returns ``(C,)``.
-    """
-
-    def one(w_pol):
-        def step(carry, _):
-            obs, ret, alive = carry
-            a = policy.ensemble_act(members, obs, w_pol)
-            out = bnn.forward(weights, bnn.make_inputs(bnn_state, obs, a, w_dyn))
-            next_obs = obs + jnp.mean(out * bnn_state.delta_std + bnn_state.delta_mean, axis=0)
-            reward, terminated = model_reward(obs, a, next_obs)
-            ok = jnp.all(jnp.isfinite(next_obs)) & jnp.isfinite(reward)
-            ret = ret + jnp.where(alive & ok, reward, 0.0)
-            alive = alive & ok & ~terminated
-            return (jnp.where(ok, next_obs, obs), ret, alive), None
-
-        init = (obs0, jnp.asarray(0.0, jnp.float32), jnp.asarray(True))
-        (_, ret, _), _ = jax.lax.scan(step, init, None, length=horizon)
-        return ret
-
-    return jax.vmap(one)(candidates)
-
-
-def dpt_select(
-    env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig, model_reward: ModelReward
-) -> EpisodeFn:
-    """DPT-select: DPT's ``w_b`` re-fits, but pi acts at the latent with the best model return.
-
-    After each re-fit, every candidate policy latent (the fitted ``w_b`` and each training
-    ``w_n``) is scored by the return of ``pi(s, w_c)`` in the BNN model from the current
-    observation for ``cfg.select_horizon`` steps (0: the episode's length), the model's
-    dynamics held at the fitted ``w_b``; ``cfg.hipmdp_model_samples`` networks drawn once per
-    re-fit are shared by every candidate and step (common random numbers). The closest dynamics
-    need not give the best policy latent (docs/results.md#scaling-the-batch). Not the paper's
-    method: a named option beside DPT.
-    """
-    horizon = cfg.select_horizon or env.max_steps
-    k = cfg.hipmdp_model_samples
-
-    def dpt_select_episode(art: BatchArtifacts, key, params):
-        bnn_state, pol = art.bnn_state, art.distill.policy_state
-        pol_act = distilled_act(env, cfg.epsilon, pol)
-        act = lambda astate, kk, obs: pol_act(astate[1], kk, obs)  # noqa: E731
-
-        def adapt(astate, kk, seen):
-            w_fit, _ = astate
-            fit_key, model_key = jax.random.split(kk)
-            w_fit = refit_latent(fit_key, cfg, bnn_cfg, bnn_state, seen, w_fit)
-            noise = bnn.sample_noise(model_key, bnn_state.posterior, k)
-            weights = bnn.weights_from_noise(bnn_cfg, bnn_state.posterior, noise)
-            rows = jnp.arange(seen.valid.shape[0])
-            last = jnp.max(jnp.where(seen.valid, rows, 0))  # the newest transition: its next_obs
-            candidates = jnp.concatenate([w_fit[None], bnn_state.latents], axis=0)
-            returns = model_returns(
-                bnn_state, pol, model_reward, weights, seen.next_obs[last], w_fit, candidates,
-                horizon,
-            )
-            return w_fit, candidates[jnp.argmax(returns)]
-
-        w0 = bnn.latent_mean(bnn_state)
-        result, _ = adaptive_episode(
-            env, key, params, (w0, w0), act, adapt, cfg.update_every, cfg.max_updates
-        )
-        return result
-
-    return dpt_select_episode
 
 
 def dpt_bpr(env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig,
@@ -350,7 +266,6 @@ def episode_fn(
     ``ddqn_cfg`` is the oracle's (its networks' shape, the experts' and the robust DDQN's too)."""
     builders = {
         "DPT": lambda: dpt(env, cfg, bnn_cfg),
-        "DPT-select": lambda: dpt_select(env, cfg, bnn_cfg, model_reward),
         "DPT-BPR": lambda: dpt_bpr(env, cfg, bnn_cfg, ddqn_cfg),
         "HiP-MDP": lambda: hipmdp(env, cfg, bnn_cfg, model_reward),
         "PCA": lambda: pca_method(env, cfg),

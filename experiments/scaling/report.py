@@ -8,9 +8,10 @@ from typing import Any
 
 import numpy as np
 
+from dpt_jax.transfer.score_types import Interval
 from dpt_jax.transfer.stages import BATCH_STAGES
+from experiments import report as run_report
 from experiments.figures import color
-from experiments.report import _ci
 
 SERIES = (  # (score, label, line style, marker) of the figure, in the table's order; colours:
     # experiments.figures.COLORS
@@ -18,14 +19,18 @@ SERIES = (  # (score, label, line style, marker) of the figure, in the table's o
     ("PCA", "PCA", "-", "s"),
     ("HiP-MDP", "HiP-MDP", "-", "^"),
     ("robust", "robust (one latent-free DDQN)", "-", "P"),
-    ("DPT-select", "DPT-select (latent by model return)", "-.", "x"),
     ("DPT-BPR", "DPT-BPR (policy by expected score)", "-.", "*"),
     ("pi_at_best_latent", "pi at the best training latent (hindsight)", "--", "d"),
     ("best_expert", "best training expert (hindsight)", ":", "v"),
 )
 STAGE_LABELS = {"experts": "experts", "bnn": "BNN", "distill": "distill", "pca": "PCA",
                 "reuse": "reuse (U)", "robust": "robust"}
-METHODS = tuple(key for key, *_ in SERIES[:6])
+METHODS = tuple(key for key, *_ in SERIES[:5])
+
+
+def _ci(e: dict[str, Any] | None) -> str:
+    """``mean [lo, hi]`` of one of scaling.json's entries (a plain dict), or ``-``."""
+    return run_report._ci(None if e is None else Interval.from_json(e))
 
 
 def _seconds(seconds: float | None) -> str:
@@ -141,7 +146,7 @@ def summary(doc: dict[str, Any]) -> str:
         lines.append(
             f"  N={row['num_train']:>3} ({len(row['seeds'])} seed(s)): DPT {_ci(s['DPT'])}  "
             f"PCA {_ci(s['PCA'])}  robust {_ci(s.get('robust'))}  "
-            + "".join(f"{o} {_ci(s[o])}  " for o in ("DPT-select", "DPT-BPR") if o in s)
+            + (f"DPT-BPR {_ci(s['DPT-BPR'])}  " if "DPT-BPR" in s else "")
             + f"pi at best latent {_ci(s['pi_at_best_latent'])}  "
             f"best expert {_ci(s['best_expert'])}"
         )

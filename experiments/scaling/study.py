@@ -6,7 +6,7 @@
 For every seed and every N, the batch phase on the first N training instances (the presets, then
 nested draws from the prior: ``dpt_jax.transfer.families.training_batch``), with the budgets
 counted over the batch grown by ``TransferConfig.for_batch``; then, on one shared panel of test
-instances, DPT and PCA (HiP-MDP, DPT-select on request), the random policy and the diagnostics.
+instances, DPT and PCA (HiP-MDP, DPT-BPR on request), the random policy and the diagnostics.
 The oracle is trained once per panel instance, fine-tuned from the experts of one batch (the
 largest N's, first seed), and shared across N. Scores are against the best known policy of the
 whole study, so points at different N share one yardstick.
@@ -59,9 +59,6 @@ def build_parser() -> cli.Parser:
                    "it between a validation and a reported panel to train each batch once")
     cli.add_budgets(p)
     p.add_argument("--with-hipmdp", action="store_true", help="run the HiP-MDP baseline too")
-    p.add_argument("--with-select", action="store_true",
-                   help="run DPT-select too: pi acts at the candidate latent with the best return "
-                   "in the BNN model (an option beside the paper's DPT; dpt_jax.transfer.methods)")
     p.add_argument("--with-bpr", action="store_true",
                    help="run DPT-BPR too: act with the batch's policy of the highest expected "
                    "score under the BNN's posterior over the training instances (an option "
@@ -104,7 +101,6 @@ class Study:
     with_hipmdp: bool = False
     progress: bool = True
     batch_only: bool = False
-    with_select: bool = False
     with_bpr: bool = False
     inference_aware: bool = False
     fixed_policy_steps: bool = False
@@ -130,7 +126,6 @@ class Study:
     def methods(self) -> tuple[str, ...]:
         """The scored methods, in table order."""
         return (("DPT", "PCA", "robust") + (("HiP-MDP",) if self.with_hipmdp else ())
-                + (("DPT-select",) if self.with_select else ())
                 + (("DPT-BPR",) if self.with_bpr else ()))
 
     @property
@@ -188,7 +183,6 @@ def parse_args(argv: list[str] | None) -> Study:
         with_hipmdp=args.with_hipmdp,
         progress=not args.no_progress,
         batch_only=args.batch_only,
-        with_select=args.with_select,
         with_bpr=args.with_bpr,
         inference_aware=args.inference_aware,
         fixed_policy_steps=args.fixed_policy_steps,
