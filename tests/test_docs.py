@@ -84,7 +84,7 @@ def test_readme_pipeline_snippet_runs_and_returns_typed_results():
         [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=900
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "'mean'" in proc.stdout and "policy leaves" in proc.stdout, proc.stdout
+    assert "Interval(mean=" in proc.stdout and "policy leaves" in proc.stdout, proc.stdout
 
 
 # --- links into the measured record -------------------------------------------------------------
