@@ -55,7 +55,7 @@ def _assert_no_negative_printed(printed: str) -> None:
 
 @pytest.mark.slow
 def test_quick_navigation_run(tmp_path, monkeypatch, capsys):
-    spec = dataclasses.replace(nav_exp.SPEC, config=TINY, quick_config=TINY)
+    spec = dataclasses.replace(nav_exp.SPEC, config=TINY)  # --quick caps it no further
     monkeypatch.setattr(nav_exp, "SPEC", spec)
     out, root = tmp_path / "bench.json", tmp_path / "runs"
     argv = ["--quick", "--domains", "navigation", "--repeats", "1", "--scaling", "1,2"]

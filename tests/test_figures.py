@@ -16,6 +16,7 @@ from matplotlib.colors import to_hex
 from dpt_jax.transfer import scores
 from dpt_jax.transfer.score_types import scores_of
 from experiments import figures, machine
+from experiments.document import RESULTS_FORMAT
 
 MACHINE = {"model": "Test CPU @ 1.00GHz", "machine": "x86_64", "isa": ["sse4_2", "avx2"],
            "cores": 2, "xla_flags": ""}
@@ -160,8 +161,10 @@ def test_command_draws_every_figure_of_each_run(tmp_path, capsys):
     (None, "results.json: no such file: not a finished run"),
     ("{", "results.json: unreadable"),
     ({"domain": "hiv", "seed": 0}, "an older format (no 'test_instances'"),
-    ({"results_format": 99, "domain": "hiv"}, "results.json: results format 99, expected 2"),
-    ({**_doc(), "results_format": "1"}, "results.json: results format '1', expected 2"),
+    ({"results_format": 99, "domain": "hiv"},
+     f"results.json: results format 99, expected {RESULTS_FORMAT}"),
+    ({**_doc(), "results_format": "1"},
+     f"results.json: results format '1', expected {RESULTS_FORMAT}"),
     ({**_doc(), "scores": {"methods": {}}}, "an older format (scores: no 'definition')"),
 ])
 def test_command_refuses_missing_or_older_results_in_one_line(tmp_path, capsys, content,

@@ -11,6 +11,7 @@ import pytest
 from dpt_jax.transfer import scores
 from dpt_jax.transfer.score_types import scores_of
 from experiments import aggregate, headlines, machine, report
+from experiments.document import RESULTS_FORMAT
 
 METHODS = ("DPT", "HiP-MDP", "PCA")
 
@@ -233,6 +234,7 @@ def test_aggregate_refuses_results_of_another_format_in_one_line(tmp_path, capsy
     capsys.readouterr()
     assert aggregate.main([str(tmp_path / "s0"), str(tmp_path / "s1")]) == 2
     err = capsys.readouterr().err
-    assert err == (f"error: {tmp_path / 's1' / 'results.json'}: results format 99, expected 1 "
+    assert err == (f"error: {tmp_path / 's1' / 'results.json'}: results format 99, expected "
+                   f"{RESULTS_FORMAT} "
                    "(written by another revision: rerun it with this one, or read it with its "
                    "own)\n")  # fmt: skip

@@ -15,6 +15,7 @@ from dpt_jax.transfer.config import TransferConfig
 from experiments import navigation as nav_exp
 from experiments import variants
 from experiments.cli import CLIError
+from experiments.document import RESULTS_FORMAT
 from experiments.runner import run_experiment
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -111,7 +112,9 @@ def test_a_run_of_another_results_format_is_refused(tmp_path, capsys):
     assert variants.main([str(tmp_path), "--variant", "DPT", "--", "--experiment",
                           "navigation"]) == 2  # fmt: skip
     err = capsys.readouterr().err
-    assert err.startswith(f"error: {tmp_path / 'results.json'}: results format 99, expected 1 ")
+    assert err.startswith(
+        f"error: {tmp_path / 'results.json'}: results format 99, expected {RESULTS_FORMAT} "
+    )
     assert err.count("\n") == 1, err
 
 
