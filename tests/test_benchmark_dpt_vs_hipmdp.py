@@ -88,7 +88,7 @@ def test_quick_navigation_run(tmp_path, monkeypatch, capsys):
 
     art = d["artifacts"]
     assert art["budget"] == "quick" and art["loaded_stages"] == []
-    assert art["trained_stages"] == ["experts", "bnn", "distill", "pca"] and art["train_s"] > 0
+    assert art["trained_stages"] == list(BATCH_STAGES) and art["train_s"] > 0
     assert d["schedule"]["hipmdp_simulated_episodes"] == 1
     printed = capsys.readouterr().out
     assert "| navigation |" in printed and "trained ['experts'" in printed
