@@ -110,21 +110,32 @@ def test_equal_environments_built_apart_share_every_compile():
 
 def test_builders_share_equal_arguments_and_clear_forgets_both_kinds():
     """One cache: a builder runs once for equal arguments built apart, and ``clear`` makes the
-    next builder call and the next executable compile again."""
-    from dpt_jax.envs import navigation
+    next builder call and the next executable compile again (in a child process: ``clear``
+    would make this worker's later tests compile everything again)."""
+    import subprocess
+    import sys
 
-    built = []
+    code = """
+import jax, numpy as np
+from dpt_jax import compile_cache
+from dpt_jax.envs import navigation
 
-    @compile_cache.builder
-    def build(env):
-        built.append(env)
-        return jax.jit(lambda x: x + 1)
+built = []
 
-    first = build(navigation.Navigation())
-    assert build(navigation.Navigation()) is first and len(built) == 1
-    f = jax.jit(lambda x: x - 1)
-    _, compile_s = compile_cache.executable(f, np.ones(5, np.float32))
-    assert compile_s > 0 and compile_cache.executable(f, np.ones(5, np.float32))[1] == 0.0
-    compile_cache.clear()
-    assert build(navigation.Navigation()) is not first and len(built) == 2
-    assert compile_cache.executable(f, np.ones(5, np.float32))[1] > 0
+@compile_cache.builder
+def build(env):
+    built.append(env)
+    return jax.jit(lambda x: x + 1)
+
+first = build(navigation.Navigation())
+assert build(navigation.Navigation()) is first and len(built) == 1
+f = jax.jit(lambda x: x - 1)
+_, compile_s = compile_cache.executable(f, np.ones(5, np.float32))
+assert compile_s > 0 and compile_cache.executable(f, np.ones(5, np.float32))[1] == 0.0
+compile_cache.clear()
+assert build(navigation.Navigation()) is not first and len(built) == 2
+assert compile_cache.executable(f, np.ones(5, np.float32))[1] > 0
+print("ok")
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr[-2000:]
