@@ -49,7 +49,7 @@ def _navigation_setup():
     return domain, domain.env, ddqn_cfg, _fake_artifacts(domain.env, domain.num_train, 3, ddqn_cfg)
 
 
-@pytest.mark.pipeline
+@pytest.mark.slow
 def test_transfer_gap_matches_plain_loops():
     domain, env, cfg, art = _navigation_setup()
     runs = 2

@@ -309,7 +309,7 @@ def test_map_sharded_is_bitwise_the_unsharded_run_and_vmap_only_close(tmp_path):
     assert any(not np.array_equal(data[n + "|got"], data[n + "|ref"]) for n in vm)
 
 
-@pytest.mark.pipeline
+@pytest.mark.slow
 def test_two_local_processes_agree_with_unsharded(tmp_path):
     out = tmp_path / "demo.json"
     env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}

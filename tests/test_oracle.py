@@ -29,7 +29,7 @@ def _greedy(domain, q, i, key):
     return float(np.where(np.asarray(res.valid), np.asarray(res.reward), 0.0).sum())
 
 
-@pytest.mark.pipeline
+@pytest.mark.slow
 def test_expert_start_is_the_best_expert_and_never_lost():
     domain = navigation_domain()
     experts = _experts(domain.env, 5)  # five random networks as the "experts"

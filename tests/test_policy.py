@@ -200,7 +200,7 @@ def _two_latent_data(seed: int, n: int, w_noise: float = 0.0) -> tuple[np.ndarra
     return np.concatenate([s, w], axis=1).astype(np.float32), _rule(s, w)
 
 
-@pytest.mark.pipeline
+@pytest.mark.slow
 def test_latent_noise_makes_the_policy_robust_near_the_training_latents():
     x, y = _two_latent_data(0, 4096)
     valid = np.ones(len(y), bool)

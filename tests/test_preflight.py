@@ -163,7 +163,7 @@ def test_pipeline_stops_before_the_bnn_with_the_experts_kept_and_force_goes_on(
     )
 
 
-@pytest.mark.pipeline
+@pytest.mark.slow
 def test_cli_stops_after_the_experts_in_one_line_with_status_5(tmp_path, capsys):
     pytest.importorskip("gymnax")
     from experiments import gymnax as gymnax_exp
