@@ -188,9 +188,9 @@ def make_train(config: DDQNConfig, env: Environment) -> DDQNTrainer:
         frac = jnp.minimum(ls.total_steps.astype(jnp.float32) / anneal, 1.0)
         return jnp.float32(config.eps_start) + frac * (config.eps_min - config.eps_start)
 
-    def store(ls: DDQNState, obs, action, reward, next_obs, terminated, valid, info):
-        """Write one transition (faulty or non-finite ones masked) and count it."""
-        fault = jnp.asarray(info["fault"], jnp.bool_)
+    def store(ls: DDQNState, obs, action, reward, next_obs, terminated, valid, fault):
+        """Write one transition (the env's ``fault`` or non-finite ones masked) and count it."""
+        fault = jnp.asarray(fault, jnp.bool_)
         finite = jnp.all(jnp.isfinite(obs)) & jnp.all(jnp.isfinite(next_obs)) & jnp.isfinite(reward)
         keep = valid & (~fault) & finite
         ls = ls.replace(
@@ -290,8 +290,7 @@ def make_train(config: DDQNConfig, env: Environment) -> DDQNTrainer:
             )
             valid = row.valid & (t < max_steps)  # the last block's padding steps are masked
             ls, fault = store(
-                ls, obs, action, row.reward, row.next_obs, row.terminated, valid,
-                {"fault": row.fault},
+                ls, obs, action, row.reward, row.next_obs, row.terminated, valid, row.fault
             )
             carry = (ls, next_obs, next_env_state, next_done | (t + 1 >= max_steps))
             return carry, row.replace(valid=valid, fault=fault)
@@ -317,7 +316,9 @@ def make_train(config: DDQNConfig, env: Environment) -> DDQNTrainer:
                 env_key, seg.env_state, action, env_params
             )
             valid = ls.total_steps < config.num_steps
-            ls, fault = store(ls, seg.obs, action, reward, next_obs, terminated, valid, info)
+            ls, fault = store(
+                ls, seg.obs, action, reward, next_obs, terminated, valid, info["fault"]
+            )
             time_limit = seg.episode_step + 1 >= max_steps
             ends = valid & (terminated | truncated | time_limit)
             ret = seg.episode_return + reward
