@@ -150,7 +150,7 @@ def run(argv: list[str]) -> dict[str, Any]:
     for seed in seeds:
         keys = stage_keys(seed)
         cache = StageCache(dirs[seed] / "artifacts", mode="load")
-        art = train_batch(test_set, base.batch, keys.batch, cache)
+        art, _ = train_batch(test_set, base.batch, keys.batch, cache)
         episode_keys = run_keys(keys.default.test, test_set.num_test, base.eval.num_runs)
         returns = {}
         for label, method, _ in variants:

@@ -157,7 +157,7 @@ def shared_batch():
     """One tiny batch phase at BASE, for every test-phase leaf."""
     domain = navigation_domain()
     keys = stage_keys(0)
-    return domain, keys, train_batch(domain, BASE.batch, keys.batch)
+    return domain, train_batch(domain, BASE.batch, keys.batch)
 
 
 @pytest.mark.pipeline
@@ -165,12 +165,12 @@ def shared_batch():
 def test_every_test_phase_and_oracle_leaf_runs(shared_batch, index):
     """Each test-phase and oracle group runs the oracle and every method (and the options)
     from the shared batch phase."""
-    domain, keys, art = shared_batch
+    domain, (art, ids) = shared_batch
     combo = _groups(("eval", "oracle"))[0][index]
     cfg = BASE.replace(**combo)
     # a group of oracle leaves alone needs the oracle only (the methods read no oracle field)
     include = METHODS + OPTIONS if any(p.startswith("eval.") for p in combo) else ("oracle",)
-    results = evaluate(domain, art, cfg, keys.default, batch_key=keys.batch, include=include)
+    results = evaluate(domain, art, cfg, stage_keys(0).default, batch_ids=ids, include=include)
     _finite_results(results)
 
 

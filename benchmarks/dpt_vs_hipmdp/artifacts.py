@@ -78,7 +78,7 @@ def prepare(name: str, args: Any, log) -> Prepared:
     # of training; the quick budgets (and --train-full) train what is missing.
     mode = "compute" if art_quick or args.train_full else "load"
     cache = StageCache(directory, mode=mode, on_event=log, on_stage=records.append)
-    art = train_batch(domain, art_cfg.batch, stage_keys(seed).batch, cache)
+    art, _ = train_batch(domain, art_cfg.batch, stage_keys(seed).batch, cache)
     trained = [r.name for r in records if r.status == "computed"]
     info.update(
         directory=str(directory),

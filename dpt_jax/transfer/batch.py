@@ -40,7 +40,12 @@ from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.experts import dqn_template, snapshot_key, train_dqns
 from dpt_jax.transfer.keys import BatchKeys, batch_keys, expert_keys, reuse_key, robust_key
 from dpt_jax.transfer.progress import Progress, null_progress
-from dpt_jax.transfer.stages import batch_identities, batch_view, stage_slices
+from dpt_jax.transfer.stages import (
+    BatchIdentities,
+    batch_identities,
+    batch_view,
+    stage_slices,
+)
 
 PyTree = Any
 BNN_CHUNK_ALTERNATIONS = 5
@@ -129,15 +134,17 @@ def train_batch(
     cache: StageCache | None = None,
     progress: Progress = null_progress,
     mesh: Mesh | None = None,
-    after_experts: Callable[[ExpertStage], None] | None = None,
-) -> BatchArtifacts:
+    after_experts: Callable[[ExpertStage, BatchIdentities], None] | None = None,
+) -> tuple[BatchArtifacts, BatchIdentities]:
     """Run (or resume from ``cache``) the batch-phase stages for ``domain``.
 
     ``key``: the batch phase's key (``keys.stage_keys(seed).batch`` in the pipeline), or its
     stage keys. ``cache``: where the stages are checkpointed (default: nothing kept). The experts
-    are sharded over ``mesh`` when given. ``after_experts(experts)`` runs once the experts are
-    trained (or loaded) and checkpointed, before the other stages: an exception there stops the
-    phase with the experts kept (the pipeline's pre-flight check, :mod:`~.preflight`).
+    are sharded over ``mesh`` when given. ``after_experts(experts, ids)`` runs once the experts
+    are trained (or loaded) and checkpointed, before the other stages: an exception there stops
+    the phase with the experts kept (the pipeline's pre-flight check, :mod:`~.preflight`).
+    Returns the artifacts and the stages' identities, which the later stages that read them (the
+    oracle, the test phase, the checks) name as their upstream.
     """
     keys = key if isinstance(key, BatchKeys) else batch_keys(key)
     cache = StageCache(None) if cache is None else cache
@@ -152,7 +159,7 @@ def train_batch(
     )
     check_faults("batch training", experts.faults, view.train_names)
     if after_experts is not None:
-        after_experts(experts)
+        after_experts(experts, ids)
     bnn_cfg = cut["bnn"].bnn
     bnn_state = cache.run(
         "bnn", ids.bnn,
@@ -248,10 +255,11 @@ def train_batch(
         lambda: robust.train_robust(view, robust_key(keys), robust_cfg, progress),
         lambda: robust.robust_template(view, robust_cfg),
     )
-    return BatchArtifacts(
+    art = BatchArtifacts(
         experts=experts, bnn_state=bnn_state, distill=distill_stage, pca=pca_stage,
         reuse=reuse_stage, robust=robust_stage,
     )
+    return art, ids
 
 
 def _sds(shape: tuple[int, ...], dtype: Any = jnp.float32) -> jax.ShapeDtypeStruct:

@@ -2,7 +2,8 @@
 that say where a transfer falls short. Results are typed arrays (:class:`EvalResults`); turning
 them into documents, tables and figures is the caller's (``experiments.document``).
 
-    results = evaluate(test_set, artifacts, config, keys.stage_keys(seed).default)
+    art, ids = train_batch(domain, config.batch, keys.stage_keys(seed).batch)
+    results = evaluate(test_set, art, config, keys.stage_keys(seed).default, batch_ids=ids)
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from dpt_jax.transfer.keys import EvalKeys, run_keys
 from dpt_jax.transfer.oracle import OracleStage, oracle_template, train_oracle
 from dpt_jax.transfer.progress import Progress, null_progress
 from dpt_jax.transfer.score_types import PanelScores
-from dpt_jax.transfer.stages import batch_identities, evaluation_identity, oracle_identity
+from dpt_jax.transfer.stages import BatchIdentities, evaluation_identity, oracle_identity
 
 PyTree = Any
 
@@ -56,20 +57,16 @@ def cached_oracle(
     art: BatchArtifacts,
     config: TransferConfig,
     key: jax.Array,
-    batch_key: Any,
+    experts_id: dict,
     cache: StageCache,
     progress: Progress = null_progress,
     mesh: Mesh | None = None,
 ) -> OracleStage:
     """The oracle on ``domain``'s test instances (trained, or loaded from ``cache``), warm-started
-    from ``art``'s experts; ``batch_key`` the batch phase's key (its experts' identity)."""
-    from dpt_jax.transfer.keys import BatchKeys, batch_keys
-
-    bkeys = batch_key if isinstance(batch_key, BatchKeys) else batch_keys(batch_key)
-    experts = batch_identities(domain, config.batch, bkeys).experts
+    from ``art``'s experts; ``experts_id``: their stage's identity, from ``train_batch``."""
     return cache.run(
         "oracle",
-        oracle_identity(domain, config.batch, config.oracle, key, experts),
+        oracle_identity(domain, config.batch, config.oracle, key, experts_id),
         lambda: train_oracle(domain, config, key, art.experts.q_params, progress, mesh),
         lambda: oracle_template(domain, config),
     )
@@ -81,7 +78,7 @@ def evaluate(
     config: TransferConfig,
     keys: EvalKeys,
     *,
-    batch_key: Any,
+    batch_ids: BatchIdentities,
     cache: StageCache | None = None,
     timed: bool = True,
     progress: Progress = null_progress,
@@ -93,8 +90,9 @@ def evaluate(
     """The oracle, every method of ``include`` and the diagnostics on ``test_set``'s instances.
 
     ``config.eval.num_runs`` runs per instance; ``keys`` the test set's
-    (:func:`dpt_jax.transfer.keys.stage_keys`); ``batch_key`` the batch phase's key (the stages'
-    identities name the batch stages they read). ``timed``, ``mesh`` and
+    (:func:`dpt_jax.transfer.keys.stage_keys`); ``batch_ids`` the batch stages' identities, as
+    :func:`~dpt_jax.transfer.batch.train_batch` returned them (the oracle and the test phase name
+    them as upstream). ``timed``, ``mesh`` and
     ``per_episode_s``: see :func:`test_phase`.
 
     Two stages of ``cache``: the oracle, and the test phase (every method's episodes and the
@@ -102,18 +100,14 @@ def evaluate(
     settings replays nothing; a reloaded test phase keeps the seconds of the run that computed
     it. A read-only cache (``mode="load"``) computes a test phase it lacks and keeps nothing.
     """
-    from dpt_jax.transfer.keys import BatchKeys, batch_keys
-
     cache = StageCache(None) if cache is None else cache
     _check_methods(include)
     include = tuple(m for m in methods.METHODS + methods.OPTIONS if m in include)
-    bkeys = batch_key if isinstance(batch_key, BatchKeys) else batch_keys(batch_key)
-    batch_ids = batch_identities(test_set, config.batch, bkeys)
     oracle_id = oracle_identity(test_set, config.batch, config.oracle, keys.oracle,
                                 batch_ids.experts)  # fmt: skip
     log(f"oracle: DDQN on each of {test_set.num_test} test instance(s)")
     oracle = cached_oracle(
-        test_set, artifacts, config, keys.oracle, bkeys, cache, progress, mesh
+        test_set, artifacts, config, keys.oracle, batch_ids.experts, cache, progress, mesh
     )
     episode_keys = run_keys(keys.test, test_set.num_test, config.eval.num_runs)
 

@@ -35,7 +35,7 @@ from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.evaluate import EvalResults, evaluate
 from dpt_jax.transfer.keys import BatchKeys, fidelity_keys, preflight_key, stage_keys
 from dpt_jax.transfer.progress import Progress, null_progress
-from dpt_jax.transfer.stages import batch_identities, checks_identity, preflight_identity
+from dpt_jax.transfer.stages import BatchIdentities, checks_identity, preflight_identity
 
 PyTree = Any
 CHECK_EPISODES = 5
@@ -116,9 +116,7 @@ def run(
     log(f"batch phase: {domain.num_train} training instances ({', '.join(domain.train_names)})")
     checked: list[preflight.ExpertPreflight] = []
 
-    ids = batch_identities(domain, config.batch, keys.batch)
-
-    def check(experts: ExpertStage) -> None:
+    def check(experts: ExpertStage, ids: BatchIdentities) -> None:
         report = preflight_stage(
             domain, config, keys.batch, experts, ids.experts, cache, batch_cache
         )
@@ -132,12 +130,12 @@ def run(
                 report, what_to_change or f"the experts' budget (config.batch.ddqn.{budget})"
             )
 
-    art = train_batch(
+    art, ids = train_batch(
         domain, config.batch, keys.batch, cache if batch_cache is None else batch_cache,
         progress, mesh, check,
     )
     batch_s = time.perf_counter() - started
-    common = dict(batch_key=keys.batch, cache=cache, progress=progress, mesh=mesh, log=log)
+    common = dict(batch_ids=ids, cache=cache, progress=progress, mesh=mesh, log=log)
     default = evaluate(domain, art, config, keys.default, timed=True, **common)
     log("diagnostics: experts against the best constant action; pi on the training instances")
     checks = _stage(

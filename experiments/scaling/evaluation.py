@@ -31,23 +31,23 @@ from dpt_jax.transfer.evaluate import cached_oracle, test_phase
 from dpt_jax.transfer.keys import StageKeys, run_keys, stage_keys
 from dpt_jax.transfer.oracle import OracleStage
 from dpt_jax.transfer.progress import Progress
-from dpt_jax.transfer.stages import batch_identities
+from dpt_jax.transfer.stages import BatchIdentities, batch_identities
 from experiments.scaling.study import Study
 
 
 def load_batch(
     study: Study, n: int, seed: int
-) -> tuple[Domain, TransferConfig, StageKeys, BatchArtifacts]:
-    """The panel, budgets, keys and checkpointed batch phase of (n, seed); ArtifactError where a
-    stage is not checkpointed."""
+) -> tuple[Domain, TransferConfig, StageKeys, BatchArtifacts, BatchIdentities]:
+    """The panel, budgets, keys and checkpointed batch phase of (n, seed) with its stages'
+    identities; ArtifactError where a stage is not checkpointed."""
     domain, config, keys = study.panel(n), study.config(n), stage_keys(seed)
     try:
-        art = train_batch(
+        art, ids = train_batch(
             domain, config.batch, keys.batch, StageCache(study.artifacts, mode="load")
         )
     except MissingStage as err:
         raise ArtifactError(f"N={n} seed={seed}: {err}") from err
-    return domain, config, keys, art
+    return domain, config, keys, art, ids
 
 
 def shared_oracle(
@@ -56,12 +56,12 @@ def shared_oracle(
     """The oracle on the panel, fine-tuned from one batch's experts (:attr:`Study.oracle_source`),
     trained or loaded from ``--artifacts``; and its stage key."""
     n, seed = study.oracle_source
-    domain, config, keys, art = load_batch(study, n, seed)
+    domain, config, keys, art, ids = load_batch(study, n, seed)
     log(f"oracle: DDQN on each of {domain.num_test} panel instance(s), from the N={n} experts")
     records = []
     cache = StageCache(study.artifacts, on_event=log, on_stage=records.append)
     oracle = cached_oracle(
-        domain, art, config, keys.panel.oracle, keys.batch, cache, progress
+        domain, art, config, keys.panel.oracle, ids.experts, cache, progress
     )
     return oracle, records[-1].key
 
@@ -82,7 +82,7 @@ def evaluate_point(
     study: Study, n: int, seed: int, oracle: OracleStage, progress: Progress
 ) -> dict[str, Any]:
     """Test phase and diagnostics of (n, seed) on the panel: raw returns and faults."""
-    domain, config, keys, art = load_batch(study, n, seed)
+    domain, config, keys, art, _ = load_batch(study, n, seed)
     episode_keys = run_keys(keys.panel.test, domain.num_test, config.eval.num_runs)
     start = time.perf_counter()
     results = test_phase(
