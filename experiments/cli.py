@@ -130,11 +130,16 @@ def add_progress(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
 
-def add_scale_out(p: argparse.ArgumentParser) -> None:
-    """``--shard`` and the multi-process flags (:mod:`dpt_jax.distributed`)."""
+def add_shard(p: argparse.ArgumentParser) -> None:
+    """``--shard``: the instance axis over every local device."""
     p.add_argument("--shard", action="store_true",
                    help="shard the instance axis over all devices (implied with several "
                    "processes)")
+
+
+def add_scale_out(p: argparse.ArgumentParser) -> None:
+    """``--shard`` and the multi-process flags (:mod:`dpt_jax.distributed`)."""
+    add_shard(p)
     add_distributed_flags(p)
 
 

@@ -168,6 +168,8 @@ def test_point_keys_follow_the_batch_stages_they_load(tmp_path):
     assert fixed["stages"]["distill"] != key["stages"]["distill"]
     assert point_key(study, 40, 1, "oracle")["stages"] != key["stages"]
     assert point_key(dataclasses.replace(study, runs=2), 40, 0, "oracle")["eval"] != key["eval"]
+    sharded = point_key(dataclasses.replace(study, shard=True), 40, 0, "oracle")
+    assert sharded["stages"] == key["stages"] and sharded != key  # batched sums: its own point
     assert json.loads(json.dumps(key)) == key  # stored as JSON, compared after reading it back
 
 
@@ -248,3 +250,25 @@ def test_quick_scaling_study_end_to_end(tmp_path):
     assert "reused checkpoint" in again.stdout and "panel: N=" not in again.stdout
     redo = json.loads((out / "scaling.json").read_text())
     assert redo["rows"] == json.loads(json.dumps(doc["rows"]))
+
+
+@pytest.mark.slow
+def test_quick_scaling_study_sharded_over_two_cpu_devices(tmp_path):
+    """``--shard`` on two (forced) CPU devices: every stage, the oracle and the panel sharded."""
+    import os
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
+    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    env["JAX_PLATFORMS"] = "cpu"
+    out = tmp_path / "scaling"
+    proc = subprocess.run(
+        [sys.executable, "-m", "experiments.scaling", "--domain", "hiv", "--quick",
+         "--num-train", "3", "--num-test", "3", "--shard", "--out", str(out), "--no-progress"],
+        capture_output=True, text=True, cwd=ROOT, env=env, timeout=1200,
+    )
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    point = json.loads((out / "points" / "N3_seed0.json").read_text())
+    assert point["key"]["sharded"] is True
+    for name, m in point["methods"].items():  # 3 instances padded to 4 on 2 devices, cut back
+        assert np.asarray(m["returns"]).shape == (3, 1), name
+        assert np.all(np.isfinite(m["returns"])), name

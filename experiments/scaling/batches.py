@@ -69,7 +69,7 @@ def _worker(study: Study, n: int, seed: int, errors: Any) -> None:
         cache = StageCache(study.artifacts, on_event=log, on_stage=timed)
         start = time.perf_counter()
         train_batch(study.panel(n), study.config(n).batch, stage_keys(seed).batch, cache,
-                    cli.progress_factory(study.progress))
+                    cli.progress_factory(study.progress), study.mesh())
         usage = resource.getrusage(resource.RUSAGE_SELF)
         _write_cost(study, n, seed, seconds, time.perf_counter() - start,
                     peak_mb=usage.ru_maxrss / 1024.0,  # KiB on Linux

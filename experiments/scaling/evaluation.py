@@ -61,7 +61,7 @@ def shared_oracle(
     records = []
     cache = StageCache(study.artifacts, on_event=log, on_stage=records.append)
     oracle = cached_oracle(
-        domain, art, config, keys.panel.oracle, ids.experts, cache, progress
+        domain, art, config, keys.panel.oracle, ids.experts, cache, progress, study.mesh()
     )
     return oracle, records[-1].key
 
@@ -73,7 +73,7 @@ def point_key(study: Study, n: int, seed: int, oracle_key: str) -> dict[str, Any
     return {
         "domain": study.domain, "n": n, "seed": seed, "num_test": study.num_test,
         "test_seed": study.test_seed, "methods": list(study.methods),
-        "eval": config_key(config.eval), "oracle": oracle_key,
+        "eval": config_key(config.eval), "oracle": oracle_key, "sharded": study.shard,
         "stages": batch_identities(domain, config.batch, stage_keys(seed).batch).keys(),
     }
 
@@ -87,7 +87,7 @@ def evaluate_point(
     start = time.perf_counter()
     results = test_phase(
         domain, art, config, oracle, episode_keys, timed=False, progress=progress,
-        include=(*study.methods, "random", "oracle"),
+        mesh=study.mesh(), include=(*study.methods, "random", "oracle"),
     )
     test_s = time.perf_counter() - start
     start = time.perf_counter()

@@ -1,7 +1,7 @@
 """A scaling study's settings, from the command line, and what they make of each point (N, seed).
 
     python -m experiments.scaling --domain hiv --num-train 10,20,40,80 [--seeds 0,1,2]
-           [--num-test 20] [--test-seed S] [--out DIR] [--quick] [--with-hipmdp]
+           [--num-test 20] [--test-seed S] [--out DIR] [--quick] [--with-hipmdp] [--shard]
 
 For every seed and every N, the batch phase on the first N training instances (the presets, then
 nested draws from the prior: ``dpt_jax.transfer.families.training_batch``), with the budgets
@@ -18,6 +18,9 @@ import dataclasses
 import importlib
 from pathlib import Path
 
+from jax.sharding import Mesh
+
+from dpt_jax import distributed
 from dpt_jax.transfer.config import TransferConfig
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.families import VALIDATION_TEST_SEED
@@ -80,6 +83,7 @@ def build_parser() -> cli.Parser:
     p.add_argument("--oracle-num-train", type=cli.int_at_least(1), default=None,
                    help="the batch whose experts (first seed) the oracle is fine-tuned from "
                    "(default the largest N); fix it to add N later without re-evaluating points")
+    cli.add_shard(p)
     overrides.add_set(p)
     cli.add_progress(p)
     return p
@@ -109,6 +113,12 @@ class Study:
     hipmdp_episodes: int | None = None
     overrides: tuple[tuple[str, str], ...] = ()
     """``--set`` leaves, applied to every batch size's configuration."""
+    shard: bool = False
+    """Shard the instance axis over every local device (batch phases, oracle, test phase)."""
+
+    def mesh(self) -> Mesh | None:
+        """The device mesh of ``--shard`` (None: one device)."""
+        return distributed.make_mesh() if self.shard else None
 
     @property
     def spec(self) -> runner.ExperimentSpec:
@@ -190,6 +200,7 @@ def parse_args(argv: list[str] | None) -> Study:
         oracle_num_train=args.oracle_num_train,
         hipmdp_episodes=args.hipmdp_episodes,
         overrides=tuple(overrides.split(args.overrides)),
+        shard=args.shard,
     )
     study.config(study.num_train[0])  # a bad --set is a one-line error before anything trains
     return study
