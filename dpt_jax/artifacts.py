@@ -1,16 +1,6 @@
 """Saving and loading trained state: atomic msgpack checkpoints keyed by their configuration.
 
-A checkpoint is two files written atomically (temporary file, ``fsync``, ``os.replace``):
-
-- ``NAME.msgpack``: the pytree serialized by ``flax.serialization.to_bytes`` (no pickle);
-- ``NAME.json``: metadata — the stage's configuration, its key (a SHA-256 of the configuration in
-  canonical JSON), the SHA-256 of the msgpack bytes, and the package version.
-
-``load`` re-hashes the msgpack bytes and refuses (``ArtifactError``) a file whose checksum, key or
-structure does not match, so a half-written or corrupted file is never loaded silently.
-:class:`StageCache` builds on it: a pipeline stage runs once per identity (its configuration, the
-domain fields it reads, its random key, its upstream stages' keys and its format version:
-:mod:`dpt_jax.transfer.stages`) and is reused by a later run whose identity is unchanged.
+Design notes: docs/design_notes/infrastructure.md#dpt_jaxartifactspy
 """
 
 from __future__ import annotations
@@ -74,10 +64,7 @@ def config_key(config: Any) -> str:
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` so that readers see either the old file or the whole new one.
 
-    The file gets the usual permissions of a new file, ``0o666`` less the process umask (and any
-    default ACL of the directory), as ``open(path, "w")`` would give it: the temporary file is
-    created with that mode by the kernel (``os.open`` with ``O_EXCL``), not by ``mkstemp``, whose
-    ``0o600`` would otherwise survive the rename.
+    The file gets the permissions ``open(path, "w")`` would give it (``0o666`` less the umask).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -195,15 +182,10 @@ class StageRecord:
 class StageCache:
     """Run pipeline stages once per identity, checkpointed under ``directory``.
 
-    ``cache.run(name, identity, compute, template)`` returns the stage's pytree: loaded from
-    ``directory/NAME-KEY.msgpack`` when a valid checkpoint for ``identity`` exists (its key is a
-    hash of ``identity``: see :mod:`dpt_jax.transfer.stages`), otherwise (``mode="compute"``)
-    computed by ``compute()`` and saved, or (``mode`` ``"load"`` or ``"probe"``) refused with
-    :class:`MissingStage`. A corrupted checkpoint is reported through ``on_event`` and never
-    loaded. ``template()`` gives the output's structure for deserializing (arrays or
-    ``jax.ShapeDtypeStruct`` leaves, e.g. from ``jax.eval_shape`` of an init function); a stored
-    tree whose shapes differ from it is refused. ``on_stage(record)`` is called after every
-    stage with a :class:`StageRecord`. ``directory=None`` keeps nothing: every stage computes.
+    :meth:`run` returns a stage's pytree: loaded from a valid checkpoint of its identity (structure
+    from ``template()``), else computed by ``compute()`` and saved (``mode="compute"``) or refused
+    with :class:`MissingStage`. ``on_event(msg)`` reports a corrupt checkpoint (never loaded);
+    ``on_stage(record)`` gets a :class:`StageRecord` per stage; ``directory=None`` keeps nothing.
     """
 
     def __init__(

@@ -1,14 +1,6 @@
 """The one cache of the package's compiled functions.
 
-Two kinds of entries, both keyed by value:
-
-- :func:`builder`: a function that builds jitted functions (an episode, a vmapped training chunk)
-  is memoized on its arguments. Environments, configurations and domains hash by value, so two
-  equal ones built apart share every compilation (``tests/test_compile_once.py``).
-- :func:`executable`: a jitted function compiled ahead of time for its arguments' abstract shapes,
-  and the seconds it took, so the test phase can time compilation apart from the episodes.
-
-:func:`clear` empties both (a long-lived process that builds many families).
+Design notes: docs/design_notes/infrastructure.md#dpt_jaxcompile_cachepy
 """
 
 from __future__ import annotations

@@ -1,32 +1,6 @@
 """Scale-out with JAX's own runtime: a 1-D device mesh over the instance axis, and multi-host start.
 
-Everything vmapped over instances (training instances, test runs, sampled rollouts) can be spread
-over all visible devices, across hosts too, by placing its leading axis on a
-:class:`jax.sharding.Mesh` with :class:`jax.sharding.NamedSharding`; ``jit`` then partitions the
-vmapped computation (GSPMD). The axis is padded to a multiple of the device count by repeating the
-last instance (a real instance, so padding never computes on garbage) and the padding is dropped
-from every result::
-
-    mesh = make_mesh()
-    xs, n = pad_and_shard((keys, params), mesh)
-    out = to_host(jax.jit(jax.vmap(f))(*xs), n)      # numpy, padding dropped, on every process
-    out = to_host(map_sharded(f, mesh)(*xs), n)      # or: bitwise as jax.jit(f) item by item
-
-``jax.vmap`` runs a batched program, and XLA compiles a reduction over a batched array with
-another association of its float additions than over one item (jaxlib 0.10 on CPU: summing a
-(50, 64) minibatch over its rows, as a bias gradient does, gives other last bits in 50 of the 64
-sums once a batch axis of 2 or more is added), and the per-device batch size, which sharding
-sets, can move them again. Long chains of updates (HiP-MDP's DDQN planning) amplify such last
-bits into other actions. :func:`map_sharded` instead loops each device over its own items with
-the one-item computation, so its results are those of ``jax.jit(f)`` called item by item, bit
-for bit (``tests/test_distributed.py``), with any number of devices.
-
-Multi-host: :func:`initialize` calls :func:`jax.distributed.initialize` when coordinator settings
-are given (arguments, ``JAX_COORDINATOR_ADDRESS`` / ``JAX_NUM_PROCESSES`` / ``JAX_PROCESS_ID``, or a
-multi-task Slurm / Open MPI launch, which JAX detects itself). It must run before anything touches
-a JAX device. Every process runs the same program on the same inputs (same seed);
-:func:`is_primary` picks process 0 to write files. This module imports nothing that touches
-devices.
+Design notes: docs/design_notes/infrastructure.md#dpt_jaxdistributedpy
 """
 
 from __future__ import annotations
@@ -226,17 +200,10 @@ def map_sharded(
 ) -> Callable[..., PyTree]:
     """Jitted ``fn`` over the leading axis of its arguments, each device looping over its shard.
 
-    The first ``num_shared`` arguments are not mapped: every item gets them whole (replicated
-    on every device), e.g. the trained artifacts of a test-phase episode. Built once per
+    The first ``num_shared`` arguments are not mapped: every item gets them whole. The mapped axis
+    is split over ``mesh`` (a multiple of its device count: :func:`pad_and_shard`); the results are
+    those of ``jax.jit(fn)(*item)`` item by item, bit for bit. Built once per
     ``(fn, mesh, num_shared)``.
-
-    The arguments' leading axis is split over ``mesh`` (a multiple of its device count, e.g.
-    from :func:`pad_and_shard`); every device runs ``jax.lax.map`` of the one-item ``fn`` over
-    its items, so no batched code is compiled and the results are those of ``jax.jit(fn)(*item)``
-    item by item, bit for bit, whatever the device count (tested for the test-phase methods on
-    two CPU devices). ``jax.jit(jax.vmap(fn))`` on
-    the same inputs agrees only up to float reassociation (see the module doc); it is faster
-    where one device holds many items and batching pays (accelerators).
     """
     smap, no_check = _shard_map()
     spec = PartitionSpec(AXIS)

@@ -305,7 +305,7 @@ def test_map_sharded_is_bitwise_the_unsharded_run_and_vmap_only_close(tmp_path):
         np.testing.assert_allclose(
             data[name + "|got"], data[name + "|ref"], rtol=1e-4, atol=1e-6, err_msg=name
         )
-    # Not vacuous: vmap's batched code really rounds otherwise (see the module doc).
+    # Not vacuous: vmap's batched code really rounds otherwise (design_notes/infrastructure.md).
     assert any(not np.array_equal(data[n + "|got"], data[n + "|ref"]) for n in vm)
 
 

@@ -180,7 +180,7 @@ def test_schemes_agree_on_100_prior_patients():
 
     No faults in either, and agreement within the accuracy bound on every trajectory that stays
     well-conditioned (no count below 1e-3: below that, rebounds hinge on the last digits of
-    tiny counts and the schemes may legitimately differ, see the module docstring).
+    tiny counts and the schemes may legitimately differ, see docs/design_notes/envs.md).
     """
     pols = sweep_policies()
     n = 100

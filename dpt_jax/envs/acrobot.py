@@ -1,21 +1,8 @@
 """The Acrobot HiP-MDP family: Sutton & Barto "book" dynamics with per-instance masses and lengths.
 
-At the default parameters :func:`dynamics` is Gymnasium's ``Acrobot-v1`` step (dt 0.2 s, one RK4
-step, torque in {-1, 0, +1}, angles wrapped to [-pi, pi], velocities clipped to +-4 pi, +-9 pi).
+Gymnasium's ``Acrobot-v1`` at the default parameters, with links that scale physically.
 
-Hidden parameters are the two link masses ``m_i`` and lengths ``l_i``. Unlike the public HiP-MDP
-code, whose centres of mass stay at 0.5 and inertias at 1 whatever the lengths (so that ``l2`` only
-changes reward and termination), here the body scales physically:
-
-* centre of mass ``lc_i = l_i / 2`` (0.5 at the default, as Gymnasium);
-* moment of inertia about the centre ``I_i = I_ref * (m_i / 1 kg) * (l_i / 1 m)^2`` with
-  ``I_ref = 1`` (a rigid body of fixed shape has inertia proportional to ``m l^2``; ``I_ref = 1``
-  keeps Gymnasium's ``I = 1`` at the default, where a uniform rod would have ``1/12``).
-
-Reward (the HiP-MDP code's): with the foot height above the pivot
-``h = -l1 cos(theta1) - l2 cos(theta1 + theta2)`` (angles measured from hanging straight down, so a
-hanging acrobot has ``h = -(l1 + l2)``), a step whose resulting state has ``h >= l1`` pays +10 and
-terminates; any other step pays ``-0.05 (h - l1)^2``. Both use the post-transition state.
+Design notes: docs/design_notes/envs.md#dpt_jaxenvsacrobotpy
 """
 
 from __future__ import annotations

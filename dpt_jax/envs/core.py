@@ -1,15 +1,6 @@
 """The environment protocol shared by the HiP-MDP families, and scanned, vmapped rollouts.
 
-An environment is a stateless object whose methods are pure functions of explicit pytrees:
-
-    obs, state = env.reset(key, params)
-    obs, state, reward, terminated, truncated, info = env.step(key, state, action, params)
-
-``params`` holds one instance's hidden parameters (a ``flax.struct`` dataclass whose fields are
-leaves), so ``jax.vmap(env.step, in_axes=(0, 0, 0, 0))`` steps a whole family of instances in one
-call. ``info`` is always a dict with at least ``"fault"``: a boolean that is true when the
-transition produced a non-finite (or, for HIV, non-positive) state. Faults are never folded silently
-into returns: rollout helpers carry them so callers can report them.
+Design notes: docs/design_notes/envs.md#dpt_jaxenvscorepy
 """
 
 from __future__ import annotations

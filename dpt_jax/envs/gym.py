@@ -1,23 +1,8 @@
 """Gymnasium adapters for the JAX HiP-MDP families, forwarding one instance's hidden parameters.
 
-* :class:`JaxGymEnv` wraps any :class:`~dpt_jax.envs.core.Environment` plus one instance's params
-  as a ``gymnasium.Env`` (float32 ``Box`` observations, ``Discrete`` actions, jitted reset/step).
-* :class:`HIVGymEnv`, :class:`AcrobotGymEnv`, :class:`NavigationGymEnv` pick a preset
-  (``instance=i``) or explicit ``params``; they are the entry points of ``dpt_jax/HIV-v0``,
-  ``dpt_jax/Acrobot-v0`` and ``dpt_jax/Navigation-v0``, so
-  ``gymnasium.make("dpt_jax/HIV-v0", instance=3)`` simulates preset patient 3.
-* :class:`JaxVectorEnv` steps N different instances in one jitted ``vmap`` call.
+:class:`JaxGymEnv` wraps one instance; :class:`JaxVectorEnv` steps N of them in one jitted vmap.
 
-Observations are what the learners see, not always the raw state: HIV's is the standardized
-``log10`` of the six cell counts, Acrobot's Gymnasium's ``(cos, sin)`` of both angles plus the two
-velocities, navigation's the position itself (see each adapter). The raw state comes with every
-observation as ``info["raw_state"]`` (a float32 numpy copy, on ``reset`` and ``step``; batched,
-with its ``"_raw_state"`` mask, in :class:`JaxVectorEnv`), and the whole JAX state as ``.state``.
-
-Keys: ``reset(seed=s)`` starts the key chain at a key derived from ``s``; ``reset()`` without a seed
-derives it from ``self.np_random`` (so it is reproducible after one seeded reset). Every reset and
-step splits the chain, never reusing a key. The JAX environments truncate at ``max_steps``
-themselves, so the registered ids need no ``TimeLimit`` wrapper.
+Design notes: docs/design_notes/envs.md#dpt_jaxenvsgympy
 """
 
 from __future__ import annotations
@@ -194,11 +179,8 @@ def _family(name: str) -> Environment:
 class HIVGymEnv(JaxGymEnv):
     """HIV treatment: preset patient ``instance`` (0-5), explicit ``params``, or the baseline.
 
-    Observation: the *standardized log10* of the raw state, ``(log10(x) - mean) / std`` with the
-    fixed per-component arrays of the presets file (:func:`dpt_jax.envs.hiv.observe`; NaN where a
-    count is not positive). Raw state: ``x = (T1, T2, T1*, T2*, V, E)`` in cells or virions per ml,
-    as ``info["raw_state"]``, or ``hiv.unobserve(obs)`` (up to float32 rounding). Rewards are raw.
-    ``integrator`` is passed to :class:`~dpt_jax.envs.hiv.HIV` (``"etdrk4"`` or ``"rk4"``).
+    The observation is :func:`dpt_jax.envs.hiv.observe` of the raw state ``info["raw_state"]``;
+    rewards are raw. ``integrator`` is passed to :class:`~dpt_jax.envs.hiv.HIV`.
     """
 
     def __init__(
@@ -214,10 +196,8 @@ class HIVGymEnv(JaxGymEnv):
 class AcrobotGymEnv(JaxGymEnv):
     """Acrobot: preset ``instance`` (0-99), explicit ``params``, or the defaults.
 
-    Observation: Gymnasium Acrobot-v1's ``(cos t1, sin t1, cos t2, sin t2, dt1, dt2)``
-    (:func:`dpt_jax.envs.acrobot.observe`). Raw state: ``[t1, t2, dt1, dt2]`` (angles wrapped to
-    ``[-pi, pi]``, rad and rad/s), as ``info["raw_state"]``, or from the observation
-    ``t = arctan2(sin t, cos t)`` with the velocities as given.
+    The observation is Gymnasium Acrobot-v1's (:func:`dpt_jax.envs.acrobot.observe`); the raw
+    state ``[t1, t2, dt1, dt2]`` is ``info["raw_state"]``.
     """
 
     def __init__(
@@ -273,14 +253,9 @@ def _compiled_vector(env: Environment) -> tuple[Any, Any]:
 class JaxVectorEnv(VectorEnv):
     """N instances (``params_batch``, leading axis N) of one family, stepped in one jitted vmap.
 
-    Autoreset follows Gymnasium 1.x's *next-step* mode: the step on which a sub-environment
-    terminates or truncates returns its final observation; the following ``step`` ignores that
-    sub-environment's action, resets it and returns the new first observation with reward 0 and
-    ``terminated = truncated = False`` (and ``fault = False``). ``reset(seed=s)`` seeds
-    sub-environment ``i`` with ``s + i`` (as ``SyncVectorEnv``), so until an episode ends each
-    sub-environment matches ``JaxGymEnv(env, params_i).reset(seed=s + i)`` step for step.
-    ``info`` holds ``"fault"`` (step) and, as :class:`JaxGymEnv`, ``"raw_state"`` (reset and step,
-    shape ``(N, d)``; after an autoreset the new episode's first state), each with its ``"_"`` mask.
+    Autoreset is Gymnasium 1.x's *next-step* mode; ``reset(seed=s)`` seeds sub-environment ``i``
+    with ``s + i``. ``info`` holds ``"fault"`` and ``"raw_state"`` ``(N, d)``, each with its ``"_"``
+    mask.
     """
 
     metadata: dict[str, Any] = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}

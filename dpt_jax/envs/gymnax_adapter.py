@@ -1,34 +1,8 @@
 """gymnax environments as HiP-MDP families (optional extra: ``pip install -e ".[gymnax]"``).
 
-``gymnax_family("CartPole-v1", {"masspole": 0.1, "length": 0.1})`` turns a registered gymnax
-environment into an :class:`~dpt_jax.envs.core.Environment` whose hidden parameters are the named
-float fields of its ``EnvParams``, each perturbed multiplicatively:
+:func:`gymnax_family`: the named float fields of a gymnax env's ``EnvParams`` are hidden parameters.
 
-    value = nominal * (1 + delta),  delta ~ N(0, std^2) clipped below at ``MIN_DELTA`` (-0.9)
-
-so a value keeps the sign of its nominal and at least 10% of its size (a 9-sigma event at std 0.1;
-at large stds the clip visibly skews the prior). Fields whose nominal value is 0 cannot be varied.
-Fields named in ``flip`` also have a hidden sign: each drawn instance negates them with
-probability 1/2 (CartPole's ``force_mag``: a motor wired either way, so the hidden parameter
-decides which action is best, not only when). A flipped value is ``delta < -1`` in a preset.
-The default presets of such a family alternate the sign (even presets keep it, odd ones negate
-it), so any first N of them hold both signs evenly; other draws negate at random.
-
-Parameters are gymnax's own ``EnvParams`` with every leaf a JAX array (floats float32, ints int32);
-a batch has a leading axis on every leaf, so ``jax.vmap(env.step)`` over it steps a family and the
-same object can be handed to gymnax itself. Fields derived from others are recomputed after a
-perturbation (CartPole's ``total_mass`` and ``polemass_length``; pass ``derive`` for an env of your
-own) and cannot be varied themselves.
-
-Transitions are gymnax's ``reset_env`` / ``step_env`` (not the auto-resetting ``step``), with the
-key split as gymnax's ``step`` splits it, so at equal keys and parameters every transition before
-an episode ends equals ``gymnax_env.step``'s. ``terminated`` is the env's own end of episode,
-``truncated`` its time limit ``max_steps_in_episode`` (both may be true at once, as in gymnax);
-``info`` is gymnax's plus ``"fault"`` (a non-finite observation or state). Needs gymnax >= 1.0.1
-(older releases fold the time limit into ``terminated``).
-
-Model rewards for the HiP-MDP baseline are built in for CartPole-v1, Acrobot-v1 and MountainCar-v0
-(``gymnax_params.py``); other envs need ``model_reward=fn``.
+Design notes: docs/design_notes/envs.md#dpt_jaxenvsgymnax_adapterpy
 """
 
 from __future__ import annotations

@@ -1,12 +1,7 @@
 """gymnax ``EnvParams`` handling for ``gymnax_adapter``: leaf fields and their types, the checks of
 ``vary``, and the built-in derived fields and model rewards (no gymnax import here).
 
-Model rewards (``(obs, action, next_obs) -> (reward, terminated)``, for the HiP-MDP baseline's
-simulated episodes) are built in where gymnax's reward is a function of the observation:
-CartPole-v1 (+1 a step, terminated past the nominal x / angle thresholds), Acrobot-v1 (-1 a step,
-0 and terminated once the tip is above the line, from the cos/sin observations), MountainCar-v0
-(-1 a step, terminated at the nominal goal position and velocity). They use nominal thresholds, so
-varying a threshold makes them approximate. Other envs need ``model_reward=fn``.
+Design notes: docs/design_notes/envs.md#dpt_jaxenvsgymnax_paramspy
 """
 
 from __future__ import annotations

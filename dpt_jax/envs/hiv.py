@@ -1,65 +1,6 @@
 """The HIV treatment HiP-MDP family (Adams et al. 2004, Ernst et al. 2006; HiP-MDP patients).
 
-State and observation
-    The raw state ``x = (T1, T2, T1*, T2*, V, E)`` holds cell counts per ml (float32). Episodes
-    start at :data:`UNHEALTHY` (deterministically) and last 200 decisions of 5 days each. The
-    observation is ``(log10(x) - mean) / std`` with the fixed arrays of the presets file
-    (:func:`observe`, inverted by :func:`unobserve`).
-
-Actions and reward
-    :data:`ACTIONS` holds ``(eps1, eps2)`` (RTI, PI efficacy) in Ernst's order 0=(0,0), 1=(0.7,0),
-    2=(0,0.3), 3=(0.7,0.3). The reward is raw (Ernst 2006), on the post-transition state:
-    ``-(0.1 V + 20000 eps1^2 + 2000 eps2^2 - 1000 E)``. Returns are sums of raw rewards (~1e5 to
-    ~7e10); nothing here rescales them.
-
-Hidden parameters
-    :class:`HIVParams` holds the 20 constants. Patients differ in the 12 :data:`VARIED` constants,
-    each multiplied by ``1 + delta``; :meth:`HIV.sample_params` draws ``delta ~ N(0, 0.25^2)``,
-    clipped to ``>= MIN_DELTA = -0.9`` (a 3.6-sigma event) so every constant stays positive, and
-    caps the drug-efficacy ratio ``f`` at 1 (it is a fraction: RTI efficacy in T2 cells is
-    ``f * eps1``). :class:`HIVParams` validates every constant as finite and > 0, and ``f <= 1``.
-
-Integration (stiffness)
-    The stiff mode is the T2 loss rate ``d2 + (1 - f eps1) k2 V``: it reaches ~330/day when the
-    viral load peaks (V ~ 2e6) after a treat-then-stop policy in a patient with large ``k2``.
-    Every other rate stays below ~20/day. Two fixed-step schemes, both float32 on the raw state
-    with compensated (TwoSum) accumulation of the increments:
-
-    * :func:`integrate` (default): exponential RK4 (ETDRK4, Cox & Matthews 2002) that treats
-      T2's loss exactly as a linear decay, its rate frozen at the start of each step, and takes
-      classical RK4 stages on the other five components; ``NUM_SUBSTEPS = 150`` steps per
-      decision (h = 1/30 day). The stiff mode no longer limits the step: no trajectory diverged
-      even at 20 steps; the step count is set by accuracy.
-    * :func:`integrate_rk4` (``HIV(integrator="rk4")``): classical RK4, ``RK4_SUBSTEPS = 1000``
-      (h = 0.005 day). RK4 is stable for ``h * rate < 2.78``; on 100 prior patients x 26
-      policies h = 0.01 (500 steps) diverged in 29 of 2600 trajectories, 600 steps in 8, 700 in
-      none; 1000 keeps a margin for the tails of the prior.
-
-    Measured error against scipy LSODA (rtol 1e-10, float64), 200-decision trajectories from
-    :data:`UNHEALTHY` (``tests/test_hiv.py -m slow``): the baseline, the 6 presets and 6 sampled
-    patients under 12 policies (constant 0-3, random, treat-then-stop after 20-80 decisions).
-    Worst |log10 error|: 1.1e-4 for the default (50 steps: 1.2e-3; 100: 3.1e-4; 200: 5.1e-5) and
-    1.5e-5 for RK4; worst relative return error (of the summed |reward|) 2.2e-6 for both. Over
-    the 2600-trajectory sweep the two schemes agree within 4.1e-4 in log10 on every trajectory
-    whose counts stay above 1e-3 (2011 of them), and neither faults. The default is ~4x faster
-    (``python -m benchmarks.envs``). Compensation matters: without it, float32 rounding grows
-    with the step count (1.5e-2 in log10 for RK4 at 500 steps, where the compensated scheme
-    gave 1e-4; for the exponential scheme at 100 steps, 14 sweep trajectories beyond 2e-3 of
-    RK4, against 3 compensated).
-    Integrating ``log x`` was measured too and rejected: float32 ``exp`` of a ~13 log-state
-    loses ~1e-6 relative accuracy per stage and gave errors up to 0.7 in log10. Putting the
-    other loss rates into the exponential part too was measured and rejected: freezing their
-    state-dependent rates over a step made the scheme 10x less accurate.
-
-    Caveat: trajectories whose infection is driven to ~1e-8 cells and then rebounds (seen under
-    random policies) are ill-conditioned, their rebound time depending on the last digits of tiny
-    counts: there, either scheme may differ from LSODA by up to ~1e-2 in log10 (RK4 measured at
-    6.6e-3, the default at 6.3e-3 on such a trajectory), and from each other by up to 7e-3.
-
-Faults
-    ``info["fault"]`` is true when the new raw state (or the state it started from) has any
-    non-finite or non-positive entry; the state is kept as computed and the reward of such a
-    transition is NaN, so a return can never look finite after a fault.
+Design notes: docs/design_notes/envs.md#dpt_jaxenvshivpy
 """
 
 from __future__ import annotations
@@ -81,7 +22,7 @@ from dpt_jax.validation import as_numbers, check_choice, check_positive_fields, 
 DECISION_DAYS = 5.0
 """Days per decision."""
 NUM_SUBSTEPS = 150
-"""Exponential RK4 steps per decision (h = 1/30 day); see the module docstring."""
+"""Exponential RK4 steps per decision (h = 1/30 day); see the module's design notes."""
 RK4_SUBSTEPS = 1000
 """Classical RK4 steps per decision of :func:`integrate_rk4` (h = 0.005 day)."""
 INTEGRATORS = ("etdrk4", "rk4")
@@ -292,7 +233,7 @@ class HIV(Environment):
     """The HIV treatment family (stateless; all methods are pure and jittable).
 
     ``integrator`` picks the scheme of :meth:`step`: ``"etdrk4"`` (default, :func:`integrate`)
-    or ``"rk4"`` (:func:`integrate_rk4`, about 4x slower; the scheme before the exponential one).
+    or ``"rk4"`` (:func:`integrate_rk4`, slower; the scheme before the exponential one).
     """
 
     name = "HIV"

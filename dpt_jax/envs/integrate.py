@@ -1,4 +1,7 @@
-"""Fixed-step explicit integrators written with ``lax.fori_loop`` (jittable, vmappable)."""
+"""Fixed-step explicit integrators written with ``lax.fori_loop`` (jittable, vmappable).
+
+Design notes: docs/design_notes/envs.md#dpt_jaxenvsintegratepy
+"""
 
 from __future__ import annotations
 
@@ -36,10 +39,8 @@ def _two_sum_error(a: jax.Array, b: jax.Array, s: jax.Array) -> jax.Array:
 def rk4_compensated(f: Callable[[Any], Any], y0: Any, duration: float, num_steps: int) -> Any:
     """RK4 like :func:`rk4` for a pytree state, with compensated (Kahan/TwoSum) accumulation.
 
-    Each step's increment is added to the state with TwoSum and the rounding error is carried
-    to the next step, so rounding no longer accumulates with the step count: in float32 the
-    many small steps a stiff problem needs stay as accurate as one would expect from float64
-    accumulation. ``f`` maps a pytree to a pytree of the same structure.
+    ``f`` maps a pytree to a pytree of the same structure. Rounding does not accumulate with the
+    step count.
     """
     tmap = jax.tree_util.tree_map
     h = duration / num_steps
@@ -72,11 +73,7 @@ _TAYLOR_TERMS = 12
 def phi_functions(z: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """``(expm1(z), phi1(z), phi2(z), phi3(z))`` of the exponential integrators, elementwise.
 
-    ``phi_k(z) = sum_j z^j / (j + k)!``. For ``|z| < 1`` ``phi3`` is its Taylor series (12 terms,
-    truncation below float32 rounding) and the others follow by the stable upward recurrence
-    ``phi_{k-1} = 1/(k-1)! + z phi_k``; elsewhere the closed forms ``phi1 = expm1(z)/z``,
-    ``phi_{k+1} = (phi_k - 1/k!)/z`` lose at most a few ulps. Valid for any real ``z``
-    (large negative ``z``, the stiff decay, included).
+    ``phi_k(z) = sum_j z^j / (j + k)!``. Valid for any real ``z`` (large negative ``z`` included).
     """
     small = jnp.abs(z) < _TAYLOR_RADIUS
     zs = jnp.where(small, z, 0.0)
@@ -109,11 +106,8 @@ def etdrk4_compensated(
     """Exponential RK4 (Cox & Matthews 2002) on the stiff components of a tuple state.
 
     ``linear(y)`` returns ``{i: L_i}``: a diagonal linear coefficient for each stiff component
-    ``i``, evaluated at the start of each step and frozen over it. Those components integrate
-    ``dy_i/dt = L_i y_i + N_i(y)`` with ``N_i = f_i - L_i y_i``, the linear part exactly (stable
-    for any ``h * L_i <= 0``); every other component takes the classical RK4 stages, which is
-    what ETDRK4 reduces to for ``L = 0``. Increments are added with compensated (TwoSum)
-    summation as in :func:`rk4_compensated`.
+    ``i`` (frozen over each step, its linear part integrated exactly); the other components take
+    classical RK4 stages. Increments are summed with TwoSum as in :func:`rk4_compensated`.
     """
     h = duration / num_steps
     n = len(y0)

@@ -1,9 +1,8 @@
 """A family seen as one environment whose every episode is a random instance (domain randomization).
 
-``Mixture(env)`` takes :class:`MixtureParams` holding a batch of ``env``'s instances (leading axis
-n); each ``reset`` draws one uniformly with its key and keeps its parameters in the state, so an
-agent trained on it meets the whole batch without ever being told which instance it is on. It is
-the environment of the latent-free ``robust`` baseline (:mod:`dpt_jax.transfer.robust`).
+The environment of the latent-free ``robust`` baseline (:mod:`dpt_jax.transfer.robust`).
+
+Design notes: docs/design_notes/envs.md#dpt_jaxenvsmixturepy
 """
 
 from __future__ import annotations

@@ -1,26 +1,8 @@
 """The 2D navigation HiP-MDP family (the toy domain of Killian et al. 2017).
 
-A point moves in the box [-2, 2]^2 and must reach the goal quadrant x > 0, y > 0 (both strict).
-The hidden class ``theta`` in {0, 1} (the public code's latent codes 1 and 2) sets
+The hidden class ``theta`` in {0, 1} sets the action map, the goal's wall and the drift.
 
-* the action map: theta=0 gives actions (W, N, E, S), theta=1 gives (E, S, W, N), step 0.3;
-* the wall: theta=0 on the bottom edge of the goal (y = 0, x >= 0), theta=1 on its left edge
-  (x = 0, y >= 0); the corner (0, 0) belongs to both walls;
-* the drift: ``beta * d * 0.3`` with ``d`` the distance of the *current* position from
-  (-1.5, -1.5), pointing West (theta=0) or South (theta=1).
-
-Composition (decided here): the move and the drift are added together,
-``s' = s + 0.3 * u(action) + drift(s)``, and the straight segment s -> s' is then checked. The move
-is invalid when ``s'`` leaves the box (``|x| > 2`` or ``|y| > 2``; the edge itself is allowed) or
-when the segment passes into or out of the goal through the wall. An invalid move keeps the agent
-in place and pays -5. A valid move ending in the goal pays +1000 and terminates; any other valid
-move pays -0.1. ``terminated`` is "the resulting position is in the goal".
-
-Difference from the public code: it decides wall crossings by the regions of the endpoints
-(entering with the start below / left of the goal, or leaving with the end there, is blocked) rather
-than by where the segment meets the goal's boundary. Under these dynamics the two agree on every
-entry (the drift never points towards the goal) and differ only for exits near the corner that cut
-through the open edge before reaching the walled line, which the segment rule allows.
+Design notes: docs/design_notes/envs.md#dpt_jaxenvsnavigationpy
 """
 
 from __future__ import annotations

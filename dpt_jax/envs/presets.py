@@ -1,8 +1,8 @@
 """The reference instances shipped with the package (``dpt_jax/data/hipmdp_presets.json``).
 
-The file is the public HiP-MDP code's presets (Killian et al. 2017, MIT licence) converted to JSON:
-fractional perturbations ``delta`` per instance (constant <- constant * (1 + delta)), the HIV
-observation standardization and the per-patient reward standardization rows.
+The public HiP-MDP code's presets (Killian et al. 2017, MIT licence) converted to JSON.
+
+Design notes: docs/design_notes/envs.md#dpt_jaxenvspresetspy
 """
 
 from __future__ import annotations

@@ -1,12 +1,8 @@
 """The BB-α BNN transition model's fit: the data, the state, ``init`` and the alternating ``fit``.
 
-The model (hyperparameters, posterior, sampled networks, energy) is in ``bnn_model.py``. Latents
-``w_n`` are point estimates, one per training instance.
+The model (hyperparameters, posterior, sampled networks, energy) is in ``bnn_model.py``.
 
-Minibatches are drawn with replacement. Valid rows are sorted (stably) by instance, so each instance
-owns a contiguous segment ``[start_n, start_n + count_n)`` of one index table of length N; a
-per-instance minibatch is ``table[start_n + randint(0, count_n)]``. No padded per-instance tables or
-static maximum counts are needed, so any data set compiles to one shape.
+Design notes: docs/design_notes/learn.md#dpt_jaxlearnbnnpy
 """
 
 from __future__ import annotations
@@ -71,11 +67,10 @@ class TransitionData:
     def from_trajectory(cls, traj: Trajectory, instance_ids: Any = None) -> TransitionData:
         """Flatten a trajectory whose leading axis indexes instances.
 
-        Leaves of ``traj`` have shape ``(I, ..., d)`` for ``obs``/``next_obs`` and ``(I, ...)`` for
-        ``action``/``valid``, e.g. ``(I, episodes, T)`` or ``(I, T)``; every axis between the first
-        and the feature axis is flattened, row-major. ``instance_ids`` (``(I,)`` ints, default
-        ``arange(I)``) labels each leading index. Rows are valid when the step was valid and
-        produced no fault.
+        Leaves ``(I, ..., d)`` (``obs``/``next_obs``) and ``(I, ...)`` (``action``/``valid``): the
+        axes between the first and the feature axis are flattened, row-major. ``instance_ids``
+        (``(I,)`` ints, default ``arange(I)``) labels each leading index. Rows are valid when the
+        step was valid and produced no fault.
         """
         obs = jnp.asarray(traj.obs, jnp.float32)
         lead = obs.shape[0]
@@ -320,11 +315,8 @@ def fit(
 ) -> tuple[BNNState, dict[str, jax.Array]]:
     """Alternate posterior and latent updates ``num_alternations`` times (one jitted scan).
 
-    Each alternation runs ``config.posterior_steps`` minibatch steps on all valid rows (latents
-    fixed), then ``config.latent_steps`` steps on every ``w_n`` in parallel, each on minibatches of
-    its own instance's rows (posterior fixed). The normalization of ``state`` is kept. History:
-    ``energy`` (mean posterior-step energy) and ``latent_objective`` (mean over latent steps of the
-    summed per-instance data terms), one value per alternation. Compiles once per
+    Returns the new state (its normalization kept) and the history ``energy`` and
+    ``latent_objective``, one value per alternation. Compiles once per
     ``(config, num_alternations, data shape)``, so callers may chunk.
     """
     check_int("num_alternations", num_alternations, 1)

@@ -2,6 +2,8 @@
 (posterior fixed), the likelihood of transitions at candidate latents, and predictions.
 
 The model, its energy and its fit are :mod:`dpt_jax.learn.bnn`.
+
+Design notes: docs/design_notes/learn.md#dpt_jaxlearnbnn_inferencepy
 """
 
 from __future__ import annotations
@@ -56,17 +58,11 @@ def infer_latent(
     """Fit one ``w_b`` to ``M`` transitions (posterior fixed) by full-batch Adam from ``w0``
     (step size ``learning_rate``, else ``config.latent_learning_rate``).
 
-    With ``candidates`` (``(C, latent_dim)``, e.g. the training latents), the fit starts from
-    whichever of ``w0`` and the candidates has the lowest objective (a multi-start for this
-    non-convex fit: a short Adam run from the mean of the training latents can stall between
-    instances whose dynamics differ sharply).
-
-    ``obs``/``next_obs`` ``(M, d)``, ``action`` ``(M,)``, ``valid`` ``(M,)``: fixed shapes, so one
-    compile serves any number of real rows. The K weight samples (``num_samples``, else
-    ``config.num_samples``) are drawn once per call and kept
-    for all steps (a deterministic objective, and the (obs, action) part of the first layer is
-    computed once); the objective is the data term of the energy with ``N/|B| = 1``. With no
-    valid row the result is ``w0``. Several instances: :func:`infer_latents` (or ``jax.vmap``).
+    ``obs``/``next_obs`` ``(M, d)``, ``action``/``valid`` ``(M,)``: fixed shapes, one compile for
+    any number of real rows. ``candidates`` ``(C, latent_dim)`` (e.g. the training latents): start
+    from whichever of ``w0`` and them has the lowest objective. ``num_samples``: K, else
+    ``config.num_samples``. With no valid row the result is ``w0``. Several instances:
+    :func:`infer_latents` (or ``jax.vmap``).
     """
     k = num_samples or config.num_samples
     noise = sample_noise(key, state.posterior, k)

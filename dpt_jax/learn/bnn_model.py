@@ -1,34 +1,8 @@
 """The BB-α BNN's model: hyperparameters, factorized Gaussian posterior, sampled networks, energy.
 
-Killian et al. (2017) and Hernández-Lobato et al. (2016), as HiP-MDP and DPT use it; the fit is in
-``bnn.py``.
+After Killian et al. (2017) and Hernández-Lobato et al. (2016); the fit is in ``bnn.py``.
 
-Network: ReLU MLP with a linear output on ``x = [standardized obs, one-hot action, w]``, predicting
-the standardized state change ``y = (next_obs - obs - delta_mean) / delta_std``. The weights have a
-factorized Gaussian posterior ``q(W) = N(m, v)``, ``v = v_prior * sigmoid(rho)``, prior
-``N(0, v_prior)``; the likelihood is Gaussian with one learned scalar noise variance
-``exp(log_noise_var)`` shared by the output dimensions. Latents ``w_n`` are point estimates, one per
-training instance.
-
-Energy (BB-α, as the HiP-MDP code writes it) for a minibatch ``B`` of a data set of ``N`` valid
-rows, with ``K`` weight samples ``W_k ~ q`` shared by the batch::
-
-    E = -log Z_q + log Z_prior
-        - (N/|B|) (1/α) Σ_{n∈B} [logsumexp_k α (log p(y_n | x_n, W_k) - log f(W_k)) - log K]
-
-    log Z_q     = Σ_d ½ log(2π v_d) + m_d² / (2 v_d)
-    log Z_prior = (D/2) log(2π v_prior)
-
-``f`` is the tied site whose natural parameters are ``(q - prior)/N`` in the Gaussian sufficient
-statistics ``(W, W²)``; with prior mean 0 this gives::
-
-    log f(W) = (1/N) Σ_d [ (m_d / v_d) W_d - (1/(2 v_d) - 1/(2 v_prior)) W_d² ]
-
-With the reparameterization ``W = m + sqrt(v) ε`` this equals
-``(1/N) Σ_d [m_d²/(2 v_d) - ε_d²/2 + W_d²/(2 v_prior)]``. The first term does not depend on ``k``,
-so it leaves the logsumexp and cancels the ``m²/(2v)`` of ``log Z_q`` exactly; the code evaluates
-this algebraically identical form, which avoids cancelling two terms of size ``D m²/(2v)`` (≈1e5 at
-``rho = -10``) in float32. As ``α → 0`` the energy tends to the Monte Carlo negative ELBO.
+Design notes: docs/design_notes/learn.md#dpt_jaxlearnbnn_modelpy
 """
 
 from __future__ import annotations
@@ -238,7 +212,7 @@ def energy(
     dataset_size: jax.Array,
     noise: jax.Array | None = None,
 ) -> jax.Array:
-    """The BB-α energy (module docstring) of one minibatch; pure and differentiable.
+    """The BB-α energy (the module's design notes) of one minibatch; pure and differentiable.
 
     ``inputs`` ``(B, in)`` are network inputs, ``targets`` ``(B, out)`` standardized deltas,
     ``mask`` ``(B,)`` marks real rows (|B| = its sum), ``dataset_size`` is N. ``noise`` (the ε of
@@ -256,7 +230,7 @@ def energy(
     half_log = jnp.sum(0.5 * (LOG_2PI + jnp.log(v)))
     quad = jnp.sum(m**2 / (2.0 * v))
     log_z_prior = 0.5 * m.shape[0] * (LOG_2PI + math.log(config.prior_var))
-    # With |B| > 0 the m²/(2v) of log Z_q is cancelled by the site (module docstring).
+    # With |B| > 0 the m²/(2v) of log Z_q is cancelled by the site (module design notes).
     return -half_log + log_z_prior - data - jnp.where(nb > 0, 0.0, quad)
 
 

@@ -1,44 +1,9 @@
 """Double DQN (van Hasselt et al. 2016) as pure functions, trained per instance under ``vmap``.
 
-Shape of a run::
+:func:`make_train` returns a :class:`DDQNTrainer`; ``jax.vmap(trainer.train)`` trains one learner
+per instance.
 
-    trainer = make_train(DDQNConfig(), env)
-    state, returns, traj = jax.jit(jax.vmap(trainer.train))(keys, params, reward_norms)
-
-Choices, documented here once:
-
-- Target and loss: ``double_q.py``. Adam with global-norm clipping, soft target update with τ
-  after every minibatch update, or with ``target_every = K`` a hard copy of the online network
-  after every K-th update (CleanRL's and purejaxrl's DQN).
-- Schedule: an episode is a ``lax.scan`` over blocks of ``train_every`` env steps (the last
-  block is padded with masked steps when ``max_steps`` is not a multiple). After a block,
-  ``updates_per_block`` minibatch updates run if the global count of valid env steps crossed a
-  multiple of ``train_every`` during the block (so "5 updates every 10 steps" holds across early
-  episode ends) and at least ``learning_starts`` steps were taken and the buffer is not empty.
-  The decision is a mask, not a ``lax.cond``: under ``vmap`` a cond computes both branches
-  anyway, so the update is always computed and its result selected (``jnp.where``); the cost per
-  block is constant (also without ``vmap``, where inactive updates are wasted work). Acting
-  within a block uses the params from before the block.
-- Rewards: returns and trajectories hold RAW env rewards. The buffer stores raw rewards too; with
-  ``normalize_rewards`` the learner sees ``(r − mu)/sigma`` with the per-instance ``reward_norm =
-  (mu, sigma)`` (see :mod:`dpt_jax.learn.reward_stats`). ``reward_transform="symlog"`` then
-  compresses it to ``sign(r)·log(1 + |r|)``: HIV's standardized rewards still span five orders of
-  magnitude (a healthy patient earns ~2e4 sigma per step), which Huber-loss Q-learning cannot fit
-  in a few hundred episodes; the transform keeps their order and the healthy state's pull.
-- Faults: a transition whose ``info["fault"]`` fired or whose obs, next obs or reward is not finite
-  stays in the returned trajectory (with its fault flag) but is not written to the buffer; their
-  number is counted in ``DDQNState.masked_transitions``.
-- ε-greedy: ε starts at ``eps_start`` and is multiplied by ``eps_decay`` after every episode,
-  floored at ``eps_min``; or, with ``eps_anneal_steps`` (and always with a budget in
-  transitions), falls linearly to ``eps_min`` over that many valid env steps, step by step.
-- Budget: ``num_episodes`` episodes, or with ``num_steps > 0`` that many env transitions. Then the
-  scan unit is a *segment* of ``max_steps`` transitions in which episodes end and restart (the
-  env state carries over from one segment to the next, in ``DDQNState.segment``), so an episode
-  that ends early consumes fewer transitions and the next one starts at once; transitions past
-  ``num_steps`` (the last segment's tail) are masked. A segment's reported return is the mean
-  return of the episodes that ended in it. Families whose episodes end when the agent fails
-  (CartPole) need this: 150 episodes there are ~2,000 transitions
-  (docs/studies/cartpole_first_run.md).
+Design notes: docs/design_notes/learn.md#dpt_jaxlearnddqnpy
 """
 
 from __future__ import annotations

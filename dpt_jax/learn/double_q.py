@@ -1,10 +1,7 @@
 """Double DQN's settings and pure pieces: the Q-network, the Double-Q loss, ε-greedy and the greedy
 episode; ``ddqn.make_train`` composes them into a trainer.
 
-- Target ``r + γ·(1 − terminated)·Q_target(s′, argmax_a Q_online(s′, a))``: terminals are masked
-  (the original code does not), truncations bootstrap.
-- Loss: Huber (δ = 1) on the TD error by default, robust to heavy-tailed rewards (HIV) and to
-  large early TD errors; ``loss="mse"`` gives the plain ½·td².
+Design notes: docs/design_notes/learn.md#dpt_jaxlearndouble_qpy
 """
 
 from __future__ import annotations

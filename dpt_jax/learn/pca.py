@@ -1,18 +1,9 @@
 """The PCA embedding baseline of DPT: w_PCA from the mean state change after each action.
 
-For instance ``b``, ``psi_b`` concatenates over actions the mean of ``next_obs - obs`` of the
-transitions that took that action (:func:`transition_features`). :func:`fit_pca` takes the SVD of
-the matrix of ``psi_n`` across training instances, and :func:`project` maps a new ``psi_b`` to its
-embedding ``w = (psi_b - mean) @ V``.
-
-Centering: the facts sheet writes ``w_PCA = psi_b V``. We centre by default (``mean`` is the
-average ``psi_n`` of the training instances), so ``V`` holds the directions along which instances
-differ rather than the direction of the average instance; the uncentred product differs from ours
-only by the constant shift ``mean @ V`` shared by every instance. ``fit_pca(..., center=False)``
-gives the literal ``psi_b V`` (then ``mean`` is zeros).
-
 Sign convention (SVD signs are arbitrary): each component is flipped so that its entry of largest
 absolute value is positive (the first such entry on ties).
+
+Design notes: docs/design_notes/learn.md#dpt_jaxlearnpcapy
 """
 
 from __future__ import annotations
@@ -78,12 +69,9 @@ def transition_features(
 ) -> jax.Array:
     """psi: the mean state change after each action, concatenated over actions.
 
-    ``obs`` and ``next_obs`` (..., d), ``action`` and ``valid`` (...): any leading shape (e.g.
-    (T,) or (E, T)), flattened. Returns ``(num_actions * d,)`` float32 with block
-    ``psi[a*d:(a+1)*d]`` the mean of ``next_obs - obs`` over valid rows with action ``a``.
-
-    Fill: an action with no valid row gets the mean change over all valid rows; with no valid row at
-    all every block is zeros. Fixed shapes and a mask, so it jits once and vmaps over instances.
+    ``obs``/``next_obs`` (..., d), ``action``/``valid`` (...): any leading shape, flattened. Returns
+    ``(num_actions * d,)`` float32, block ``psi[a*d:(a+1)*d]`` the mean of ``next_obs - obs`` over
+    valid rows with action ``a`` (no such row: over all valid rows; no valid row: zeros).
     """
     return features_from_sums(transition_sums(obs, action, next_obs, valid, num_actions))
 

@@ -1,19 +1,8 @@
 """The distilled policy pi(s, w; Y): an MLP classifier from (state, latent) to the expert's action.
 
-DPT (Yao et al. 2018, Algorithm 1) rolls each instance's greedy expert, then fits one network that
-predicts the expert's action from ``[s, w_n]``; the PCA baseline is the same network fitted on
-``[s, w_PCA]``. Inputs are standardized with a mean and std computed from the training data at
-:func:`init` and stored in the state, so callers pass raw observations and latents.
+Inputs are standardized inside the state, so callers pass raw observations and latents.
 
-    state = init(key, config, inputs, num_actions)
-    state, losses = fit(key, config, state, inputs, actions, valid, num_steps=1000)  # one chunk
-    a = act(state, obs, w)
-
-Several independently fitted networks act as one through :func:`stack` and
-:func:`ensemble_act` (the mean of their log-probabilities).
-
-``fit`` is jitted with ``config`` and ``num_steps`` static: repeated chunks of the same size and
-the same data shapes compile once. Rows with ``valid=False`` are padding; they are never sampled.
+Design notes: docs/design_notes/learn.md#dpt_jaxlearnpolicypy
 """
 
 from __future__ import annotations
@@ -299,14 +288,10 @@ def distillation_data(
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Flatten expert rollouts into the training rows ``(inputs, actions, valid)`` of :func:`fit`.
 
-    ``obs`` (n, E, T, d), ``actions`` (n, E, T), ``valid`` (n, E, T): ``E`` episodes of ``T`` steps
-    of each of ``n`` rollout groups (e.g. :func:`~dpt_jax.envs.core.batch_rollout` vmapped over
-    episodes). ``latents`` (m, k) holds one embedding per instance; ``instance`` gives the row of
-    ``latents`` for each group, shape (n,), or for each step, shape (n, E, T) (default
-    ``instance = arange(n)``, requiring ``m == n``).
-
-    Layout: row ``(i * E + e) * T + t`` is step ``t`` of episode ``e`` of group ``i``; its input is
-    ``concat(obs[i, e, t], latents[instance[i, e, t]])`` of width ``d + k``. Returns inputs
+    ``obs`` (n, E, T, d), ``actions``/``valid`` (n, E, T): ``E`` episodes of ``T`` steps of ``n``
+    groups. ``latents`` (m, k), one per instance; ``instance`` (n,) or (n, E, T) gives each group's
+    or step's row of ``latents`` (default ``arange(n)``, requiring ``m == n``). Row
+    ``(i * E + e) * T + t`` is ``concat(obs[i, e, t], latents[instance[i, e, t]])``. Returns inputs
     (n*E*T, d+k) float32, actions (n*E*T,) int32 and valid (n*E*T,) bool.
     """
     obs = jnp.asarray(obs, jnp.float32)

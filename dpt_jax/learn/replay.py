@@ -1,11 +1,6 @@
 """A functional, fixed-capacity ring-buffer replay memory (a pytree; jit and vmap friendly).
 
-Writes use ``.at[].set`` and return a new buffer; a write with ``valid=False`` returns the buffer
-unchanged, so a scanned collector can mask steps after an episode ended (or faulty transitions)
-without ``lax.cond``. Sampling is uniform with replacement over the filled part.
-
-Prioritized replay (used by the original HiP-MDP code) is deliberately left out: uniform sampling
-is what the learners here are tested with, and nothing measured so far asks for more.
+Design notes: docs/design_notes/learn.md#dpt_jaxlearnreplaypy
 """
 
 from __future__ import annotations

@@ -1,11 +1,6 @@
 """Per-instance reward standardization: a uniformly random policy's per-step reward statistics.
 
-The HiP-MDP code trained each HIV patient's DDQN on ``(r − μ_i)/σ_i`` with ``(μ_i, σ_i)`` the mean
-and standard deviation of the per-step raw reward under a uniformly random policy on patient ``i``
-(the presets file ships these rows for the six preset patients:
-``load_presets()["hiv_reward_standardization"]["rows"]``). This module computes the same statistics
-for any instance of any environment, so sampled instances get theirs too. The standard deviation is
-the population one (ddof = 0) over all valid steps of all episodes pooled.
+Design notes: docs/design_notes/learn.md#dpt_jaxlearnreward_statspy
 """
 
 from __future__ import annotations

@@ -1,22 +1,6 @@
 """The batch training phase of Algorithm 1, stage by stage, each stage checkpointed.
 
-1. ``experts``: one Double DQN per training instance, all trained at once (``vmap``), epsilon-greedy
-   down to ``eps_min``. Their transitions are the batch D; their greedy networks are the experts
-   (the last ones, or with ``expert_snapshot_episodes`` the best-scoring of every chunk's).
-2. ``bnn``: the BB-alpha BNN and the latents ``w_n`` fitted on (a capped subsample of) D.
-3. ``distill``: each expert rolled for ``expert_rollout_episodes`` episodes in its instance
-   (greedy, or epsilon-greedy with greedy labels when ``expert_rollout_epsilon > 0``); one policy
-   ``pi(s, w)`` distilled from all of them with ``w = w_n`` (``distill_members`` networks, each
-   fitted with its own key, acting on their mean log-probabilities).
-4. ``pca``: ``psi_n`` from all of D, the PCA basis, and ``pi_PCA(s, w_PCA)`` from the same rollouts.
-5. ``reuse``: each candidate policy's greedy return on each training instance (pi held at each
-   ``w_n`` and each expert), DPT-BPR's performance matrix (:mod:`dpt_jax.transfer.reuse`).
-6. ``robust``: one latent-free DDQN on episodes of random training instances, with the batch's
-   whole budget (:mod:`dpt_jax.transfer.robust`).
-
-Each stage's checkpoint is keyed by its identity (:mod:`dpt_jax.transfer.stages`): a changed
-setting retrains exactly the stages that read it; a killed run resumes after its last finished
-stage (:class:`dpt_jax.artifacts.StageCache`).
+Design notes: docs/design_notes/transfer.md#dpt_jaxtransferbatchpy
 """
 
 from __future__ import annotations
@@ -138,13 +122,10 @@ def train_batch(
 ) -> tuple[BatchArtifacts, BatchIdentities]:
     """Run (or resume from ``cache``) the batch-phase stages for ``domain``.
 
-    ``key``: the batch phase's key (``keys.stage_keys(seed).batch`` in the pipeline), or its
-    stage keys. ``cache``: where the stages are checkpointed (default: nothing kept). The experts
-    are sharded over ``mesh`` when given. ``after_experts(experts, ids)`` runs once the experts
-    are trained (or loaded) and checkpointed, before the other stages: an exception there stops
-    the phase with the experts kept (the pipeline's pre-flight check, :mod:`~.preflight`).
-    Returns the artifacts and the stages' identities, which the later stages that read them (the
-    oracle, the test phase, the checks) name as their upstream.
+    ``key``: the batch phase's key or its stage keys; ``cache``: where the stages are checkpointed
+    (default: nothing kept); ``mesh``: shards the experts. ``after_experts(experts, ids)`` runs once
+    the experts are checkpointed; an exception there stops the phase with the experts kept.
+    Returns the artifacts and the stages' identities (the later stages name them as upstream).
     """
     keys = key if isinstance(key, BatchKeys) else batch_keys(key)
     cache = StageCache(None) if cache is None else cache

@@ -319,14 +319,10 @@ class TransferConfig:
     def for_batch(self, num_train: int, reference: int) -> TransferConfig:
         """These budgets for a batch of ``num_train`` instances, set for ``reference`` of them.
 
-        The rule (docs/results.md#scaling-the-batch): budgets counted per training instance
-        (expert, rollout and relabelling episodes, the latents' steps) stay as they are, so they
-        grow with the batch by themselves; budgets counted over the whole batch, the BNN's
-        transition cap and the distilled policies' gradient steps (``policy.num_steps``,
-        ``dagger_steps``), are multiplied by ``num_train / reference`` past ``reference``, so
-        every instance keeps its share of the model's data and of the policy's passes over its
-        rows. The BNN's posterior steps stay fixed (its cost; the transitions of similar
-        instances overlap). Below ``reference`` nothing changes.
+        Past ``reference``, the budgets counted over the whole batch (``bnn_max_transitions``,
+        ``policy.num_steps``, ``dagger_steps``) grow by ``num_train / reference``; nothing else
+        changes (docs/results.md#scaling-the-batch).
+        Design notes: docs/design_notes/transfer.md#transferconfigfor_batch
         """
         check_int("num_train", num_train, 1)
         check_int("reference", reference, 1)

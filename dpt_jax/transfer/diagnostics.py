@@ -1,20 +1,6 @@
 """Where a transfer falls short: the latent inference, or the distilled policy itself.
 
-DPT's test episode acts with ``pi(s, w_b)`` at an inferred ``w_b``. :func:`transfer_gap` measures
-two references on each test instance, with the test phase's own keys:
-
-- ``pi(s, w)`` held for the whole episode at each training latent ``w_n`` and at their mean (where
-  ``w_b`` starts), acting as DPT acts (``test_epsilon``-greedy). If pi does well at some ``w_n``
-  but DPT does not, the inference picked the wrong region; if pi does badly at every ``w_n``, the
-  behaviour the instance needs is not in ``pi(s, w)`` at any training latent.
-- Each training expert acting greedily in the test instance (as the oracle acts): whether any
-  training instance's behaviour works there at all.
-
-Returns and fault flags only; one compiled call covers every (instance, reference, run).
-
-:func:`distillation_fidelity` asks the question before those: on each *training* instance, does
-``pi(s, w_n)`` at that instance's own latent still act like its expert (and how does the mean
-latent do there)? If it does, a gap on a test instance is one of generalization, not of fitting.
+Design notes: docs/design_notes/transfer.md#dpt_jaxtransferdiagnosticspy
 """
 
 from __future__ import annotations

@@ -38,9 +38,8 @@ def expert_rollouts(
 ) -> Trajectory:
     """Episodes of each expert in its own instance: leaves (n, E, T, ...).
 
-    Actions are epsilon-greedy (greedy at the default ``epsilon=0``), but the returned
-    ``action`` field always holds the expert's greedy action in the visited state: with
-    ``epsilon > 0`` the rollouts visit more states while the labels stay the expert's choice.
+    Actions are epsilon-greedy (greedy at the default ``epsilon=0``); the returned ``action`` field
+    always holds the expert's greedy action in the visited state.
     """
     run = _expert_rollouts_fn(domain.env, config, episodes, float(epsilon))
     return run(jax.random.split(key, domain.num_train), q_params, domain.train_params)
@@ -75,14 +74,10 @@ def make_student_rollouts(
 ) -> Callable[[jax.Array, policy.PolicyState], Trajectory]:
     """``rollouts(key, policy_state)``: the distilled policy's episodes, labelled by the experts.
 
-    In instance ``n`` each episode acts epsilon-greedily with ``pi(s, w)`` at one latent drawn
-    uniformly from those the test phase acts at (the mean of ``latents``, where ``w_b`` starts,
-    and each row of ``latents``, near which a re-fit lands), so the rollouts visit the states a
-    transfer episode reaches before and after ``w_b`` settles. The returned ``action`` field
-    holds expert ``n``'s greedy action in every visited state (DAgger's labels, Ross et al. 2011).
-    Leaves (n, E, T, ...). The policy, latents and experts are arguments of one jitted function
-    (``rollouts.compiled``), built once per (environment, settings): every round, stage and seed
-    reuses its compilation.
+    In instance ``n`` each episode acts epsilon-greedily with ``pi(s, w)`` at a latent drawn
+    uniformly from the mean of ``latents`` and its rows; ``action`` holds expert ``n``'s greedy
+    action. Leaves (n, E, T, ...); ``rollouts.compiled`` is the one jitted function.
+    Design notes: docs/design_notes/transfer.md#make_student_rollouts
     """
     run = _student_rollouts_fn(domain.env, config, episodes, float(epsilon))
 
@@ -136,13 +131,11 @@ def make_inference_rollouts(
     epsilon: float = 0.0,
 ) -> Callable[[jax.Array, policy.PolicyState], tuple[Trajectory, jax.Array]]:
     """``rollouts(key, policy_state) -> (episodes, latents)``: DPT's own first episodes on each
-    training instance, labelled by its expert (inference-aware distillation, as SEPT, VariBAD
-    and UP-OSI train on the latents their inference produces).
+    training instance, labelled by its expert (inference-aware distillation).
 
-    Each episode starts at the mean training latent and re-fits ``w_b`` on ``refit``'s schedule
-    (:func:`dpt_jax.transfer.episode.refit_latent`), acting epsilon-greedily with
-    ``pi(s, w_b)``. ``latents`` (n, E, T, k) is the ``w_b`` in effect at each step; the
-    episodes' ``action`` holds expert ``n``'s greedy action in every visited state.
+    Each episode starts at the mean training latent and re-fits ``w_b`` on ``refit``'s schedule;
+    ``latents`` (n, E, T, k) is the ``w_b`` in effect at each step.
+    Design notes: docs/design_notes/transfer.md#make_inference_rollouts
     """
     run = _inference_rollouts_fn(domain.env, config, bnn_cfg, episodes, refit, float(epsilon))
 
@@ -223,9 +216,8 @@ def distill(
     """Fit ``pi(s, w)`` to the experts' actions with ``w = latents[n]``: (state, accuracy).
 
     With ``relabelling``, each round after the first fit adds the rows of
-    ``relabelling.rollouts`` (the current policy's own episodes, labelled by the experts) to the
-    data and fits on all of them. The first round allocates the rows of every round, masked
-    until filled, so the refits compile once. The accuracy is over all rows.
+    ``relabelling.rollouts`` and fits on all of them. The accuracy is over all rows.
+    Design notes: docs/design_notes/transfer.md#distill
     """
     n = latents.shape[0]
     instance = jnp.broadcast_to(jnp.arange(n)[:, None, None], rollouts.action.shape)

@@ -1,17 +1,6 @@
 """One first episode on a new instance, with periodic adaptation, as a single scanned function.
 
-Every test-phase method (DPT, HiP-MDP, PCA) acts, stores its transitions, and every
-``update_every`` transitions adapts (re-fits ``w_b``; for HiP-MDP also re-trains its DDQN on the
-model) for at most ``max_updates`` updates, then acts on with what it has. The episode is a
-``lax.scan`` over blocks of ``update_every`` steps, each followed by one adaptation, then a scan
-over the remaining steps without adaptation. No ``lax.cond`` is needed, so the function stays
-cheap under
-``vmap`` over runs and instances.
-
-The transitions seen so far live in fixed-size arrays with a ``valid`` mask
-(:class:`SeenTransitions`), so adaptation compiles once whatever their number. They hold only the
-``adaptive_blocks * update_every`` steps that an adaptation can ever see (the tail after the last
-update is not recorded), which keeps each re-fit of ``w_b`` as small as the schedule allows.
+Design notes: docs/design_notes/transfer.md#dpt_jaxtransferepisodepy
 """
 
 from __future__ import annotations

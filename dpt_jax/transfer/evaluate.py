@@ -1,9 +1,7 @@
 """The test phase on one test set: the oracle, every method's first episodes, and the references
-that say where a transfer falls short. Results are typed arrays (:class:`EvalResults`); turning
-them into documents, tables and figures is the caller's (``experiments.document``).
+that say where a transfer falls short.
 
-    art, ids = train_batch(domain, config.batch, keys.stage_keys(seed).batch)
-    results = evaluate(test_set, art, config, keys.stage_keys(seed).default, batch_ids=ids)
+Design notes: docs/design_notes/transfer.md#dpt_jaxtransferevaluatepy
 """
 
 from __future__ import annotations
@@ -89,16 +87,10 @@ def evaluate(
 ) -> EvalResults:
     """The oracle, every method of ``include`` and the diagnostics on ``test_set``'s instances.
 
-    ``config.eval.num_runs`` runs per instance; ``keys`` the test set's
-    (:func:`dpt_jax.transfer.keys.stage_keys`); ``batch_ids`` the batch stages' identities, as
-    :func:`~dpt_jax.transfer.batch.train_batch` returned them (the oracle and the test phase name
-    them as upstream). ``timed``, ``mesh`` and
-    ``per_episode_s``: see :func:`test_phase`.
-
-    Two stages of ``cache``: the oracle, and the test phase (every method's episodes and the
-    transfer gap, :func:`~dpt_jax.transfer.stages.evaluation_identity`), so a re-run with the same
-    settings replays nothing; a reloaded test phase keeps the seconds of the run that computed
-    it. A read-only cache (``mode="load"``) computes a test phase it lacks and keeps nothing.
+    ``keys``: the test set's (:func:`dpt_jax.transfer.keys.stage_keys`); ``batch_ids``: the batch
+    stages' identities from :func:`~dpt_jax.transfer.batch.train_batch`; ``timed``, ``mesh`` and
+    ``per_episode_s``: see :func:`test_phase`. ``cache`` keeps the oracle and the test phase as
+    stages; a read-only one (``mode="load"``) computes a missing test phase and keeps nothing.
     """
     cache = StageCache(None) if cache is None else cache
     _check_methods(include)
@@ -270,19 +262,11 @@ def test_phase(
 ) -> dict[str, MethodResults]:
     """Every method's first episode on every test instance, ``keys`` ``(num_test, runs)``.
 
-    ``include``: the methods to run (default all of :data:`~dpt_jax.transfer.methods.METHODS`;
-    :data:`~dpt_jax.transfer.methods.OPTIONS` too when named), returned in that order.
-
-    ``timed``: each episode is its own call, timed after one compilation (Table 1's time column);
-    with ``mesh`` too, all episodes run in one call sharded over it, each device looping over its
-    share one episode at a time (:func:`dpt_jax.distributed.map_sharded`), so the returns are bit
-    for bit the unsharded ones. Otherwise (a panel) all episodes of a method run in one vmapped
-    call, sharded over ``mesh`` when given; batched code sums in another order than one episode's,
-    so HiP-MDP's DDQN planning can turn the last bits into other actions (docs/architecture.md).
-    Episodes of the batched paths get the call's time divided by the episode count. The oracle's
-    compute_s is its training time per test instance. A batched call shows its time so far on
-    its bar, and the time ``per_episode_s[name]`` (seconds per episode, e.g. the default set's)
-    predicts for it (:func:`~dpt_jax.transfer.episode_runs.with_clock`).
+    ``include``: the methods to run (default :data:`~dpt_jax.transfer.methods.METHODS`; also
+    :data:`~dpt_jax.transfer.methods.OPTIONS` when named), returned in that order. ``timed``: each
+    episode timed on its own (with ``mesh``: one sharded call, bit for bit the unsharded returns);
+    else one vmapped call per method. ``per_episode_s[name]``: the seconds per episode a batched
+    call's bar predicts its time with.
     """
     known = methods.METHODS + methods.OPTIONS
     _check_methods(include)

@@ -1,10 +1,7 @@
 """Per-instance Double DQNs trained all at once (``vmap``): the batch phase's experts and the
 oracle on the test instances.
 
-:func:`train_dqns` trains one DDQN per instance in chunks of episodes (the Python loop is only for
-the progress bar, the snapshots and ``on_chunk``); each chunk's transitions go to ``on_chunk`` on
-the device and are then dropped (:mod:`dpt_jax.transfer.batch_data` keeps what the later stages
-need of them), so the batch D is never held whole nor copied to the host.
+Design notes: docs/design_notes/transfer.md#dpt_jaxtransferexpertspy
 """
 
 from __future__ import annotations
@@ -106,20 +103,10 @@ def train_dqns(
 ) -> DQNResult:
     """Train one DDQN per instance in ``params`` (vmapped), in chunks of episodes.
 
-    ``on_chunk(first_episode, trajectory)`` sees every chunk's training transitions, leaves
-    ``(n, episodes, T, ...)`` on the device (sharded, padded to the mesh, with ``mesh``).
-
-    With ``snapshot_episodes > 0``, each instance's online network is scored after every chunk by
-    its mean greedy return over that many episodes (a non-finite or faulted episode scores
-    ``-inf``) and the best-scoring network is kept (ties go to the later chunk); otherwise the
-    last one. A DDQN's greedy policy can collapse between chunks late in training.
-
-    With ``init_q_params`` (leading axis n) each DDQN starts from those networks (online and
-    target) instead of a fresh initialization; with snapshots on, the starting network is scored
-    too, so the kept network is never worse than the start on its scoring episodes.
-
-    With ``mesh`` the instance axis of keys, params and learner states is padded and sharded over
-    its devices (:mod:`dpt_jax.distributed`); the results are the unsharded ones, padding dropped.
+    ``on_chunk(first_episode, trajectory)`` sees every chunk's transitions on the device (leaves
+    ``(n, episodes, T, ...)``). ``snapshot_episodes > 0``: keep each instance's best-scoring network
+    of the chunks (else the last one); ``init_q_params`` (leading axis n): start from those
+    networks; ``mesh``: shard the instance axis (the results are the unsharded ones).
     """
     env = domain.env
     n = jax.tree_util.tree_leaves(params)[0].shape[0]

@@ -1,25 +1,7 @@
 """The three HiP-MDP domains of the paper as :class:`Domain` objects, with their default instances.
+:func:`make_domain` builds the :class:`Domain` of any other family (docs/new_family.md).
 
-- HIV: 10 training patients (the 6 presets and 4 seeded draws from the prior; ``num_train`` sets
-  another count, see :func:`training_batch`), 2 new test patients
-  (seeded draws, as the paper's 2). Rewards are standardized per patient inside the DDQN learner
-  (the original code's random-policy statistics); reported returns stay raw.
-- Acrobot: the first 8 presets for training (``num_train``: fewer, or more drawn from the prior);
-  presets 8 and 9 held out for testing.
-- Navigation: the two classes theta = 0 and 1 for training and for testing.
-
-:func:`make_domain` builds a :class:`Domain` of any other family (one of your own, or a gymnax one
-from :func:`dpt_jax.envs.gymnax_family`) in one call; see docs/new_family.md.
-
-Instances are fixed by the constants below, not by the learning seed, so different ``--seed``
-values compare learning randomness on the same patients. ``num_test`` draws that many new test
-instances from the prior instead (with the domain's fixed seed, or ``test_seed``); ``instances``
-gives them explicitly (``experiments.instances.parse_instances``).
-
-Model rewards (for the HiP-MDP baseline's simulated episodes) score predicted observations with the
-known reward function: HIV's exactly (the observation is invertible); Acrobot's with the nominal
-link lengths (the true ones are hidden); navigation's approximately, since validity of a move is
-not observable: a predicted displacement shorter than ``NAV_STUCK`` counts as an invalid move.
+Design notes: docs/design_notes/transfer.md#dpt_jaxtransferfamiliespy
 """
 
 from __future__ import annotations
@@ -102,9 +84,8 @@ def prior_draws(env: Any, seed: int, count: int, first_block: int = 0) -> Any:
     """``count`` training instances drawn from ``env``'s prior, nested across counts.
 
     Draws ``0 .. first_block - 1`` come from one call, ``env.sample_params(key(seed),
-    first_block)`` (HIV's default 4, kept as they were); draw ``j >= first_block`` is
-    ``env.sample_params(fold_in(key(seed), j), 1)``. So a batch of ``n`` draws is a prefix of any
-    larger one: a bigger ``--num-train`` adds instances and never swaps the earlier ones.
+    first_block)``; draw ``j >= first_block`` is ``env.sample_params(fold_in(key(seed), j), 1)``.
+    So a batch of ``n`` draws is a prefix of any larger one.
     """
     key = jax.random.key(seed)
     rows = []

@@ -1,17 +1,6 @@
 """The one derivation of every stage's random key from the pipeline seed.
 
-Every consumer (the pipeline, the scaling study, the benchmarks, the tests) asks these functions
-for the key it needs by name; nothing re-derives a split of its own, so reordering a split here
-changes every consumer together (and the stages' cache keys with it, which hold these keys).
-
-    seed -> (batch, oracle, test)
-    batch -> (experts, bnn, rollouts, distill, pca)
-    experts (train_dqns) -> (reward_norm, init, train, subsample)
-    oracle -> (train, warm, select); train as experts
-    panel: fold_in(oracle, PANEL_STREAM), fold_in(test, PANEL_STREAM)
-    the experts' pre-flight check: fold_in(experts, PREFLIGHT_STREAM)
-    the robust baseline: fold_in(experts, ROBUST_STREAM); split as experts
-    DPT-BPR's performance matrix: fold_in(distill, REUSE_STREAM)
+Design notes: docs/design_notes/transfer.md#dpt_jaxtransferkeyspy
 """
 
 from __future__ import annotations

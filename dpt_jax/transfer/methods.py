@@ -1,31 +1,6 @@
 """Test-phase methods on a new instance's first episode: DPT, HiP-MDP, PCA, the oracle, random.
 
-Each method is a pure function ``episode(artifacts, key, params) -> Trajectory`` of the batch
-phase's :class:`~dpt_jax.transfer.batch_artifacts.BatchArtifacts` (or, for the oracle, its
-networks), a key and one new instance's parameters. The trained weights are an argument, not
-constants of the compiled program, so :func:`episode_fn` builds each method once per (method,
-environment, settings) and its jitted forms (:func:`jitted`, :func:`vmapped`) compile once per
-shape and serve every seed, batch size and panel. All adaptive methods share the schedule of
-:func:`dpt_jax.transfer.episode.adaptive_episode` (PCA's blocks may be its own).
-
-- DPT: ``w_b`` starts at the mean of the training ``w_n``; act with ``pi(s, w_b)``; every
-  ``update_every`` transitions re-fit ``w_b`` (posterior fixed), starting from the current ``w_b``
-  or, with ``infer_multistart``, from whichever of it and the training ``w_n`` fits the
-  transitions best.
-- HiP-MDP: the same ``w_b`` updates; before the first action and after each update, train a DDQN
-  (warm-started, ``hipmdp_ddqn.num_episodes`` simulated BNN episodes) and act with it greedily.
-- DPT-BPR (an option): no latent re-fit; after each block, the BNN likelihood of the transitions
-  so far at each training latent gives a posterior over the training instances, and the agent acts
-  with the batch's candidate policy (pi at a training latent, or an expert) of the highest
-  expected score on them (:mod:`dpt_jax.transfer.reuse`).
-- PCA: after each block, ``psi_b`` from the transitions so far, ``w_PCA = project(psi_b)``; act with
-  ``pi_PCA(s, w_PCA)``; starts at the mean training ``w_PCA``. Its blocks may be its own
-  (``EvalConfig.pca_schedule``).
-- robust: the latent-free DDQN trained on the whole batch (:mod:`dpt_jax.transfer.robust`),
-  greedy from the first step, no adaptation.
-- Oracle (``greedy``): a DDQN trained on the test instance itself, acting greedily; its
-  artifacts are its Q-network.
-- Random: uniform actions.
+Design notes: docs/design_notes/transfer.md#dpt_jaxtransfermethodspy
 """
 
 from __future__ import annotations
@@ -97,13 +72,10 @@ def dpt_bpr(env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig,
             ddqn_cfg: ddqn.DDQNConfig) -> EpisodeFn:
     """DPT-BPR: act with the batch's candidate of the highest expected score.
 
-    Candidates ``c``: pi held at training latent ``w_c`` (``c < N``), at their mean (``c = N``),
-    or expert ``c - N - 1`` (``ddqn_cfg``: the experts' networks). Before the first transition the
-    posterior over the training instances is uniform; after each block it is the softmax of the
-    BNN log-likelihoods of the transitions so far at each ``w_i``
-    (:func:`dpt_jax.learn.bnn_inference.latent_log_likelihoods`, ``cfg.infer_num_samples``
-    networks) raised to ``cfg.bpr_power``, and the choice is
-    :func:`dpt_jax.transfer.reuse.choose`. No ``w_b`` is fitted.
+    Candidates: pi held at each training latent and at their mean, then each expert (``ddqn_cfg``:
+    the experts' networks). After each block, the posterior over the training instances is the
+    softmax of ``cfg.bpr_power`` times the BNN log-likelihoods at each training latent, and the
+    choice is :func:`dpt_jax.transfer.reuse.choose`. No ``w_b`` is fitted.
     """
     trainer = ddqn.make_train(ddqn_cfg, env)
 

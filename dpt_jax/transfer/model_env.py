@@ -1,10 +1,6 @@
 """A learned-model environment: the BNN transition model as an :class:`Environment`.
 
-The HiP-MDP baseline trains a Double DQN on simulated episodes of the BNN with the current latent
-estimate ``w_b``. :class:`ModelEnv` wraps the BNN so the ordinary DDQN trainer runs on it unchanged:
-its ``params`` pytree is :class:`ModelParams` (the BNN state and ``w``), its state is the predicted
-observation, and rewards and terminations come from a domain's ``model_reward`` function of
-``(obs, action, next_obs)`` (the reward function is known; only the dynamics are learned).
+Design notes: docs/design_notes/transfer.md#dpt_jaxtransfermodel_envpy
 """
 
 from __future__ import annotations

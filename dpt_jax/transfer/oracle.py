@@ -1,18 +1,6 @@
 """The oracle: the best DDQN policy we can find on a test instance with access to its true dynamics.
 
-It is the upper reference of the oracle-ratio score and one of the candidates of ``R_best``
-(:mod:`dpt_jax.transfer.scores`), so it should be strong. Two levers, each a field of
-:class:`~dpt_jax.transfer.config.OracleConfig`:
-
-- ``starts``: several DDQNs per instance (vmapped together), each from a fresh network
-  (``"fresh"``) or from the training expert whose greedy policy does best on the instance
-  (``"expert"``, scored on the true instance, as the oracle may), fine-tuned there; the one whose
-  greedy policy scores best on the instance is kept;
-- ``snapshot_episodes``: the greedy network is scored after every chunk of training (and at
-  the start) and the best one kept, since a DDQN's greedy policy can collapse late in training.
-
-``episodes`` sets the training budget (0: the experts' ``ddqn.num_episodes``). The choice
-of defaults and what each lever buys are measured in docs/studies/oracle_study.md.
+Design notes: docs/design_notes/transfer.md#dpt_jaxtransferoraclepy
 """
 
 from __future__ import annotations

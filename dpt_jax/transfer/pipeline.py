@@ -1,18 +1,6 @@
 """Algorithm 1 end to end on any :class:`~dpt_jax.transfer.domain.Domain`: the public entry point.
 
-    out = run(domain, config, seed=0, cache=StageCache(out_dir / "artifacts"))
-    out.artifacts            # BatchArtifacts: the experts, the BNN, pi(s, w), pi_PCA
-    out.default.methods      # EvalResults of the test instances: every method's returns
-    out.panel                # the same on the panel (other test instances), or None
-    out.preflight            # did the experts learn? (checked before the rest of the batch)
-
-composes :func:`~dpt_jax.transfer.batch.train_batch` (the batch phase, stage by stage,
-checkpointed in ``cache``) and :func:`~dpt_jax.transfer.evaluate.evaluate` (the oracle, the test
-phase of DPT, HiP-MDP, PCA, the oracle and random, and the diagnostics) with the keys of
-:func:`~dpt_jax.transfer.keys.stage_keys`. The checks are stages too (the experts' pre-flight
-check, the test phase of each test set, the experts' checks), so a re-run with the same settings
-loads everything and a new test set computes only its oracle and its test phase. Documents,
-tables and figures are the caller's (``experiments.document`` for the CLI).
+Design notes: docs/design_notes/transfer.md#dpt_jaxtransferpipelinepy
 """
 
 from __future__ import annotations
@@ -94,19 +82,11 @@ def run(
 ) -> RunResult:
     """The whole of Algorithm 1 on ``domain`` (and ``panel``).
 
-    ``panel_runs``: test-phase runs per panel instance (default ``config.eval.num_runs``); the
-    panel's episodes of a method run in one vmapped call. ``cache``: where the stages are
-    checkpointed and resumed from (``StageCache(dir)``); None trains every stage and keeps
-    nothing. ``batch_cache``: where the batch phase's stages come from instead (e.g. another
-    run's, read-only: ``StageCache(dir, mode="load")``, which raises
-    :class:`~dpt_jax.artifacts.MissingStage` naming a stage it lacks); the rest stays in
-    ``cache``.
-
-    Once the experts are trained (and checkpointed), a pre-flight check scores each against
-    random and the best constant action on its own instance (:mod:`~.preflight`); if none beats
-    both, the run stops with :class:`~.preflight.ExpertsDidNotLearn` (its message names
-    ``what_to_change``, by default the experts' budget field) unless ``force``, which logs a
-    warning and goes on.
+    ``panel_runs``: runs per panel instance (default ``config.eval.num_runs``). ``cache``: where the
+    stages are checkpointed (None: nothing kept); ``batch_cache``: where the batch stages come from
+    instead (e.g. another run's, read-only). Raises :class:`~.preflight.ExpertsDidNotLearn` when no
+    expert beats random and the best constant action, unless ``force``; ``what_to_change``: the
+    field its message names (default: the experts' budget).
     """
     cache = StageCache(None) if cache is None else cache
     if panel is not None and panel.train_names != domain.train_names:

@@ -1,16 +1,6 @@
 """The experts' pre-flight check: did any expert learn, before the rest of the batch phase?
 
-Everything after the experts (the BNN's data, pi's labels, PCA's statistics, the oracle's warm
-start) inherits what they learned. A family whose experts never beat a trivial policy gives a
-table of numbers that mean nothing, after the whole run. :func:`check_experts` scores each
-expert greedily on its own training instance against two trivial references on that instance:
-uniformly random actions and the best constant action. An expert learned when its mean return
-beats each reference's mean by more than the standard error of the difference of the two means
-over the check's episodes (an untrained network beats random by chance often; by that margin
-rarely). :func:`require_learned` stops when no expert learned.
-
-    report = check_experts(domain, experts.q_params, config.batch.ddqn, key)
-    require_learned(report)  # raises ExpertsDidNotLearn naming what to change
+Design notes: docs/design_notes/transfer.md#dpt_jaxtransferpreflightpy
 """
 
 from __future__ import annotations

@@ -1,20 +1,7 @@
 """Return-aware choice over the batch's policies (DPT-BPR), in the spirit of Bayesian Policy Reuse
 (Rosman et al. 2016) with the BNN as its signal model (Liu et al. 2023's transition variant).
 
-The batch phase already holds candidate policies: pi held at each training latent ``w_j`` (and
-at their mean) and each expert. The ``reuse`` stage measures the performance matrix: each
-candidate's greedy return on each training instance (:class:`ReuseStage`, measured by
-:func:`dpt_jax.transfer.diagnostics.performance_matrix`). At test time
-(:func:`dpt_jax.transfer.methods.dpt_bpr`) the BNN's likelihood of the transitions seen so far
-at each training latent gives a posterior over the training instances, and the agent acts with
-the candidate of the highest expected score ``sum_i p(i | data) S[i, c]``, re-chosen at every
-re-fit. The latent that best fits the dynamics need not have the best policy
-(docs/results.md#scaling-the-batch); the expectation over ``S`` asks which policy did well on
-the instances like this one.
-
-Scores ``S`` are per training instance, ``(R - R_random) / (R_best - R_random)`` with ``R_best``
-the best candidate there: the scale the test phase is scored on, so an instance with large
-returns (HIV spans 1e5 to 7e10) does not outweigh the others.
+Design notes: docs/design_notes/transfer.md#dpt_jaxtransferreusepy
 """
 
 from __future__ import annotations

@@ -1,10 +1,6 @@
 """The latent-free ``robust`` baseline: one Double DQN trained on the whole batch at once.
 
-Each training episode's instance is drawn uniformly from the training batch
-(:class:`dpt_jax.envs.mixture.Mixture`), and the policy is never told which one it is on: domain
-randomization, SEPT's "Avg" (Yang et al. 2020). It asks whether DPT's latent earns its place. It
-gets the experts' settings and the batch's whole budget (:func:`robust_ddqn`); at test time it
-acts greedily from the first step, with no inference and no adaptation.
+Design notes: docs/design_notes/transfer.md#dpt_jaxtransferrobustpy
 """
 
 from __future__ import annotations

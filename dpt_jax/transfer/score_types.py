@@ -1,12 +1,7 @@
 """The scores of one test set as typed values (:func:`dpt_jax.transfer.scores.score_panel`'s
 result) and their JSON layout in results.json's ``"scores"``.
 
-Every value is a frozen dataclass of tuples and floats (None where undefined, never NaN).
-``to_json`` gives the layout results.json has always held (same keys, order and values);
-``from_json`` reads it back, so readers of a results document use attributes:
-
-    sc = scores_of(doc)  # doc: a results.json document, or its "panel" part
-    sc.methods["DPT"].mean, sc.paired["DPT - PCA"].wins, sc.ci.over
+Design notes: docs/design_notes/transfer.md#dpt_jaxtransferscore_typespy
 """
 
 from __future__ import annotations

@@ -1,22 +1,6 @@
 """Scores of test-phase returns against the best known policy, with bootstrap confidence intervals.
 
-Per test instance ``i`` the reference is ``R_best[i]``: the best mean return (over the test
-phase's runs) of any policy evaluated on it in the run, the oracle, every training expert acting
-greedily, pi(s, w) held at each training latent and at their mean, and the methods themselves
-(faulted candidates excluded). A run's score is
-
-    (R - R_random[i]) / (R_best[i] - R_random[i])
-
-which is at most 1 for every candidate's mean by construction and undefined (NaN) where no
-candidate beats random. The oracle-ratio score, (R - R_random) / (R_oracle - R_random), is kept
-beside it for continuity (:func:`normalize` with the oracle's means as the reference).
-
-Means over a panel come with a 95% percentile-bootstrap interval; comparisons are paired per
-instance (:func:`paired_difference`). Arrays are ``(seeds, instances, runs)``: seeds and instances
-are crossed (the same instances on every seed), so each resample draws seeds and instances
-independently and then the runs within every (seed, instance) cell. All randomness comes from a
-seeded :class:`numpy.random.Generator`, so the same inputs give the same interval. The results
-are typed (:mod:`dpt_jax.transfer.score_types`); their ``to_json`` is results.json's layout.
+Design notes: docs/design_notes/transfer.md#dpt_jaxtransferscorespy
 """
 
 from __future__ import annotations
@@ -54,10 +38,9 @@ def best_reference(
 ) -> tuple[np.ndarray, list[str | None]]:
     """Per instance, the best mean return over the candidate policies and the policy's name.
 
-    ``candidates[name]`` is ``(instances, runs)`` raw returns; ``faults[name]`` (same shape, bool)
-    marks episodes that hit a numerical fault: a candidate with a faulted run on an instance does
-    not count there. Returns ``(R_best (instances,), names)``; ``-inf`` and ``None`` where no
-    candidate is usable.
+    ``candidates[name]``: ``(instances, runs)`` raw returns; ``faults[name]`` (same shape, bool):
+    a candidate with a faulted run on an instance does not count there. Returns
+    ``(R_best (instances,), names)``, ``-inf`` and ``None`` where no candidate is usable.
     """
     faults = faults or {}
     names = list(candidates)
@@ -104,10 +87,9 @@ def bootstrap_mean(
 ) -> Interval:
     """Mean and percentile-bootstrap interval of ``values`` ``(seeds, instances, runs)``.
 
-    NaN cells (undefined instances) are left out of every mean. Seeds are resampled when there is
-    more than one, instances when ``resample_instances`` (set it False for a fixed pair of
-    instances such as navigation's two classes: then only runs are resampled), runs always.
-    Returns an :class:`Interval`; all None when no cell is defined.
+    NaN cells (undefined instances) are left out. Seeds are resampled when there are several,
+    instances when ``resample_instances`` (False for a fixed set, e.g. navigation's two classes),
+    runs always. Returns an :class:`Interval`, all None when no cell is defined.
     """
     v = np.asarray(values, dtype=float)
     if v.ndim != 3:

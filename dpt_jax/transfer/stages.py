@@ -1,14 +1,6 @@
 """The identity of every checkpointed stage: what its cache key is a hash of.
 
-A stage's identity holds its format version, the settings it reads (a frozen part of the
-:class:`~dpt_jax.transfer.config.TransferConfig`), the :class:`~dpt_jax.transfer.domain.Domain`
-fields it reads, its random key, and its upstream stages' keys. Identities are computed from the
-configuration and the keys alone, before anything trains, so a study can ask which stages a
-configuration would reuse (``StageCache.has``) and a test can check that changing a field
-retrains exactly the stages that read it.
-
-Bump a stage's entry of :data:`FORMAT` whenever what it computes changes for the same identity
-(a fixed bug, a new training step): every checkpoint of the old format is then retrained.
+Design notes: docs/design_notes/transfer.md#dpt_jaxtransferstagespy
 """
 
 from __future__ import annotations
