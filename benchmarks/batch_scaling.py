@@ -3,16 +3,7 @@
     python -m benchmarks.batch_scaling [--num-train 10,20,40,80] [--episodes 4] [--quick]
            [--out FILE]
 
-* Experts: ``episodes`` training episodes of the default HIV expert DDQN
-  (``experiments.hiv.EXPERT_DDQN``) on the first N patients of ``hiv_domain(num_train=N)``, all N
-  in one vmapped call, as in ``dpt_jax.transfer.batch.train_experts``.
-* BNN: one alternation of the default HIV BNN fit (posterior steps on minibatches of the whole
-  batch, then latent steps on every instance's own minibatches) on synthetic data of 2,000
-  transitions per instance, the budget rule's cap (``TransferConfig.for_batch``).
-
-Each is timed at every N in the same run, compile apart (``benchmarks.timing``); the peer is the
-smallest N: ``per_instance_vs_first`` is the cost per instance relative to it (1.0: linear in N).
-Prints a table and writes JSON (default ``runs/benchmarks/batch_scaling.json``).
+Design notes: docs/design_notes/benchmarks.md#benchmarksbatch_scalingpy
 """
 
 from __future__ import annotations

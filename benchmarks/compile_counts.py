@@ -2,12 +2,7 @@
 
     python -m benchmarks.compile_counts [--domain hiv] [--seeds 0,1,2] [--baseline REV]
 
-Runs ``python -m experiments.<domain> --quick --seeds ...`` in a fresh process with JAX's compile
-log on, and counts every XLA compilation by the name of the compiled function and its seconds
-(the test-phase methods are ``dpt_episode``, ``hipmdp_episode``, ``pca_episode``, ...). With
-``--baseline REV`` the same command runs on git revision ``REV`` too (a temporary worktree), in
-the same invocation, so the two counts compare on the same machine and load. Prints a table
-and saves JSON (``runs/benchmarks/compile_counts.json``).
+Design notes: docs/design_notes/benchmarks.md#benchmarkscompile_countspy
 """
 
 from __future__ import annotations

@@ -1,14 +1,9 @@
 """Which XLA CPU settings change the numbers, and what they cost.
 
-Each setting (a value of ``XLA_FLAGS``) runs the same capped pipeline (``TransferConfig.quick``,
-one seed) in a fresh process. Each stage's artifacts and each method's returns are hashed bit
-for bit, and compared with the first setting's (``--against FILE``: with another machine's
-JSON). A stage is ``identical`` (every bit), ``rounding`` (within a few float32 ulps) or
-``differs``; the seconds of each run are printed beside it. The record and what it says about
-two machines: docs/results.md#numbers-across-machines.
-
     python -m benchmarks.determinism --domain navigation
     python -m benchmarks.determinism --against other_machine.json
+
+Design notes: docs/design_notes/benchmarks.md#benchmarksdeterminismpy
 """
 
 from __future__ import annotations

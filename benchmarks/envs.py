@@ -2,16 +2,7 @@
 
     python -m benchmarks.envs [--quick] [--out FILE]
 
-* HIV: decisions per second of the jitted, vmapped :class:`dpt_jax.envs.hiv.HIV` step (a
-  ``lax.scan`` of random actions) over 1, 100 and 1000 patients, for both integration schemes
-  (the default exponential RK4 and classical RK4), against the original code's integrator, scipy
-  ``ode(...).set_integrator("vode", method="bdf")``, one call per 5-day decision.
-* Acrobot: the same for :class:`dpt_jax.envs.acrobot.Acrobot` against Gymnasium's numpy
-  ``Acrobot-v1`` (unwrapped) stepping.
-
-Compile time (``lower().compile()``) is reported apart from run time, the median of the repeats
-(:mod:`benchmarks.timing`); every timed call ends with ``block_until_ready``. Prints a table and
-writes JSON (default ``runs/benchmarks/envs.json``).
+Design notes: docs/design_notes/benchmarks.md#benchmarksenvspy
 """
 
 from __future__ import annotations

@@ -2,8 +2,7 @@
 
     python -m benchmarks.learners [--quick] [--out FILE]
 
-Prints one table per section and saves everything as JSON (default
-``runs/benchmarks/learners.json``). A section whose module is missing is reported as skipped.
+Design notes: docs/design_notes/benchmarks.md#benchmarkslearnerspy
 """
 
 from __future__ import annotations

@@ -1,10 +1,6 @@
 """BB-α BNN timings on HIV-sized data: fit per alternation, infer_latent for 1 and 100 instances.
 
-Data: 10 instances × 20 episodes × 200 steps = 40,000 transitions (quick: 10 × 5 × 200 = 10,000),
-obs_dim 6, 4 actions, synthetic (timings do not depend on the values). Config: HIV settings of the
-facts sheet (α 0.45, minibatch 100, K 50, 2×25 ReLU, 5 latent dims) with 100 posterior and 50 latent
-steps per alternation. ``infer_latent``: 200 transitions (one HIV episode), 100 Adam steps, K 50.
-Compile time (``lower().compile()``) and run time (median of repeats) are reported apart.
+Design notes: docs/design_notes/benchmarks.md#benchmarkslearners_bnnpy
 """
 
 from __future__ import annotations

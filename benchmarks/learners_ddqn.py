@@ -1,9 +1,6 @@
 """Double-DQN throughput: minibatch updates per second, 1 and 10 vmapped instances.
 
-Default network (256, 512), obs_dim 6, 4 actions (HIV-sized), batch 50, full 100k buffer. Compile
-time and run time are measured separately; run time is the median of a few repeats of a jitted
-``lax.scan`` of updates. Also times whole training episodes (200 env steps, 20 blocks of 5 updates)
-on a synthetic environment with negligible dynamics, which shows the learner's share of a run.
+Design notes: docs/design_notes/benchmarks.md#benchmarkslearners_ddqnpy
 """
 
 from __future__ import annotations

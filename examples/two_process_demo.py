@@ -2,18 +2,14 @@
 
     python examples/two_process_demo.py [--instances 5] [--steps 20] [--out FILE]
 
-The launcher picks a free port and starts two copies of itself as workers. Each worker calls
-:func:`dpt_jax.distributed.initialize` (the same call a cluster node makes with ``--coordinator``,
-``--num-processes``, ``--process-id``), builds a mesh over the two processes' devices, samples the
-same Acrobot instances (same seed), pads them to a multiple of the device count, shards them with
-``NamedSharding`` and runs one jitted ``batch_rollout`` across both processes. Every worker gathers
-the result, drops the padding and checks it against an unsharded rollout on its own device;
-process 0 alone prints the summary and writes ``--out``. Exit status 0 means both agreed.
-
+Two workers roll out the same Acrobot instances sharded across both processes and check the
+result against an unsharded rollout; exit status 0 means both agreed.
 On a cluster, launch one worker per host with the coordinator's address instead::
 
     python examples/two_process_demo.py --worker --coordinator HOST0:PORT --num-processes N \
         --process-id I
+
+Design notes: docs/design_notes/experiments.md#examplestwo_process_demopy
 """
 
 from __future__ import annotations

@@ -2,12 +2,7 @@
 
     python -m experiments.aggregate runs/hiv_s0 runs/hiv_s1 runs/hiv_s2 [--out DIR]
 
-reads each directory's ``results.json`` (the same domain and test instances, other ``--seed``)
-and writes ``aggregate.json`` and ``aggregate.md`` into ``--out`` (default: the first directory's
-parent). ``python -m experiments.<domain> --seeds 0,1,2`` runs the seeds and calls this itself.
-Means are over every (seed, instance, run) cell; the 95% bootstrap interval resamples seeds and
-instances (crossed: the same instances on every seed) and runs within each cell; comparisons are
-paired per (seed, instance).
+Design notes: docs/design_notes/experiments.md#experimentsaggregatepy
 """
 
 from __future__ import annotations
@@ -59,7 +54,7 @@ def _part(doc: dict[str, Any], part: str) -> dict[str, Any] | None:
 
 
 def aggregate(docs: list[dict[str, Any]], names: list[str] | None = None) -> dict[str, Any]:
-    """The aggregate document of several seeds' results (see the module docstring)."""
+    """The aggregate document of several seeds' results (see the module's design notes)."""
     if not docs:
         raise AggregateError("nothing to aggregate")
     domain = {d["domain"] for d in docs}

@@ -2,15 +2,7 @@
 
     python -m experiments.check [--out runs/check] [--only navigation,hiv]
 
-reruns navigation over the README's first three seeds (about 12 minutes on a 2-core CPU) and the
-HIV experiment for its first seed (default patients and panel, about 12 minutes), with the
-shipped defaults. For every figure it says whether this machine's mean over those seeds lands
-where a mean of that many seeds should land, given the spread of the README's seeds
-(:func:`experiments.headlines.prediction_interval`: the verdict), whether it also lies inside the
-README's interval of the headline mean (narrower: a fresh few-seed mean can miss it with nothing
-wrong), and whether it is the README machine's number itself. Writes ``check.json`` and
-``check.md`` in ``--out``; the exit status is 1 when a figure lands outside its prediction
-interval. What varies across machines and why: docs/results.md#numbers-across-machines.
+Design notes: docs/design_notes/experiments.md#experimentscheckpy
 """
 
 from __future__ import annotations

@@ -1,10 +1,7 @@
 """The flags every command shares (experiments, the scaling study, the benchmarks), their parsing
 into one-line errors, and the mapping of errors to exit statuses.
 
-Each command builds its parser from these groups, so a flag means the same everywhere:
-
-    p = cli.parser("python -m experiments.hiv", "...")
-    cli.add_output(p, default=Path("runs/hiv")); cli.add_seeds(p); cli.add_budgets(p) ...
+Design notes: docs/design_notes/experiments.md#experimentsclipy
 """
 
 from __future__ import annotations

@@ -1,7 +1,8 @@
-"""results.json from a :class:`~dpt_jax.transfer.pipeline.RunResult`: raw returns, scores against
-the best known policy with bootstrap intervals and paired differences, the oracle-ratio score
-beside them, the transfer gap and the experts' checks (the layout ``experiments.report`` and
-``experiments.aggregate`` read), and the check of its format version (:data:`RESULTS_FORMAT`)."""
+"""results.json from a :class:`~dpt_jax.transfer.pipeline.RunResult`: returns, scores, the transfer
+gap and the experts' checks, and the check of its format version (:data:`RESULTS_FORMAT`).
+
+Design notes: docs/design_notes/experiments.md#experimentsdocumentpy
+"""
 
 from __future__ import annotations
 

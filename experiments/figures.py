@@ -2,10 +2,7 @@
 
     python -m experiments.figures RUN_DIR [RUN_DIR ...] [--out DIR]
 
-Every figure colours a method by :data:`COLORS` (the same colour in every figure, whichever
-methods a run has) and carries a caption with the run's seed, git revision and processor.
-Figure 2 (cumulative reward through the first episode) for every run, the panel's per-instance
-scores where the run has a panel, and the paths (Figure 1) on navigation.
+Design notes: docs/design_notes/experiments.md#experimentsfigurespy
 """
 
 from __future__ import annotations

@@ -1,19 +1,9 @@
 """DPT vs HiP-MDP vs PCA on a family the project does not ship: any gymnax environment whose
 ``EnvParams`` float fields are the hidden parameters (issue 22).
 
-python -m experiments.gymnax --env CartPole-v1 --vary length=0.3,masspole=0.3 [--num-train 8]
-                             [--flip FIELD,...] [--quick] [--out DIR] [--seed N | --seeds 0,1,2]
-                             [--runs N]
-                             [--num-test N [--test-seed S] | --test-instances FILE] [--panel N]
-                             [--no-progress] [...: every flag of the other experiments]
+    python -m experiments.gymnax --env CartPole-v1 --vary length=0.3,masspole=0.3 [...]
 
-The family is ``dpt_jax.envs.gymnax_family(env, vary)``: each field named in ``--vary`` is
-``nominal * (1 + delta)``, ``delta ~ N(0, std^2)``; a ``--flip`` field's sign is hidden too
-(negated with probability 1/2). Training: the family's first ``--num-train``
-presets (seeded prior draws); default test instances: ``NUM_TEST`` prior draws with
-``FAMILY_TEST_SEED``; the reported panel: ``PANEL_SIZE`` prior draws with ``FAMILY_PANEL_SEED``.
-Outputs go to ``runs/gymnax-<env>`` by default, as the other experiments' (results.json, table.md,
-figures, artifacts/). Everything after the family is :mod:`experiments.runner`'s.
+Design notes: docs/design_notes/experiments.md#experimentsgymnaxpy
 """
 
 from __future__ import annotations

@@ -2,12 +2,7 @@
 
     python -m experiments.headlines runs/seeds_hiv runs/seeds_acrobot runs/seeds_navigation
 
-reads each ``--seeds`` run directory (its ``aggregate.json`` and every ``seed_N/results.json``),
-writes ``headlines.json`` beside this module and prints the README's tables. It is refreshed on
-purpose, with the constraints file, when the numbers change (docs/results.md#headlines-over-seeds).
-A single-seed run places each of its figures against the interval where one new seed's should
-land (:func:`seed_note`), and ``python -m experiments.check`` compares this machine's figures
-with it.
+Design notes: docs/design_notes/experiments.md#experimentsheadlinespy
 """
 
 from __future__ import annotations
@@ -140,10 +135,7 @@ T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2
 def prediction_interval(per_seed: list[float | None], k: int) -> dict[str, float] | None:
     """Where the mean of ``k`` new pipeline seeds should land 95% of the time if they follow the
     law of ``per_seed`` (the headline's seed means): ``m ± t(n-1)·s·sqrt(1/k + 1/n)``, the
-    normal-theory prediction interval. The README's CI is the uncertainty of the headline mean
-    itself, so a fresh k-seed mean lands outside it often though nothing is wrong; this is the
-    check's verdict (docs/results.md#navigation-over-nine-seeds-and-the-checks-verdict). None
-    under two seeds."""
+    normal-theory prediction interval; None under two seeds."""
     xs = [float(x) for x in per_seed if x is not None]
     n = len(xs)
     if n < 2 or k < 1:

@@ -1,10 +1,7 @@
 """``--set PATH=VALUE``: any leaf of the nested :class:`TransferConfig`, at any depth, its value
-parsed by the leaf's annotated type. One surface for every command (the runners, the scaling
-study); the budget flags (``--runs``, ``--expert-episodes``, ...) are aliases of leaves.
+parsed by the leaf's annotated type, for every command; the budget flags are aliases of leaves.
 
-Why not tyro: the defaults a flag would show depend on the domain and on ``--quick`` (its caps
-are derived from the domain's config after parsing), and a flag per leaf would list ~60 options
-in every ``--help``; one typed ``--set`` keeps the leaves reachable with the same validation.
+Design notes: docs/design_notes/experiments.md#experimentsoverridespy
 """
 
 from __future__ import annotations

@@ -1,12 +1,6 @@
 """The shared experiment runner: CLI, pipeline, results, table and figures.
 
-Each domain module (``experiments.hiv``, ``.acrobot``, ``.navigation``, ``.gymnax``) supplies an
-:class:`ExperimentSpec`; :func:`main` does the rest:
-
-    python -m experiments.hiv [--quick] [--out DIR] [--seed N | --seeds 0,1,2] [--runs N]
-                              [--num-test N [--test-seed S] | --test-instances FILE]
-                              [--panel N] [--artifacts DIR] [--shard] [--replace]
-                              [--coordinator HOST:PORT --num-processes N --process-id I]
+Design notes: docs/design_notes/experiments.md#experimentsrunnerpy
 """
 
 from __future__ import annotations
@@ -84,12 +78,10 @@ def experiment_config(
     expert: DDQNConfig, *, hipmdp: tuple[int, int], oracle_snapshots: int | None,
     batch: dict[str, Any], test: dict[str, Any],
 ) -> TransferConfig:
-    """A domain's default budgets around the choices every experiment shares: its experts'
-    ``expert`` DDQN, :data:`DAGGER_ROUNDS` relabelling rounds, :data:`INFER_NUM_SAMPLES` per
-    re-fit, HiP-MDP planning with the experts' DDQN for ``hipmdp = (episodes per plan, buffer)``,
-    and an oracle fine-tuned from the best expert with ``oracle_snapshots`` scoring episodes per
-    chunk (docs/studies/oracle_study.md; None: the default fresh oracle). ``batch`` and ``test``
-    are the domain's own fields of ``BatchConfig`` and ``EvalConfig``."""
+    """A domain's default budgets around the choices every experiment shares: ``expert`` DDQN
+    experts, HiP-MDP planning for ``hipmdp = (episodes per plan, buffer)``, an oracle fine-tuned
+    from the best expert (``oracle_snapshots`` scoring episodes per chunk; None: fresh); ``batch``
+    and ``test`` are the domain's own fields of ``BatchConfig`` and ``EvalConfig``."""
     episodes, buffer = hipmdp
     planner = dataclasses.replace(expert, num_episodes=episodes, buffer_capacity=buffer)
     oracle = OracleConfig()

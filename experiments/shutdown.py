@@ -1,25 +1,6 @@
 """Leaving the process after Ctrl-C without a crash in JAX's teardown.
 
-A ``KeyboardInterrupt`` can reach the main thread while XLA is still compiling on one of its own
-threads: jaxlib compiles on a thread pool (``PjRtCompiler::CompileAndLoad``) while the main thread
-waits, and that wait returns to Python on the interrupt. The runner then prints its message and
-returns 130, and the interpreter's normal exit runs JAX's ``atexit`` handler
-(``jax._src.api.clean_up``), whose ``clear_caches()`` frees the cached lowerings and with them the
-MLIR context the compiling thread still uses: that thread faults in libjax_common.so
-(``mlir::DiagnosticEngine::eraseHandler`` from ``xla::MlirToXlaComputation``) and the process
-exits 139 instead of 130. Seen on jax 0.10.2 (2-core CPU) at 4 of 8 interrupts during the quick
-HIV run's test phase, none of 4 earlier in the run; through this module, 0 of 8.
-
-A second way to lose Ctrl-C: Python raises the ``KeyboardInterrupt`` at the next bytecode the
-main thread runs, and when that is inside a garbage-collection callback (jax registers
-``_xla_gc_callback``), a weakref callback or a ``__del__``, CPython prints "Exception ignored in"
-and drops it: the run goes on to the end and exits 0. :func:`handle_interrupts` delivers such a
-dropped interrupt again a moment later, outside that callback.
-
-Nothing of an interrupted run needs that teardown: every stage is checkpointed with atomic writes
-as it finishes, and what is unfinished is dropped. So after an interrupt the process leaves
-through ``os._exit``: stdout and stderr flushed, child processes stopped, and no ``atexit``
-handler, module teardown or C++ destructor run while XLA's threads may still be working.
+Design notes: docs/design_notes/experiments.md#experimentsshutdownpy
 """
 
 from __future__ import annotations

@@ -1,25 +1,9 @@
 """Test-phase variants on a finished run's checkpoints, on any test set: the way to choose how a
 family acts on a validation panel without retraining anything.
 
-    python -m experiments.variants runs/cp --variant DPT \
-        --variant refit=DPT,eval.infer_steps=100 --variant DPT-BPR --variant robust \
-        --json runs/cp_val.json -- --env CartPole-v1 --vary length=0.3,masspole=0.3 \
-        --num-test 10 --test-seed 777
+    python -m experiments.variants DIR --variant DPT --variant DPT-BPR [--json FILE] -- FLAGS
 
-Each ``--variant`` is ``[LABEL=]METHOD[,FIELD=VALUE...]``: a test-phase method
-(``dpt_jax.transfer.methods``: DPT, PCA, robust, DPT-BPR, ...; not the oracle, which
-is not trained here) and overrides of the run's ``TransferConfig`` as dotted fields
-(``eval.infer_steps=0``). After ``--`` come the experiment's own flags (``experiments.gymnax``'s;
-``--experiment NAME`` first for ``experiments.NAME``), with the test set to use: the default
-one, ``--num-test N --test-seed S`` for a validation panel, or ``--test-instances FILE``. For
-every finished ``DIR/seed_N`` (or a single-seed ``DIR``) the batch phase is loaded (nothing
-retrains) and each variant plays its first episodes with the seed's default test keys.
-The yardstick is this command's own: ``R_best`` per instance is the best mean return of every
-variant, pi held at each training latent and each training expert (no oracle is trained);
-``R_random`` the random policy's.
-Printed and saved (``--json``): each variant's score over seeds x instances x runs with its 95%
-interval, per seed, and its paired difference from the first variant; the JSON also holds every
-score (seeds x instances x runs, NaN where undefined), so any two variants can be paired.
+Design notes: docs/design_notes/experiments.md#experimentsvariantspy
 """
 
 from __future__ import annotations

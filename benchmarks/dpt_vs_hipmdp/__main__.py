@@ -1,5 +1,5 @@
 """``python -m benchmarks.dpt_vs_hipmdp``: the command line, every domain's measurements, the
-JSON document and the printed report (see the package doc)."""
+JSON document and the printed report (what is timed: docs/design_notes/benchmarks.md)."""
 
 from __future__ import annotations
 

@@ -1,8 +1,6 @@
 """The domain, its trained artifacts and the test-phase configuration the timings use.
 
-Artifacts are those of ``python -m experiments.<domain> [--quick] --seed S`` (its default
-``--out``, under ``--artifacts-root``), keyed by ``stage_keys(S).batch`` as the pipeline keys
-them, so either reuses the other's checkpoints.
+Design notes: docs/design_notes/benchmarks.md#benchmarksdpt_vs_hipmdpartifactspy
 """
 
 from __future__ import annotations

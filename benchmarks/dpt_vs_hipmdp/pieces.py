@@ -1,7 +1,6 @@
 """The pieces of DPT's and HiP-MDP's first episodes, each a pure function timed on its own.
 
-Like the methods' episodes (:mod:`dpt_jax.transfer.methods`), every piece takes the batch
-phase's artifacts as an argument, so no trained weight is a constant of its compiled program.
+Design notes: docs/design_notes/benchmarks.md#benchmarksdpt_vs_hipmdppiecespy
 """
 
 from __future__ import annotations

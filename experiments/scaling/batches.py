@@ -1,8 +1,7 @@
 """The batch phase of each point (N, seed), each in a spawned process of its own, so that its
-seconds per stage and its peak memory are its own. Its stages are checkpointed under
-``--artifacts`` and resumed like every run's; its cost record is
-``ARTIFACTS/cost/N{n}_seed{s}.json``, beside its checkpoints (shared by the studies that share
-``--artifacts``, e.g. a validation and a reported panel).
+seconds per stage and its peak memory are its own; its stages checkpointed under ``--artifacts``.
+
+Design notes: docs/design_notes/experiments.md#experimentsscalingbatchespy
 """
 
 from __future__ import annotations

@@ -1,10 +1,7 @@
-"""Each point (N, seed) on the shared panel: its batch phase loaded from the checkpoints (never
-trained here), the test phase of the study's methods, the random policy and the oracle, and the
-diagnostics (each training expert; pi held at each training latent), as raw returns and faults in
-``OUT/points/N{n}_seed{s}.json``, reused while the point's key is unchanged.
+"""Each point (N, seed) on the shared panel, from its checkpointed batch phase: the study's methods,
+the random policy, the oracle and the diagnostics, in ``OUT/points/N{n}_seed{s}.json``.
 
-Every key comes from :func:`dpt_jax.transfer.keys.stage_keys` of the point's seed: the panel's
-oracle and test keys (``keys.panel``), as a pipeline run's panel has them.
+Design notes: docs/design_notes/experiments.md#experimentsscalingevaluationpy
 """
 
 from __future__ import annotations

@@ -3,13 +3,7 @@
     python -m experiments.scaling --domain hiv --num-train 10,20,40,80 [--seeds 0,1,2]
            [--num-test 20] [--test-seed S] [--out DIR] [--quick] [--with-hipmdp] [--shard]
 
-For every seed and every N, the batch phase on the first N training instances (the presets, then
-nested draws from the prior: ``dpt_jax.transfer.families.training_batch``), with the budgets
-counted over the batch grown by ``TransferConfig.for_batch``; then, on one shared panel of test
-instances, DPT and PCA (HiP-MDP, DPT-BPR on request), the random policy and the diagnostics.
-The oracle is trained once per panel instance, fine-tuned from the experts of one batch (the
-largest N's, first seed), and shared across N. Scores are against the best known policy of the
-whole study, so points at different N share one yardstick.
+Design notes: docs/design_notes/experiments.md#experimentsscalingstudypy
 """
 
 from __future__ import annotations

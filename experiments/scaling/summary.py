@@ -1,8 +1,6 @@
 """Scores over the whole study: scaling.json's document.
 
-Scores are against the best known policy *of the whole study* (the best mean return on the
-instance of any policy evaluated at any N and seed: the methods, the oracle, every training
-expert, pi held at every training latent), so points at different N share one yardstick.
+Design notes: docs/design_notes/experiments.md#experimentsscalingsummarypy
 """
 
 from __future__ import annotations
