@@ -27,17 +27,9 @@ class ArtifactError(RuntimeError):
     """A checkpoint is missing, corrupted, or does not match what the caller expected."""
 
 
-OMIT_AT_DEFAULT = {"omit_at_default": True}
-"""Field metadata: a setting added after others that leaves a config's identity (its
-checkpoints' keys, results.json) unchanged while it holds its default."""
-
-
 def _jsonable(obj: Any) -> Any:
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {
-            f.name: _jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)
-            if not (f.metadata.get("omit_at_default") and getattr(obj, f.name) == f.default)
-        }
+        return {f.name: _jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
     if isinstance(obj, dict):
         return {str(k): _jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):

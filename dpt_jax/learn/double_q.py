@@ -15,7 +15,6 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from dpt_jax.artifacts import OMIT_AT_DEFAULT
 from dpt_jax.envs.core import Environment, Trajectory, rollout
 from dpt_jax.validation import check_choice, check_int, check_range
 
@@ -54,12 +53,12 @@ class DDQNConfig:
     """Floor of ε in [0, eps_start]."""
     num_episodes: int = 500
     """Episodes per instance run by ``train`` (>= 1; unused when ``num_steps > 0``)."""
-    num_steps: int = dataclasses.field(default=0, metadata=OMIT_AT_DEFAULT)
+    num_steps: int = 0
     """Env transitions per instance run by ``train`` (>= 0; 0: count ``num_episodes``)."""
-    eps_anneal_steps: int = dataclasses.field(default=0, metadata=OMIT_AT_DEFAULT)
+    eps_anneal_steps: int = 0
     """Valid env steps over which ε falls linearly to ``eps_min`` (>= 0; 0: half of
     ``num_steps`` with a budget in transitions, else ε decays by ``eps_decay`` per episode)."""
-    target_every: int = dataclasses.field(default=0, metadata=OMIT_AT_DEFAULT)
+    target_every: int = 0
     """Copy the online network to the target after every K-th update (>= 0; 0: soft ``tau``)."""
     buffer_capacity: int = 100_000
     """Replay capacity in transitions (>= 1; 500 HIV episodes of 200 steps fit exactly)."""

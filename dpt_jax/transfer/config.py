@@ -8,7 +8,6 @@ import dataclasses
 import typing
 from typing import Any
 
-from dpt_jax.artifacts import OMIT_AT_DEFAULT
 from dpt_jax.learn.bnn import BNNConfig
 from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.learn.policy import PolicyConfig
@@ -53,12 +52,12 @@ class BatchConfig:
     """Cap on the transitions of D used to fit the BNN (a seeded uniform subsample)."""
     pca_components: int = 3
     """Dimension of the PCA embedding."""
-    dagger_refit: EvalConfig | None = dataclasses.field(default=None, metadata=OMIT_AT_DEFAULT)
+    dagger_refit: EvalConfig | None = None
     """Inference-aware relabelling of pi (not pi_PCA): with the test phase's settings here, each
     relabelling episode is DPT's own first episode on the training instance (``w_b`` re-fitted on
     that schedule) and its rows carry the latent the inference had produced at each step, early
     and noisy ones included (None: episodes held at a training latent, as before)."""
-    reuse_episodes: int = dataclasses.field(default=3, metadata=OMIT_AT_DEFAULT)
+    reuse_episodes: int = 3
     """Greedy episodes per (training instance, candidate policy) of DPT-BPR's performance
     matrix (:mod:`dpt_jax.transfer.reuse`)."""
 
@@ -99,10 +98,10 @@ class EvalConfig:
     """Sampled networks of each w_b re-fit, fixed for its steps (None: the BNN's num_samples)."""
     infer_learning_rate: float | None = None
     """Adam step size of each w_b re-fit (None: the BNN's latent_learning_rate)."""
-    pca_update_every: int | None = dataclasses.field(default=None, metadata=OMIT_AT_DEFAULT)
+    pca_update_every: int | None = None
     """PCA's transitions between re-projections (None: ``update_every``): the features of a few
     transitions fall far from the batch's, docs/results.md#pcas-own-schedule."""
-    pca_max_updates: int | None = dataclasses.field(default=None, metadata=OMIT_AT_DEFAULT)
+    pca_max_updates: int | None = None
     """PCA's number of re-projections in the first episode (None: ``max_updates``)."""
     hipmdp_ddqn: DDQNConfig = DDQNConfig(num_episodes=50)
     """HiP-MDP baseline: its DDQN; ``num_episodes`` simulated BNN episodes after each w_b update."""
@@ -110,7 +109,7 @@ class EvalConfig:
     """HiP-MDP baseline: sampled networks averaged per simulated transition."""
     num_runs: int = 5
     """Independent runs (keys) per test instance."""
-    bpr_power: float = dataclasses.field(default=1.0, metadata=OMIT_AT_DEFAULT)
+    bpr_power: float = 1.0
     """DPT-BPR (an option): exponent of the BNN likelihood in its posterior over the training
     instances (1: Bayes' rule; below 1 a flatter posterior; 0: the prior, so the candidate best
     on average over the batch)."""
@@ -169,7 +168,7 @@ class OracleConfig:
 
     episodes: int = 0
     """DDQN episodes on each test instance (0: the experts' budget)."""
-    steps: int = dataclasses.field(default=0, metadata=OMIT_AT_DEFAULT)
+    steps: int = 0
     """DDQN transitions on each test instance instead (0: the experts' budget; not with
     ``episodes``)."""
     starts: tuple[str, ...] = ("fresh",)
