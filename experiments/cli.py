@@ -188,7 +188,8 @@ def exit_status(
         print(f"numerical fault: {err}", file=sys.stderr)
         return 3
     except ExpertsDidNotLearn as err:
-        print(f"stopped after the experts (kept in the checkpoints): {err}", file=sys.stderr)
+        print(f"stopped after the experts (kept in the checkpoints): {err} (--force)",
+              file=sys.stderr)
         return 5
     except (ArtifactError, *more) as err:
         print(f"{artifact_prefix}: {err}", file=sys.stderr)

@@ -169,7 +169,7 @@ def require_learned(report: ExpertPreflight, what_to_change: str = "the experts'
     if not report.learned.any():
         raise ExpertsDidNotLearn(
             f"no expert learned: {report.summary()}; raise {what_to_change}, or force the run "
-            "on (--force; library: force=True)"
+            "on"
         )
 
 
