@@ -88,6 +88,18 @@ def _identity(name: str, **parts: Any) -> dict[str, Any]:
     return {"stage": name, "format": FORMAT[name], **parts}
 
 
+def _batch_domain(domain: Domain) -> dict[str, Any]:
+    """What the batch stages read of ``domain``: the family and its training instances."""
+    return {"env": domain.env.spec, "train_params": domain.train_params,
+            "normalize_rewards": domain.normalize_rewards}
+
+
+def _test_domain(domain: Domain) -> dict[str, Any]:
+    """What the oracle and the test phase read of ``domain``: the family and its test instances."""
+    return {"env": domain.env.spec, "test_params": domain.test_params,
+            "normalize_rewards": domain.normalize_rewards}
+
+
 @struct.dataclass
 class BatchIdentities:
     """The identities of the batch-phase stages of one (domain, config, key)."""
@@ -108,11 +120,7 @@ def batch_identities(domain: Domain, config: BatchConfig, keys: BatchKeys) -> Ba
     """The batch-phase stages' identities: each hashes its :func:`stage_slices` slice, the
     training side of ``domain``, its keys and its upstream stages' keys."""
     sl = {stage: cut.fields() for stage, cut in stage_slices(config).items()}
-    batch_domain = {
-        "env": domain.env.spec,
-        "train_params": domain.train_params,
-        "normalize_rewards": domain.normalize_rewards,
-    }
+    batch_domain = _batch_domain(domain)
     experts = _identity(
         "experts", config=sl["experts"], domain=batch_domain, key=key_data(keys.experts),
     )
@@ -149,22 +157,12 @@ def oracle_identity(
     return _identity(
         "oracle",
         config={"oracle": oracle, "ddqn": oracle.ddqn(batch.ddqn)},
-        domain={
-            "env": domain.env.spec,
-            "test_params": domain.test_params,
-            "normalize_rewards": domain.normalize_rewards,
-        },
+        domain=_test_domain(domain),
         key=key_data(key),
         upstream=upstream,
     )
 
 
-def _batch_domain(domain: Domain) -> dict[str, Any]:
-    return {
-        "env": domain.env.spec,
-        "train_params": domain.train_params,
-        "normalize_rewards": domain.normalize_rewards,
-    }
 
 
 def preflight_identity(
@@ -191,11 +189,7 @@ def evaluation_identity(
     return _identity(
         "test",
         config={"eval": config, "methods": list(methods), "timed": timed, "sharded": sharded},
-        domain={
-            "env": domain.env.spec,
-            "test_params": domain.test_params,
-            "normalize_rewards": domain.normalize_rewards,
-        },
+        domain=_test_domain(domain),
         key=key_data(key),
         upstream={**batch.keys(), "oracle": config_key(oracle)},
     )
