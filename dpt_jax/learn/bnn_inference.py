@@ -17,7 +17,6 @@ import optax
 
 from dpt_jax.learn.bnn import (
     BNNState,
-    TransitionData,
     make_inputs,
     make_targets,
     standardize_obs,
@@ -25,7 +24,6 @@ from dpt_jax.learn.bnn import (
 from dpt_jax.learn.bnn_model import (
     LOG_2PI,
     BNNConfig,
-    energy,
     flat_weights,
     forward,
     forward_rest,
@@ -194,17 +192,3 @@ def predict(
     """Next observation: ``obs`` + the mean state change over K sampled networks (obs units)."""
     deltas = predict_delta_samples(key, config, state, obs, action, w, num_samples)
     return obs + jnp.mean(deltas, axis=0)
-
-
-def state_energy(
-    config: BNNConfig,
-    state: BNNState,
-    batch: TransitionData,
-    key: jax.Array,
-    dataset_size: jax.Array | None = None,
-) -> jax.Array:
-    """:func:`energy` of a :class:`TransitionData` batch with the state's latents and scaling."""
-    x = make_inputs(state, batch.obs, batch.action, state.latents[batch.instance])
-    y = make_targets(state, batch.obs, batch.next_obs)
-    n = state.dataset_size if dataset_size is None else dataset_size
-    return energy(config, state.posterior, x, y, batch.valid, key, n)
