@@ -410,8 +410,8 @@ def test_pca_keeps_its_own_schedule():
         EvalConfig(pca_update_every=0)
     with pytest.raises(ValueError, match=r"eval.pca_max_updates must be an integer in \[0"):
         EvalConfig(pca_max_updates=-1)
-    # unset, they stay out of the config's identity (checkpoints and results keep their keys)
-    assert "pca_update_every" not in config_document(EvalConfig())
+    # part of the config's identity whether set or not
+    assert config_document(EvalConfig())["pca_update_every"] is None
     assert config_document(own)["pca_update_every"] == 5
 
 

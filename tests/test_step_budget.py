@@ -87,9 +87,9 @@ def test_segments_compile_once_and_a_budget_in_episodes_has_no_carry():
                                 jax.random.key(0), PROBES[0], np.asarray([0.0, 1.0]), 1)
 
 
-def test_new_budget_fields_leave_the_identity_of_episode_configs_unchanged():
+def test_a_budget_in_transitions_is_part_of_the_identity():
     doc = config_document(TransferConfig())
-    assert "num_steps" not in doc["batch"]["ddqn"] and "steps" not in doc["oracle"]
+    assert doc["batch"]["ddqn"]["num_steps"] == 0 and doc["oracle"]["steps"] == 0
     steps = config_document(TransferConfig().replace(**{"batch.ddqn": CFG}))
     assert steps["batch"]["ddqn"]["num_steps"] == 7
     assert config_key(TransferConfig()) != config_key(TransferConfig().replace(
