@@ -59,15 +59,16 @@ def cached_oracle(
     cache: StageCache,
     progress: Progress = null_progress,
     mesh: Mesh | None = None,
-) -> OracleStage:
+) -> tuple[OracleStage, dict]:
     """The oracle on ``domain``'s test instances (trained, or loaded from ``cache``), warm-started
-    from ``art``'s experts; ``experts_id``: their stage's identity, from ``train_batch``."""
-    return cache.run(
-        "oracle",
-        oracle_identity(domain, config.batch, config.oracle, key, experts_id),
+    from ``art``'s experts, and its identity; ``experts_id``: the experts' identity."""
+    identity = oracle_identity(domain, config.batch, config.oracle, key, experts_id)
+    oracle = cache.run(
+        "oracle", identity,
         lambda: train_oracle(domain, config, key, art.experts.q_params, progress, mesh),
         lambda: oracle_template(domain, config),
     )
+    return oracle, identity
 
 
 def evaluate(
@@ -95,10 +96,8 @@ def evaluate(
     cache = StageCache(None) if cache is None else cache
     _check_methods(include)
     include = tuple(m for m in methods.METHODS + methods.OPTIONS if m in include)
-    oracle_id = oracle_identity(test_set, config.batch, config.oracle, keys.oracle,
-                                batch_ids.experts)  # fmt: skip
     log(f"oracle: DDQN on each of {test_set.num_test} test instance(s)")
-    oracle = cached_oracle(
+    oracle, oracle_id = cached_oracle(
         test_set, artifacts, config, keys.oracle, batch_ids.experts, cache, progress, mesh
     )
     episode_keys = run_keys(keys.test, test_set.num_test, config.eval.num_runs)

@@ -55,12 +55,11 @@ def shared_oracle(
     n, seed = study.oracle_source
     domain, config, keys, art, ids = load_batch(study, n, seed)
     log(f"oracle: DDQN on each of {domain.num_test} panel instance(s), from the N={n} experts")
-    records = []
-    cache = StageCache(study.artifacts, on_event=log, on_stage=records.append)
-    oracle = cached_oracle(
+    cache = StageCache(study.artifacts, on_event=log)
+    oracle, identity = cached_oracle(
         domain, art, config, keys.panel.oracle, ids.experts, cache, progress, study.mesh()
     )
-    return oracle, records[-1].key
+    return oracle, config_key(identity)
 
 
 def point_key(study: Study, n: int, seed: int, oracle_key: str) -> dict[str, Any]:
