@@ -109,6 +109,10 @@ class EvalConfig:
     """HiP-MDP baseline: sampled networks averaged per simulated transition."""
     num_runs: int = 5
     """Independent runs (keys) per test instance."""
+    sim_model_samples: int = 10
+    """DPT-sim (an option): sampled networks averaged per simulated transition."""
+    sim_horizon: int = 0
+    """DPT-sim (an option): simulated steps per candidate and re-fit (0: to the episode's end)."""
     bpr_power: float = 1.0
     """DPT-BPR (an option): exponent of the BNN likelihood in its posterior over the training
     instances (1: Bayes' rule; below 1 a flatter posterior; 0: the prior, so the candidate best
@@ -150,6 +154,8 @@ class EvalConfig:
                 "eval.infer_learning_rate", self.infer_learning_rate, 0.0, low_inclusive=False
             )
         check_int("eval.hipmdp_model_samples", self.hipmdp_model_samples, 1)
+        check_int("eval.sim_model_samples", self.sim_model_samples, 1)
+        check_int("eval.sim_horizon", self.sim_horizon, 0)
         if self.hipmdp_ddqn.num_steps:
             raise ValueError(
                 "eval.hipmdp_ddqn.num_steps must be 0: HiP-MDP's plans count simulated episodes "
