@@ -28,9 +28,10 @@ from experiments import hiv, runner
 
 
 def study(run_dir: Path, seed: int, horizons: list[int]) -> dict[int, np.ndarray]:
-    """``{horizon: (n, 4)}``: per training patient, the score of the candidate of the highest
-    simulated return, of pi at the patient's own latent, of the mean candidate, and the Spearman
-    correlation of simulated with true returns."""
+    """``{horizon: (n, 6)}``: per training patient, the score of the candidate of the highest
+    simulated return, of pi at the patient's own latent, of the mean candidate, the Spearman
+    correlation of simulated with true returns, then the choice and the correlation among pi's
+    candidates only (no experts)."""
     args, inst = runner.parse_args(hiv.SPEC, ["--panel", "0"])
     dom = runner.build_domain(hiv.SPEC, args, None, inst)
     cfg, env, n = args.config, dom.env, dom.num_train
@@ -67,7 +68,8 @@ def study(run_dir: Path, seed: int, horizons: list[int]) -> dict[int, np.ndarray
             sim = np.asarray(simulate(art.bnn_state.latents[i], obs0, jnp.asarray(h)))
             score = (true[i] - r_random[i]) / (true[i].max() - r_random[i])
             rows.append((score[int(np.argmax(sim))], score[i], score.mean(),
-                         spearmanr(sim, true[i]).statistic))
+                         spearmanr(sim, true[i]).statistic, score[int(np.argmax(sim[: n + 1]))],
+                         spearmanr(sim[: n + 1], true[i, : n + 1]).statistic))
         out[h] = np.array(rows)
     return out
 
@@ -75,11 +77,13 @@ def study(run_dir: Path, seed: int, horizons: list[int]) -> dict[int, np.ndarray
 def main(argv: list[str]) -> None:
     run_dir, seeds = Path(argv[0]), [int(s) for s in argv[1].split(",")]
     horizons = [int(h) for h in argv[2].split(",")] if len(argv) > 2 else [200]
-    print("seed | horizon | simulated choice | pi at the own latent | mean candidate | Spearman")
+    print("seed | horizon | simulated choice | pi at the own latent | mean candidate | Spearman "
+          "| choice among pi only | its Spearman")
     for seed in seeds:
         for h, rows in study(run_dir, seed, horizons).items():
             m = rows.mean(axis=0)
-            print(f"{seed} | {h} | {m[0]:.3f} | {m[1]:.3f} | {m[2]:.3f} | {m[3]:.2f}", flush=True)
+            print(f"{seed} | {h} | {m[0]:.3f} | {m[1]:.3f} | {m[2]:.3f} | {m[3]:.2f} | "
+                  f"{m[4]:.3f} | {m[5]:.2f}", flush=True)
 
 
 if __name__ == "__main__":
