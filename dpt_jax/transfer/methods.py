@@ -69,7 +69,7 @@ def dpt(env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig) -> EpisodeFn:
 
 
 def dpt_bpr(env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig,
-            ddqn_cfg: ddqn.DDQNConfig) -> EpisodeFn:
+            ddqn_cfg: ddqn.DDQNConfig, model_reward: ModelReward) -> EpisodeFn:
     """DPT-BPR: act with the batch's candidate of the highest expected score.
 
     Candidates: pi held at each training latent and at their mean, then each expert (``ddqn_cfg``:
@@ -94,13 +94,22 @@ def dpt_bpr(env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig,
             greedy_action = jnp.where(choice <= n, from_pi, from_expert)
             return ddqn.epsilon_greedy(explore_key, greedy_action, cfg.epsilon, env.num_actions)
 
-        def adapt(choice, k, seen):
-            del choice
-            log_lik = bnn_inference.latent_log_likelihoods(
+        def signal(k, seen):
+            if cfg.bpr_signal == "residual":
+                reward, _ = jax.vmap(model_reward)(seen.obs, seen.action, seen.next_obs)
+                return reuse.residual_log_posterior(
+                    trainer.q_values, art.experts.q_params, art.experts.reward_norm,
+                    ddqn_cfg.normalize_rewards, ddqn_cfg.reward_transform == "symlog",
+                    ddqn_cfg.gamma, seen.obs, seen.action, reward, seen.next_obs, seen.valid,
+                )
+            return bnn_inference.latent_log_likelihoods(
                 k, bnn_cfg, bnn_state, seen.obs, seen.action, seen.next_obs, seen.valid,
                 latents, cfg.infer_num_samples,
             )
-            return reuse.choose(cfg.bpr_power * log_lik, scores)
+
+        def adapt(choice, k, seen):
+            del choice
+            return reuse.choose(cfg.bpr_power * signal(k, seen), scores)
 
         first = reuse.choose(jnp.zeros((n,), jnp.float32), scores)
         result, _ = adaptive_episode(
@@ -289,7 +298,7 @@ def episode_fn(
     ``ddqn_cfg`` is the oracle's (its networks' shape, the experts' and the robust DDQN's too)."""
     builders = {
         "DPT": lambda: dpt(env, cfg, bnn_cfg),
-        "DPT-BPR": lambda: dpt_bpr(env, cfg, bnn_cfg, ddqn_cfg),
+        "DPT-BPR": lambda: dpt_bpr(env, cfg, bnn_cfg, ddqn_cfg, model_reward),
         "DPT-sim": lambda: dpt_sim(env, cfg, bnn_cfg, ddqn_cfg, model_reward),
         "HiP-MDP": lambda: hipmdp(env, cfg, bnn_cfg, model_reward),
         "PCA": lambda: pca_method(env, cfg),
