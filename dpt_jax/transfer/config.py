@@ -11,7 +11,7 @@ from typing import Any
 from dpt_jax.learn.bnn import BNNConfig
 from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.learn.policy import PolicyConfig
-from dpt_jax.validation import check_choice, check_int, check_range
+from dpt_jax.validation import check_int, check_range
 
 
 def _check_bool(name: str, value: Any) -> None:
@@ -109,13 +109,6 @@ class EvalConfig:
     """HiP-MDP baseline: sampled networks averaged per simulated transition."""
     num_runs: int = 5
     """Independent runs (keys) per test instance."""
-    sim_model_samples: int = 10
-    """DPT-sim (an option): sampled networks averaged per simulated transition."""
-    sim_horizon: int = 0
-    """DPT-sim (an option): simulated steps per candidate and re-fit (0: to the episode's end)."""
-    bpr_signal: str = "likelihood"
-    """DPT-BPR (an option): its posterior's signal, the BNN's ``likelihood`` at each training
-    latent or each expert's Bellman ``residual`` on the transitions seen (over its median)."""
     bpr_power: float = 1.0
     """DPT-BPR (an option): exponent of the BNN likelihood in its posterior over the training
     instances (1: Bayes' rule; below 1 a flatter posterior; 0: the prior, so the candidate best
@@ -157,8 +150,6 @@ class EvalConfig:
                 "eval.infer_learning_rate", self.infer_learning_rate, 0.0, low_inclusive=False
             )
         check_int("eval.hipmdp_model_samples", self.hipmdp_model_samples, 1)
-        check_int("eval.sim_model_samples", self.sim_model_samples, 1)
-        check_int("eval.sim_horizon", self.sim_horizon, 0)
         if self.hipmdp_ddqn.num_steps:
             raise ValueError(
                 "eval.hipmdp_ddqn.num_steps must be 0: HiP-MDP's plans count simulated episodes "
@@ -166,7 +157,6 @@ class EvalConfig:
             )
         check_int("eval.num_runs", self.num_runs, 1)
         check_range("eval.bpr_power", self.bpr_power, 0.0, float("inf"))
-        check_choice("eval.bpr_signal", self.bpr_signal, ("likelihood", "residual"))
 
 
 ORACLE_STARTS = ("fresh", "expert")

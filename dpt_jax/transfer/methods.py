@@ -14,7 +14,7 @@ import jax.numpy as jnp
 from dpt_jax import compile_cache
 from dpt_jax.envs.core import Environment, Trajectory, index_tree, rollout
 from dpt_jax.learn import bnn, bnn_inference, ddqn, pca, policy
-from dpt_jax.transfer import reuse, sim_choice
+from dpt_jax.transfer import reuse
 from dpt_jax.transfer.batch_artifacts import BatchArtifacts
 from dpt_jax.transfer.config import EvalConfig
 from dpt_jax.transfer.episode import adaptive_episode, refit_latent, schedule_blocks
@@ -25,7 +25,7 @@ EpisodeFn = Callable[[PyTree, jax.Array, PyTree], Trajectory]
 """``episode(artifacts, key, params) -> Trajectory``."""
 METHODS = ("DPT", "HiP-MDP", "PCA", "robust", "oracle", "random")
 """Every policy of the test phase, in results.json's order."""
-OPTIONS = ("DPT-BPR", "DPT-sim")
+OPTIONS = ("DPT-BPR",)
 """Methods run only when asked: not the paper's."""
 
 
@@ -69,7 +69,7 @@ def dpt(env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig) -> EpisodeFn:
 
 
 def dpt_bpr(env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig,
-            ddqn_cfg: ddqn.DDQNConfig, model_reward: ModelReward) -> EpisodeFn:
+            ddqn_cfg: ddqn.DDQNConfig) -> EpisodeFn:
     """DPT-BPR: act with the batch's candidate of the highest expected score.
 
     Candidates: pi held at each training latent and at their mean, then each expert (``ddqn_cfg``:
@@ -94,22 +94,13 @@ def dpt_bpr(env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig,
             greedy_action = jnp.where(choice <= n, from_pi, from_expert)
             return ddqn.epsilon_greedy(explore_key, greedy_action, cfg.epsilon, env.num_actions)
 
-        def signal(k, seen):
-            if cfg.bpr_signal == "residual":
-                reward, _ = jax.vmap(model_reward)(seen.obs, seen.action, seen.next_obs)
-                return reuse.residual_log_posterior(
-                    trainer.q_values, art.experts.q_params, art.experts.reward_norm,
-                    ddqn_cfg.normalize_rewards, ddqn_cfg.reward_transform == "symlog",
-                    ddqn_cfg.gamma, seen.obs, seen.action, reward, seen.next_obs, seen.valid,
-                )
-            return bnn_inference.latent_log_likelihoods(
+        def adapt(choice, k, seen):
+            del choice
+            log_lik = bnn_inference.latent_log_likelihoods(
                 k, bnn_cfg, bnn_state, seen.obs, seen.action, seen.next_obs, seen.valid,
                 latents, cfg.infer_num_samples,
             )
-
-        def adapt(choice, k, seen):
-            del choice
-            return reuse.choose(cfg.bpr_power * signal(k, seen), scores)
+            return reuse.choose(cfg.bpr_power * log_lik, scores)
 
         first = reuse.choose(jnp.zeros((n,), jnp.float32), scores)
         result, _ = adaptive_episode(
@@ -118,57 +109,6 @@ def dpt_bpr(env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig,
         return result
 
     return bpr_episode
-
-
-def dpt_sim(env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig, ddqn_cfg: ddqn.DDQNConfig,
-            model_reward: ModelReward) -> EpisodeFn:
-    """DPT-sim: DPT's re-fits of ``w_b``; after each, the candidate of the highest return
-    simulated on the BNN at ``w_b`` to the episode's end acts (:mod:`~dpt_jax.transfer.sim_choice`).
-
-    Candidates: pi at ``w_b`` (DPT itself, also the first block's), pi held at each training latent
-    and at their mean, then each expert (``ddqn_cfg``: the experts' networks)."""
-    trainer = ddqn.make_train(ddqn_cfg, env)
-    horizon = min(cfg.sim_horizon or env.max_steps, env.max_steps)
-
-    def sim_episode(art: BatchArtifacts, key, params):
-        bnn_state, members = art.bnn_state, art.distill.policy_state
-        n = bnn_state.latents.shape[0]
-        held = held_latents(bnn_state)
-        q_params = art.experts.q_params
-        expert_act = jax.vmap(lambda q, o: trainer.act(q, key, o, jnp.asarray(0.0)))
-
-        def act_all(w, obs):
-            pi_latents = jnp.concatenate([w[None], held], axis=0)
-            from_pi = policy.ensemble_act(members, obs[: n + 2], pi_latents)
-            return jnp.concatenate([from_pi, expert_act(q_params, obs[n + 2:])])
-
-        def act(astate, k, obs):
-            w, choice = astate
-            greedy_action = act_all(w, jnp.broadcast_to(obs, (2 * n + 2,) + obs.shape))[choice]
-            return ddqn.epsilon_greedy(k, greedy_action, cfg.epsilon, env.num_actions)
-
-        def adapt(astate, k, seen):
-            w, choice = astate
-            infer_key, sim_key = jax.random.split(k)
-            w = refit_latent(infer_key, cfg, bnn_cfg, bnn_state, seen, w)
-            obs, t, any_seen = sim_choice.current(seen)
-            steps_left = jnp.minimum(env.max_steps - t, horizon)
-            returns = sim_choice.simulated_returns(
-                sim_key, bnn_cfg, bnn_state, w, obs, steps_left, horizon,
-                lambda o: act_all(w, o), 2 * n + 2, model_reward, cfg.sim_model_samples,
-            )
-            picked = jnp.argmax(returns)
-            keep = ~any_seen | ~jnp.isfinite(returns[picked])
-            return w, jnp.where(keep, choice, picked).astype(jnp.int32)
-
-        w0 = bnn.latent_mean(bnn_state)
-        result, _ = adaptive_episode(
-            env, key, params, (w0, jnp.asarray(0, jnp.int32)), act, adapt, cfg.update_every,
-            cfg.max_updates,
-        )
-        return result
-
-    return sim_episode
 
 
 def robust_method(env: Environment, ddqn_cfg: ddqn.DDQNConfig) -> EpisodeFn:
@@ -298,8 +238,7 @@ def episode_fn(
     ``ddqn_cfg`` is the oracle's (its networks' shape, the experts' and the robust DDQN's too)."""
     builders = {
         "DPT": lambda: dpt(env, cfg, bnn_cfg),
-        "DPT-BPR": lambda: dpt_bpr(env, cfg, bnn_cfg, ddqn_cfg, model_reward),
-        "DPT-sim": lambda: dpt_sim(env, cfg, bnn_cfg, ddqn_cfg, model_reward),
+        "DPT-BPR": lambda: dpt_bpr(env, cfg, bnn_cfg, ddqn_cfg),
         "HiP-MDP": lambda: hipmdp(env, cfg, bnn_cfg, model_reward),
         "PCA": lambda: pca_method(env, cfg),
         "robust": lambda: robust_method(env, ddqn_cfg),

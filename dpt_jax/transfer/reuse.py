@@ -58,27 +58,6 @@ def choose(log_lik: jax.Array, scores: jax.Array) -> jax.Array:
     return jnp.argmax(posterior @ scores)
 
 
-def residual_log_posterior(
-    q_values, q_params: PyTree, reward_norm: jax.Array, normalize: bool, symlog: bool,
-    gamma: float, obs: jax.Array, action: jax.Array, reward: jax.Array, next_obs: jax.Array,
-    valid: jax.Array,
-) -> jax.Array:
-    """``(N,)``: minus each expert's mean squared Bellman residual on the valid transitions, on
-    its own training reward scale (``reward_norm`` ``(N, 2)``), over the residuals' median."""
-    rows = jnp.arange(obs.shape[0])
-    weight = valid.astype(jnp.float32) / jnp.maximum(jnp.sum(valid), 1)
-
-    def one(q, norm):
-        r = (reward - norm[0]) / norm[1] if normalize else reward
-        r = jnp.sign(r) * jnp.log1p(jnp.abs(r)) if symlog else r
-        q_sa = q_values(q, obs)[rows, action]
-        target = r + gamma * jnp.max(q_values(q, next_obs), axis=-1)
-        return jnp.sum(weight * (q_sa - target) ** 2)
-
-    res = jax.vmap(one)(q_params, reward_norm)
-    return -res / jnp.maximum(jnp.median(res), 1e-12)
-
-
 def reuse_template(num_train: int) -> ReuseStage:
     """The structure and shapes of :func:`measure`'s output."""
     n = num_train
