@@ -115,9 +115,6 @@ def main(argv: list[str] | None = None) -> int:
     return status if status else int(outcome.get("outside", 0) > 0)
 
 
-if __name__ == "__main__":
-    shutdown.run_cli(main)
-
 
 def default_setting(domain: str) -> str:
     """:func:`experiments.headlines.setting_key` of ``python -m experiments.<domain>`` on its
@@ -139,3 +136,7 @@ def default_setting(domain: str) -> str:
         "panel": None if panel is None else list(panel.test_names),
         "quick": False,
     })
+
+
+if __name__ == "__main__":
+    shutdown.run_cli(main)

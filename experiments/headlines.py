@@ -275,9 +275,6 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    shutdown.run_cli(main)
-
 
 def compare(
     entry: dict[str, Any], docs: list[dict[str, Any]], agg: dict[str, Any]
@@ -314,3 +311,7 @@ def compare(
                 ),
             })
     return rows
+
+
+if __name__ == "__main__":
+    shutdown.run_cli(main)
