@@ -53,13 +53,50 @@ def _part(doc: dict[str, Any], part: str) -> dict[str, Any] | None:
     return doc if part == "default" else doc.get("panel")
 
 
+def _setting(doc: dict[str, Any]) -> dict[str, Any]:
+    """What the seeds of one experiment share: its settings as dotted leaves."""
+    out: dict[str, Any] = {"domain": doc.get("domain"), "quick": bool(doc.get("quick")),
+                           "train instances": doc.get("train_instances")}  # fmt: skip
+
+    def leaves(prefix: str, value: Any) -> None:
+        if isinstance(value, dict):
+            for k, v in value.items():
+                leaves(f"{prefix}.{k}", v)
+        else:
+            out[prefix] = value
+
+    leaves("config", doc.get("config", {}))
+    return out
+
+
+def _differences(docs: list[dict[str, Any]], names: Sequence[Any] | None) -> str | None:
+    """One line naming the settings in which a run differs from the first, or None."""
+    label = [str(n) for n in names] if names else [f"run {i + 1}" for i in range(len(docs))]
+    first = _setting(docs[0])
+    for name, doc in zip(label[1:], docs[1:], strict=True):
+        mine = _setting(doc)
+        keys = [k for k in {**first, **mine} if first.get(k) != mine.get(k)]
+        if keys:
+            shown = ", ".join(f"{k} ({_short(first.get(k))} / {_short(mine.get(k))})"
+                              for k in keys[:3])  # fmt: skip
+            more = f" and {len(keys) - 3} more" if len(keys) > 3 else ""
+            return (f"{label[0]} and {name} are not seeds of one experiment: they differ in "
+                    f"{shown}{more}")  # fmt: skip
+    return None
+
+
+def _short(value: Any) -> str:
+    text = json.dumps(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
 def aggregate(docs: list[dict[str, Any]], names: list[str] | None = None) -> dict[str, Any]:
     """The aggregate document of several seeds' results (see the module's design notes)."""
     if not docs:
         raise AggregateError("nothing to aggregate")
-    domain = {d["domain"] for d in docs}
-    if len(domain) != 1:
-        raise AggregateError(f"runs of different domains: {sorted(domain)}")
+    differs = _differences(docs, names)
+    if differs:
+        raise AggregateError(differs)
     seeds = [d["seed"] for d in docs]
     if len(set(seeds)) != len(seeds):
         raise AggregateError(f"the same seed appears twice: {seeds}")

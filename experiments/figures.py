@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import textwrap
 import zlib
 from collections.abc import Callable
 from pathlib import Path
@@ -47,6 +48,8 @@ PANEL = "panel_scores.png"
 PATHS = "figure1_paths.png"
 PANEL_FLOOR = -1.0
 """Panel scores below this are drawn at it (a score far below random would squash the rest)."""
+COLUMNS = 5
+"""At most this many instances' panels per row of Figure 2 and Figure 1 (more wrap)."""
 
 
 def color(method: str) -> str:
@@ -100,10 +103,24 @@ def _pyplot():
 
 def _finish(fig: Any, doc: dict[str, Any], note: str | None = None) -> None:
     """The caption (and ``note`` above it) under the axes, and the layout around them."""
-    lines = [note] if note else []
-    lines.append(caption(doc))
+    width = int(fig.get_figwidth() * 17)  # characters of 7.5 pt text across the figure
+    lines = [w for text in [note, caption(doc)] if text for w in textwrap.wrap(text, width)]
     fig.text(0.5, 0.005, "\n".join(lines), ha="center", va="bottom", fontsize=7.5)
-    fig.tight_layout(rect=(0, 0.035 * len(lines) + 0.01, 1, 1))
+    inches = 0.155 * len(lines) + 0.045  # the caption's height, whatever the figure's
+    fig.tight_layout(rect=(0, inches / fig.get_figheight(), 1, 1))
+
+
+def _grid(n: int, width: float, height: float) -> tuple[Any, list[Any]]:
+    """A figure of ``n`` panels of ``width`` x ``height`` inches, at most :data:`COLUMNS` per
+    row; returns it and its ``n`` axes (the row's spare cells hidden)."""
+    cols = min(n, COLUMNS)
+    rows = -(-n // cols)
+    fig, grid = _pyplot().subplots(rows, cols, figsize=(width * cols, height * rows),
+                                   squeeze=False)  # fmt: skip
+    axes = list(grid.flat)
+    for ax in axes[n:]:
+        ax.set_visible(False)
+    return fig, axes[:n]
 
 
 def _save(fig: Any, path: Path) -> None:
@@ -121,15 +138,17 @@ def _curve_methods(doc: dict[str, Any]) -> list[str]:
 
 def curves_figure(doc: dict[str, Any]) -> Any:
     """Figure 2: cumulative raw reward through the first episode, the mean over runs, and a
-    ±1 std band over runs on each instance with more than one run (one run: no band)."""
-    plt = _pyplot()
+    ±1 std band over runs on each instance with more than one run (one run: no band). HIV's
+    symlog axis spans the lines; a band is cut where it leaves that span."""
     names = [t["name"] for t in doc["test_instances"]]
-    fig, axes = plt.subplots(1, len(names), figsize=(5 * len(names), 4.4), squeeze=False)
+    fig, axes = _grid(len(names), 5, 4.4)
     runs = [len(doc["methods"]["DPT"]["returns"][i]) for i in range(len(names))]
-    for i, (ax, name) in enumerate(zip(axes[0], names, strict=True)):
+    for i, (ax, name) in enumerate(zip(axes, names, strict=True)):
+        lines = []
         for m in _curve_methods(doc):
             e = doc["methods"][m]
             mean = np.asarray(e["curves"][i], dtype=float)
+            lines.append(mean)
             x = np.arange(1, mean.size + 1)
             ax.plot(x, mean, label=m, **style(m))
             if runs[i] > 1:
@@ -138,10 +157,11 @@ def curves_figure(doc: dict[str, Any]) -> Any:
         ax.set_title(f"{doc['domain']}: {name}")
         ax.set_xlabel("step of the first episode")
         ax.set_ylabel("cumulative raw reward")
-        if doc["domain"] == "hiv":
+        if doc["domain"] == "hiv":  # returns from ~1e5 to ~1e10: the lines set the axis
             ax.set_yscale("symlog")
+            ax.set_ylim(*_span(np.concatenate(lines)))
         ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=8)
+    axes[0].legend(fontsize=8)
     if all(r == 1 for r in runs):
         note = "lines: the one run of the first episode per instance (one run: no band)"
     else:
@@ -151,6 +171,17 @@ def curves_figure(doc: dict[str, Any]) -> Any:
             note += " (no band where an instance has one run)"
     _finish(fig, doc, note)
     return fig
+
+
+def _span(values: np.ndarray) -> tuple[float, float]:
+    """Log-axis y limits of the lines ``values`` with a margin (multiplicative where they are
+    positive), so a band reaching below zero does not bring the negative decades in."""
+    values = values[np.isfinite(values)]
+    lo, hi = (float(values.min()), float(values.max())) if values.size else (0.0, 1.0)
+    if lo > 0:
+        return lo / 1.5, hi * 1.5
+    pad = 0.05 * (hi - lo) or 0.05 * max(abs(hi), 1.0)
+    return lo - pad, hi + pad
 
 
 def _panel_series(sc: PanelScores) -> dict[str, list[float]]:
@@ -214,8 +245,8 @@ def paths_figure(doc: dict[str, Any]) -> Any:
     """Figure 1 (navigation): the first-run paths of DPT, HiP-MDP and the model-free DDQN."""
     plt = _pyplot()
     names = [t["name"] for t in doc["test_instances"]]
-    fig, axes = plt.subplots(1, len(names), figsize=(4.5 * len(names), 5.8), squeeze=False)
-    for i, (ax, name) in enumerate(zip(axes[0], names, strict=True)):
+    fig, axes = _grid(len(names), 4.5, 5.8)
+    for i, (ax, name) in enumerate(zip(axes, names, strict=True)):
         ax.add_patch(plt.Rectangle((0, 0), 2, 2, color="#e6c200", alpha=0.2, label="goal"))
         theta = doc["test_instances"][i]["params"].get("theta", 0)
         if int(theta) == 0:
@@ -267,6 +298,16 @@ REQUIRED = ("domain", "seed", "test_instances", "methods", "scores", "machine")
 """What the figures read; a results.json without one is of an older format."""
 
 
+def _numbers_per_instance(value: Any, n: int) -> bool:
+    """Whether ``value`` is ``n`` equal-length lists of numbers (per instance: runs or steps)."""
+    if not isinstance(value, list) or len(value) != n:
+        return False
+    try:
+        return np.asarray(value, dtype=float).ndim == 2
+    except (TypeError, ValueError):
+        return False
+
+
 def check_format(doc: Any) -> None:
     """A ValueError naming what an older (or foreign) results document lacks."""
     if not isinstance(doc, dict):
@@ -279,6 +320,11 @@ def check_format(doc: Any) -> None:
             lacks = [k for k in ("returns", "curves", "curves_std") if k not in e]
             if lacks:
                 raise ValueError(f"an older format ({where}{m} has no {', '.join(lacks)})")
+            n = len(part.get("test_instances", ()))
+            for key in ("returns", "curves", "curves_std"):
+                if not _numbers_per_instance(e[key], n):
+                    raise ValueError(f"{where}{m}'s {key!r} is not a list of numbers for each "
+                                     f"of the {n} test instances")  # fmt: skip
         if part is not None:
             try:
                 scores_of(part)

@@ -42,10 +42,10 @@ def _part(methods: tuple[str, ...], n: int, runs: int, T: int = 6) -> dict:
             "methods": entries, "scores": sc.to_json()}
 
 
-def _doc(methods=("random", "PCA", "DPT", "oracle"), runs=3, panel=0, **extra) -> dict:
+def _doc(methods=("random", "PCA", "DPT", "oracle"), runs=3, panel=0, n=2, **extra) -> dict:
     doc = {"domain": "pointmass", "seed": 4, "quick": False, "machine": MACHINE,
            "git": {"revision": "abc1234" + "0" * 33, "dirty": False},
-           **_part(methods, 2, runs), **extra}
+           **_part(methods, n, runs), **extra}
     if panel:
         doc["panel"] = {"test_seed": 77, "role": "reported", **_part(methods, panel, 1)}
     return doc
@@ -166,6 +166,9 @@ def test_command_draws_every_figure_of_each_run(tmp_path, capsys):
     ({**_doc(), "results_format": "1"},
      f"results.json: results format '1', expected {RESULTS_FORMAT}"),
     ({**_doc(), "scores": {"methods": {}}}, "an older format (scores: no 'definition')"),
+    ({**_doc(), "methods": {**_doc()["methods"], "PCA": {**_doc()["methods"]["PCA"],
+                                                         "returns": "[[1.0]]"}}},
+     "PCA's 'returns' is not a list of numbers for each of the 2 test instances"),
 ])
 def test_command_refuses_missing_or_older_results_in_one_line(tmp_path, capsys, content,
                                                               message):
@@ -175,6 +178,22 @@ def test_command_refuses_missing_or_older_results_in_one_line(tmp_path, capsys, 
     assert figures.main([str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1 and err.startswith("error: ")
+
+
+def test_many_instances_wrap_and_the_hiv_axis_spans_the_lines():
+    """Ten instances: two rows of five. A band below zero leaves HIV's symlog axis where the
+    lines are (it went to the negative decades)."""
+    doc = _doc(runs=3, n=10, domain="hiv")
+    for e in doc["methods"].values():
+        e["curves"] = [list(np.geomspace(1e5, 1e9, 6)) for _ in range(10)]
+        e["curves_std"] = [[2e5] * 6 for _ in range(10)]  # the first point's band dips below 0
+    fig = figures.curves_figure(doc)
+    shown = [ax for ax in fig.axes if ax.get_visible()]
+    assert len(shown) == 10 and {ax.get_subplotspec().rowspan.start for ax in shown} == {0, 1}
+    assert max(ax.get_subplotspec().colspan.stop for ax in shown) == figures.COLUMNS
+    lo, hi = shown[0].get_ylim()
+    assert 1e4 < lo < 1e5 and 1e9 < hi < 1e10, (lo, hi)
+    assert fig.get_size_inches()[0] <= 5 * figures.COLUMNS
 
 
 def test_command_refuses_results_without_the_curves_std(tmp_path, capsys):
