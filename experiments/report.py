@@ -321,16 +321,18 @@ def summary(doc: dict[str, Any]) -> str:
     names = [t["name"] for t in doc["test_instances"]]
     widths = [max(16, len(n)) for n in names]  # names in full: gymnax's share a long prefix
     heads = " ".join(f"{n:>{w}}" for n, w in zip(names, widths, strict=True))
-    rows = [f"{'method':<8} {'time s':>9} {heads}  score [95% CI]"]
+    methods = _rows(doc)
+    col = max(8, *map(len, methods))  # a method's name in full: a user's may be long
+    rows = [f"{'method':<{col}} {'time s':>9} {heads}  score [95% CI]"]
     sc = scores_of(doc)
-    for m in _rows(doc):
+    for m in methods:
         e = doc["methods"][m]
         t = np.mean(e["compute_s"])
         rets = " ".join(
             f"{_fmt(np.mean(e['returns'][i])):>{w}}" for i, w in enumerate(widths)
         )
         score = score_text(sc.methods.get(m), sc)
-        rows.append(f"{m:<8} {t:>9.3g} {rets}  {score}".rstrip())
+        rows.append(f"{m:<{col}} {t:>9.3g} {rets}  {score}".rstrip())
     for name, d in sc.paired.items():
         rows.append(f"{name}: {score_text(d, sc)}")
     panel = doc.get("panel")

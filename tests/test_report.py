@@ -104,6 +104,18 @@ def test_summary_prints_instance_names_in_full():
     assert len(row.split()) >= 5
 
 
+def test_summary_columns_hold_a_long_method_name(monkeypatch):
+    doc = _cartpole()
+    doc["methods"]["DPT-first5"] = doc["methods"]["DPT"]
+    monkeypatch.setattr(report, "ROWS", (*report.ROWS, "DPT-first5"))
+    lines = report.summary(doc).splitlines()
+    header, rows = lines[0], [line for line in lines[1:] if ": " not in line]  # the table
+    assert any(row.startswith("DPT-first5 ") for row in rows)
+    for name in ("new_CartPole-v1_0", "new_CartPole-v1_1", "new_CartPole-v1_2"):
+        end = header.index(name) + len(name)  # every return right-aligned under its name
+        assert all(row[end - 1] != " " and row[end : end + 1] in (" ", "") for row in rows), rows
+
+
 def test_an_undefined_score_says_how_many_instances_it_leaves_out(tmp_path):
     doc = _one_undefined()
     sc = scores_of(doc)
