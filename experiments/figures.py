@@ -31,7 +31,6 @@ COLORS = {
     "robust": "#9467bd",
     "oracle": "#000000",
     "random": "#7f7f7f",
-    "DPT-BPR": "#bcbd22",
     "pi_at_best_latent": "#8c564b",
     "best_expert": "#e377c2",
 }
@@ -40,7 +39,7 @@ LINESTYLES = {"oracle": "--", "random": ":"}
 """The reference policies' line styles (every other method: solid)."""
 _SPARE = ("#d62728", "#aec7e8", "#98df8a", "#c5b0d5", "#c49c94", "#f7b6d2", "#dbdb8d", "#9edae5")
 """Colours for a method :data:`COLORS` does not name, chosen by its name alone."""
-CURVE_ORDER = ("PCA", "HiP-MDP", "robust", "DPT-BPR", "DPT", "oracle", "random")
+CURVE_ORDER = ("PCA", "HiP-MDP", "robust", "DPT", "oracle", "random")
 """The order Figure 2 draws its lines in (DPT on top of the transfer methods)."""
 
 FIGURE2 = "figure2_cumulative_reward.png"

@@ -1,7 +1,7 @@
 """Test-phase variants on a finished run's checkpoints, on any test set: the way to choose how a
 family acts on a validation panel without retraining anything.
 
-    python -m experiments.variants DIR --variant DPT --variant DPT-BPR [--json FILE] -- FLAGS
+    python -m experiments.variants DIR --variant DPT --variant robust [--json FILE] -- FLAGS
 
 Design notes: docs/design_notes/experiments.md#experimentsvariantspy
 """

@@ -128,7 +128,7 @@ def test_probe_finds_the_pipelines_checkpoints(tmp_path):
     cache.store("experts", ids.experts, {"x": np.zeros(1)})
     assert bench_artifacts.missing_stage(domain, TINY, 3, tmp_path) == "bnn"
     assert bench_artifacts.missing_stage(domain, TINY, 0, tmp_path) == "experts"  # other seed
-    for stage in ("bnn", "distill", "pca", "reuse", "robust"):
+    for stage in ("bnn", "distill", "pca", "robust"):
         cache.store(stage, getattr(ids, stage), {"x": np.zeros(1)})
     assert bench_artifacts.missing_stage(domain, TINY, 3, tmp_path) is None
     other = TINY.replace(**{"batch.pca_components": 2})  # retrains the PCA stage only
@@ -242,7 +242,7 @@ def test_report_and_targets_from_given_numbers(tmp_path, monkeypatch, capsys):
         "hiv.DPT_100_instances_s<=10": False,  # 11 s
     }
     printed = capsys.readouterr().out
-    assert "| hiv | 1.5 | 15 | 0.01 | - | - | 10.0x | 500 |" in printed  # BPR, robust: untimed
+    assert "| hiv | 1.5 | 15 | 0.01 | - | 10.0x | 500 |" in printed  # robust: untimed
     assert "- navigation: HiP-MDP 31.0, DPT 1.0" in printed
     assert "| hiv | DPT | 11 (0.11) |" in printed
     _assert_no_negative_printed(printed)

@@ -14,7 +14,6 @@ from scipy.special import expit, logsumexp
 
 from dpt_jax.envs.core import Trajectory
 from dpt_jax.learn import bnn, bnn_inference
-from dpt_jax.transfer import reuse
 
 _ENERGY = jax.jit(bnn.energy, static_argnums=0)
 
@@ -443,39 +442,3 @@ def test_default_config_fit_improves():
     baseline = float(np.mean((delta - delta.mean(0)) ** 2))
     assert float(jnp.mean((pred - test.next_obs) ** 2)) < 0.2 * baseline
     assert float(hist["energy"][-1]) < float(hist["energy"][0])
-
-
-@pytest.mark.pipeline
-def test_latent_log_likelihoods_find_the_instance_and_drive_the_return_aware_choice(family):
-    """DPT-BPR's signal model on a family whose best latent is known: transitions of training
-    instance i are likeliest at w_i, and the choice then acts with the candidate that scored best
-    on instance i, not the one best on average (dpt_jax.transfer.reuse)."""
-    state = family["state"]
-    key = jax.random.key(6)
-    n = TRAIN_C.size
-    ll_of = {}
-    for i in (0, n - 1):
-        obs, act, nxt = _family_data(TRAIN_C[i], 20, 11 + i)
-        ll = bnn_inference.latent_log_likelihoods(
-            key, FAMILY, state, *_padded(obs[0], act[0], nxt[0], 20, 1e3), state.latents
-        )
-        chex.assert_shape(ll, (n,))
-        assert int(np.argmax(np.asarray(ll))) == i
-        # padding rows change nothing whatever they hold
-        ll_p = bnn_inference.latent_log_likelihoods(
-            key, FAMILY, state, *_padded(obs[0], act[0], nxt[0], 20, -7.0), state.latents
-        )
-        np.testing.assert_allclose(np.asarray(ll_p), np.asarray(ll), rtol=1e-6)
-        ll_of[i] = ll
-    none = bnn_inference.latent_log_likelihoods(
-        key, FAMILY, state, *_padded(obs[0], act[0], nxt[0], 0, 1.0), state.latents
-    )
-    np.testing.assert_array_equal(np.asarray(none), np.zeros(n))
-    # Candidate 3 is best on average; candidate 1 is best on instance 0, candidate 2 on the last.
-    scores = np.full((n, 4), 0.5, np.float32)
-    scores[:, 3] = 0.8
-    scores[0, 1], scores[n - 1, 2] = 1.0, 1.0
-    scores = jnp.asarray(scores)
-    assert int(reuse.choose(none, scores)) == 3
-    assert int(reuse.choose(ll_of[0], scores)) == 1
-    assert int(reuse.choose(ll_of[n - 1], scores)) == 2

@@ -207,20 +207,15 @@ def _code_commands(text: str) -> list[str]:
     return [" ".join(c.split()) for c in re.findall(r"^    (python -m .+)$", joined, re.M)]
 
 
-def test_the_scaling_options_are_shown_with_the_scaling_command():
-    """--with-bpr and --inference-aware belong to python -m experiments.scaling only: every README
-    command that names them is that one, and its parser takes it as written (issue 42, point 5)."""
+def test_the_robust_comparisons_commands_parse_as_written():
+    """The commands of "Does the latent earn its place?" are scaling studies its parser takes as
+    written (issue 42, point 5)."""
     import shlex
 
     from experiments.scaling import study
 
     commands = _code_commands(_section("Does the latent earn its place?"))
-    assert len(commands) == 3, commands
-    assert sum("--with-bpr" in c for c in commands) == 3
-    assert sum("--inference-aware" in c for c in commands) == 1
+    assert len(commands) == 2, commands
     for c in commands:
         s = study.parse_args(shlex.split(c)[3:])
-        assert s.with_bpr and s.domain == "hiv" and s.seeds == (0, 1, 2)
-    for c in _code_commands(README):  # nowhere beside another command
-        if "--with-bpr" in c or "--inference-aware" in c:
-            assert c.startswith("python -m experiments.scaling "), c
+        assert s.domain == "hiv" and s.seeds == (0, 1, 2)

@@ -38,7 +38,6 @@ BASE = TransferConfig(
                       posterior_steps=3, latent_steps=3, batch_size=16),
         policy=PolicyConfig(hidden=(6,), num_steps=5, batch_size=32),
         expert_rollout_episodes=1, dagger_episodes=1, dagger_steps=3, bnn_max_transitions=100,
-        reuse_episodes=1,
     ),
     eval=EvalConfig(
         update_every=10, max_updates=2, infer_steps=2, hipmdp_model_samples=2,
@@ -76,10 +75,7 @@ def _alternatives(path: str, value: Any, kind: Any) -> list[Any]:
     name = path.rsplit(".", 1)[-1]
     args = [a for a in typing.get_args(kind) if a is not type(None)]
     if value is None:  # an optional leaf left unset: set it
-        inner = args[0]
-        if inner is EvalConfig:
-            return [BASE.eval.refit_schedule()]
-        return {int: [2, 1], float: [0.01, 0.5]}[inner]
+        return {int: [2, 1], float: [0.01, 0.5]}[args[0]]
     if isinstance(value, bool):
         return [not value]
     if isinstance(value, int):

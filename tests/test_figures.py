@@ -63,7 +63,7 @@ def _texts(fig) -> str:
 def test_a_methods_colour_does_not_depend_on_the_runs_methods():
     few = _line_colors(figures.curves_figure(_doc(("DPT", "random"))))
     many = _line_colors(figures.curves_figure(
-        _doc(("robust", "HiP-MDP", "PCA", "DPT-BPR", "random", "DPT", "oracle"))
+        _doc(("robust", "HiP-MDP", "PCA", "new-method", "random", "DPT", "oracle"))
     ))
     assert few["DPT"] == many["DPT"] == figures.COLORS["DPT"] == "#2ca02c"
     assert few["random"] == many["random"] == "#7f7f7f"

@@ -430,18 +430,8 @@ def test_transfer_config_validation():
         EvalConfig(infer_steps=0, infer_multistart=False)
     with pytest.raises(ValueError, match=r"eval.infer_steps must be an integer in \[0"):
         EvalConfig(infer_steps=-1)
-    with pytest.raises(ValueError, match="eval.bpr_power"):
-        EvalConfig(bpr_power=-0.5)
-    with pytest.raises(ValueError, match="batch.reuse_episodes"):
-        TransferConfig().replace(**{"batch.reuse_episodes": 0})
-    with pytest.raises(ValueError, match="batch.dagger_refit must be an EvalConfig"):
-        TransferConfig().replace(**{"batch.dagger_refit": 5})
     cfg = TransferConfig().replace(**{"eval.num_runs": 3})
     assert dataclasses.asdict(cfg)["eval"]["num_runs"] == 3
-    # the inference-aware relabelling reads the re-fit schedule only
-    refit = EvalConfig(update_every=2, infer_steps=50, num_runs=1, epsilon=0.3).refit_schedule()
-    assert (refit.update_every, refit.infer_steps) == (2, 50)
-    assert (refit.num_runs, refit.epsilon) == (EvalConfig().num_runs, EvalConfig().epsilon)
 
 
 @pytest.mark.pipeline

@@ -15,7 +15,6 @@ from dpt_jax.envs.core import stack_trees
 from dpt_jax.envs.mixture import Mixture, MixtureParams
 from dpt_jax.learn import ddqn
 from dpt_jax.learn.ddqn import DDQNConfig
-from dpt_jax.transfer import reuse
 from dpt_jax.transfer.config import BatchConfig
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.robust import robust_ddqn, robust_template, train_robust
@@ -89,24 +88,3 @@ def test_robust_learns_the_mean_q_over_the_batch_and_acts_on_it():
     assert int(np.argmax(q)) == 0
     again = train_robust(domain, jax.random.key(3), config)
     jax.tree_util.tree_map(np.testing.assert_array_equal, again.q_params, stage.q_params)
-
-
-def _stage(held, expert, random, faults=None):
-    held, expert = np.asarray(held, np.float32), np.asarray(expert, np.float32)
-    n = held.shape[0]
-    f = np.zeros((n, 2 * n + 1), bool) if faults is None else np.asarray(faults)
-    return reuse.ReuseStage(held=jnp.asarray(held), expert=jnp.asarray(expert),
-                            random=jnp.asarray(random, jnp.float32), faults=jnp.asarray(f))
-
-
-def test_candidate_scores_are_the_test_phases_score_per_training_instance():
-    # instance 0: returns 0..4 over five candidates, random 0 -> scores r / 4
-    held = [[0.0, 1.0, 2.0], [5.0, 5.0, 5.0]]
-    expert = [[3.0, 4.0], [5.0, 5.0]]
-    s = np.asarray(reuse.candidate_scores(_stage(held, expert, [0.0, 9.0])))
-    np.testing.assert_allclose(s[0], [0.0, 0.25, 0.5, 0.75, 1.0])
-    np.testing.assert_array_equal(s[1], 0.0)  # nothing beats random there: no information
-    faults = np.zeros((2, 5), bool)
-    faults[0, 4] = True  # the best candidate faulted: it scores below random, the next is best
-    s = np.asarray(reuse.candidate_scores(_stage(held, expert, [0.0, 9.0], faults)))
-    assert s[0, 4] == reuse.FAULT_SCORE and s[0, 3] == pytest.approx(1.0)

@@ -214,7 +214,7 @@ def test_cli_rejects_bad_batch_sizes_in_one_line(module, args, message, capsys, 
 @pytest.mark.slow
 def test_quick_scaling_study_end_to_end(tmp_path):
     out = tmp_path / "scaling"
-    argv = ["--domain", "hiv", "--quick", "--num-train", "3,6", "--num-test", "2", "--with-bpr",
+    argv = ["--domain", "hiv", "--quick", "--num-train", "3,6", "--num-test", "2",
             "--out", str(out), "--no-progress"]
     proc = _cli("experiments.scaling", *argv)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
@@ -223,7 +223,7 @@ def test_quick_scaling_study_end_to_end(tmp_path):
     assert doc["panel"] == {"num_test": 2, "test_seed": 20190, "role": "reported", "runs": 1}
     assert [row["num_train"] for row in doc["rows"]] == [3, 6]
     for row in doc["rows"]:
-        for name in ("DPT", "PCA", "robust", "DPT-BPR", "best_expert",
+        for name in ("DPT", "PCA", "robust", "best_expert",
                      "pi_at_best_latent", "oracle"):
             entry = row["scores"][name]
             if entry["mean"] is not None:
@@ -232,9 +232,8 @@ def test_quick_scaling_study_end_to_end(tmp_path):
         assert set(cost["stage_s"]) == set(BATCH_STAGES)
         assert all(v > 0 for v in cost["stage_s"].values())
         assert cost["peak_rss_mb"] > 100
-        assert {"DPT - PCA", "DPT - robust", "DPT-BPR - DPT",
-                "DPT-BPR - robust"} <= set(row["paired"])
-        assert set(row["inference_gap_by_method"]) == {"DPT", "DPT-BPR"}
+        assert {"DPT - PCA", "DPT - robust"} <= set(row["paired"])
+        assert "inference_gap" in row
     for n in (3, 6):
         point = json.loads((out / "points" / f"N{n}_seed0.json").read_text())
         assert len(point["train_instances"]) == n
@@ -242,7 +241,7 @@ def test_quick_scaling_study_end_to_end(tmp_path):
         assert np.asarray(point["expert_returns"]).shape == (2, n, 1)
     table = (out / "scaling.md").read_text()
     assert "| 3 |" in table and "| 6 |" in table and "peak memory" in table
-    assert "DPT-BPR - robust" in table and "| robust |" in table
+    assert "DPT - robust" in table and "| robust |" in table
     assert (out / "scaling_num_train.png").stat().st_size > 10_000
     # a second run reuses every stage and point: the same document
     again = _cli("experiments.scaling", *argv)

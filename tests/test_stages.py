@@ -13,19 +13,17 @@ import pytest
 
 from dpt_jax.artifacts import MissingStage, StageCache, config_key
 from dpt_jax.transfer import preflight, stages
-from dpt_jax.transfer.config import EvalConfig, OracleConfig, TransferConfig
+from dpt_jax.transfer.config import OracleConfig, TransferConfig
 from dpt_jax.transfer.families import hiv_domain, navigation_domain
 from dpt_jax.transfer.keys import preflight_key, stage_keys
 from dpt_jax.transfer.methods import METHODS
 from dpt_jax.transfer.pipeline import CHECK_EPISODES
 
-ALL = {
-    "experts", "bnn", "distill", "pca", "reuse", "robust", "oracle", "preflight", "checks", "test"
-}
+ALL = {"experts", "bnn", "distill", "pca", "robust", "oracle", "preflight", "checks", "test"}
 DOWNSTREAM = {  # who hashes whose key (the oracle reads the experts when it starts from one)
-    "experts": {"bnn", "distill", "pca", "reuse", "oracle", "preflight", "checks", "test"},
-    "bnn": {"distill", "reuse", "checks", "test"}, "distill": {"reuse", "checks", "test"},
-    "pca": {"test"}, "reuse": {"test"}, "robust": {"test"}, "oracle": {"test"},
+    "experts": {"bnn", "distill", "pca", "oracle", "preflight", "checks", "test"},
+    "bnn": {"distill", "checks", "test"}, "distill": {"checks", "test"},
+    "pca": {"test"}, "robust": {"test"}, "oracle": {"test"},
     "preflight": set(), "checks": set(), "test": set(),
 }
 # The test-phase stages hash whole groups: the test phase all of eval and the oracle's key, the
@@ -50,8 +48,6 @@ def _changed(name: str, value):
         return 0.5 if value in (0.0, 1.0) else value * 0.9
     if isinstance(value, tuple):
         return (*value, 7)
-    if name == "dagger_refit":
-        return EvalConfig(update_every=3)
     if value is None:
         return 3
     raise AssertionError(f"no change rule for {name}={value!r}")
@@ -124,11 +120,11 @@ def test_every_setting_retrains_exactly_the_stages_whose_slice_holds_it():
 def test_a_stage_reads_only_its_slice_and_one_more_field_changes_its_key(monkeypatch):
     cut = stages.stage_slices(BASE.batch)
     assert cut["pca"].pca_components == BASE.batch.pca_components
-    with pytest.raises(AttributeError, match="stage 'pca' does not read 'reuse_episodes'"):
-        _ = cut["pca"].reuse_episodes
+    with pytest.raises(AttributeError, match="stage 'pca' does not read 'bnn_max_transitions'"):
+        _ = cut["pca"].bnn_max_transitions
     domain = navigation_domain()
     before = _keys(domain, BASE)
-    wider = {**stages.STAGE_FIELDS, "pca": (*stages.STAGE_FIELDS["pca"], "reuse_episodes")}
+    wider = {**stages.STAGE_FIELDS, "pca": (*stages.STAGE_FIELDS["pca"], "bnn_max_transitions")}
     monkeypatch.setattr(stages, "STAGE_FIELDS", wider)
     after = _keys(domain, BASE)
     assert _retrained(before, after) == {"pca", "test"}  # and the test phase downstream

@@ -29,9 +29,6 @@ def test_parse_variant():
     assert variants.parse_variant("snap=DPT,eval.infer_steps=0") == (
         "snap", "DPT", {"eval.infer_steps": "0"}
     )
-    assert variants.parse_variant("bpr=DPT-BPR,eval.bpr_power=0.05") == (
-        "bpr", "DPT-BPR", {"eval.bpr_power": "0.05"}
-    )
     with pytest.raises(CLIError, match="unknown method 'DTP'"):
         variants.parse_variant("DTP")
     with pytest.raises(CLIError, match="unknown method 'oracle'"):  # not trained from checkpoints

@@ -76,7 +76,7 @@ def run_domain(name: str, args: argparse.Namespace, log: Callable[[str], None]) 
     blocks = measure.blocks_of(p)
     log(f"{domain.test_names[0]}: {blocks} updates every {e.update_every} steps, "
         f"HiP-MDP {e.hipmdp_ddqn.num_episodes} simulated episodes per plan")
-    log("timing whole first episodes (DPT, PCA, HiP-MDP, DPT-BPR, robust) and their pieces")
+    log("timing whole first episodes (DPT, PCA, HiP-MDP, robust) and their pieces")
     whole, parts = measure.measure(p, keys, hip_keys)
     log(", ".join(f"{m} {r['median_s']:.3g} s" for m, r in whole.items()))
     log(f"timing DPT and PCA on {args.scaling} instances at once")
@@ -89,7 +89,6 @@ def run_domain(name: str, args: argparse.Namespace, log: Callable[[str], None]) 
         "DPT_s": dpt_s,
         "HiP-MDP_s": hip_s,
         "PCA_s": whole["PCA"]["median_s"],
-        "DPT-BPR_s": whole["DPT-BPR"]["median_s"],
         "robust_s": whole["robust"]["median_s"],
         "HiP-MDP_over_DPT": hip_s / dpt_s,
         "runs_s": {m: r["runs_s"] for m, r in whole.items()},

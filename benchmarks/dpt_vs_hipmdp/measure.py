@@ -1,4 +1,4 @@
-"""The timings of one domain: the methods' first episodes (DPT, PCA, HiP-MDP, DPT-BPR, robust),
+"""The timings of one domain: the methods' first episodes (DPT, PCA, HiP-MDP, robust),
 DPT's and HiP-MDP's pieces (each method's round-robin with its whole episode) and DPT's and PCA's
 vmapped scaling."""
 
@@ -17,7 +17,7 @@ from dpt_jax.transfer.episode import schedule_blocks, seen_capacity
 
 SCALING_SEED = 20185
 """Seed of the new instances drawn for the scaling runs."""
-WHOLE = ("DPT", "PCA", "HiP-MDP", "DPT-BPR", "robust")
+WHOLE = ("DPT", "PCA", "HiP-MDP", "robust")
 
 
 def account(total_s: float, parts: dict[str, float], prefix: str = "") -> dict[str, Any]:
@@ -70,7 +70,7 @@ def _dpt(p: Prepared, keys: Sequence[jax.Array], params: Any) -> tuple[dict, dic
     entries["environment"] = (piece["environment"], [(k, traj.action) for k in keys])
     r = timed_together(entries)
     whole = {"DPT": r.pop("DPT")}
-    for name in ("PCA", "DPT-BPR", "robust"):  # each alone: no pieces to interleave with
+    for name in ("PCA", "robust"):  # each alone: no pieces to interleave with
         whole[name] = timed(episode(p, name), [(art, k, params) for k in keys])
     out: dict[str, Any] = {"num_updates": blocks, "infer_steps": p.config.eval.infer_steps}
     out["total_s"] = whole["DPT"]["median_s"]

@@ -100,14 +100,14 @@ def format_table(doc: dict[str, Any]) -> str:
         f"CPU(s), backend {doc['machine']['jax_backend']}"
         + (", QUICK budgets" if doc["quick"] else ""),
         "",
-        "| domain | DPT | HiP-MDP | PCA | DPT-BPR | robust | HiP-MDP/DPT | HiP-MDP sim. episodes "
+        "| domain | DPT | HiP-MDP | PCA | robust | HiP-MDP/DPT | HiP-MDP sim. episodes "
         "| paper DPT | paper HiP-MDP | paper PCA |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for d, r in domains.items():
         lines.append(
             f"| {d} | {r['DPT_s']:.3g} | {r['HiP-MDP_s']:.3g} | {r['PCA_s']:.3g} | "
-            f"{_s(r.get('DPT-BPR_s'))} | {_s(r.get('robust_s'))} | "
+            f"{_s(r.get('robust_s'))} | "
             f"{r['HiP-MDP_over_DPT']:.1f}x | {r['schedule']['hipmdp_simulated_episodes']} | "
             f"{PAPER['DPT']} | {PAPER['HiP-MDP']} | {PAPER['PCA']} |"
         )

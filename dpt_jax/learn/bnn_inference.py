@@ -1,5 +1,5 @@
 """Test-time use of a fitted BNN: inferring a new instance's latent ``w_b`` from a few transitions
-(posterior fixed), the likelihood of transitions at candidate latents, and predictions.
+(posterior fixed), and predictions.
 
 The model, its energy and its fit are :mod:`dpt_jax.learn.bnn`.
 
@@ -27,7 +27,6 @@ from dpt_jax.learn.bnn_model import (
     flat_weights,
     forward,
     forward_rest,
-    log_likelihood,
     reduced_log_site,
     sample_noise,
     unflat_samples,
@@ -101,35 +100,6 @@ def infer_latent(
         start = starts[jnp.argmin(jax.vmap(objective)(starts))]
     (w, _), _ = jax.lax.scan(step, (start, opt.init(start)), None, length=num_steps)
     return jnp.where(jnp.any(valid), w, w0)
-
-
-def latent_log_likelihoods(
-    key: jax.Array,
-    config: BNNConfig,
-    state: BNNState,
-    obs: jax.Array,
-    action: jax.Array,
-    next_obs: jax.Array,
-    valid: jax.Array,
-    latents: jax.Array,
-    num_samples: int | None = None,
-) -> jax.Array:
-    """Log-likelihood of ``M`` transitions at each row of ``latents`` ``(C, latent_dim)``, shape
-    ``(C,)``: the sum over valid rows of the posterior predictive
-    ``log (1/K) sum_k p(y_m | x_m, W_k, w_c)``, the K networks (``num_samples``, else
-    ``config.num_samples``) drawn once and shared by every candidate (common random numbers).
-    With no valid row every entry is 0."""
-    k = num_samples or config.num_samples
-    weights = weights_from_noise(config, state.posterior, sample_noise(key, state.posterior, k))
-    y = make_targets(state, obs, next_obs)
-    mask = valid.astype(jnp.float32)
-
-    def one(w):
-        x = make_inputs(state, obs, action, w)
-        ll = log_likelihood(state.posterior, weights, x, y)  # (K, M)
-        return jnp.sum((jax.nn.logsumexp(ll, axis=0) - math.log(k)) * mask)
-
-    return jax.vmap(one)(jnp.asarray(latents, jnp.float32))
 
 
 @functools.partial(jax.jit, static_argnames=("config", "num_steps", "num_samples", "batch_size"))

@@ -17,12 +17,12 @@ from dpt_jax import distributed
 from dpt_jax.artifacts import StageCache
 from dpt_jax.envs.core import Trajectory
 from dpt_jax.learn import bnn, pca
-from dpt_jax.transfer import batch_data, diagnostics, distill, reuse, robust
+from dpt_jax.transfer import batch_data, distill, robust
 from dpt_jax.transfer.batch_artifacts import BatchArtifacts, DistillStage, ExpertStage, PCAStage
 from dpt_jax.transfer.config import BatchConfig
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.experts import dqn_template, snapshot_key, train_dqns
-from dpt_jax.transfer.keys import BatchKeys, batch_keys, expert_keys, reuse_key, robust_key
+from dpt_jax.transfer.keys import BatchKeys, batch_keys, expert_keys, robust_key
 from dpt_jax.transfer.progress import Progress, null_progress
 from dpt_jax.transfer.stages import (
     BatchIdentities,
@@ -159,19 +159,12 @@ def train_batch(
             )
         return rollouts_memo["r"]
 
-    def relabelling(cfg, latents: jax.Array, inference: bool = False):
+    def relabelling(cfg, latents: jax.Array):
         if cfg.dagger_rounds == 0:
             return None
-        if inference and cfg.dagger_refit is not None:
-            run = distill.make_inference_rollouts(
-                view, cfg.bnn, bnn_state, experts.q_params, cfg.ddqn,
-                cfg.dagger_episodes, cfg.dagger_refit, cfg.dagger_epsilon,
-            )
-        else:
-            run = distill.make_student_rollouts(
-                view, latents, experts.q_params, cfg.ddqn, cfg.dagger_episodes,
-                cfg.dagger_epsilon,
-            )
+        run = distill.make_student_rollouts(
+            view, latents, experts.q_params, cfg.ddqn, cfg.dagger_episodes, cfg.dagger_epsilon,
+        )
         return distill.Relabelling(run, cfg.dagger_rounds, cfg.dagger_steps)
 
     def run_distill(cfg) -> DistillStage:
@@ -179,7 +172,7 @@ def train_batch(
         state, acc = distill.distill_ensemble(
             keys.distill, cfg.policy, r, bnn_state.latents, env.num_actions,
             cfg.distill_members, progress,
-            relabelling=relabelling(cfg, bnn_state.latents, inference=True),
+            relabelling=relabelling(cfg, bnn_state.latents),
         )
         greedy = r
         if cfg.expert_rollout_epsilon > 0:
@@ -220,16 +213,6 @@ def train_batch(
     pca_stage = cache.run(
         "pca", ids.pca, lambda: run_pca(pcfg), lambda: pca_template(pcfg, env, experts.psi)
     )
-    rcfg = cut["reuse"]
-    reuse_stage = cache.run(
-        "reuse", ids.reuse,
-        lambda: diagnostics.performance_matrix(
-            view, reuse_key(keys),
-            BatchArtifacts(experts, bnn_state, distill_stage, pca_stage, None, None),
-            rcfg.ddqn, rcfg.reuse_episodes,
-        ),
-        lambda: reuse.reuse_template(n),
-    )
     robust_cfg = cut["robust"]
     robust_stage = cache.run(
         "robust", ids.robust,
@@ -238,7 +221,7 @@ def train_batch(
     )
     art = BatchArtifacts(
         experts=experts, bnn_state=bnn_state, distill=distill_stage, pca=pca_stage,
-        reuse=reuse_stage, robust=robust_stage,
+        robust=robust_stage,
     )
     return art, ids
 

@@ -10,7 +10,6 @@ import jax
 from flax import struct
 
 from dpt_jax.learn import bnn, pca, policy
-from dpt_jax.transfer.reuse import ReuseStage
 from dpt_jax.transfer.robust import RobustStage
 
 PyTree = Any
@@ -59,5 +58,4 @@ class BatchArtifacts:
     bnn_state: bnn.BNNState
     distill: DistillStage
     pca: PCAStage
-    reuse: ReuseStage
     robust: RobustStage

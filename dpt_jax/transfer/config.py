@@ -52,14 +52,6 @@ class BatchConfig:
     """Cap on the transitions of D used to fit the BNN (a seeded uniform subsample)."""
     pca_components: int = 3
     """Dimension of the PCA embedding."""
-    dagger_refit: EvalConfig | None = None
-    """Inference-aware relabelling of pi (not pi_PCA): with the test phase's settings here, each
-    relabelling episode is DPT's own first episode on the training instance (``w_b`` re-fitted on
-    that schedule) and its rows carry the latent the inference had produced at each step, early
-    and noisy ones included (None: episodes held at a training latent, as before)."""
-    reuse_episodes: int = 3
-    """Greedy episodes per (training instance, candidate policy) of DPT-BPR's performance
-    matrix (:mod:`dpt_jax.transfer.reuse`)."""
 
     def __post_init__(self) -> None:
         check_int("batch.expert_snapshot_episodes", self.expert_snapshot_episodes, 0)
@@ -72,11 +64,6 @@ class BatchConfig:
         check_range("batch.dagger_epsilon", self.dagger_epsilon, 0.0, 1.0)
         check_int("batch.bnn_max_transitions", self.bnn_max_transitions, 1)
         check_int("batch.pca_components", self.pca_components, 1)
-        check_int("batch.reuse_episodes", self.reuse_episodes, 1)
-        if self.dagger_refit is not None and not isinstance(self.dagger_refit, EvalConfig):
-            raise ValueError(
-                f"batch.dagger_refit must be an EvalConfig or None, got {self.dagger_refit!r}"
-            )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,20 +96,6 @@ class EvalConfig:
     """HiP-MDP baseline: sampled networks averaged per simulated transition."""
     num_runs: int = 5
     """Independent runs (keys) per test instance."""
-    bpr_power: float = 1.0
-    """DPT-BPR (an option): exponent of the BNN likelihood in its posterior over the training
-    instances (1: Bayes' rule; below 1 a flatter posterior; 0: the prior, so the candidate best
-    on average over the batch)."""
-
-    REFIT_FIELDS = (
-        "update_every", "max_updates", "infer_steps", "infer_multistart", "infer_num_samples",
-        "infer_learning_rate",
-    )
-
-    def refit_schedule(self) -> EvalConfig:
-        """Only DPT's re-fit schedule of these settings, the rest at their defaults: what the
-        inference-aware relabelling reads (``BatchConfig.dagger_refit``)."""
-        return EvalConfig(**{f: getattr(self, f) for f in self.REFIT_FIELDS})
 
     def pca_schedule(self) -> tuple[int, int]:
         """``(update_every, max_updates)`` of PCA's re-projections."""
@@ -156,7 +129,6 @@ class EvalConfig:
                 f"(hipmdp_ddqn.num_episodes), got {self.hipmdp_ddqn.num_steps}"
             )
         check_int("eval.num_runs", self.num_runs, 1)
-        check_range("eval.bpr_power", self.bpr_power, 0.0, float("inf"))
 
 
 ORACLE_STARTS = ("fresh", "expert")

@@ -5,7 +5,6 @@ Design notes: docs/design_notes/transfer.md#dpt_jaxtransferdiagnosticspy
 
 from __future__ import annotations
 
-import dataclasses
 from typing import NamedTuple
 
 import jax
@@ -17,8 +16,7 @@ from dpt_jax.learn import bnn, ddqn, policy
 from dpt_jax.transfer import methods
 from dpt_jax.transfer.batch_artifacts import BatchArtifacts
 from dpt_jax.transfer.domain import Domain
-from dpt_jax.transfer.methods import distilled_act, greedy, random_method
-from dpt_jax.transfer.reuse import ReuseStage
+from dpt_jax.transfer.methods import distilled_act, greedy
 
 
 class TransferGap(NamedTuple):
@@ -82,41 +80,6 @@ def _gap_fn(env: Environment, epsilon: float, ddqn_cfg: ddqn.DDQNConfig):
         return h, e
 
     return jax.jit(jax.vmap(per_instance, in_axes=(None, None, None, 0, 0)))
-
-
-def performance_matrix(
-    domain: Domain, key: jax.Array, art: BatchArtifacts, ddqn_cfg: ddqn.DDQNConfig,
-    episodes: int,
-) -> ReuseStage:
-    """DPT-BPR's ``reuse`` stage: :func:`transfer_gap`'s references (pi held greedily at each
-    training latent and at their mean, each expert) and the random policy on every *training*
-    instance, ``episodes`` episodes each, as mean returns and fault flags."""
-    n = domain.num_train
-    keys = jax.random.split(key, n * episodes).reshape(n, episodes)
-    on_train = dataclasses.replace(
-        domain, test_params=domain.train_params, test_names=domain.train_names
-    )
-    gap = transfer_gap(on_train, art, 0.0, ddqn_cfg, keys)
-    rand = _random_fn(domain.env)(keys, domain.train_params)
-    return ReuseStage(
-        held=jnp.mean(gap.held_returns, axis=-1),
-        expert=jnp.mean(gap.expert_returns, axis=-1),
-        random=jnp.mean(rand, axis=-1),
-        faults=jnp.concatenate(
-            [jnp.any(gap.held_faults, axis=-1), jnp.any(gap.expert_faults, axis=-1)], axis=1
-        ),
-    )
-
-
-@compile_cache.builder
-def _random_fn(env: Environment):
-    episode = random_method(env)
-
-    def per_instance(run_keys, params):
-        res = jax.vmap(lambda k: episode(None, k, params))(run_keys)
-        return jnp.sum(jnp.where(res.valid, res.reward, 0.0), axis=-1)
-
-    return jax.jit(jax.vmap(per_instance))
 
 
 def distillation_fidelity(

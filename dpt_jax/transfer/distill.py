@@ -13,10 +13,8 @@ import jax.numpy as jnp
 
 from dpt_jax import compile_cache
 from dpt_jax.envs.core import Trajectory, batch_rollout, rollout
-from dpt_jax.learn import bnn, ddqn, policy
-from dpt_jax.transfer.config import EvalConfig
+from dpt_jax.learn import ddqn, policy
 from dpt_jax.transfer.domain import Domain
-from dpt_jax.transfer.episode import adaptive_episode, refit_latent, schedule_blocks
 from dpt_jax.transfer.progress import Progress, null_progress
 
 PyTree = Any
@@ -120,83 +118,13 @@ def _student_rollouts_fn(env: Any, config: ddqn.DDQNConfig, episodes: int, epsil
     return run
 
 
-def make_inference_rollouts(
-    domain: Domain,
-    bnn_cfg: bnn.BNNConfig,
-    bnn_state: bnn.BNNState,
-    q_params: PyTree,
-    config: ddqn.DDQNConfig,
-    episodes: int,
-    refit: EvalConfig,
-    epsilon: float = 0.0,
-) -> Callable[[jax.Array, policy.PolicyState], tuple[Trajectory, jax.Array]]:
-    """``rollouts(key, policy_state) -> (episodes, latents)``: DPT's own first episodes on each
-    training instance, labelled by its expert (inference-aware distillation).
-
-    Each episode starts at the mean training latent and re-fits ``w_b`` on ``refit``'s schedule;
-    ``latents`` (n, E, T, k) is the ``w_b`` in effect at each step.
-    Design notes: docs/design_notes/transfer.md#make_inference_rollouts
-    """
-    run = _inference_rollouts_fn(domain.env, config, bnn_cfg, episodes, refit, float(epsilon))
-
-    def rollouts(key: jax.Array, policy_state: policy.PolicyState):
-        return run(key, policy_state, bnn_state, q_params, domain.train_params)
-
-    rollouts.compiled = run  # type: ignore[attr-defined]
-    return rollouts
-
-
-@compile_cache.builder
-def _inference_rollouts_fn(
-    env: Any, config: ddqn.DDQNConfig, bnn_cfg: bnn.BNNConfig, episodes: int, refit: EvalConfig,
-    epsilon: float,
-):
-    trainer = ddqn.make_train(config, env)
-    every, updates = refit.update_every, refit.max_updates
-    blocks, _ = schedule_blocks(env.max_steps, every, updates)
-
-    def per_episode(k, policy_state, bnn_state, qp, p):
-        def act(astate, kk, obs):
-            greedy = policy.act(policy_state, obs, astate[0])
-            return ddqn.epsilon_greedy(kk, greedy, epsilon, env.num_actions)
-
-        def adapt(astate, kk, seen):
-            w, history, done = astate
-            w = refit_latent(kk, refit, bnn_cfg, bnn_state, seen, w)
-            return w, history.at[done + 1].set(w), done + 1
-
-        w0 = bnn.latent_mean(bnn_state)
-        history = jnp.broadcast_to(w0, (blocks + 1,) + w0.shape)
-        res, (_, history, _) = adaptive_episode(
-            env, k, p, (w0, history, jnp.int32(0)), act, adapt, every, updates
-        )
-        steps = jnp.minimum(jnp.arange(env.max_steps) // every, blocks)  # the re-fits before t
-        return _with_expert_labels(trainer, qp, res), history[steps]
-
-    def per_instance(k, policy_state, bnn_state, qp, p):
-        keys = jax.random.split(k, episodes)
-        return jax.vmap(per_episode, in_axes=(0, None, None, None, None))(
-            keys, policy_state, bnn_state, qp, p
-        )
-
-    @jax.jit
-    def run(key, policy_state, bnn_state, q_params, params):
-        n = jax.tree_util.tree_leaves(params)[0].shape[0]
-        return jax.vmap(per_instance, in_axes=(0, None, None, 0, 0))(
-            jax.random.split(key, n), policy_state, bnn_state, q_params, params
-        )
-
-    return run
-
-
 @dataclasses.dataclass(frozen=True)
 class Relabelling:
     """DAgger rounds of :func:`distill`: ``rollouts(key, state)`` gives new labelled episodes."""
 
     rollouts: Callable[[jax.Array, policy.PolicyState], Any]
     """``(key, current policy) -> Trajectory`` with leaves (n, E, T, ...) and expert labels, each
-    row at its instance's latent; or ``(episodes, latents)`` with each step's own latent
-    (n, E, T, k) (:func:`make_inference_rollouts`)."""
+    row at its instance's latent."""
     rounds: int
     """Number of rounds."""
     steps: int
@@ -238,15 +166,7 @@ def distill(
     for r, round_key in enumerate(jax.random.split(dagger_key, rounds)):
         roll_key, fit_key = jax.random.split(round_key)
         new = relabelling.rollouts(roll_key, state)
-        if isinstance(new, tuple):  # each step at the latent the inference had produced
-            new, step_latents = new
-            steps = jnp.arange(new.action.size).reshape(new.action.shape)
-            rows = policy.distillation_data(
-                new.obs, new.action, new.valid & ~new.fault,
-                step_latents.reshape(-1, step_latents.shape[-1]), steps,
-            )
-        else:
-            rows = policy.distillation_data(new.obs, new.action, new.valid & ~new.fault, latents)
+        rows = policy.distillation_data(new.obs, new.action, new.valid & ~new.fault, latents)
         round_rows = rows[0].shape[0]
         if r == 0:
             inputs, actions, valid = (

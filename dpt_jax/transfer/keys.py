@@ -15,8 +15,6 @@ PREFLIGHT_STREAM = 1
 own: the stages' keys and numbers are those of a run without the check)."""
 ROBUST_STREAM = 2
 """``fold_in`` index of the robust baseline's training from the experts' key."""
-REUSE_STREAM = 1
-"""``fold_in`` index of DPT-BPR's performance-matrix episodes from the distillation key."""
 
 
 @struct.dataclass
@@ -110,11 +108,6 @@ def preflight_key(batch: BatchKeys) -> jax.Array:
 def robust_key(batch: BatchKeys) -> jax.Array:
     """The robust baseline's training (:mod:`dpt_jax.transfer.robust`) from the batch keys."""
     return jax.random.fold_in(batch.experts, ROBUST_STREAM)
-
-
-def reuse_key(batch: BatchKeys) -> jax.Array:
-    """DPT-BPR's performance-matrix episodes (:mod:`dpt_jax.transfer.reuse`)."""
-    return jax.random.fold_in(batch.distill, REUSE_STREAM)
 
 
 def run_keys(key: jax.Array, num_test: int, runs: int) -> jax.Array:

@@ -12,9 +12,8 @@ import jax
 import jax.numpy as jnp
 
 from dpt_jax import compile_cache
-from dpt_jax.envs.core import Environment, Trajectory, index_tree, rollout
-from dpt_jax.learn import bnn, bnn_inference, ddqn, pca, policy
-from dpt_jax.transfer import reuse
+from dpt_jax.envs.core import Environment, Trajectory, rollout
+from dpt_jax.learn import bnn, ddqn, pca, policy
 from dpt_jax.transfer.batch_artifacts import BatchArtifacts
 from dpt_jax.transfer.config import EvalConfig
 from dpt_jax.transfer.episode import adaptive_episode, refit_latent, schedule_blocks
@@ -25,7 +24,7 @@ EpisodeFn = Callable[[PyTree, jax.Array, PyTree], Trajectory]
 """``episode(artifacts, key, params) -> Trajectory``."""
 METHODS = ("DPT", "HiP-MDP", "PCA", "robust", "oracle", "random")
 """Every policy of the test phase, in results.json's order."""
-OPTIONS = ("DPT-BPR",)
+OPTIONS: tuple[str, ...] = ()
 """Methods run only when asked: not the paper's."""
 
 
@@ -35,8 +34,8 @@ def _from_trajectory(traj: Trajectory) -> Trajectory:
 
 
 def held_latents(bnn_state: bnn.BNNState) -> jax.Array:
-    """The latents pi is held at by the diagnostics and DPT-BPR's candidates: each training
-    ``w_n``, then their mean (where ``w_b`` starts), shape (n + 1, k)."""
+    """The latents pi is held at by the diagnostics: each training ``w_n``, then their mean
+    (where ``w_b`` starts), shape (n + 1, k)."""
     return jnp.concatenate([bnn_state.latents, bnn.latent_mean(bnn_state)[None]], axis=0)
 
 
@@ -66,49 +65,6 @@ def dpt(env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig) -> EpisodeFn:
         return result
 
     return dpt_episode
-
-
-def dpt_bpr(env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig,
-            ddqn_cfg: ddqn.DDQNConfig) -> EpisodeFn:
-    """DPT-BPR: act with the batch's candidate of the highest expected score.
-
-    Candidates: pi held at each training latent and at their mean, then each expert (``ddqn_cfg``:
-    the experts' networks). After each block, the posterior over the training instances is the
-    softmax of ``cfg.bpr_power`` times the BNN log-likelihoods at each training latent, and the
-    choice is :func:`dpt_jax.transfer.reuse.choose`. No ``w_b`` is fitted.
-    """
-    trainer = ddqn.make_train(ddqn_cfg, env)
-
-    def bpr_episode(art: BatchArtifacts, key, params):
-        bnn_state, members = art.bnn_state, art.distill.policy_state
-        latents = bnn_state.latents
-        n = latents.shape[0]
-        held = held_latents(bnn_state)
-        scores = reuse.candidate_scores(art.reuse)
-
-        def act(choice, k, obs):
-            pick_key, explore_key = jax.random.split(k)
-            from_pi = policy.ensemble_act(members, obs, held[jnp.minimum(choice, n)])
-            q = index_tree(art.experts.q_params, jnp.clip(choice - n - 1, 0, n - 1))
-            from_expert = trainer.act(q, pick_key, obs, jnp.asarray(0.0))
-            greedy_action = jnp.where(choice <= n, from_pi, from_expert)
-            return ddqn.epsilon_greedy(explore_key, greedy_action, cfg.epsilon, env.num_actions)
-
-        def adapt(choice, k, seen):
-            del choice
-            log_lik = bnn_inference.latent_log_likelihoods(
-                k, bnn_cfg, bnn_state, seen.obs, seen.action, seen.next_obs, seen.valid,
-                latents, cfg.infer_num_samples,
-            )
-            return reuse.choose(cfg.bpr_power * log_lik, scores)
-
-        first = reuse.choose(jnp.zeros((n,), jnp.float32), scores)
-        result, _ = adaptive_episode(
-            env, key, params, first, act, adapt, cfg.update_every, cfg.max_updates
-        )
-        return result
-
-    return bpr_episode
 
 
 def robust_method(env: Environment, ddqn_cfg: ddqn.DDQNConfig) -> EpisodeFn:
@@ -238,7 +194,6 @@ def episode_fn(
     ``ddqn_cfg`` is the oracle's (its networks' shape, the experts' and the robust DDQN's too)."""
     builders = {
         "DPT": lambda: dpt(env, cfg, bnn_cfg),
-        "DPT-BPR": lambda: dpt_bpr(env, cfg, bnn_cfg, ddqn_cfg),
         "HiP-MDP": lambda: hipmdp(env, cfg, bnn_cfg, model_reward),
         "PCA": lambda: pca_method(env, cfg),
         "robust": lambda: robust_method(env, ddqn_cfg),

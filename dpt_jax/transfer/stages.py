@@ -15,15 +15,15 @@ from flax import struct
 from dpt_jax.artifacts import config_key
 from dpt_jax.transfer.config import BatchConfig, EvalConfig, OracleConfig
 from dpt_jax.transfer.domain import Domain
-from dpt_jax.transfer.keys import BatchKeys, reuse_key, robust_key
+from dpt_jax.transfer.keys import BatchKeys, robust_key
 
 FORMAT = {
-    "experts": 4, "bnn": 4, "distill": 4, "pca": 4, "reuse": 2, "robust": 2, "oracle": 3,
+    "experts": 4, "bnn": 4, "distill": 4, "pca": 4, "robust": 2, "oracle": 3,
     "preflight": 3, "test": 1, "checks": 2,
 }
 """Cache format version of each stage (4: the stage slices of :data:`STAGE_FIELDS`; preflight 3
 and checks 2: the best constant action is the pre-flight check's alone)."""
-BATCH_STAGES = ("experts", "bnn", "distill", "pca", "reuse", "robust")
+BATCH_STAGES = ("experts", "bnn", "distill", "pca", "robust")
 """The batch phase's stages, in training order."""
 
 STAGE_FIELDS = {
@@ -32,13 +32,11 @@ STAGE_FIELDS = {
     "distill": (
         "ddqn", "bnn", "policy", "expert_rollout_episodes", "expert_rollout_epsilon",
         "distill_members", "dagger_rounds", "dagger_episodes", "dagger_steps", "dagger_epsilon",
-        "dagger_refit",
     ),
     "pca": (
         "ddqn", "policy", "expert_rollout_episodes", "expert_rollout_epsilon", "distill_members",
         "dagger_rounds", "dagger_episodes", "dagger_steps", "dagger_epsilon", "pca_components",
     ),
-    "reuse": ("ddqn", "reuse_episodes"),
     "robust": ("ddqn", "expert_snapshot_episodes"),
 }
 """What each batch stage reads of :class:`BatchConfig`: its compute is handed a
@@ -108,7 +106,6 @@ class BatchIdentities:
     bnn: dict = struct.field(pytree_node=False)
     distill: dict = struct.field(pytree_node=False)
     pca: dict = struct.field(pytree_node=False)
-    reuse: dict = struct.field(pytree_node=False)
     robust: dict = struct.field(pytree_node=False)
 
     def keys(self) -> dict[str, str]:
@@ -136,16 +133,10 @@ def batch_identities(domain: Domain, config: BatchConfig, keys: BatchKeys) -> Ba
         key={"rollouts": key_data(keys.rollouts), "pca": key_data(keys.pca)},
         upstream=upstream,
     )
-    reuse = _identity(
-        "reuse", config=sl["reuse"], key=key_data(reuse_key(keys)),
-        upstream={**upstream, "bnn": config_key(bnn), "distill": config_key(distill)},
-    )
     robust = _identity(
         "robust", config=sl["robust"], domain=batch_domain, key=key_data(robust_key(keys)),
     )
-    return BatchIdentities(
-        experts=experts, bnn=bnn, distill=distill, pca=pca, reuse=reuse, robust=robust
-    )
+    return BatchIdentities(experts=experts, bnn=bnn, distill=distill, pca=pca, robust=robust)
 
 
 def oracle_identity(

@@ -19,13 +19,12 @@ SERIES = (  # (score, label, line style, marker) of the figure, in the table's o
     ("PCA", "PCA", "-", "s"),
     ("HiP-MDP", "HiP-MDP", "-", "^"),
     ("robust", "robust (one latent-free DDQN)", "-", "P"),
-    ("DPT-BPR", "DPT-BPR (policy by expected score)", "-.", "*"),
     ("pi_at_best_latent", "pi at the best training latent (hindsight)", "--", "d"),
     ("best_expert", "best training expert (hindsight)", ":", "v"),
 )
 STAGE_LABELS = {"experts": "experts", "bnn": "BNN", "distill": "distill", "pca": "PCA",
-                "reuse": "reuse (U)", "robust": "robust"}
-METHODS = tuple(key for key, *_ in SERIES[:5])
+                "robust": "robust"}
+METHODS = tuple(key for key, *_ in SERIES[:4])
 
 
 def _ci(e: dict[str, Any] | None) -> str:
@@ -79,18 +78,6 @@ def write_table(path: Path, doc: dict[str, Any]) -> None:
             f"{_ci(s['oracle'])} | {_ci(row['paired'].get('DPT - PCA'))} | "
             f"{_ci(row['paired'].get('DPT - robust'))} |"
         )
-    options = [p for p in doc["rows"][0]["paired"] if p.endswith((" - DPT", " - robust"))
-               and not p.startswith("DPT - ")]
-    if options:
-        gap_names = list(doc["rows"][0].get("inference_gap_by_method", {}))
-        lines += ["", "Options against the paper's DPT and the robust baseline (paired), and the "
-                  "inference gap (pi at the best training latent − the method):", "",
-                  "| N | " + " | ".join([*options, *(f"gap: {g}" for g in gap_names)]) + " |",
-                  "|---|" + "---|" * (len(options) + len(gap_names))]
-        for row in doc["rows"]:
-            gaps = row.get("inference_gap_by_method", {})
-            cells = [*(row["paired"].get(p) for p in options), *(gaps.get(g) for g in gap_names)]
-            lines.append(f"| {row['num_train']} | " + " | ".join(_ci(c) for c in cells) + " |")
     lines += [
         "",
         "Cost of the batch phase per N (each stage: the mean over seeds of the runs that trained "
@@ -146,7 +133,6 @@ def summary(doc: dict[str, Any]) -> str:
         lines.append(
             f"  N={row['num_train']:>3} ({len(row['seeds'])} seed(s)): DPT {_ci(s['DPT'])}  "
             f"PCA {_ci(s['PCA'])}  robust {_ci(s.get('robust'))}  "
-            + (f"DPT-BPR {_ci(s['DPT-BPR'])}  " if "DPT-BPR" in s else "")
             + f"pi at best latent {_ci(s['pi_at_best_latent'])}  "
             f"best expert {_ci(s['best_expert'])}"
         )

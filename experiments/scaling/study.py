@@ -56,14 +56,6 @@ def build_parser() -> cli.Parser:
                    "it between a validation and a reported panel to train each batch once")
     cli.add_budgets(p)
     p.add_argument("--with-hipmdp", action="store_true", help="run the HiP-MDP baseline too")
-    p.add_argument("--with-bpr", action="store_true",
-                   help="run DPT-BPR too: act with the batch's policy of the highest expected "
-                   "score under the BNN's posterior over the training instances (an option "
-                   "beside the paper's DPT; dpt_jax.transfer.reuse)")
-    p.add_argument("--inference-aware", action="store_true",
-                   help="relabel pi on DPT's own first episodes on each training instance, at "
-                   "the latents its re-fits produce (batch.dagger_refit; a variant to measure: "
-                   "give it its own --out, sharing --artifacts)")
     p.add_argument("--fixed-policy-steps", action="store_true",
                    help="keep the paper batch's distillation steps (policy.num_steps, "
                    "dagger_steps) at every N, the rest of TransferConfig.for_batch applied (a "
@@ -99,8 +91,6 @@ class Study:
     with_hipmdp: bool = False
     progress: bool = True
     batch_only: bool = False
-    with_bpr: bool = False
-    inference_aware: bool = False
     fixed_policy_steps: bool = False
     available_only: bool = False
     oracle_num_train: int | None = None
@@ -129,8 +119,7 @@ class Study:
     @property
     def methods(self) -> tuple[str, ...]:
         """The scored methods, in table order."""
-        return (("DPT", "PCA", "robust") + (("HiP-MDP",) if self.with_hipmdp else ())
-                + (("DPT-BPR",) if self.with_bpr else ()))
+        return ("DPT", "PCA", "robust") + (("HiP-MDP",) if self.with_hipmdp else ())
 
     @property
     def oracle_source(self) -> tuple[int, int]:
@@ -149,8 +138,6 @@ class Study:
             config = config.replace(
                 **{"batch.policy": base.policy, "batch.dagger_steps": base.dagger_steps}
             )
-        if self.inference_aware:
-            config = config.replace(**{"batch.dagger_refit": config.eval.refit_schedule()})
         return config
 
     def panel(self, n: int) -> Domain:
@@ -187,8 +174,6 @@ def parse_args(argv: list[str] | None) -> Study:
         with_hipmdp=args.with_hipmdp,
         progress=not args.no_progress,
         batch_only=args.batch_only,
-        with_bpr=args.with_bpr,
-        inference_aware=args.inference_aware,
         fixed_policy_steps=args.fixed_policy_steps,
         available_only=args.available_only,
         oracle_num_train=args.oracle_num_train,

@@ -10,7 +10,6 @@ from typing import Any
 import numpy as np
 
 from dpt_jax.transfer import scores
-from dpt_jax.transfer.methods import OPTIONS
 from experiments.machine import versions
 from experiments.scaling.study import Study
 
@@ -73,13 +72,9 @@ def _row(study: Study, n: int, pts: list[dict], r_random, r_best, costs: dict) -
                                        for m in means]),
     }
     paired = {f"DPT - {m}": _paired(per_run["DPT"], per_run[m])
-              for m in study.methods if m != "DPT" and m not in OPTIONS}
-    for option in (m for m in study.methods if m in OPTIONS):
-        paired[f"{option} - DPT"] = _paired(per_run[option], per_run["DPT"])
-        paired[f"{option} - robust"] = _paired(per_run[option], per_run["robust"])
-    # pi at the best training latent (hindsight) against each method that picks a latent
-    gap = {m: _paired(diag["pi_at_best_latent"], np.nanmean(per_run[m], axis=-1, keepdims=True))
-           for m in ("DPT", *(o for o in study.methods if o in OPTIONS))}
+              for m in study.methods if m != "DPT"}
+    # pi at the best training latent (hindsight) against DPT, which picks a latent
+    gap = _paired(diag["pi_at_best_latent"], np.nanmean(per_run["DPT"], axis=-1, keepdims=True))
     seeds = [p["seed"] for p in pts]
     return {
         "num_train": n,
@@ -90,8 +85,7 @@ def _row(study: Study, n: int, pts: list[dict], r_random, r_best, costs: dict) -
             for m, v in {**per_run, **diag}.items()
         },
         "paired": paired,
-        "inference_gap": gap["DPT"],
-        "inference_gap_by_method": gap,
+        "inference_gap": gap,
         "cost": {s: costs[(n, s)] for s in seeds},
         "test_phase_s": {p["seed"]: p["test_phase_s"] for p in pts},
     }
