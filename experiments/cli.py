@@ -54,12 +54,15 @@ def int_list(low: int) -> Callable[[str], list[int]]:
     """An argparse type: distinct comma-separated integers ``>= low``, in the given order."""
 
     def parse(text: str) -> list[int]:
-        try:
-            values = [int(part) for part in text.split(",") if part.strip()]
-        except ValueError:
-            msg = f"expected comma-separated integers, got {text!r}"
-            raise argparse.ArgumentTypeError(msg) from None
-        if not values or len(set(values)) != len(values) or min(values) < low:
+        values = []
+        for part in (part.strip() for part in text.split(",")):
+            try:
+                values.append(int(part))
+            except ValueError:
+                what = "an empty element" if not part else f"{part!r} is not an integer"
+                raise argparse.ArgumentTypeError(f"expected distinct integers >= {low} separated "
+                                                 f"by commas, got {text!r}: {what}") from None
+        if len(set(values)) != len(values) or min(values) < low:
             raise argparse.ArgumentTypeError(f"expected distinct integers >= {low}, got {text!r}")
         return values
 
@@ -105,21 +108,11 @@ def seeds(args: argparse.Namespace) -> list[int]:
     return list(args.seeds) if args.seeds is not None else [args.seed]
 
 
-def add_budgets(p: argparse.ArgumentParser, hipmdp_default: str | None = None) -> None:
-    """``--quick`` and ``--hipmdp-episodes`` (``hipmdp_default``: its default for --help, else
-    "the domain's")."""
+def add_quick(p: argparse.ArgumentParser) -> None:
+    """``--quick``."""
     p.add_argument("--quick", action="store_true",
                    help="every budget capped (TransferConfig.quick): a smoke test of every code "
                    "path in minutes; its scores mean nothing")
-    p.add_argument("--hipmdp-episodes", type=int_at_least(1), default=None,
-                   help="simulated BNN episodes per HiP-MDP plan (default"
-                   + (": the domain's)" if hipmdp_default is None else f" {hipmdp_default})"))
-
-
-def add_runs(p: argparse.ArgumentParser, default: int | None, help_default: str) -> None:
-    """``--runs N``: test-phase runs per test instance."""
-    p.add_argument("--runs", type=int_at_least(1), default=default,
-                   help=f"test-phase runs per test instance (default {help_default})")
 
 
 def add_progress(p: argparse.ArgumentParser) -> None:

@@ -193,6 +193,7 @@ def _cli_fields() -> dict[str, Any]:
         "description": "DPT vs HiP-MDP vs PCA on a gymnax environment family: the EnvParams "
         "fields named in --vary are the hidden parameters.",
         "add_arguments": add_family_arguments,
+        "module": "experiments.gymnax",
     }
 
 

@@ -9,6 +9,7 @@ import argparse
 import dataclasses
 import json
 import os
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -72,6 +73,9 @@ class ExperimentSpec:
     num_train: int | None = None
     """The default training batch size; set where ``build_domain`` takes ``num_train`` and
     ``prior`` (HIV, Acrobot), which enables ``--num-train`` and ``--presets-only``."""
+    module: str | None = None
+    """The module whose ``spec_from_argv(argv)`` builds this spec, for a spec that is no module's
+    ``SPEC`` (gymnax): results.json names it so that ``experiments.variants`` rebuilds the run."""
 
 
 def experiment_config(
@@ -108,24 +112,12 @@ def build_parser(spec: ExperimentSpec) -> argparse.ArgumentParser:
     p.add_argument("--replace", action="store_true",
                    help="write over a report of another configuration in --out")
     cli.add_seeds(p)
-    cli.add_budgets(p, _default_text(spec, lambda c: c.eval.hipmdp_ddqn.num_episodes))
-    budget = p.add_mutually_exclusive_group()
-    budget.add_argument(
-        "--expert-episodes", type=cli.int_at_least(1), default=None,
-        help="training episodes of each expert DDQN (default: the domain's, "
-        f"{_budget_text(spec.config.batch.ddqn)})",
-    )
-    budget.add_argument(
-        "--expert-steps", type=cli.int_at_least(1), default=None,
-        help="training transitions of each expert DDQN instead (episodes end and restart "
-        "within the budget; epsilon falls over its first half)",
-    )
+    cli.add_quick(p)
     p.add_argument(
         "--force", action="store_true",
         help="go on when no expert beats random and the best constant action on its own "
         "instance (the pre-flight check after the experts; implied by --quick, which warns)",
     )
-    cli.add_runs(p, None, _default_text(spec, lambda c: c.eval.num_runs))
     p.add_argument(
         "--panel", type=cli.int_at_least(0), default=None,
         help="size of the reported panel drawn from the prior with the domain's fixed panel "
@@ -162,7 +154,7 @@ def build_parser(spec: ExperimentSpec) -> argparse.ArgumentParser:
         )
         p.add_argument("--presets-only", action="store_true",
                        help="train on presets only: an error if --num-train asks for more")
-    overrides.add_set(p)
+    overrides.add_set(p, spec.config)
     cli.add_progress(p)
     p.add_argument(
         "--no-compile-cache", action="store_true",
@@ -174,28 +166,23 @@ def build_parser(spec: ExperimentSpec) -> argparse.ArgumentParser:
     return p
 
 
-def parse_args(spec: ExperimentSpec, argv: list[str] | None) -> tuple[argparse.Namespace, Any]:
-    """Parse and validate the CLI; returns (args, parsed test instances or None). Turns on the
-    compilation cache (unless ``--no-compile-cache``) before anything compiles: JAX looks for
-    its folder once, at a process's first compile."""
-    args = build_parser(spec).parse_args(argv)
+def parse_args(
+    spec: ExperimentSpec, argv: list[str] | None, base: argparse.Namespace | None = None
+) -> tuple[argparse.Namespace, Any]:
+    """Parse and validate the CLI (over ``base``, another command line's flags: ``argv``
+    changes them); returns (args, parsed test instances or None). Turns on the compilation
+    cache (unless ``--no-compile-cache``) before anything compiles: JAX looks for its folder
+    once, at a process's first compile."""
+    args = build_parser(spec).parse_args(argv, namespace=base)
     machine.use_compile_cache(machine.compile_cache_dir(os.environ, args.no_compile_cache))
-    args.overrides = overrides.split(args.overrides)
     if args.test_seed is not None and args.num_test is None:
         raise CLIError("--test-seed needs --num-test (it seeds that draw)")
-    # the configuration as it will run (args.config): a bad --set is a one-line error before any
-    # work
-    args.config = config_for(
-        spec, args.quick, num_train(spec, args), args.runs, args.hipmdp_episodes,
-        args.expert_episodes, args.expert_steps, args.overrides,
-    )
+    # the configuration as it will run: a bad --set is a one-line error before any work
+    args.config = config_for(spec, args.quick, num_train(spec, args), args.overrides)
     runs = args.config.eval.num_runs
-    set_runs = any(path == "eval.num_runs" for path, _ in args.overrides)
-    given = ("--set eval.num_runs={}" if set_runs else
-             f"--runs {args.runs}" if args.runs is not None else "--runs (default {})")
     if args.panel_runs is not None and args.panel_runs > runs:
-        raise CLIError(f"--panel-runs {args.panel_runs} is more than {given.format(runs)}: "
-                       "give --panel-runs at most --runs")
+        raise CLIError(f"--panel-runs {args.panel_runs} is more than the runs per test instance "
+                       f"(eval.num_runs = {runs}, --runs)")
     args.out = cli.output_dir(args.out, Path("runs") / spec.name, args.quick)
     if args.artifacts is not None and not args.artifacts.is_dir():
         raise CLIError(f"--artifacts: {args.artifacts} is not a directory")
@@ -236,19 +223,6 @@ def build_domain(
     )
 
 
-def _default_text(spec: ExperimentSpec, field: Callable[[TransferConfig], Any]) -> str:
-    """--help's default of a config ``field``: the domain's, and --quick's where it differs."""
-    full, quick = field(spec.config), field(spec.config.quick())
-    return f"{full}" if full == quick else f"{full}; {quick} with --quick"
-
-
-def _budget_text(cfg: DDQNConfig) -> str:
-    """A DDQN's training budget in its own unit."""
-    if cfg.num_steps:
-        return f"{cfg.num_steps} transitions"
-    return f"{cfg.num_episodes} episodes"
-
-
 def what_to_change(cfg: DDQNConfig) -> str:
     """The pre-flight stop's advice: the option that sets the experts' budget, and its value."""
     if cfg.num_steps:
@@ -257,30 +231,46 @@ def what_to_change(cfg: DDQNConfig) -> str:
 
 
 def config_for(
-    spec: ExperimentSpec, quick: bool, batch: int | None, runs: int | None = None,
-    hipmdp_episodes: int | None = None, expert_episodes: int | None = None,
-    expert_steps: int | None = None,
-    set_leaves: list[tuple[str, Any]] | tuple[tuple[str, Any], ...] = (),
+    spec: ExperimentSpec, quick: bool, batch: int | None,
+    leaves: list[overrides.Override] | tuple[overrides.Override, ...] = (),
 ) -> TransferConfig:
     """The domain's budgets (``--quick``: derived by ``TransferConfig.quick``) for a training
-    batch of ``batch``, with the CLI's overrides (the experts' budget in episodes or in
-    transitions, the test phase's, then ``--set``'s dotted fields; a CLIError if one is not a
+    batch of ``batch``, with the command line's ``--set`` leaves (a CLIError if one is not a
     field or out of its range)."""
     config = spec.config.quick() if quick else spec.config
     if batch is not None:
         config = config.for_batch(batch, spec.num_train)
-    # the budget flags are aliases of leaves, applied before --set's own
-    leaves: list[tuple[str, Any]] = []
-    if runs is not None:
-        leaves.append(("eval.num_runs", runs))
-    if hipmdp_episodes is not None:
-        leaves.append(("eval.hipmdp_ddqn.num_episodes", hipmdp_episodes))
-    if expert_episodes is not None:
-        leaves += [("batch.ddqn.num_episodes", expert_episodes), ("batch.ddqn.num_steps", 0),
-                   ("batch.ddqn.eps_anneal_steps", 0)]
-    if expert_steps is not None:  # epsilon over the first half of the new budget
-        leaves += [("batch.ddqn.num_steps", expert_steps), ("batch.ddqn.eps_anneal_steps", 0)]
-    return overrides.apply(config, leaves + list(set_leaves))
+    return overrides.apply(config, leaves)
+
+
+def command(spec: ExperimentSpec, argv: list[str]) -> dict[str, Any]:
+    """How to rebuild a run (results.json's ``command``, read by ``experiments.variants``): the
+    experiment's module and its flags, paths made absolute."""
+    paths = {o for a in build_parser(spec)._actions if a.type is Path for o in a.option_strings}
+    flags, after_path = [], False
+    for item in argv:
+        flag, eq, value = item.partition("=")
+        if after_path:
+            item = str(Path(item).absolute())
+        elif eq and flag in paths:
+            item = f"{flag}={Path(value).absolute()}"
+        after_path = item in paths
+        flags.append(item)
+    return {"module": experiment_module(spec), "argv": flags}
+
+
+def experiment_module(spec: ExperimentSpec) -> str | None:
+    """The importable module (or the .py file run as a program) whose ``SPEC`` is ``spec``, or
+    ``spec.module`` (None: neither)."""
+    if spec.module is not None:
+        return spec.module
+    for name, module in list(sys.modules.items()):
+        if getattr(module, "SPEC", None) is spec:
+            if name != "__main__":
+                return name
+            found = getattr(module, "__spec__", None)
+            return found.name if found is not None else str(Path(module.__file__).absolute())
+    return None
 
 
 def panel_domain(spec: ExperimentSpec, args: argparse.Namespace) -> Domain | None:
@@ -303,7 +293,9 @@ def panel_domain(spec: ExperimentSpec, args: argparse.Namespace) -> Domain | Non
 def run_experiment(spec: ExperimentSpec, argv: list[str] | None = None) -> dict[str, Any]:
     """Parse ``argv``, run the whole pipeline (once per seed with ``--seeds``), write the outputs,
     and return results.json's dict (with ``--seeds``: aggregate.json's)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
     args, instances = parse_args(spec, argv)
+    args.command = command(spec, argv)
     cli.initialize_distributed(args)
     if spec.num_train is not None:
         try:  # --presets-only past the presets: the family's one-line error, before any training
@@ -371,6 +363,7 @@ def _run_one(
         "seed": seed,
         "test_seed": args.test_seed,
         "quick": bool(args.quick),
+        "command": args.command,
         "report_key": key,
         "versions": machine.versions(),
         "machine": machine.processor(),

@@ -29,6 +29,7 @@ from dpt_jax.transfer.evaluate import evaluate
 from dpt_jax.transfer.families import navigation_domain
 from dpt_jax.transfer.keys import stage_keys
 from dpt_jax.transfer.methods import METHODS, OPTIONS
+from experiments import overrides
 
 BASE = TransferConfig(
     batch=BatchConfig(
@@ -141,6 +142,26 @@ def test_every_leaf_has_a_non_default_value_or_a_reason():
             for part in path.split("."):
                 default = getattr(default, part)
             assert leaf != default, path
+
+
+def _text(value: Any) -> str:
+    """``value`` as a user types it after ``--set PATH=``."""
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, tuple):
+        return ",".join(str(v) for v in value)
+    return "none" if value is None else str(value)
+
+
+def test_every_leaf_is_set_from_the_command_line():
+    """Every alternative above, typed as ``--set PATH=TEXT``, gives the configuration it does
+    in Python (a leaf holding a whole group, ``batch.dagger_refit``, is set by its own flag)."""
+    for combo in _groups(("batch",))[0] + _groups(("eval", "oracle"))[0]:
+        for path, value in combo.items():
+            if dataclasses.is_dataclass(value):
+                continue
+            typed = [overrides.pair(f"{path}={_text(value)}")]
+            assert overrides.apply(BASE, typed) == BASE.replace(**{path: value}), path
 
 
 def _finite_results(results) -> None:

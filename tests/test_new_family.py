@@ -210,7 +210,7 @@ def test_make_domain_of_a_gymnax_family_without_a_model_reward_says_how_to_give_
         (["--env", "FourRooms-misc", "--vary", "fail_prob=0.1"], "no built-in model reward"),
         (["--env", "CartPole-v1", "--vary", "length=0.3", "--num-train", "2"], "--num-train"),
         (["--env", "CartPole-v1", "--vary", "length=0.3", "--num-train", "x"], "invalid int"),
-        (["--env", "CartPole-v1", "--vary", "length=0.3", "--runs", "0"], "--runs: must be >= 1"),
+        (["--env", "CartPole-v1", "--vary", "length=0.3", "--runs", "0"], "eval.num_runs must be"),
         (["--env", "CartPole-v1", "--vary", "length=0.3", "--bogus"], "unrecognized arguments"),
         (["--env", "CartPole-v1", "--vary", "length=0.3", "--flip", "masspole"],
          "flip: fields must be among the varied ones"),

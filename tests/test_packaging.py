@@ -62,7 +62,7 @@ def test_experiments_and_benchmarks_still_run_from_the_clone():
     proc = subprocess.run([sys.executable, "-m", "experiments.navigation", "--runs", "0"],
                           cwd=ROOT, capture_output=True, text=True, timeout=120)  # fmt: skip
     assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [
-        "error: argument --runs: must be >= 1, got 0"], proc.stderr
+        "error: --runs 0: eval.num_runs must be an integer in [1, inf], got 0"], proc.stderr
 
 
 def _name(requirement: str) -> str:

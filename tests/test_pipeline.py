@@ -216,7 +216,7 @@ def _main(capsys, spec: runner.ExperimentSpec, *args: str) -> tuple[int, list[st
 @pytest.mark.parametrize(
     "args,needle",
     [
-        (["--runs", "0"], "argument --runs: must be >= 1, got 0"),
+        (["--runs", "0"], "--runs 0: eval.num_runs must be"),
         (["--bogus"], "unrecognized arguments: --bogus"),
         (["--seed", "x"], "invalid int value"),
         (["--num-test", "2", "--test-instances", "f.json"], "not allowed with"),
@@ -225,7 +225,7 @@ def _main(capsys, spec: runner.ExperimentSpec, *args: str) -> tuple[int, list[st
         (["--panel", "-1"], "argument --panel: must be >= 0"),
         (["--panel", "3"], "no prior to draw a panel from"),
         (["--seeds", "1,1"], "distinct integers >= 0"),
-        (["--seeds", "0,x"], "comma-separated integers"),
+        (["--seeds", "0,x"], "'x' is not an integer"),
         (["--set", "eval.bogus=1"], "unknown config field 'eval.bogus'"),
         (["--set", "eval.infer_steps=-1"], "eval.infer_steps must be an integer in [0"),
         (["--set", "evalx"], "expected PATH=VALUE"),
@@ -236,18 +236,6 @@ def test_cli_bad_flags_one_line(args, needle, capsys):
     status, lines = _main(capsys, nav_exp.SPEC, *args)
     assert status == 2
     assert len(lines) == 1 and needle in lines[0], lines
-
-
-def test_set_overrides_config_fields():
-    args, _ = runner.parse_args(nav_exp.SPEC, [
-        "--set", "eval.infer_steps=0", "--set", "batch.pca_components=2", "--runs", "3",
-    ])
-    config = runner.config_for(nav_exp.SPEC, False, None, args.runs, set_leaves=args.overrides)
-    assert (config.eval.infer_steps, config.batch.pca_components) == (0, 2)
-    assert config.eval.num_runs == 3
-    assert config == nav_exp.SPEC.config.replace(
-        **{"eval.infer_steps": 0, "batch.pca_components": 2, "eval.num_runs": 3}
-    )
 
 
 @pytest.mark.pipeline

@@ -139,7 +139,7 @@ def test_budget_rule_grows_whole_batch_budgets_only():
 
 
 def test_fixed_policy_steps_keep_the_paper_batchs_distillation():
-    study = _study(fixed_policy_steps=True)
+    study = _study("--fixed-policy-steps")
     base, grown = runner.config_for(hiv_exp.SPEC, False, None), study.config(40)
     assert grown.batch.policy == base.batch.policy
     assert grown.batch.dagger_steps == base.batch.dagger_steps
@@ -147,12 +147,10 @@ def test_fixed_policy_steps_keep_the_paper_batchs_distillation():
     assert grown.eval.num_runs == 1
 
 
-def _study(**changes):
+def _study(*flags: str):
     from experiments.scaling.study import parse_args
 
-    argv = ["--num-train", "10,40", "--out", "unused"]
-    study = parse_args(argv)
-    return dataclasses.replace(study, **changes)
+    return parse_args(["--num-train", "10,40", "--out", "unused", *flags])
 
 
 @pytest.mark.pipeline
@@ -163,12 +161,12 @@ def test_point_keys_follow_the_batch_stages_they_load(tmp_path):
     study = _study()
     key = point_key(study, 40, 0, "oracle")
     assert key == point_key(study, 40, 0, "oracle")
-    fixed = point_key(dataclasses.replace(study, fixed_policy_steps=True), 40, 0, "oracle")
+    fixed = point_key(_study("--fixed-policy-steps"), 40, 0, "oracle")
     assert fixed["stages"]["experts"] == key["stages"]["experts"]
     assert fixed["stages"]["distill"] != key["stages"]["distill"]
     assert point_key(study, 40, 1, "oracle")["stages"] != key["stages"]
-    assert point_key(dataclasses.replace(study, runs=2), 40, 0, "oracle")["eval"] != key["eval"]
-    sharded = point_key(dataclasses.replace(study, shard=True), 40, 0, "oracle")
+    assert point_key(_study("--runs", "2"), 40, 0, "oracle")["eval"] != key["eval"]
+    sharded = point_key(_study("--shard"), 40, 0, "oracle")
     assert sharded["stages"] == key["stages"] and sharded != key  # batched sums: its own point
     assert json.loads(json.dumps(key)) == key  # stored as JSON, compared after reading it back
 
@@ -184,6 +182,7 @@ def _cli(module: str, *args: str) -> subprocess.CompletedProcess:
     ("module", "args", "message"),
     [
         ("hiv", ["--num-train", "0"], "--num-train: must be >= 1, got 0"),
+        ("scaling", ["--num-train", "3,,4"], "an empty element"),
         ("acrobot", ["--num-train", "9", "--presets-only"], "exceeds the 8 Acrobot"),
         ("navigation", ["--num-train", "3"], "unrecognized arguments"),
         ("scaling", ["--num-train", "0,10"], "expected distinct integers >= 1"),
@@ -192,7 +191,7 @@ def _cli(module: str, *args: str) -> subprocess.CompletedProcess:
         ("scaling", ["--num-train", "7", "--domain", "acrobot", "--seed", "-1"], ">= 0, got -1"),
         ("scaling", ["--domain", "navigation", "--num-train", "2"], "invalid choice"),
         ("scaling", ["--num-train", "10,20", "--oracle-num-train", "30"], "must be one of"),
-        ("scaling", ["--num-train", "10", "--runs", "0"], "--runs: must be >= 1"),
+        ("scaling", ["--num-train", "10", "--runs", "0"], "--runs 0: eval.num_runs must be"),
     ],
 )
 def test_cli_rejects_bad_batch_sizes_in_one_line(module, args, message, capsys, tmp_path):

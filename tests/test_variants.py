@@ -11,11 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dpt_jax.transfer.config import TransferConfig
 from experiments import navigation as nav_exp
-from experiments import variants
-from experiments.cli import CLIError
-from experiments.document import RESULTS_FORMAT
+from experiments import runner, variants
 from experiments.runner import run_experiment
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -24,95 +21,123 @@ QUICK = ["--quick", "--runs", "2"]
 INSTANCES = [{"name": "b1", "theta": 1}, {"name": "a0", "theta": 0}, {"name": "c1", "theta": 1}]
 
 
-def test_parse_variant():
-    assert variants.parse_variant("DPT") == ("DPT", "DPT", {})
-    assert variants.parse_variant("snap=DPT,eval.infer_steps=0") == (
-        "snap", "DPT", {"eval.infer_steps": "0"}
-    )
-    with pytest.raises(CLIError, match="unknown method 'DTP'"):
-        variants.parse_variant("DTP")
-    with pytest.raises(CLIError, match="unknown method 'oracle'"):  # not trained from checkpoints
-        variants.parse_variant("oracle")
-    with pytest.raises(CLIError, match="expected FIELD=VALUE"):
-        variants.parse_variant("DPT,eval.infer_steps")
-    base = TransferConfig()  # values are parsed by the leaf's type, as --set parses them
-    with pytest.raises(CLIError, match="expected int"):
-        variants._config_with(base, "DPT,eval.infer_steps=1+", {"eval.infer_steps": "1+"})
-    cfg = variants._config_with(base, "t", {"eval.infer_multistart": "false",
-                                            "batch.ddqn.num_episodes": "3"})
-    assert cfg.eval.infer_multistart is False and cfg.batch.ddqn.num_episodes == 3
-
-
-def test_the_test_instances_file_is_the_test_set(tmp_path):
-    """``--test-instances FILE`` after ``--`` is the set the variants play (it was ignored: they
-    played the default set)."""
-    path = tmp_path / "instances.json"
-    path.write_text(json.dumps(INSTANCES))
-    _, _, test_set = variants.experiment(["--experiment", "navigation", "--test-instances",
-                                          str(path)])  # fmt: skip
-    assert test_set.test_names == ("b1", "a0", "c1")
-    np.testing.assert_array_equal(np.asarray(test_set.test_params.theta), [1, 0, 1])
-    _, _, default = variants.experiment(["--experiment", "navigation"])
-    assert default.num_test == 2 and default.test_names == default.train_names
-    _, _, drawn = variants.experiment(["--experiment", "navigation", "--num-test", "4",
-                                       "--test-seed", "777"])  # fmt: skip
-    assert drawn.num_test == 4
-
-
-def _fake_run(tmp_path: Path, seeds: tuple[int, ...]) -> Path:
-    """A directory that looks like a finished ``--seeds`` run (no checkpoints: the errors come
-    first)."""
+def _fake_run(tmp_path: Path, seeds: tuple[int, ...], doc: dict | None = None) -> Path:
+    """A directory that looks like a finished ``--seeds`` run of navigation (no checkpoints: the
+    errors come first)."""
+    doc = doc or {"command": {"module": "experiments.navigation", "argv": []},
+                  "test_instances": [{"name": n} for n in nav_exp.SPEC.build_domain(
+                      None, None).test_names]}  # fmt: skip
     for seed in seeds:
         (tmp_path / "run" / f"seed_{seed}").mkdir(parents=True)
-        (tmp_path / "run" / f"seed_{seed}" / "results.json").write_text("{}")
+        (tmp_path / "run" / f"seed_{seed}" / "results.json").write_text(
+            json.dumps({**doc, "seed": seed}))
     return tmp_path / "run"
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["--variant", "DTP"], "--variant 'DTP': unknown method 'DTP'"),
-    (["--variant", "DPT", "--variant", "DPT"], "--variant: labels must differ"),
-    (["--variant", "DPT", "--only-seeds", "0,0"], "--only-seeds: expected distinct integers"),
-    (["--variant", "DPT", "--only-seeds", "0,3"], "--only-seeds: no finished run of seed(s) [3]"),
-    (["--variant", "DPT", "--json", "nowhere/t.json"], "--json: nowhere is not a directory"),
-    (["--variant", "DPT", "--", "--experiment", "nav"], "--experiment: expected one of gymnax"),
-    (["--variant", "DPT", "--", "--experiment", "navigation", "--test-instances", "none.json"],
-     "--test-instances: none.json does not exist"),
-    (["--variant", "DPT", "--", "--experiment", "navigation", "--num-tests", "3"],
-     "unrecognized arguments: --num-tests 3"),
-    (["--variant", "DPT", "--", "--env", "CartPole-v1"], "--env and --vary are required"),
-    (["--variant", "DPT,eval.no_such_field=1", "--", "--experiment", "navigation"],
-     "--variant 'DPT,eval.no_such_field=1': eval.no_such_field: unknown config field"),
-    (["--variant", "DPT,eval.infer_steps=-1", "--", "--experiment", "navigation"],
-     "--variant 'DPT,eval.infer_steps=-1': "),
+@pytest.mark.parametrize("argv, needle", [
+    (["--variant", "DTP"], "'DTP'"),
+    (["--variant", "DPT", "--variant", "DPT"], "labels must differ"),
+    (["--variant", "DPT", "--only-seeds", "0,,1"], "0,,1"),
+    (["--variant", "DPT", "--only-seeds", "0,3"], "[3]"),
+    (["--variant", "DPT", "--json", "nowhere/t.json"], "nowhere"),
+    (["--set", "eval.infer_steps=0", "--variant", "DPT"], "eval.infer_steps=0"),
+    (["--variant", "DPT", "--set", "batch.ddqn.hidden=8"], "batch.ddqn.hidden=8"),
+    (["--variant", "DPT", "--set", "eval.no_such_field=1"], "eval.no_such_field"),
+    (["--variant", "DPT", "--set", "eval.infer_steps=-1"], "eval.infer_steps=-1"),
+    (["--variant", "DPT", "--", "--test-instances", "none.json"], "none.json"),
+    (["--variant", "DPT", "--", "--num-tests", "3"], "--num-tests"),
 ])
-def test_errors_are_one_line_and_status_2(tmp_path, capsys, monkeypatch, argv, message):
+def test_errors_are_one_line_and_status_2(tmp_path, capsys, monkeypatch, argv, needle):
     monkeypatch.chdir(tmp_path)
-    run_dir = _fake_run(tmp_path, (0, 1))
-    argv = [str(run_dir), *argv]
-    if "--" not in argv:
-        argv += ["--", "--experiment", "navigation"]
-    assert variants.main(argv) == 2
+    assert variants.main([str(_fake_run(tmp_path, (0, 1))), *argv]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("error: ") and err.count("\n") == 1, err
-    assert message in err, err
+    assert err.startswith("error: ") and err.count("\n") == 1 and needle in err, err
 
 
-def test_a_directory_without_a_finished_run_is_refused(tmp_path, capsys):
-    assert variants.main([str(tmp_path), "--variant", "DPT", "--", "--experiment",
-                          "navigation"]) == 2  # fmt: skip
-    assert capsys.readouterr().err == (f"error: {tmp_path}: no finished run (results.json, or "
-                                       "seed_N/results.json)\n")  # fmt: skip
-
-
-def test_a_run_of_another_results_format_is_refused(tmp_path, capsys):
-    (tmp_path / "results.json").write_text(json.dumps({"seed": 0, "results_format": 99}))
-    assert variants.main([str(tmp_path), "--variant", "DPT", "--", "--experiment",
-                          "navigation"]) == 2  # fmt: skip
+@pytest.mark.parametrize("doc, needle", [
+    ({"seed": 0, "results_format": 99}, "results format 99"),
+    ({"seed": 0}, "command"),  # written before results.json named its command
+    ({"seed": 0, "command": {"module": "no_such_module", "argv": []}}, "no_such_module"),
+])
+def test_a_run_that_cannot_be_rebuilt_is_refused(tmp_path, capsys, doc, needle):
+    (tmp_path / "results.json").write_text(json.dumps(doc))
+    assert variants.main([str(tmp_path), "--variant", "DPT"]) == 2
     err = capsys.readouterr().err
-    assert err.startswith(
-        f"error: {tmp_path / 'results.json'}: results format 99, expected {RESULTS_FORMAT} "
-    )
-    assert err.count("\n") == 1, err
+    assert err.startswith("error: ") and err.count("\n") == 1 and needle in err, err
+    assert variants.main([str(tmp_path / "empty"), "--variant", "DPT"]) == 2
+
+
+def _doc(*argv: str, test_names=None) -> dict:
+    names = test_names or nav_exp.SPEC.build_domain(None, None).test_names
+    return {"command": {"module": "experiments.navigation", "argv": list(argv)},
+            "test_instances": [{"name": n} for n in names]}
+
+
+def test_the_run_gives_the_settings_and_the_flags_after_dashes_change_them(tmp_path):
+    """The run's --quick, --set and test set come from results.json; flags after -- change
+    them, a new test set replacing the run's as a whole."""
+    drawn = nav_exp.SPEC.build_domain(4, None, test_seed=777).test_names
+    doc = _doc("--quick", "--runs", "2", "--num-test", "4", "--test-seed", "777",
+               test_names=drawn)
+    _, args, test_set = variants.experiment(doc, tmp_path, [])
+    assert args.quick and args.config.eval.num_runs == 2 and test_set.test_names == drawn
+    _, args, _ = variants.experiment(doc, tmp_path, ["--set", "eval.num_runs=3"])
+    assert args.config.eval.num_runs == 3
+    path = tmp_path / "instances.json"
+    path.write_text(json.dumps(INSTANCES))
+    _, args, test_set = variants.experiment(doc, tmp_path, ["--test-instances", str(path)])
+    assert test_set.test_names == ("b1", "a0", "c1") and args.quick
+    np.testing.assert_array_equal(np.asarray(test_set.test_params.theta), [1, 0, 1])
+
+
+TINY_MODULE = """
+from dpt_jax.learn.bnn import BNNConfig
+from dpt_jax.learn.ddqn import DDQNConfig
+from dpt_jax.learn.policy import PolicyConfig
+from dpt_jax.transfer.config import BatchConfig, EvalConfig, TransferConfig
+from dpt_jax.transfer.families import navigation_domain
+from experiments.runner import ExperimentSpec
+
+DDQN = DDQNConfig(hidden=(8,), num_episodes=2, buffer_capacity=300, batch_size=16,
+                  learning_starts=20)
+CONFIG = TransferConfig(
+    batch=BatchConfig(ddqn=DDQN, bnn=BNNConfig(hidden=(6,), latent_dim=2, num_samples=2,
+                      num_alternations=1, posterior_steps=3, latent_steps=3, batch_size=16),
+                      policy=PolicyConfig(hidden=(6,), num_steps=5, batch_size=32),
+                      expert_rollout_episodes=1, dagger_steps=3, bnn_max_transitions=100),
+    eval=EvalConfig(update_every=10, max_updates=2, infer_steps=2, hipmdp_model_samples=2,
+                    num_runs=1, hipmdp_ddqn=DDQN),
+)
+SPEC = ExperimentSpec("tiny", navigation_domain, CONFIG, {})
+"""
+
+
+@pytest.mark.pipeline
+def test_variants_of_a_users_own_experiment_take_its_settings(tmp_path, monkeypatch, capsys):
+    """``variants RUN --variant DPT`` on a run of the user's own module (tiny budgets) replays
+    its DPT with no other flag; changing the batch phase after -- is refused naming what
+    differs from the run's settings."""
+    (tmp_path / "tiny_family.py").write_text(TINY_MODULE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    import tiny_family
+
+    run_dir = tmp_path / "tiny"
+    assert runner.main(tiny_family.SPEC, ["--out", str(run_dir), "--runs", "2", "--force",
+                                          "--no-progress"]) == 0  # fmt: skip
+    ran = json.loads((run_dir / "results.json").read_text())
+    assert ran["command"]["module"] == "tiny_family"
+    doc = variants.run([str(run_dir), "--variant", "DPT", "--variant", "snap=DPT",
+                        "--set", "eval.infer_steps=0"])  # fmt: skip
+    np.testing.assert_allclose(doc["table"]["DPT"]["returns"][0], ran["methods"]["DPT"]["returns"],
+                               rtol=1e-5, atol=1e-4)  # fmt: skip
+    assert np.shape(doc["table"]["snap"]["returns"]) == (1, 2, 2)
+    capsys.readouterr()
+    for change, needle in ((["--set", "batch.ddqn.num_episodes=3"],
+                            "batch.ddqn.num_episodes=3 (the run's: 2)"),
+                           (["--quick"], "these settings are --quick, the run was not")):
+        assert variants.main([str(run_dir), "--variant", "DPT", "--", *change]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and err.count("\n") == 1 and needle in err, err
 
 
 @pytest.mark.pipeline
@@ -124,8 +149,7 @@ def test_the_module_is_the_command(tmp_path):
         cwd=ROOT, capture_output=True, text=True, timeout=120,
     )
     assert proc.returncode == 2, proc.stderr[-2000:]
-    assert proc.stderr.startswith("error: --variant 'DTP': unknown method") and \
-        proc.stderr.count("\n") == 1, proc.stderr  # fmt: skip
+    assert proc.stderr.startswith("error: ") and proc.stderr.count("\n") == 1, proc.stderr
 
 
 @pytest.fixture(scope="module")
@@ -144,8 +168,7 @@ def test_variants_replay_the_run_on_its_own_test_set(nav_run, tmp_path):
     out = tmp_path / "variants.json"
     assert variants.main([
         str(nav_run), "--variant", "DPT", "--variant", "again=DPT",
-        "--variant", "snap=DPT,eval.infer_steps=0", "--json", str(out),
-        "--", "--experiment", "navigation", *QUICK,
+        "--variant", "snap=DPT", "--set", "eval.infer_steps=0", "--json", str(out),
     ]) == 0
     table = json.loads(out.read_text())["table"]
     ran = json.loads((nav_run / "seed_0" / "results.json").read_text())
@@ -166,7 +189,7 @@ def test_variants_play_the_test_instances_file(nav_run, tmp_path):
     path = tmp_path / "instances.json"
     path.write_text(json.dumps(INSTANCES))
     doc = variants.run([str(nav_run), "--variant", "DPT", "--variant", "robust", "--",
-                        "--experiment", "navigation", *QUICK, "--test-instances", str(path)])
+                        "--test-instances", str(path)])
     assert doc["test_names"] == ["b1", "a0", "c1"]
     returns = np.asarray(doc["table"]["DPT"]["returns"])
     assert returns.shape == (1, 3, 2)  # seeds x the file's instances x runs

@@ -14,8 +14,9 @@ import benchmarks.dpt_vs_hipmdp as package
 from benchmarks.dpt_vs_hipmdp import measure, report
 from benchmarks.dpt_vs_hipmdp.artifacts import HIPMDP_ORIGINAL_EPISODES, prepare
 from benchmarks.timing import machine_info, write_report
+from dpt_jax.transfer.config import TransferConfig
 from dpt_jax.transfer.keys import run_keys, stage_keys
-from experiments import cli, shutdown
+from experiments import cli, overrides, shutdown
 from experiments.machine import versions
 
 DOMAINS = ("hiv", "acrobot", "navigation")
@@ -33,7 +34,8 @@ def domain_list(text: str) -> list[str]:
 def build_parser() -> argparse.ArgumentParser:
     """The command-line interface (the shared flags of :mod:`experiments.cli`)."""
     p = cli.parser("python -m benchmarks.dpt_vs_hipmdp", package.__doc__.split("\n")[0])
-    cli.add_budgets(p)
+    cli.add_quick(p)
+    overrides.add_set(p, aliases=("--hipmdp-episodes",))
     p.add_argument("--domains", type=domain_list, default=list(DOMAINS),
                    help="comma-separated domains")
     p.add_argument("--repeats", type=cli.int_at_least(1), default=3,
@@ -59,6 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     """Parse the command line; fill the defaults that depend on other flags."""
     args = build_parser().parse_args(argv)
+    overrides.apply(TransferConfig(), args.overrides)  # a bad leaf: one line before any work
     if args.hipmdp_repeats is None:
         args.hipmdp_repeats = args.repeats
     if args.scaling is None:

@@ -17,6 +17,7 @@ from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.keys import stage_keys
 from dpt_jax.transfer.stages import BATCH_STAGES, batch_identities
 from experiments import cli
+from experiments.overrides import Override
 from experiments.runner import config_for
 
 HIPMDP_ORIGINAL_EPISODES = 500
@@ -52,7 +53,7 @@ def prepare(name: str, args: Any, log) -> Prepared:
 
     ``--quick``: the quick budgets' artifacts; otherwise the default budgets' when all
     stages exist (or ``--train-full``), else the quick budgets'. The test phase is always the
-    selected budgets' (``--hipmdp-episodes``, else 500 without ``--quick``).
+    selected budgets' (``--set``, ``--hipmdp-episodes``; else 500 without ``--quick``).
     """
     spec = importlib.import_module(f"experiments.{name}").SPEC
     domain = spec.build_domain(None, None)
@@ -86,9 +87,10 @@ def prepare(name: str, args: Any, log) -> Prepared:
     )
     if trained:
         log(f"trained {trained} with {info['budget']} budgets in {info['train_s']:.1f} s")
-    episodes = args.hipmdp_episodes
-    if episodes is None and not args.quick:
-        episodes = HIPMDP_ORIGINAL_EPISODES
-    test = config_for(spec, args.quick, None, hipmdp_episodes=episodes)
+    leaves = list(args.overrides)
+    if not args.quick:  # the original's plans unless set
+        leaves.insert(0, Override("eval.hipmdp_ddqn.num_episodes", str(HIPMDP_ORIGINAL_EPISODES),
+                                  "the original's HiP-MDP episodes"))
+    test = config_for(spec, args.quick, None, leaves)
     config = test.replace(batch=art_cfg.batch)
     return Prepared(domain, art, config, info)

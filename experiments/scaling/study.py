@@ -8,6 +8,7 @@ Design notes: docs/design_notes/experiments.md#experimentsscalingstudypy
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import importlib
 from pathlib import Path
@@ -48,13 +49,12 @@ def build_parser() -> cli.Parser:
         help="seed of the panel's draw (default: the domain's reported panel seed; "
         f"{VALIDATION_TEST_SEED} is the validation panel settings are chosen on)",
     )
-    cli.add_runs(p, DEFAULT_RUNS, str(DEFAULT_RUNS))
     cli.add_output(p, "scaling.json, scaling.md, scaling_num_train.png, points/ (default "
                       "runs/scaling_<domain>; runs/scaling_<domain>-quick with --quick)")
     p.add_argument("--artifacts", type=Path, default=None,
                    help="checkpoint directory of the batch phases (default OUT/artifacts); share "
                    "it between a validation and a reported panel to train each batch once")
-    cli.add_budgets(p)
+    cli.add_quick(p)
     p.add_argument("--with-hipmdp", action="store_true", help="run the HiP-MDP baseline too")
     p.add_argument("--fixed-policy-steps", action="store_true",
                    help="keep the paper batch's distillation steps (policy.num_steps, "
@@ -70,35 +70,15 @@ def build_parser() -> cli.Parser:
                    help="the batch whose experts (first seed) the oracle is fine-tuned from "
                    "(default the largest N); fix it to add N later without re-evaluating points")
     cli.add_shard(p)
-    overrides.add_set(p)
+    overrides.add_set(p, aliases=("--runs", "--hipmdp-episodes"), defaults=[
+        overrides.Override("eval.num_runs", str(DEFAULT_RUNS), "the study's runs per instance")])
     cli.add_progress(p)
     return p
 
 
-@dataclasses.dataclass(frozen=True)
-class Study:
-    """A scaling study's settings, validated from the CLI."""
-
-    domain: str
-    num_train: tuple[int, ...]
-    seeds: tuple[int, ...]
-    num_test: int
-    test_seed: int
-    runs: int
-    out: Path
-    artifacts: Path
-    quick: bool = False
-    with_hipmdp: bool = False
-    progress: bool = True
-    batch_only: bool = False
-    fixed_policy_steps: bool = False
-    available_only: bool = False
-    oracle_num_train: int | None = None
-    hipmdp_episodes: int | None = None
-    overrides: tuple[tuple[str, str], ...] = ()
-    """``--set`` leaves, applied to every batch size's configuration."""
-    shard: bool = False
-    """Shard the instance axis over every local device (batch phases, oracle, test phase)."""
+class Study(argparse.Namespace):
+    """A scaling study: its parsed command line (:func:`parse_args`), and what the settings make
+    of each point. Every TransferConfig leaf comes from ``overrides`` (``--set``, ``--runs``)."""
 
     def mesh(self) -> Mesh | None:
         """The device mesh of ``--shard`` (None: one device)."""
@@ -108,6 +88,16 @@ class Study:
     def spec(self) -> runner.ExperimentSpec:
         """The experiment module's spec (``experiments.hiv.SPEC``, ...)."""
         return importlib.import_module(f"experiments.{self.domain}").SPEC
+
+    @property
+    def progress(self) -> bool:
+        """Progress bars shown."""
+        return not self.no_progress
+
+    @property
+    def runs(self) -> int:
+        """Test-phase runs per panel instance."""
+        return self.config(self.num_train[0]).eval.num_runs
 
     @property
     def role(self) -> str:
@@ -130,9 +120,7 @@ class Study:
     def config(self, n: int) -> TransferConfig:
         """The budgets of batch size ``n``: the domain's, grown for the batch."""
         spec = self.spec
-        config = runner.config_for(
-            spec, self.quick, n, self.runs, self.hipmdp_episodes, set_leaves=self.overrides
-        )
+        config = runner.config_for(spec, self.quick, n, self.overrides)
         if self.fixed_policy_steps:
             base = runner.config_for(spec, self.quick, None).batch
             config = config.replace(
@@ -150,36 +138,22 @@ class Study:
 
 
 def parse_args(argv: list[str] | None) -> Study:
-    """Parse and validate the CLI (one-line CLIError on bad input)."""
-    args = build_parser().parse_args(argv)
-    if args.oracle_num_train is not None and args.oracle_num_train not in args.num_train:
+    """Parse and validate the CLI (one-line CLIError on bad input): the flags, with the defaults
+    that depend on others filled in."""
+    study = build_parser().parse_args(argv, namespace=Study())
+    if study.oracle_num_train is not None and study.oracle_num_train not in study.num_train:
         raise CLIError(
-            f"--oracle-num-train must be one of --num-train, got {args.oracle_num_train}"
+            f"--oracle-num-train must be one of --num-train, got {study.oracle_num_train}"
         )
-    if args.batch_only and args.available_only:
+    if study.batch_only and study.available_only:
         raise CLIError("--batch-only and --available-only exclude each other")
-    spec = importlib.import_module(f"experiments.{args.domain}").SPEC
-    out = cli.output_dir(args.out, Path("runs") / f"scaling_{args.domain}", args.quick)
-    default_num_test = 2 if args.quick else DEFAULT_NUM_TEST
-    study = Study(
-        domain=args.domain,
-        num_train=tuple(sorted(args.num_train)),
-        seeds=tuple(cli.seeds(args)),
-        num_test=args.num_test or default_num_test,
-        test_seed=spec.panel_seed if args.test_seed is None else args.test_seed,
-        runs=args.runs,
-        out=out,
-        artifacts=args.artifacts or out / "artifacts",
-        quick=args.quick,
-        with_hipmdp=args.with_hipmdp,
-        progress=not args.no_progress,
-        batch_only=args.batch_only,
-        fixed_policy_steps=args.fixed_policy_steps,
-        available_only=args.available_only,
-        oracle_num_train=args.oracle_num_train,
-        hipmdp_episodes=args.hipmdp_episodes,
-        overrides=tuple(overrides.split(args.overrides)),
-        shard=args.shard,
-    )
+    study.num_train = tuple(sorted(study.num_train))
+    study.seeds = tuple(cli.seeds(study))
+    if study.num_test is None:
+        study.num_test = 2 if study.quick else DEFAULT_NUM_TEST
+    if study.test_seed is None:
+        study.test_seed = study.spec.panel_seed
+    study.out = cli.output_dir(study.out, Path("runs") / f"scaling_{study.domain}", study.quick)
+    study.artifacts = study.artifacts or study.out / "artifacts"
     study.config(study.num_train[0])  # a bad --set is a one-line error before anything trains
     return study
