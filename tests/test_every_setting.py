@@ -155,11 +155,9 @@ def _text(value: Any) -> str:
 
 def test_every_leaf_is_set_from_the_command_line():
     """Every alternative above, typed as ``--set PATH=TEXT``, gives the configuration it does
-    in Python (a leaf holding a whole group, ``batch.dagger_refit``, is set by its own flag)."""
+    in Python."""
     for combo in _groups(("batch",))[0] + _groups(("eval", "oracle"))[0]:
         for path, value in combo.items():
-            if dataclasses.is_dataclass(value):
-                continue
             typed = [overrides.pair(f"{path}={_text(value)}")]
             assert overrides.apply(BASE, typed) == BASE.replace(**{path: value}), path
 
