@@ -8,9 +8,10 @@ Design notes: docs/design_notes/experiments.md#experimentsaggregatepy
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -18,8 +19,14 @@ import numpy as np
 
 from dpt_jax.artifacts import atomic_write_bytes, atomic_write_json
 from dpt_jax.transfer import scores
-from dpt_jax.transfer.evaluate import SCORED
-from dpt_jax.transfer.score_types import scores_of
+from dpt_jax.transfer.score_types import (
+    PairedDifference,
+    Score,
+    ScoreSet,
+    from_json,
+    scores_of,
+    to_json,
+)
 from experiments import shutdown
 from experiments.cli import CLIError
 from experiments.document import check_results_format
@@ -90,8 +97,38 @@ def _short(value: Any) -> str:
     return text if len(text) <= 40 else text[:37] + "..."
 
 
-def aggregate(docs: list[dict[str, Any]], names: list[str] | None = None) -> dict[str, Any]:
-    """The aggregate document of several seeds' results (see the module's design notes)."""
+@dataclasses.dataclass(frozen=True)
+class AggregatePart:
+    """One test set over the seeds."""
+
+    test_instances: tuple[str, ...]
+    test_seed: int | None
+    scores: ScoreSet
+    """Each scored method's and the oracle's score over seeds x instances x runs (each seed's
+    R_best and R_random), and DPT's paired differences per (seed, instance)."""
+    oracle_ratio: Mapping[str, float | None]
+    """Each scored method's oracle-ratio score, the mean of the seeds'."""
+    diagnostics: Mapping[str, float | None]
+    """The transfer gap's summary, the mean of the seeds'."""
+    oracle_within_5pct: int
+    """(seed, instance) pairs where the oracle is within 5% of R_best, of ``oracle_defined``."""
+    oracle_defined: int
+
+
+@dataclasses.dataclass(frozen=True)
+class Aggregate:
+    """aggregate.json: the scores of several seeds' runs of one experiment."""
+
+    domain: str
+    seeds: tuple[int, ...]
+    runs: tuple[str, ...] | None
+    quick: bool
+    parts: Mapping[str, AggregatePart]
+    """By test set (:data:`PARTS`)."""
+
+
+def aggregate(docs: list[dict[str, Any]], names: list[str] | None = None) -> Aggregate:
+    """The aggregate of several seeds' results (see the module's design notes)."""
     if not docs:
         raise AggregateError("nothing to aggregate")
     differs = _differences(docs, names)
@@ -100,13 +137,7 @@ def aggregate(docs: list[dict[str, Any]], names: list[str] | None = None) -> dic
     seeds = [d["seed"] for d in docs]
     if len(set(seeds)) != len(seeds):
         raise AggregateError(f"the same seed appears twice: {seeds}")
-    out: dict[str, Any] = {
-        "domain": docs[0]["domain"],
-        "seeds": seeds,
-        "runs": [str(n) for n in names] if names else None,
-        "quick": any(d.get("quick") for d in docs),
-        "parts": {},
-    }
+    parts = {}
     for part in PARTS:
         sets = [_part(d, part) for d in docs]
         if any(s is None for s in sets):
@@ -115,50 +146,33 @@ def aggregate(docs: list[dict[str, Any]], names: list[str] | None = None) -> dic
         if any(i != inst[0] for i in inst):
             raise AggregateError(f"{part}: the runs were not on the same test instances")
         sc = [scores_of(s) for s in sets]
-        resample = not sc[0].ci.instances_fixed
-        # a method every seed ran (results of an older revision have no robust row)
-        scored = [m for m in SCORED if all(m in s.methods for s in sc)]
-        per_run = {m: _stack([s.methods[m].per_run for s in sc]) for m in (*scored, "oracle")}
-        entry: dict[str, Any] = {
-            "test_instances": inst[0],
-            "test_seed": sets[0].get("test_seed", docs[0].get("test_seed")),
-            "ci_over": "seeds, " + ("instances and runs" if resample else "runs (instances fixed)"),
-            "methods": {},
-            "per_seed": {},
-            "paired": {},
-            "oracle_ratio": {},
-            "diagnostics": {},
-        }
-        for m, v in per_run.items():
-            entry["methods"][m] = {
-                **scores.bootstrap_mean(v, resample_instances=resample).to_json(),
-                # (seed, instance) cells without a score (nothing beat random, or no finite return)
-                "undefined_cells": int((~np.isfinite(v).any(axis=-1)).sum()),
-                "cells": int(v.shape[0] * v.shape[1]),
-            }
-            entry["per_seed"][m] = [s.methods[m].mean for s in sc]
-        for m in scored:
-            entry["oracle_ratio"][m] = _mean_or_none([s.oracle_ratio[m].mean for s in sc])
-            if m != "DPT":
-                entry["paired"][f"DPT - {m}"] = scores.paired_difference(
-                    per_run["DPT"], per_run[m], resample_instances=resample
-                ).to_json()
-        for k in ("held_at_mean", "held_at_best_latent", "best_expert"):
-            entry["diagnostics"][k] = _mean_or_none(
-                [s["transfer_gap"]["summary"][k] for s in sets]
-            )
-        entry["oracle_check"] = {
-            "within_5pct": sum(s.oracle_check.within_5pct for s in sc),
-            "defined": sum(s.oracle_check.defined for s in sc),
-        }
-        out["parts"][part] = entry
-    return out
+        # a method every seed scored (results of an older revision have no robust row)
+        scored = [m for m in sc[0].methods if m != "oracle" and all(m in s.methods for s in sc)]
+        refs = [[[np.nan if v is None else v for v in getattr(s, r)] for s in sc]
+                for r in ("r_random", "r_best")]
+        parts[part] = AggregatePart(
+            test_instances=tuple(inst[0]),
+            test_seed=sets[0].get("test_seed", docs[0].get("test_seed")),
+            scores=scores.score(
+                {m: np.asarray([s["methods"][m]["returns"] for s in sets], float)
+                 for m in (*scored, "oracle")},
+                *refs, pairs=[("DPT", m) for m in scored if m != "DPT"],
+                resample_instances=not sc[0].ci.instances_fixed,
+            ),
+            oracle_ratio={m: _mean_or_none([s.oracle_ratio[m].mean for s in sc]) for m in scored},
+            diagnostics={k: _mean_or_none([s["transfer_gap"]["summary"][k] for s in sets])
+                         for k in ("held_at_mean", "held_at_best_latent", "best_expert")},
+            oracle_within_5pct=sum(s.oracle_check.within_5pct for s in sc),
+            oracle_defined=sum(s.oracle_check.defined for s in sc),
+        )
+    return Aggregate(domain=docs[0]["domain"], seeds=tuple(seeds),
+                     runs=tuple(str(n) for n in names) if names else None,
+                     quick=any(d.get("quick") for d in docs), parts=parts)  # fmt: skip
 
 
-def _stack(rows: list[Sequence[Sequence[float | None]]]) -> np.ndarray:
-    return np.asarray(
-        [[[np.nan if v is None else v for v in run] for run in inst] for inst in rows], float
-    )
+def read(path: Path) -> Aggregate:
+    """An aggregate.json (:func:`write`'s)."""
+    return from_json(Aggregate, json.loads(Path(path).read_text()))
 
 
 def _mean_or_none(values: list[float | None]) -> float | None:
@@ -166,70 +180,73 @@ def _mean_or_none(values: list[float | None]) -> float | None:
     return float(np.mean(vals)) if vals else None
 
 
-def _ci(e: dict[str, Any]) -> str:
-    """``mean [lo, hi]``, and how many (seed, instance) cells the mean leaves out, if any."""
-    text = "-" if e["mean"] is None else f"{e['mean']:.3f} [{e['lo']:.3f}, {e['hi']:.3f}]"
-    if e.get("undefined_cells"):
+def _ci(e: Score | PairedDifference, cells: int = 0) -> str:
+    """``mean [lo, hi]``, and how many of the ``cells`` (seed, instance) cells the mean leaves
+    out, if any."""
+    text = "-" if e.mean is None else f"{e.mean:.3f} [{e.lo:.3f}, {e.hi:.3f}]"
+    if getattr(e, "undefined_cells", 0):
         text += (
-            f" ({e['undefined_cells']} of {e['cells']} seed x instance cells undefined: "
+            f" ({e.undefined_cells} of {cells} seed x instance cells undefined: "
             "nothing beat random or no finite return)"
         )
     return text
 
 
-def markdown(agg: dict[str, Any]) -> str:
+def markdown(agg: Aggregate) -> str:
     """aggregate.md: per test set, each method's mean with its interval, and the comparisons."""
     lines = [
-        f"# {agg['domain']}: scores over seeds {', '.join(map(str, agg['seeds']))}"
-        + (" (--quick budgets)" if agg["quick"] else ""),
+        f"# {agg.domain}: scores over seeds {', '.join(map(str, agg.seeds))}"
+        + (" (--quick budgets)" if agg.quick else ""),
         "",
         "Score = (R - R_random) / (R_best - R_random), R_best the best mean return of any policy "
         "evaluated on the instance in that seed's run. Mean over seeds x instances x runs with a "
         "95% bootstrap interval; differences are paired per (seed, instance).",
     ]
-    for part, e in agg["parts"].items():
-        seeds_hdr = " | ".join(f"seed {s}" for s in agg["seeds"])
+    for part, e in agg.parts.items():
+        seeds_hdr = " | ".join(f"seed {s}" for s in agg.seeds)
+        cells = len(agg.seeds) * len(e.test_instances)
         lines += [
             "",
             f"## {'default test instances' if part == 'default' else 'panel'} "
-            f"({len(e['test_instances'])} instances; intervals over {e['ci_over']})",
+            f"({len(e.test_instances)} instances; intervals over {e.scores.ci.over})",
             "",
             f"| method | score [95% CI] | {seeds_hdr} | oracle-ratio score (mean of seeds) |",
-            "|---|---|" + "---|" * len(agg["seeds"]) + "---|",
+            "|---|---|" + "---|" * len(agg.seeds) + "---|",
         ]
-        for m, v in e["methods"].items():
-            per = " | ".join("-" if x is None else f"{x:.3f}" for x in e["per_seed"][m])
-            ratio = e["oracle_ratio"].get(m)
+        for m, v in e.scores.methods.items():
+            per = " | ".join("-" if x is None else f"{x:.3f}" for x in v.per_seed)
+            ratio = e.oracle_ratio.get(m)
             lines.append(
-                f"| {m} | {_ci(v)} | {per} | {'-' if ratio is None else f'{ratio:.3f}'} |"
+                f"| {m} | {_ci(v, cells)} | {per} | {'-' if ratio is None else f'{ratio:.3f}'} |"
             )
         lines += ["", "| comparison | mean difference [95% CI] | instances won / lost |",
                   "|---|---|---|"]
-        for name, d in e["paired"].items():
-            lines.append(f"| {name} | {_ci(d)} | {d['wins']} / {d['losses']} |")
-        diag = e["diagnostics"]
+        for name, d in e.scores.paired.items():
+            lines.append(f"| {name} | {_ci(d)} | {d.wins} / {d.losses} |")
+        diag = e.diagnostics
         fmt = lambda x: "-" if x is None else f"{x:.3f}"  # noqa: E731
         lines += [
             "",
             f"Diagnostics (mean of seeds): pi at the mean latent {fmt(diag['held_at_mean'])}, "
             f"pi at the best training latent {fmt(diag['held_at_best_latent'])}, best training "
             f"expert {fmt(diag['best_expert'])}. Oracle within 5% of R_best on "
-            f"{e['oracle_check']['within_5pct']} of {e['oracle_check']['defined']} "
-            "(seed, instance) pairs.",
+            f"{e.oracle_within_5pct} of {e.oracle_defined} (seed, instance) pairs.",
         ]
     return "\n".join(lines) + "\n"
 
 
 def write(out: Path, dirs: list[Path]) -> dict[str, Any]:
-    """Aggregate ``dirs`` into ``out/aggregate.json`` and ``out/aggregate.md``; prints the table."""
+    """Aggregate ``dirs`` into ``out/aggregate.json`` and ``out/aggregate.md``; prints the table
+    and returns aggregate.json's content."""
     agg = aggregate(load(dirs), names=dirs)
     out = Path(out)
-    atomic_write_json(out / "aggregate.json", agg)
+    doc = to_json(agg)
+    atomic_write_json(out / "aggregate.json", doc)
     text = markdown(agg)
     atomic_write_bytes(out / "aggregate.md", text.encode())
     print(text, flush=True)
     print(f"wrote {out / 'aggregate.json'}, {out / 'aggregate.md'}", flush=True)
-    return agg
+    return doc
 
 
 def main(argv: list[str] | None = None) -> int:

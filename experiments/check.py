@@ -75,7 +75,8 @@ def run_check(args: argparse.Namespace) -> dict[str, Any]:
                 " this clone's defaults; refresh it (python -m experiments.headlines)"
             )
         docs = rerun(domain, PLAN[domain], args.out / domain, not args.no_progress)
-        domains[domain] = headlines.compare(entry, docs, aggregate.aggregate(docs))
+        domains[domain] = headlines.compare(
+            entry, docs, {p: e.scores for p, e in aggregate.aggregate(docs).parts.items()})
     doc = {
         "machine": machine.processor(),
         "readme_machine": {d: head["domains"][d].get("machine") for d in domains},

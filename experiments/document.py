@@ -20,7 +20,7 @@ from dpt_jax.transfer.diagnostics import TransferGap
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.evaluate import EvalResults, MethodResults, score
 from dpt_jax.transfer.pipeline import ExpertChecks, RunResult
-from dpt_jax.transfer.score_types import PanelScores
+from dpt_jax.transfer.score_types import PanelScores, to_json
 from experiments import machine
 from experiments.cli import CLIError
 
@@ -64,15 +64,11 @@ def method_entry(res: MethodResults) -> dict[str, Any]:
     return entry
 
 
-def gap_entry(
-    domain: Domain, gap: TransferGap, results: EvalResults, panel_scores: PanelScores
-) -> dict[str, Any]:
+def gap_entry(domain: Domain, gap: TransferGap, panel_scores: PanelScores) -> dict[str, Any]:
     """results.json's ``transfer_gap``: the diagnostics' references as mean raw returns over
-    runs, scored like the methods (against ``R_best``; null where undefined or faulted)."""
-    rand = results.methods["random"].returns.astype(float).mean(axis=1)
-    r_best = np.asarray(
-        [np.nan if v is None else v for v in panel_scores.r_best], dtype=float
-    )
+    runs, scored like the methods (against the panel's ``R_best`` and ``R_random``; null where
+    undefined or faulted)."""
+    rand, r_best = (np.asarray(r, float) for r in (panel_scores.r_random, panel_scores.r_best))
 
     def scored(returns, faults):
         mean, bad = np.asarray(returns).mean(axis=-1), np.asarray(faults).any(axis=-1)
@@ -163,8 +159,8 @@ def evaluation_document(
     return {
         "test_instances": instance_docs(domain),
         "methods": entries,
-        "scores": panel_scores.to_json(),
-        "transfer_gap": gap_entry(domain, results.gap, results, panel_scores),
+        "scores": to_json(panel_scores),
+        "transfer_gap": gap_entry(domain, results.gap, panel_scores),
         "oracle": {
             "train_s": float(oracle.train_seconds),
             "selection_score": np.asarray(oracle.score).tolist(),

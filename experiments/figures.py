@@ -19,28 +19,18 @@ from typing import Any
 import numpy as np
 
 from dpt_jax.artifacts import atomic_write_bytes
+from dpt_jax.transfer import methods
 from dpt_jax.transfer.score_types import PanelScores, scores_of
 from experiments import cli
 from experiments.cli import CLIError
 from experiments.document import check_results_format
+from experiments.report import table_order
 
-COLORS = {
-    "DPT": "#2ca02c",
-    "PCA": "#1f77b4",
-    "HiP-MDP": "#ff7f0e",
-    "robust": "#9467bd",
-    "oracle": "#000000",
-    "random": "#7f7f7f",
-    "pi_at_best_latent": "#8c564b",
-    "best_expert": "#e377c2",
-}
-"""A method's colour in every figure (the scaling study's reference series too)."""
-LINESTYLES = {"oracle": "--", "random": ":"}
-"""The reference policies' line styles (every other method: solid)."""
+REFERENCE_COLORS = {"pi_at_best_latent": "#8c564b", "best_expert": "#e377c2"}
+"""The colours of the scaling study's hindsight series (a method's: its registry entry,
+:data:`dpt_jax.transfer.methods.REGISTRY`)."""
 _SPARE = ("#d62728", "#aec7e8", "#98df8a", "#c5b0d5", "#c49c94", "#f7b6d2", "#dbdb8d", "#9edae5")
-"""Colours for a method :data:`COLORS` does not name, chosen by its name alone."""
-CURVE_ORDER = ("PCA", "HiP-MDP", "robust", "DPT", "oracle", "random")
-"""The order Figure 2 draws its lines in (DPT on top of the transfer methods)."""
+"""Colours for a series without one, chosen by its name alone."""
 
 FIGURE2 = "figure2_cumulative_reward.png"
 PANEL = "panel_scores.png"
@@ -52,15 +42,17 @@ COLUMNS = 5
 
 
 def color(method: str) -> str:
-    """``method``'s colour: :data:`COLORS`, else a spare colour fixed by the name's CRC-32."""
-    if method in COLORS:
-        return COLORS[method]
-    return _SPARE[zlib.crc32(method.encode()) % len(_SPARE)]
+    """``method``'s colour: its registry entry's or :data:`REFERENCE_COLORS`', else a spare
+    colour fixed by the name's CRC-32."""
+    entry = methods.REGISTRY.get(method)
+    fixed = entry.color if entry is not None else REFERENCE_COLORS.get(method)
+    return fixed or _SPARE[zlib.crc32(method.encode()) % len(_SPARE)]
 
 
 def style(method: str) -> dict[str, str]:
     """Matplotlib keywords of ``method``'s line: its colour and line style."""
-    return {"color": color(method), "linestyle": LINESTYLES.get(method, "-")}
+    entry = methods.REGISTRY.get(method)
+    return {"color": color(method), "linestyle": entry.line if entry is not None else "-"}
 
 
 def machine_text(m: dict[str, Any] | None) -> str:
@@ -130,9 +122,9 @@ def _save(fig: Any, path: Path) -> None:
 
 
 def _curve_methods(doc: dict[str, Any]) -> list[str]:
-    """The methods Figure 2 draws, in :data:`CURVE_ORDER` (others after, by name)."""
+    """The methods Figure 2 draws, in :func:`table_order`."""
     have = [m for m, e in doc["methods"].items() if "curves" in e]
-    return sorted(have, key=lambda m: (CURVE_ORDER.index(m) if m in CURVE_ORDER else 99, m))
+    return table_order(have, [m for m in scores_of(doc).methods if m != "oracle"])
 
 
 def curves_figure(doc: dict[str, Any]) -> Any:
@@ -185,9 +177,7 @@ def _span(values: np.ndarray) -> tuple[float, float]:
 
 def _panel_series(sc: PanelScores) -> dict[str, list[float]]:
     """Each scored method's defined panel scores (of the panel's scores ``sc``), ascending."""
-    methods = sc.methods
-    order = [m for m in COLORS if m in methods] + sorted(set(methods) - set(COLORS))
-    return {m: sorted(v for v in methods[m].per_instance if v is not None) for m in order}
+    return {m: sorted(v for v in e.per_instance if v is not None) for m, e in sc.methods.items()}
 
 
 def panel_figure(doc: dict[str, Any]) -> Any:

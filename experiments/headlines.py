@@ -12,19 +12,16 @@ import hashlib
 import json
 import re
 import subprocess
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 from dpt_jax.artifacts import atomic_write_json
-from dpt_jax.transfer.evaluate import SCORED
-from dpt_jax.transfer.score_types import MethodScore, PairedDifference, PanelScores, scores_of
+from dpt_jax.transfer.score_types import PanelScores, ScoreSet, scores_of
 from experiments import aggregate, shutdown
 from experiments.cli import CLIError
 
 PATH = Path(__file__).with_name("headlines.json")
-PAIRED = tuple(f"DPT - {m}" for m in SCORED if m != "DPT")
-FIGURES = (*SCORED, *PAIRED)
-"""The figures of each test set: every method's score and DPT's paired differences."""
 
 
 SAME_DIGITS = 1e-9  # "the README machine's number": equal up to JSON's float printing
@@ -47,23 +44,21 @@ def setting_key(doc: dict[str, Any]) -> str:
     })
 
 
-def _entry(sc: PanelScores, name: str) -> MethodScore | PairedDifference:
-    """Figure ``name`` (a method's score or a paired difference) of one seed's scores."""
-    return sc.paired[name] if name in PAIRED else sc.methods[name]
+def _entry(sc: PanelScores | ScoreSet, name: str) -> Any:
+    """Figure ``name`` of some scores: a paired difference, or a method's score."""
+    return sc.paired[name] if name in sc.paired else sc.methods[name]
 
 
-def _figures(agg_part: dict[str, Any], seed_parts: list[dict[str, Any]]) -> dict[str, Any]:
+def _figures(part: aggregate.AggregatePart, seed_parts: list[dict[str, Any]]) -> dict[str, Any]:
+    """Each scored method's score and DPT's paired differences over the seeds, with the seeds'."""
     out = {}
     seed_scores = [scores_of(s) for s in seed_parts]
-    for name in FIGURES:
-        paired = name in PAIRED
-        e = agg_part["paired" if paired else "methods"].get(name)
-        if e is None:  # a method these seeds did not run (an older revision's results)
-            continue
-        per_seed = [_entry(sc, name).mean for sc in seed_scores]
-        out[name] = {"mean": e["mean"], "lo": e["lo"], "hi": e["hi"], "per_seed": per_seed}
-        if paired:
-            out[name].update(wins=e["wins"], losses=e["losses"])
+    for name in [*(m for m in part.scores.methods if m != "oracle"), *part.scores.paired]:
+        e = _entry(part.scores, name)
+        out[name] = {"mean": e.mean, "lo": e.lo, "hi": e.hi,
+                     "per_seed": [_entry(sc, name).mean for sc in seed_scores]}
+        if name in part.scores.paired:
+            out[name].update(wins=e.wins, losses=e.losses)
     return out
 
 
@@ -78,27 +73,27 @@ def _revision() -> str | None:
 
 def domain_entry(run_dir: Path) -> dict[str, Any]:
     """One ``--seeds`` directory's headline entry (with its ``domain``)."""
-    agg = json.loads((run_dir / "aggregate.json").read_text())
-    docs = aggregate.load([run_dir / f"seed_{s}" for s in agg["seeds"]])
+    agg = aggregate.read(run_dir / "aggregate.json")
+    docs = aggregate.load([run_dir / f"seed_{s}" for s in agg.seeds])
     keys = {setting_key(d) for d in docs}
     if len(keys) != 1:
         raise aggregate.AggregateError(f"{run_dir}: the seeds ran other settings")
     parts = {}
-    for part, e in agg["parts"].items():
+    for part, e in agg.parts.items():
         seed_parts = [aggregate._part(d, part) for d in docs]
         parts[part] = {
-            "instances": len(e["test_instances"]),
+            "instances": len(e.test_instances),
             "runs": len(seed_parts[0]["methods"]["DPT"]["returns"][0]),
-            "ci_over": e["ci_over"],
+            "ci_over": e.scores.ci.over,
             "figures": _figures(e, seed_parts),
         }
     first = docs[0]
     return {
-        "domain": agg["domain"],
-        "seeds": agg["seeds"],
+        "domain": agg.domain,
+        "seeds": list(agg.seeds),
         "setting": keys.pop(),
-        "command": f"python -m experiments.{agg['domain']} --seeds "
-        + ",".join(map(str, agg["seeds"])),
+        "command": f"python -m experiments.{agg.domain} --seeds "
+        + ",".join(map(str, agg.seeds)),
         "revision": _revision(),
         "versions": first.get("versions"),
         "machine": first.get("machine"),
@@ -155,16 +150,8 @@ def seed_rows(doc: dict[str, Any], headlines: dict[str, Any] | None) -> list[dic
     entry = (headlines or {}).get("domains", {}).get(doc["domain"])
     if entry is None or entry["setting"] != setting_key(doc):
         return None
-    # a seed's aggregate is its own scores: compare reads each figure's mean
     parts = {p: aggregate._part(doc, p) for p in entry["parts"]}
-    agg = {"parts": {p: _means(scores_of(part)) for p, part in parts.items() if part is not None}}
-    return compare(entry, [doc], agg)
-
-
-def _means(sc: PanelScores) -> dict[str, Any]:
-    """One seed's scores as an aggregate part of means (what :func:`compare` reads)."""
-    return {"methods": {m: {"mean": e.mean} for m, e in sc.methods.items()},
-            "paired": {n: {"mean": d.mean} for n, d in sc.paired.items()}}
+    return compare(entry, [doc], {p: scores_of(part) for p, part in parts.items() if part})
 
 
 def _verdict(r: dict[str, Any]) -> tuple[str, str, str]:
@@ -277,22 +264,22 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def compare(
-    entry: dict[str, Any], docs: list[dict[str, Any]], agg: dict[str, Any]
+    entry: dict[str, Any], docs: list[dict[str, Any]], scored: Mapping[str, ScoreSet | PanelScores]
 ) -> list[dict[str, Any]]:
-    """Each figure of this machine's ``docs`` (results.json, one per seed) and their aggregate
-    ``agg`` (:func:`experiments.aggregate.aggregate`) against the headline ``entry``."""
+    """Each figure of this machine's ``docs`` (results.json, one per seed) and their scores over
+    the seeds by test set (``scored``: :func:`experiments.aggregate.aggregate`'s, or one seed's
+    own) against the headline ``entry``."""
     seeds = [d["seed"] for d in docs]
     known = all(s in entry["seeds"] for s in seeds)  # else not the README machine's numbers
     index = [entry["seeds"].index(s) for s in seeds] if known else []
     rows = []
     for part, head in entry["parts"].items():
-        if part not in agg["parts"]:
+        if part not in scored:
             continue
-        mine = agg["parts"][part]
+        mine = scored[part]
         seed_scores = [scores_of(aggregate._part(d, part)) for d in docs]
         for name, ref in head["figures"].items():
-            paired = name in PAIRED
-            value = mine["paired" if paired else "methods"][name]["mean"]
+            value = _entry(mine, name).mean
             mine_per = [_entry(sc, name).mean for sc in seed_scores]
             theirs = [ref["per_seed"][i] for i in index]
             predicted = prediction_interval(ref["per_seed"], len(docs))

@@ -14,7 +14,6 @@ from dpt_jax import distributed
 from dpt_jax.artifacts import StageCache, atomic_write_json, config_key
 from dpt_jax.transfer.config import TransferConfig
 from dpt_jax.transfer.domain import Domain
-from dpt_jax.transfer.methods import METHODS
 from experiments import figures as figs
 from experiments import headlines, report
 from experiments.cli import CLIError
@@ -86,6 +85,6 @@ def write_report(
     if one_seed:
         print(headlines.seed_note(doc, head), flush=True)
     for where, part in (("", doc), ("panel: ", doc.get("panel"))):
-        for m in METHODS if part else ():
+        for m in part["methods"] if part else ():
             if any(part["methods"][m]["faults"]):
                 log(f"WARNING: {where}{m} hit numerical faults in some runs (see 'faults')")

@@ -17,12 +17,17 @@ from dpt_jax.transfer.score_types import (
     scores_of,
 )
 
-ROWS = ("PCA", "HiP-MDP", "robust", "DPT", "oracle", "random")
+
+def table_order(names: list[str], scored: list[str]) -> list[str]:
+    """The order of the report's rows and of Figure 2's lines: the scored methods with DPT last
+    (the paper's Table 1; DPT drawn on top), then the others (the oracle, random)."""
+    first = [m for m in scored if m != "DPT"] + [m for m in scored if m == "DPT"]
+    return [m for m in first if m in names] + [m for m in names if m not in first]
 
 
-def _rows(doc: dict[str, Any]) -> list[str]:
-    """The :data:`ROWS` this run has (results of an older revision have no robust row)."""
-    return [m for m in ROWS if m in doc["methods"]]
+def _rows(doc: dict[str, Any], sc: PanelScores) -> list[str]:
+    """Every method this run played, in :func:`table_order`."""
+    return table_order(list(doc["methods"]), [m for m in sc.methods if m != "oracle"])
 
 # The paper's Table 1 times (5 runs, first episode of a new instance; their hardware), per domain:
 # the paper gives them for HIV only. A spec's ``paper["times"]`` takes precedence over this.
@@ -176,7 +181,7 @@ def write_table(
     head += [ours["returns"]] if "returns" in theirs else []
     head += ["score [95% CI]", "oracle-ratio score"]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for m in _rows(doc):
+    for m in _rows(doc, sc):
         e = doc["methods"][m]
         t_mean, t_std = _mean_std(e["compute_s"])
         row = [m, f"{e['compile_s']:.1f}", f"{t_mean:.3g} ± {t_std:.2g}"]
@@ -321,10 +326,10 @@ def summary(doc: dict[str, Any]) -> str:
     names = [t["name"] for t in doc["test_instances"]]
     widths = [max(16, len(n)) for n in names]  # names in full: gymnax's share a long prefix
     heads = " ".join(f"{n:>{w}}" for n, w in zip(names, widths, strict=True))
-    methods = _rows(doc)
+    sc = scores_of(doc)
+    methods = _rows(doc, sc)
     col = max(8, *map(len, methods))  # a method's name in full: a user's may be long
     rows = [f"{'method':<{col}} {'time s':>9} {heads}  score [95% CI]"]
-    sc = scores_of(doc)
     for m in methods:
         e = doc["methods"][m]
         t = np.mean(e["compute_s"])

@@ -28,13 +28,12 @@ from dpt_jax.transfer.batch import train_batch
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.evaluate import _reference_candidates, test_phase
 from dpt_jax.transfer.keys import run_keys, stage_keys
+from dpt_jax.transfer.score_types import to_json
 from experiments import cli, outputs, overrides, runner, shutdown
 from experiments.cli import CLIError
 from experiments.document import check_results_format
 
 PROG = "python -m experiments.variants"
-VARIANT_METHODS = tuple(m for m in methods.METHODS + methods.OPTIONS if m != "oracle")
-"""The methods a variant may play (the oracle is not trained from the checkpoints)."""
 TEST_SET_FLAGS = ("--num-test", "--test-seed", "--test-instances")
 """Flags after ``--`` that replace the run's test set as a whole."""
 
@@ -52,9 +51,10 @@ class Variant:
 def parse_variant(text: str) -> Variant:
     """``"snap=DPT"`` as a variant labelled ``snap`` playing DPT, or a CLIError."""
     label, _, method = text.strip().rpartition("=")
-    if method not in VARIANT_METHODS:
+    playable = [m for m in methods.REGISTRY if m != "oracle"]  # not trained from checkpoints
+    if method not in playable:
         raise CLIError(f"--variant {text}: unknown method {method!r}; expected one of "
-                       f"{', '.join(VARIANT_METHODS)}")  # fmt: skip
+                       f"{', '.join(playable)}")  # fmt: skip
     return Variant(label or method, method, f"--variant {text}")
 
 
@@ -215,8 +215,8 @@ def run(argv: list[str]) -> dict[str, Any]:
     _, args, test_set = experiment(first_doc, first_dir / "results.json", changes)
     base = args.config  # the run's configuration, changed by the flags after --
     configs = {v.label: overrides.apply(base, v.sets) for v in variants}
-    per_seed: dict[str, list[np.ndarray]] = {label: [] for label in labels}
-    raw: dict[str, list[list]] = {label: [] for label in labels}
+    raw: dict[str, list[np.ndarray]] = {label: [] for label in labels}
+    r_random, r_best = [], []
     for seed in seeds:
         keys = stage_keys(seed)
         run_dir, ran = runs[seed]
@@ -227,40 +227,33 @@ def run(argv: list[str]) -> dict[str, Any]:
             res = test_phase(test_set, art, configs[v.label], None, episode_keys, timed=False,
                              include=(v.method,))  # fmt: skip
             returns[v.label] = np.asarray(res[v.method].returns, float)
+            raw[v.label].append(returns[v.label])
         rand = test_phase(test_set, art, base, None, episode_keys, timed=False,
                           include=("random",))["random"]  # fmt: skip
         gap = diagnostics.transfer_gap(test_set, art, base.eval.epsilon, base.batch.ddqn,
                                        episode_keys)  # fmt: skip
         ref, ref_faults = _reference_candidates(test_set.train_names, gap)
-        r_best, _ = scores.best_reference({**ref, **returns}, ref_faults)
-        r_random = np.asarray(rand.returns, float).mean(axis=1)
-        for label in labels:
-            per_seed[label].append(scores.normalize(returns[label], r_random, r_best))
-            raw[label].append(returns[label].tolist())
+        r_best.append(scores.best_reference({**ref, **returns}, ref_faults)[0])
+        r_random.append(np.asarray(rand.returns, float).mean(axis=1))
+        this = scores.score({k: v[None] for k, v in returns.items()}, r_random[-1], r_best[-1])
         print(f"seed {seed}: " + ", ".join(
-            f"{label} {np.nanmean(per_seed[label][-1]):.3f}" for label in labels), flush=True)
-    table = {}
-    first = np.stack(per_seed[labels[0]])
-    for label in labels:
-        s = np.stack(per_seed[label])  # (seeds, instances, runs)
-        m = scores.bootstrap_mean(s)
-        row = {"mean": float(m.mean), "lo": float(m.lo), "hi": float(m.hi),
-               "per_seed": [float(x) for x in np.nanmean(s, axis=(1, 2))],
-               "returns": raw[label], "scores": s.tolist()}  # fmt: skip
-        if label != labels[0]:
-            d = scores.paired_difference(s, first)
-            row["minus_first"] = {"mean": float(d.mean), "lo": float(d.lo), "hi": float(d.hi),
-                                  "wins": d.wins, "losses": d.losses}
-        table[label] = row
+            f"{label} {this.methods[label].mean:.3f}" for label in labels), flush=True)
+    sc = scores.score({label: np.stack(raw[label]) for label in labels}, np.stack(r_random),
+                      np.stack(r_best), pairs=[(label, labels[0]) for label in labels[1:]])
     print(f"\n{test_set.num_test} instances x {base.eval.num_runs} runs, seeds {seeds}; "
           f"R_best: the best of every variant, pi at each training latent, each expert")
-    for label, row in table.items():
-        per = " · ".join(f"{x:.3f}" for x in row["per_seed"])
-        line = f"  {label:12} {row['mean']:.3f} [{row['lo']:.3f}, {row['hi']:.3f}]  seeds {per}"
-        if "minus_first" in row:
-            d = row["minus_first"]
-            line += (f"  - {labels[0]}: {d['mean']:+.3f} [{d['lo']:+.3f}, {d['hi']:+.3f}] "
-                     f"({d['wins']} / {d['losses']})")
+    table = {}
+    for label in labels:
+        e = sc.methods[label]
+        per = " · ".join(f"{x:.3f}" for x in e.per_seed)
+        line = f"  {label:12} {e.mean:.3f} [{e.lo:.3f}, {e.hi:.3f}]  seeds {per}"
+        table[label] = {"mean": e.mean, "lo": e.lo, "hi": e.hi, "per_seed": list(e.per_seed),
+                        "returns": np.stack(raw[label]).tolist(), "scores": to_json(e.per_run)}
+        d = sc.paired.get(f"{label} - {labels[0]}")
+        if d is not None:
+            table[label]["minus_first"] = to_json(d)
+            line += (f"  - {labels[0]}: {d.mean:+.3f} [{d.lo:+.3f}, {d.hi:+.3f}] "
+                     f"({d.wins} / {d.losses})")
         print(line)
     doc = {"run_dir": str(opts.run_dir), "seeds": seeds, "changes": changes,
            "test_names": list(test_set.test_names),

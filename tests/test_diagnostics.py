@@ -16,6 +16,7 @@ from dpt_jax.transfer import diagnostics, methods
 from dpt_jax.transfer.evaluate import EvalResults, MethodResults, score
 from dpt_jax.transfer.families import navigation_domain
 from dpt_jax.transfer.preflight import best_constant
+from dpt_jax.transfer.score_types import to_json
 from experiments.document import gap_entry
 
 EPSILON = 0.15
@@ -146,7 +147,7 @@ def test_gap_entry_scores_against_r_best_nulls_and_summary():
     sc = score(domain, results)
     assert sc.r_best == (100.0, 100.0, 100.0)  # expert "a" everywhere, not the weak oracle
     assert sc.best_policy[1] == "expert a" and sc.undefined == ()
-    entry = gap_entry(domain, gap, results, sc)
+    entry = gap_entry(domain, gap, sc)
     assert entry["held_latents"] == ["a", "b", "mean"]
     assert entry["held_scores"][0] == pytest.approx([0.8, 0.2, 0.4])
     assert entry["held_scores"][1] == pytest.approx([70 / 90, 10 / 90, 30 / 90])
@@ -158,7 +159,7 @@ def test_gap_entry_scores_against_r_best_nulls_and_summary():
     assert s["held_at_best_latent"] == pytest.approx((0.8 + 70 / 90 + 0.05) / 3)  # 0.08 faulted
     assert s["best_expert"] == pytest.approx(1.0)
     json.dumps(entry, allow_nan=False)
-    json.dumps(sc.to_json(), allow_nan=False)
+    json.dumps(to_json(sc), allow_nan=False)
 
 
 def test_best_constant_skips_faulted_actions():

@@ -28,7 +28,7 @@ from dpt_jax.transfer.config import ORACLE_STARTS, BatchConfig, EvalConfig, Tran
 from dpt_jax.transfer.evaluate import evaluate
 from dpt_jax.transfer.families import navigation_domain
 from dpt_jax.transfer.keys import stage_keys
-from dpt_jax.transfer.methods import METHODS, OPTIONS
+from dpt_jax.transfer.methods import REGISTRY
 from experiments import overrides
 
 BASE = TransferConfig(
@@ -184,7 +184,7 @@ def test_every_test_phase_and_oracle_leaf_runs(shared_batch, index):
     combo = _groups(("eval", "oracle"))[0][index]
     cfg = BASE.replace(**combo)
     # a group of oracle leaves alone needs the oracle only (the methods read no oracle field)
-    include = METHODS + OPTIONS if any(p.startswith("eval.") for p in combo) else ("oracle",)
+    include = tuple(REGISTRY) if any(p.startswith("eval.") for p in combo) else ("oracle",)
     results = evaluate(domain, art, cfg, stage_keys(0).default, batch_ids=ids, include=include)
     _finite_results(results)
 

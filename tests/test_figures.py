@@ -14,7 +14,8 @@ from matplotlib.collections import PolyCollection
 from matplotlib.colors import to_hex
 
 from dpt_jax.transfer import scores
-from dpt_jax.transfer.score_types import scores_of
+from dpt_jax.transfer.methods import REGISTRY
+from dpt_jax.transfer.score_types import scores_of, to_json
 from experiments import figures, machine
 from experiments.document import RESULTS_FORMAT
 
@@ -39,7 +40,7 @@ def _part(methods: tuple[str, ...], n: int, runs: int, T: int = 6) -> dict:
         for k, m in enumerate(methods)
     }
     return {"test_instances": [{"name": f"new_{i}", "params": {}} for i in range(n)],
-            "methods": entries, "scores": sc.to_json()}
+            "methods": entries, "scores": to_json(sc)}
 
 
 def _doc(methods=("random", "PCA", "DPT", "oracle"), runs=3, panel=0, n=2, **extra) -> dict:
@@ -65,7 +66,7 @@ def test_a_methods_colour_does_not_depend_on_the_runs_methods():
     many = _line_colors(figures.curves_figure(
         _doc(("robust", "HiP-MDP", "PCA", "new-method", "random", "DPT", "oracle"))
     ))
-    assert few["DPT"] == many["DPT"] == figures.COLORS["DPT"] == "#2ca02c"
+    assert few["DPT"] == many["DPT"] == REGISTRY["DPT"].color == "#2ca02c"
     assert few["random"] == many["random"] == "#7f7f7f"
     assert len(set(many.values())) == len(many)  # seven methods, seven colours
     panel = figures.panel_figure(_doc(("PCA", "DPT", "HiP-MDP", "random"), panel=5))
@@ -76,7 +77,7 @@ def test_a_methods_colour_does_not_depend_on_the_runs_methods():
 
 def test_an_unnamed_method_gets_a_colour_by_its_name_alone():
     assert figures.color("my-method") == figures.color("my-method")
-    assert figures.color("my-method") not in figures.COLORS.values()
+    assert figures.color("my-method") not in {e.color for e in REGISTRY.values()}
     doc = _doc(("DPT", "my-method", "random"))
     assert _line_colors(figures.curves_figure(doc))["my-method"] == figures.color("my-method")
 
@@ -132,7 +133,7 @@ def test_panel_figure_sorts_each_methods_instances():
     per = np.asarray(sc.methods["DPT"].per_instance, dtype=float)
     per = per[::-1].copy()  # the instances out of order: the figure sorts them
     dpt = dataclasses.replace(sc.methods["DPT"], per_instance=tuple(per.tolist()))
-    doc["panel"]["scores"] = dataclasses.replace(sc, methods={**sc.methods, "DPT": dpt}).to_json()
+    doc["panel"]["scores"] = to_json(dataclasses.replace(sc, methods={**sc.methods, "DPT": dpt}))
     fig = figures.panel_figure(doc)
     dpt = next(line for line in fig.axes[0].get_lines() if line.get_label().startswith("DPT"))
     assert list(dpt.get_xdata()) == [1, 2, 3, 4, 5, 6]
@@ -226,5 +227,5 @@ def test_the_scaling_figure_colours_its_methods_the_same(tmp_path, monkeypatch):
     monkeypatch.setattr(plt, "close", drawn.append)
     scaling_report.write_figure(tmp_path / "s.png", doc)
     colors = {line.get_label(): to_hex(line.get_color()) for line in drawn[0].axes[0].get_lines()}
-    assert colors == {"DPT": figures.COLORS["DPT"], "PCA": figures.COLORS["PCA"],
-                      "best training expert (hindsight)": figures.COLORS["best_expert"]}
+    assert colors == {"DPT": REGISTRY["DPT"].color, "PCA": REGISTRY["PCA"].color,
+                      "best training expert (hindsight)": figures.REFERENCE_COLORS["best_expert"]}

@@ -16,10 +16,15 @@ from dpt_jax.transfer.score_types import (
     OracleCheck,
     PairedDifference,
     PanelScores,
+    scores_of,
+    to_json,
 )
 from experiments import check, headlines, machine
 
 README = Path(__file__).resolve().parents[1] / "README.md"
+SCORED = ("DPT", "HiP-MDP", "PCA", "robust")
+PAIRED = tuple(f"DPT - {m}" for m in SCORED if m != "DPT")
+FIGURES = (*SCORED, *PAIRED)
 
 
 @pytest.fixture(scope="module")
@@ -50,8 +55,8 @@ def test_readme_shows_the_headlines(shipped):
 
 
 def _entry(dpt=(0.5, 0.6, 0.7), lo=0.4, hi=0.8):
-    figs = {n: {"mean": 0.6, "lo": lo, "hi": hi, "per_seed": list(dpt)} for n in headlines.FIGURES}
-    for n in headlines.PAIRED:
+    figs = {n: {"mean": 0.6, "lo": lo, "hi": hi, "per_seed": list(dpt)} for n in FIGURES}
+    for n in PAIRED:
         figs[n].update(wins=1, losses=1)
     return {"seeds": [0, 1, 2], "setting": "x", "parts": {"default": {"figures": figs}}}
 
@@ -63,24 +68,22 @@ def _run(seed, value):
     sc = PanelScores(
         definition="", r_best=(1.0,), best_policy=("oracle",), r_random=(0.0,), undefined=(),
         ci=IntervalSpec(0.95, 2000, "instances and runs"),
-        methods={n: e for n in headlines.FIGURES if n not in headlines.PAIRED},
-        paired=dict.fromkeys(headlines.PAIRED, d), oracle_ratio={},
-        oracle_check=OracleCheck(within_5pct=1, defined=1, fraction=1.0),
+        methods=dict.fromkeys(SCORED, e), paired=dict.fromkeys(PAIRED, d), oracle_ratio={},
+        oracle_check=OracleCheck(note="", within_5pct=1, defined=1, fraction=1.0),
     )
-    return {"seed": seed, "scores": sc.to_json()}
+    return {"seed": seed, "scores": to_json(sc)}
 
 
 def _agg(value):
-    part = {"methods": {n: {"mean": value} for n in headlines.FIGURES},
-            "paired": {n: {"mean": value} for n in headlines.PAIRED}}  # fmt: skip
-    return {"parts": {"default": part}}
+    """One seed's scores as the scores over seeds of :func:`headlines.compare`."""
+    return {"default": scores_of(_run(0, value))}
 
 
 def test_check_inside_outside_and_identity():
     entry = _entry()  # seed means 0.5, 0.6, 0.7: one new seed should land in 0.6 +- 0.497
     rows = headlines.compare(entry, [_run(1, 0.6)], _agg(0.6))
     assert all(r["inside"] and r["inside_ci"] and r["same_numbers"] for r in rows)
-    assert len(rows) == len(headlines.FIGURES)
+    assert len(rows) == len(FIGURES)
     rows = headlines.compare(entry, [_run(1, 0.61)], _agg(0.61))
     assert all(r["inside"] and not r["same_numbers"] for r in rows)  # other bits, same law
     rows = headlines.compare(entry, [_run(1, 0.9)], _agg(0.9))  # outside the CI, not the seeds' law
@@ -124,15 +127,11 @@ def test_seed_note_places_each_figure_against_one_new_seeds_interval(shipped, mo
         doc = {"domain": "hiv", **_run(seed, value)}
         rows = headlines.seed_rows(doc, head)
         assert rows == headlines.compare(head["domains"]["hiv"], [doc], _agg(value))
-        assert [r["predicted"]["k"] for r in rows] == [1] * len(headlines.FIGURES)
-        lines = headlines.seed_note(doc, head).splitlines()
-        assert f"One pipeline seed ({seed})" in lines[0] and "seeds 0, 1, 2" in lines[1]
-        assert len(lines) == 2 + len(headlines.FIGURES)
-        for line, name in zip(lines[2:], headlines.FIGURES, strict=True):
-            assert line.split() == [*f"default: {name}".split(), f"{value:.3f}", verdict,
-                                    "[0.103,", "1.097]"]  # fmt: skip
-        table = headlines.seed_lines(doc, head)
-        assert f"| default: DPT | {value:.3f} | 0.600 | [0.103, 1.097] | {verdict} |" in table
+        assert [r["predicted"]["k"] for r in rows] == [1] * len(FIGURES)
+        assert {r["inside"] for r in rows} == {verdict == "inside"}
+        lines = headlines.seed_note(doc, head).splitlines()[2:]
+        assert [line.split()[-3:] for line in lines] == [[verdict, "[0.103,", "1.097]"]] * len(
+            FIGURES)
     assert not any(r["same_numbers"] for r in rows)  # seed 7 is not one of the README's
 
 

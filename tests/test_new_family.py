@@ -18,7 +18,7 @@ import pytest
 
 from dpt_jax.envs.core import index_tree
 from dpt_jax.transfer.families import FAMILY_PANEL_SEED, FAMILY_TEST_SEED, make_domain
-from dpt_jax.transfer.methods import METHODS
+from dpt_jax.transfer.methods import names
 from dpt_jax.transfer.score_types import scores_of
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -56,8 +56,8 @@ RUN_EXAMPLE = (
 
 def _check_doc(doc: dict, num_test: int, runs: int) -> None:
     assert {"env", "methods", "scores", "transfer_gap", "experts", "test_instances"} <= set(doc)
-    assert set(doc["methods"]) == set(METHODS) and len(doc["test_instances"]) == num_test
-    for m in METHODS:
+    assert set(doc["methods"]) == set(names()) and len(doc["test_instances"]) == num_test
+    for m in names():
         returns = np.asarray(doc["methods"][m]["returns"], dtype=float)
         assert returns.shape == (num_test, runs) and np.all(np.isfinite(returns)), m
         assert not any(doc["methods"][m]["faults"]), m
@@ -127,7 +127,7 @@ def test_library_path_and_cli_give_the_same_numbers_for_one_seed(tmp_path):
     assert a["config"] == b["config"] and a["train_instances"] == b["train_instances"]
     # the same instances (the example names them test_i, the CLI new_<env>_i)
     assert [t["params"] for t in a["test_instances"]] == [t["params"] for t in b["test_instances"]]
-    for m in METHODS:
+    for m in names():
         assert a["methods"][m]["returns"] == b["methods"][m]["returns"], m
 
 

@@ -21,23 +21,23 @@ from dpt_jax.transfer import batch_data, methods, stages
 from dpt_jax.transfer.config import EvalConfig, TransferConfig
 from dpt_jax.transfer.episode import SeenTransitions
 from dpt_jax.transfer.families import navigation_domain
-from dpt_jax.transfer.methods import METHODS
+from dpt_jax.transfer.methods import names
 from dpt_jax.transfer.score_types import scores_of
 from experiments import acrobot as acrobot_exp
+from experiments import aggregate, runner
 from experiments import hiv as hiv_exp
 from experiments import navigation as nav_exp
-from experiments import runner
 from experiments.instances import parse_instances
 from experiments.runner import run_experiment
 
 
 def _check_results(doc: dict, domain: str, num_test: int, runs: int) -> None:
     assert doc["domain"] == domain
-    assert set(doc["methods"]) == set(METHODS)
+    assert set(doc["methods"]) == set(names())
     for key in ("python", "jax", "flax", "optax", "gymnasium", "numpy", "chex"):
         assert key in doc["versions"]
     assert len(doc["test_instances"]) == num_test
-    for m in METHODS:
+    for m in names():
         e = doc["methods"][m]
         assert np.asarray(e["returns"]).shape == (num_test, runs), m
         assert np.asarray(e["compute_s"]).shape == (num_test, runs), m
@@ -166,13 +166,13 @@ def test_seeds_in_one_command_reuse_a_finished_seed_and_aggregate(tmp_path, caps
     assert other["methods"]["random"]["returns"] != doc["methods"]["random"]["returns"]
     assert other["experts"] != doc["experts"]
     assert agg["seeds"] == [0, 1] and (tmp_path / "aggregate.md").exists()
-    part = json.loads((tmp_path / "aggregate.json").read_text())["parts"]["default"]
+    part = aggregate.read(tmp_path / "aggregate.json").parts["default"].scores
     per_seed = [scores_of(doc).methods["DPT"].mean, scores_of(other).methods["DPT"].mean]
-    assert part["per_seed"]["DPT"] == per_seed
-    dpt = part["methods"]["DPT"]
-    assert dpt["mean"] == pytest.approx(np.mean(per_seed)) and dpt["lo"] <= dpt["mean"] <= dpt["hi"]
-    assert part["ci_over"] == "seeds, runs (instances fixed)"  # navigation's two fixed classes
-    assert set(part["paired"]) == {"DPT - HiP-MDP", "DPT - PCA", "DPT - robust"}
+    dpt = part.methods["DPT"]
+    assert dpt.per_seed == tuple(per_seed)
+    assert dpt.mean == pytest.approx(np.mean(per_seed)) and dpt.lo <= dpt.mean <= dpt.hi
+    assert part.ci.over == "seeds, runs (instances fixed)"  # navigation's two fixed classes
+    assert set(part.paired) == {"DPT - HiP-MDP", "DPT - PCA", "DPT - robust"}
 
 
 @pytest.mark.parametrize(
@@ -196,7 +196,7 @@ def test_quick_end_to_end(tmp_path, spec, domain):
     assert table.count("|") > 20 and "## Panel: 2 instances from the prior" in table
     panel = doc["panel"]
     assert len(panel["test_instances"]) == 2 and panel["role"] == "reported"
-    for m in METHODS:
+    for m in names():
         assert np.asarray(panel["methods"][m]["returns"]).shape == (2, 1), m
     panel_scores = scores_of(panel)
     assert set(panel_scores.paired) == {"DPT - HiP-MDP", "DPT - PCA", "DPT - robust"}

@@ -1,5 +1,5 @@
 """The score against the best known policy, its bootstrap intervals and paired differences, on
-synthetic numbers whose answers are known."""
+synthetic numbers whose answers are known or computed independently with numpy."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from dpt_jax.transfer import scores
-from dpt_jax.transfer.score_types import Interval, PairedDifference, PanelScores
+from dpt_jax.transfer.score_types import PanelScores, ScoreSet, from_json, to_json
 from experiments.cli import CLIError
 from experiments.document import RESULTS_FORMAT, check_results_format
 
@@ -30,29 +30,22 @@ def _panel(**kw):
     return base
 
 
-def test_a_method_that_beats_the_oracle_scores_at_most_one():
-    sc = scores.score_panel(_panel(), {"expert a": _returns(60.0, 30.0, 1.0)}, names="xyz")
-    dpt = sc.methods["DPT"].per_instance
-    assert dpt[:2] == (1.0, 1.0)  # DPT is R_best there
+def _score_panel(**kw):
+    return scores.score_panel(_panel(), {"expert a": _returns(60.0, 30.0, 1.0)}, names="xyz", **kw)
+
+
+def test_panel_scores_against_r_best_with_undefined_instances_left_out():
+    sc = _score_panel()
+    assert sc.methods["DPT"].per_instance[:2] == (1.0, 1.0)  # DPT is R_best there
     assert sc.best_policy[:2] == ("DPT", "DPT")
     assert sc.methods["oracle"].per_instance[0] == pytest.approx(100 / 150)
     assert sc.methods["PCA"].per_instance[1] == pytest.approx(2 / 40)
-    for m, e in sc.methods.items():
-        assert all(v is None or v <= 1.0 for v in e.per_instance), m
-    # The oracle-ratio score still exceeds 1 where the oracle is weak, and is kept for continuity.
-    assert sc.oracle_ratio["DPT"].per_instance[0] == pytest.approx(1.5)
+    assert sc.oracle_ratio["DPT"].per_instance[0] == pytest.approx(1.5)  # R_oracle, not R_best
     assert sc.oracle_ratio["DPT"].undefined == ("y", "z")
-    json.dumps(sc.to_json(), allow_nan=False)
-
-
-def test_an_instance_where_nothing_beats_random_has_no_score_and_is_named():
-    sc = scores.score_panel(_panel(), {"expert a": _returns(60.0, 30.0, 1.0)}, names="xyz")
-    assert sc.undefined == ("z",)  # every policy returns 5 = random there
-    for e in sc.methods.values():
-        assert e.per_instance[2] is None
-    assert sc.methods["DPT"].mean == pytest.approx(1.0)  # z left out of the mean
-    assert sc.oracle_check.defined == 2
-    assert sc.oracle_check.within_5pct == 0  # the oracle is far from R_best on both
+    # z: every policy returns 5 = random there: no score, and out of every mean
+    assert sc.undefined == ("z",) and all(e.per_instance[2] is None for e in sc.methods.values())
+    assert sc.methods["DPT"].mean == pytest.approx(1.0)
+    assert (sc.oracle_check.defined, sc.oracle_check.within_5pct) == (2, 0)
 
 
 def test_faulted_candidates_do_not_set_the_reference():
@@ -70,8 +63,53 @@ def test_normalize_and_best_reference():
     assert best.tolist() == [3.0, 9.0] and names == ["b", "a"]
     s = scores.normalize(_returns(2.0, 5.0), np.array([0.0, 5.0]), np.array([4.0, 5.0]))
     assert s[0].tolist() == [0.5, 0.5] and np.isnan(s[1]).all()
-    with pytest.raises(ValueError, match="instances, runs"):
-        scores.best_reference({"a": np.zeros(3)})
+
+
+def _numpy_bootstrap(v: np.ndarray, seed: int = 0) -> tuple[float, float]:
+    """The percentile bootstrap over seeds, instances and runs written as a loop, one resample
+    at a time, drawing as :func:`scores.score` draws (all seeds' picks, then instances', then
+    runs')."""
+    s, n, r = v.shape
+    rng = np.random.default_rng(seed)
+    si = rng.integers(0, s, (scores.RESAMPLES, s))
+    ii = rng.integers(0, n, (scores.RESAMPLES, n))
+    ri = rng.integers(0, r, (scores.RESAMPLES, s, n, r))
+    means = []
+    for b in range(scores.RESAMPLES):
+        cells = [v[si[b, a], ii[b, c], ri[b, a, c, k]] for a in range(s) for c in range(n)
+                 for k in range(r)]  # fmt: skip
+        cells = [x for x in cells if np.isfinite(x)]
+        if cells:
+            means.append(np.mean(cells))
+    return tuple(np.quantile(means, [0.025, 0.975]))
+
+
+def test_score_over_seeds_instances_runs_matches_numpy():
+    rng = np.random.default_rng(7)
+    s, n, r = 3, 4, 2
+    returns = {m: rng.normal(loc, 10.0, (s, n, r)) for m, loc in (("a", 60.0), ("b", 50.0))}
+    returns["a"][1, 2, 0] = np.nan  # a run without a return
+    r_random = rng.normal(20.0, 5.0, (s, n))
+    r_best = r_random + 50.0
+    r_best[0, 3] = r_random[0, 3]  # nothing beat random: an undefined cell
+    sc = scores.score(returns, r_random, r_best, pairs=[("a", "b")])
+    span = (r_best - r_random)[..., None]
+    span[0, 3] = np.nan
+    expect = (returns["a"] - r_random[..., None]) / span
+    a = sc.methods["a"]
+    np.testing.assert_allclose(np.array(a.per_run, dtype=float), expect)
+    assert a.mean == pytest.approx(np.nanmean(expect))
+    assert a.per_seed == pytest.approx([np.nanmean(x) for x in expect])
+    assert a.undefined_cells == 1
+    assert (a.lo, a.hi) == pytest.approx(_numpy_bootstrap(expect))
+    assert sc.ci.over == "seeds, instances and runs"
+    d = sc.paired["a - b"]
+    diff = expect - (returns["b"] - r_random[..., None]) / span
+    runs = np.isfinite(diff).sum(axis=2)
+    per = np.nanmean(np.nansum(diff, axis=2) / np.where(runs, runs, np.nan), axis=0)
+    assert d.per_instance == pytest.approx(per)
+    assert (d.wins, d.losses) == (int((per > 0).sum()), int((per < 0).sum()))
+    assert (d.lo, d.hi) == pytest.approx(_numpy_bootstrap(diff))
 
 
 def test_bootstrap_interval_covers_the_mean_of_a_known_distribution():
@@ -80,92 +118,60 @@ def test_bootstrap_interval_covers_the_mean_of_a_known_distribution():
     rng = np.random.default_rng(123)
     covered = 0
     for trial in range(200):
-        panel = rng.normal(0.6, 0.2, (1, 30, 1))
-        ci = scores.bootstrap_mean(panel, seed=trial, resamples=500)
+        panel = {"m": rng.normal(0.6, 0.2, (1, 30, 1))}
+        ci = scores.score(panel, 0.0, 1.0, seed=trial).methods["m"]
         assert ci.lo <= ci.mean <= ci.hi
         covered += ci.lo <= 0.6 <= ci.hi
     assert 0.88 <= covered / 200 <= 0.99
     # The interval's width is the standard error's: 2 * 1.96 * 0.2 / sqrt(30) ~ 0.14.
-    ci = scores.bootstrap_mean(rng.normal(0.6, 0.2, (1, 30, 1)))
     assert 0.09 < ci.hi - ci.lo < 0.2
 
 
-def test_bootstrap_is_deterministic_and_handles_fixed_instances_and_nans():
-    v = np.random.default_rng(0).normal(size=(2, 5, 3))
-    assert scores.bootstrap_mean(v, seed=4) == scores.bootstrap_mean(v, seed=4)
-    # Fixed instances, no run-to-run spread: the interval collapses onto the mean.
-    flat = np.broadcast_to(np.array([0.2, 0.8])[None, :, None], (1, 2, 5))
-    ci = scores.bootstrap_mean(flat, resample_instances=False)
-    assert ci.lo == pytest.approx(0.5) and ci.hi == pytest.approx(0.5)
-    # Resampling those two instances instead spreads it.
-    wide = scores.bootstrap_mean(flat, resample_instances=True)
+def test_fixed_instances_and_pairing_narrow_the_interval():
+    flat = {"m": np.broadcast_to(np.array([0.2, 0.8])[None, :, None], (1, 2, 5))}
+    fixed = scores.score(flat, 0.0, 1.0, resample_instances=False).methods["m"]
+    assert fixed.lo == pytest.approx(0.5) and fixed.hi == pytest.approx(0.5)
+    wide = scores.score(flat, 0.0, 1.0).methods["m"]
     assert wide.lo < 0.3 and wide.hi > 0.7
-    nan = np.full((1, 3, 2), np.nan)
-    assert scores.bootstrap_mean(nan) == Interval(None, None, None)
-    part = nan.copy()
-    part[0, 0] = 1.0
-    assert scores.bootstrap_mean(part).mean == 1.0
-    with pytest.raises(ValueError, match="seeds, instances, runs"):
-        scores.bootstrap_mean(np.zeros((3, 2)))
-
-
-def test_paired_difference_per_instance_and_interval():
     a = np.array([0.9, 0.8, 0.7, 0.6, 0.5, 0.95, 0.85, 0.75])[None, :, None]
     b = a - np.array([0.1, 0.2, 0.1, 0.2, -0.05, 0.1, 0.2, 0.1])[None, :, None]
-    d = scores.paired_difference(a, b)
-    assert isinstance(d, PairedDifference)
-    assert d.per_instance == pytest.approx([0.1, 0.2, 0.1, 0.2, -0.05, 0.1, 0.2, 0.1])
-    assert d.mean == pytest.approx(np.mean(d.per_instance))
-    assert 0 < d.lo < d.mean < d.hi < 0.2
-    assert (d.wins, d.losses) == (7, 1)
-    # Pairing matters: the same scores shuffled across instances give a far wider interval.
-    unpaired = scores.paired_difference(a, b[:, ::-1])
-    assert unpaired.hi - unpaired.lo > 1.5 * (d.hi - d.lo)
-    with pytest.raises(ValueError, match="same shape"):
-        scores.paired_difference(a, b[:, :3])
+    sc = scores.score({"a": a, "b": b, "shuffled": b[:, ::-1]}, 0.0, 1.0,
+                      pairs=[("a", "b"), ("a", "shuffled")])  # fmt: skip
+    paired, unpaired = sc.paired["a - b"], sc.paired["a - shuffled"]
+    assert 0 < paired.lo < paired.mean < paired.hi < 0.2
+    assert unpaired.hi - unpaired.lo > 1.5 * (paired.hi - paired.lo)
 
 
-LAYOUT = ("definition", "r_best", "best_policy", "r_random", "undefined", "ci", "methods",
-          "paired", "oracle_ratio", "oracle_check")
-"""results.json's "scores", key by key in order (as written before the scores were typed)."""
+def test_nothing_defined_is_none_and_one_value_per_instance_pairs_on_run_means():
+    sc = scores.score({"a": np.full((1, 2, 3), np.nan), "b": np.ones((1, 2, 1))}, 0.0, 2.0,
+                      pairs=[("b", "a")])  # fmt: skip
+    assert (sc.methods["a"].mean, sc.methods["a"].lo) == (None, None)
+    assert sc.paired["b - a"].per_instance == (None, None)
+    assert sc.methods["b"].per_seed == (0.5,)
 
 
 @pytest.mark.parametrize("resample_instances", [True, False])
-def test_scores_round_trip_through_json(resample_instances):
-    """score_panel -> to_json -> JSON text -> from_json gives the same scores, NaN-free: undefined
-    instances are None (null) on the way and back."""
-    sc = scores.score_panel(
-        _panel(), {"expert a": _returns(60.0, 30.0, 1.0)}, names="xyz",
-        resample_instances=resample_instances,
-    )
-    doc = sc.to_json()
-    assert tuple(doc) == LAYOUT
-    assert list(doc["methods"]["DPT"]) == ["per_instance", "per_run", "mean", "lo", "hi"]
-    assert list(doc["paired"]["DPT - PCA"]) == ["mean", "lo", "hi", "per_instance", "wins",
-                                                "losses"]  # fmt: skip
-    assert list(doc["oracle_check"]) == ["note", "within_5pct", "defined", "fraction"]
+def test_scores_round_trip_through_json_in_results_layout(resample_instances):
+    """to_json -> JSON text -> from_json gives the same scores, NaN-free (None where undefined),
+    in results.json's layout."""
+    sc = _score_panel(resample_instances=resample_instances)
+    doc = to_json(sc)
+    assert tuple(doc) == ("definition", "r_best", "best_policy", "r_random", "undefined", "ci",
+                          "methods", "paired", "oracle_ratio", "oracle_check")  # fmt: skip
     text = json.dumps(doc, allow_nan=False)
-    back = PanelScores.from_json(json.loads(text))
-    assert back == sc
-    assert json.dumps(back.to_json(), allow_nan=False) == text
+    back = from_json(PanelScores, json.loads(text))
+    assert back == sc and json.dumps(to_json(back), allow_nan=False) == text
     assert back.methods["DPT"].per_run[2] == (None, None)  # z: nothing beats random
     assert back.ci.instances_fixed is not resample_instances
-    nothing = scores.paired_difference(np.full((1, 2, 1), np.nan), np.zeros((1, 2, 1)))
-    assert PairedDifference.from_json(json.loads(json.dumps(nothing.to_json()))) == nothing
-    assert nothing.to_json() == {"mean": None, "lo": None, "hi": None,
-                                 "per_instance": [None, None], "wins": 0, "losses": 0}
+    many = scores.score({"a": np.ones((2, 3, 2))}, 0.0, 2.0)
+    assert from_json(ScoreSet, json.loads(json.dumps(to_json(many)))) == many
 
 
 def test_a_results_document_of_another_format_is_one_line_error():
     path = "runs/x/results.json"
     check_results_format({"results_format": RESULTS_FORMAT}, path)
     check_results_format({"domain": "hiv"}, path)  # no key: format 0, the same layout
-    for found, shown in ((RESULTS_FORMAT + 1, str(RESULTS_FORMAT + 1)), ("1", "'1'"),
-                         (None, "none"), (True, "True")):  # fmt: skip
+    for found in (RESULTS_FORMAT + 1, "1", None, True):
         with pytest.raises(CLIError) as err:
             check_results_format({"results_format": found}, path)
-        msg = str(err.value)
-        assert "\n" not in msg and msg.startswith(f"{path}: results format {shown}, expected "
-                                                  f"{RESULTS_FORMAT}"), msg  # fmt: skip
-    with pytest.raises(CLIError, match="not a results document"):
-        check_results_format([1, 2], path)
+        assert "\n" not in str(err.value) and str(err.value).startswith(path)

@@ -16,7 +16,7 @@ from dpt_jax.transfer import preflight, stages
 from dpt_jax.transfer.config import OracleConfig, TransferConfig
 from dpt_jax.transfer.families import hiv_domain, navigation_domain
 from dpt_jax.transfer.keys import preflight_key, stage_keys
-from dpt_jax.transfer.methods import METHODS
+from dpt_jax.transfer.methods import names
 from dpt_jax.transfer.pipeline import CHECK_EPISODES
 
 ALL = {"experts", "bnn", "distill", "pca", "robust", "oracle", "preflight", "checks", "test"}
@@ -75,7 +75,7 @@ def _keys(domain, config, seed=0) -> dict[str, str]:
     oracle = stages.oracle_identity(domain, config.batch, config.oracle, k.default.oracle,
                                     ids.experts)
     test = stages.evaluation_identity(
-        domain, config.eval, k.default.test, ids, oracle, methods=METHODS, timed=True,
+        domain, config.eval, k.default.test, ids, oracle, methods=names(), timed=True,
         sharded=False,
     )
     checks = stages.checks_identity(domain, config.eval, CHECK_EPISODES, k.default.test, ids)

@@ -41,7 +41,7 @@ class EvalResults:
     """The test phase on one test set."""
 
     methods: dict[str, MethodResults]
-    """By method name, in :data:`dpt_jax.transfer.methods.METHODS` order."""
+    """By method name, in :data:`dpt_jax.transfer.methods.REGISTRY` order."""
     gap: diagnostics.TransferGap
     """pi held at each training latent and each training expert (numpy arrays)."""
     oracle: OracleStage
@@ -82,11 +82,12 @@ def evaluate(
     timed: bool = True,
     progress: Progress = null_progress,
     mesh: Mesh | None = None,
-    include: tuple[str, ...] = methods.METHODS,
+    include: tuple[str, ...] | None = None,
     log: Callable[[str], Any] = lambda msg: None,
     per_episode_s: dict[str, float] | None = None,
 ) -> EvalResults:
-    """The oracle, every method of ``include`` and the diagnostics on ``test_set``'s instances.
+    """The oracle, every method of ``include`` (default: the registry's default ones) and the
+    diagnostics on ``test_set``'s instances.
 
     ``keys``: the test set's (:func:`dpt_jax.transfer.keys.stage_keys`); ``batch_ids``: the batch
     stages' identities from :func:`~dpt_jax.transfer.batch.train_batch`; ``timed``, ``mesh`` and
@@ -94,8 +95,7 @@ def evaluate(
     stages; a read-only one (``mode="load"``) computes a missing test phase and keeps nothing.
     """
     cache = StageCache(None) if cache is None else cache
-    _check_methods(include)
-    include = tuple(m for m in methods.METHODS + methods.OPTIONS if m in include)
+    include = methods.names(include)
     log(f"oracle: DDQN on each of {test_set.num_test} test instance(s)")
     oracle, oracle_id = cached_oracle(
         test_set, artifacts, config, keys.oracle, batch_ids.experts, cache, progress, mesh
@@ -188,9 +188,9 @@ def evaluation_stage(
 
 
 def method_results(stage: EvaluationStage) -> dict[str, MethodResults]:
-    """The test stage's :class:`MethodResults` by method, in :data:`methods.METHODS` order."""
+    """The test stage's :class:`MethodResults` by method, in :data:`methods.REGISTRY` order."""
     out = {}
-    for name in (m for m in methods.METHODS + methods.OPTIONS if m in stage.returns):
+    for name in (m for m in methods.REGISTRY if m in stage.returns):
         obs, lens = np.asarray(stage.path_obs[name]), np.asarray(stage.path_len[name])
         paths = tuple(
             obs[i, : lens[i]] if bool(stage.has_paths[name]) else None for i in range(len(lens))
@@ -239,13 +239,6 @@ def evaluation_template(
     )
 
 
-def _check_methods(include: tuple[str, ...]) -> None:
-    known = methods.METHODS + methods.OPTIONS
-    unknown = set(include) - set(known)
-    if unknown:
-        raise ValueError(f"include: unknown method(s) {sorted(unknown)}; expected {known}")
-
-
 def test_phase(
     domain: Domain,
     art: BatchArtifacts,
@@ -256,23 +249,21 @@ def test_phase(
     timed: bool = True,
     progress: Progress = null_progress,
     mesh: Mesh | None = None,
-    include: tuple[str, ...] = methods.METHODS,
+    include: tuple[str, ...] | None = None,
     per_episode_s: dict[str, float] | None = None,
 ) -> dict[str, MethodResults]:
     """Every method's first episode on every test instance, ``keys`` ``(num_test, runs)``.
 
-    ``include``: the methods to run (default :data:`~dpt_jax.transfer.methods.METHODS`; also
-    :data:`~dpt_jax.transfer.methods.OPTIONS` when named), returned in that order. ``timed``: each
+    ``include``: the methods to run (default: the registry's default ones), returned in the
+    registry's order (:func:`dpt_jax.transfer.methods.names`). ``timed``: each
     episode timed on its own (with ``mesh``: one sharded call, bit for bit the unsharded returns);
     else one vmapped call per method. ``per_episode_s[name]``: the seconds per episode a batched
     call's bar predicts its time with.
     """
-    known = methods.METHODS + methods.OPTIONS
-    _check_methods(include)
     oracle_ddqn = config.oracle.ddqn(config.batch.ddqn)
     n, runs = keys.shape
     results: dict[str, MethodResults] = {}
-    for name in (m for m in known if m in include):
+    for name in methods.names(include):
         # one bar per method: its rate and time left are HiP-MDP's cost, measured as it goes
         bar = progress(n * runs, f"test phase, {name}: {n} instance(s) x {runs} run(s)")
         fn = methods.episode_fn(
@@ -300,10 +291,6 @@ def test_phase(
 
 
 
-SCORED = ("DPT", "HiP-MDP", "PCA", "robust")
-"""The transfer methods that are scored and compared."""
-
-
 def _reference_candidates(train_names: tuple[str, ...], gap: diagnostics.TransferGap):
     """The diagnostics' policies as ``R_best`` candidates: ``(returns, faults)`` by name."""
     returns, faults = {}, {}
@@ -321,18 +308,18 @@ def score(
 ) -> PanelScores:
     """Scores of one test set's results against the best known policy
     (:func:`dpt_jax.transfer.scores.score_panel`: per-instance scores, means with bootstrap
-    intervals, paired differences, the oracle-ratio score; NaN-free, None where undefined; its
-    ``to_json()`` is results.json's ``"scores"``).
+    intervals, paired differences, the oracle-ratio score; NaN-free, None where undefined;
+    :func:`~dpt_jax.transfer.score_types.to_json` of it is results.json's ``"scores"``).
     ``resample_instances=False`` for a fixed set of instances (intervals over runs only)."""
     ref, ref_faults = _reference_candidates(test_set.train_names, results.gap)
-    names = [m for m in methods.METHODS if m in results.methods]
+    names = list(results.methods)
     returns = {m: np.asarray(results.methods[m].returns, dtype=float) for m in names}
     faults = {
         m: np.broadcast_to(results.methods[m].faults.any(axis=1)[:, None], returns[m].shape)
         for m in names
     }
     return scores.score_panel(
-        returns, ref, {**faults, **ref_faults}, methods=[m for m in SCORED if m in returns],
+        returns, ref, {**faults, **ref_faults}, methods=methods.scored(names),
         names=test_set.test_names,
         resample_instances=resample_instances, seed=seed,
     )

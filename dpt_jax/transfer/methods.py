@@ -5,7 +5,8 @@ Design notes: docs/design_notes/transfer.md#dpt_jaxtransfermethodspy
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import dataclasses
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import jax
@@ -22,10 +23,49 @@ from dpt_jax.transfer.model_env import ModelEnv, ModelParams, ModelReward
 PyTree = Any
 EpisodeFn = Callable[[PyTree, jax.Array, PyTree], Trajectory]
 """``episode(artifacts, key, params) -> Trajectory``."""
-METHODS = ("DPT", "HiP-MDP", "PCA", "robust", "oracle", "random")
-"""Every policy of the test phase, in results.json's order."""
-OPTIONS: tuple[str, ...] = ()
-"""Methods run only when asked: not the paper's."""
+Builder = Callable[..., EpisodeFn]
+"""``build(env, cfg, bnn_cfg, ddqn_cfg, model_reward) -> EpisodeFn`` (:func:`episode_fn`'s
+arguments)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Method:
+    """A test-phase method: how its episode is built and how every run treats it."""
+
+    build: Builder
+    default: bool = True
+    """Played by every run (False: only when named, e.g. ``variants --variant NAME``)."""
+    scored: bool = True
+    """A transfer method: scored against R_best, paired with DPT, in every table and figure
+    (False: a reference, the oracle and random)."""
+    color: str | None = None
+    """Its colour in every figure (None: one fixed by its name)."""
+    line: str = "-"
+    """Its line style in the figures."""
+
+
+def register(name: str, method: Method) -> None:
+    """Add ``method`` as ``name`` (a ValueError if the name is taken)."""
+    if name in REGISTRY:
+        raise ValueError(f"method {name!r} is already registered")
+    REGISTRY[name] = method
+
+
+def names(include: Iterable[str] | None = None) -> tuple[str, ...]:
+    """The registered methods of ``include`` (default: every one that plays by default), in the
+    registry's order; a ValueError naming any unknown one."""
+    if include is None:
+        return tuple(m for m, e in REGISTRY.items() if e.default)
+    include = tuple(include)
+    unknown = sorted(set(include) - set(REGISTRY))
+    if unknown:
+        raise ValueError(f"unknown method(s) {unknown}; expected one of {tuple(REGISTRY)}")
+    return tuple(m for m in REGISTRY if m in include)
+
+
+def scored(include: Iterable[str]) -> tuple[str, ...]:
+    """The scored methods of ``include``, in the registry's order."""
+    return tuple(m for m in names(include) if REGISTRY[m].scored)
 
 
 def _from_trajectory(traj: Trajectory) -> Trajectory:
@@ -180,7 +220,6 @@ def constant(env: Environment) -> EpisodeFn:
     return constant_episode
 
 
-@compile_cache.builder
 def episode_fn(
     method: str,
     env: Environment,
@@ -192,17 +231,32 @@ def episode_fn(
     """The episode function of ``method``, built once per (method, environment, settings): the
     same object serves every seed, batch and panel, so its jitted forms compile once per shape.
     ``ddqn_cfg`` is the oracle's (its networks' shape, the experts' and the robust DDQN's too)."""
-    builders = {
-        "DPT": lambda: dpt(env, cfg, bnn_cfg),
-        "HiP-MDP": lambda: hipmdp(env, cfg, bnn_cfg, model_reward),
-        "PCA": lambda: pca_method(env, cfg),
-        "robust": lambda: robust_method(env, ddqn_cfg),
-        "oracle": lambda: greedy(env, ddqn_cfg),
-        "random": lambda: random_method(env),
-    }
-    if method not in builders:
-        raise ValueError(f"unknown method {method!r}; expected one of {METHODS + OPTIONS}")
-    return builders[method]()
+    if method not in REGISTRY:
+        raise ValueError(f"unknown method {method!r}; expected one of {tuple(REGISTRY)}")
+    return _built(REGISTRY[method], env, cfg, bnn_cfg, ddqn_cfg, model_reward)
+
+
+@compile_cache.builder
+def _built(method: Method, *args: Any) -> EpisodeFn:
+    return method.build(*args)
+
+
+REGISTRY: dict[str, Method] = {
+    "DPT": Method(lambda env, cfg, bnn_cfg, ddqn_cfg, reward: dpt(env, cfg, bnn_cfg),
+                  color="#2ca02c"),
+    "HiP-MDP": Method(lambda env, cfg, bnn_cfg, ddqn_cfg, reward: hipmdp(env, cfg, bnn_cfg, reward),
+                      color="#ff7f0e"),
+    "PCA": Method(lambda env, cfg, bnn_cfg, ddqn_cfg, reward: pca_method(env, cfg),
+                  color="#1f77b4"),
+    "robust": Method(lambda env, cfg, bnn_cfg, ddqn_cfg, reward: robust_method(env, ddqn_cfg),
+                     color="#9467bd"),
+    "oracle": Method(lambda env, cfg, bnn_cfg, ddqn_cfg, reward: greedy(env, ddqn_cfg),
+                     scored=False, color="#000000", line="--"),
+    "random": Method(lambda env, cfg, bnn_cfg, ddqn_cfg, reward: random_method(env),
+                     scored=False, color="#7f7f7f", line=":"),
+}
+"""Every test-phase method by name, in results.json's order (:func:`register` adds one): the one
+table the test phase, the scores, the reports, the figures and ``variants`` read."""
 
 
 @compile_cache.builder

@@ -1,4 +1,5 @@
-"""Scores of test-phase returns against the best known policy, with bootstrap confidence intervals.
+"""Scores of returns against random and the best known policy, with bootstrap confidence intervals:
+:func:`score`, the one scoring over (seeds, instances, runs) that every report reads.
 
 Design notes: docs/design_notes/transfer.md#dpt_jaxtransferscorespy
 """
@@ -20,6 +21,8 @@ from dpt_jax.transfer.score_types import (
     OracleRatio,
     PairedDifference,
     PanelScores,
+    Score,
+    ScoreSet,
 )
 
 LEVEL = 0.95
@@ -62,52 +65,82 @@ def best_reference(
 
 
 def normalize(returns: np.ndarray, r_random: np.ndarray, r_ref: np.ndarray) -> np.ndarray:
-    """Per-run scores ``(R - R_random) / (R_ref - R_random)`` over a leading instance axis.
+    """Scores ``(R - R_random) / (R_ref - R_random)``, the references' axes leading ``returns``'.
 
-    ``returns`` is ``(instances, ...)``; NaN on every instance where ``R_ref <= R_random`` (the
-    score is undefined there) or a reference is not finite.
+    ``r_random`` and ``r_ref`` are ``returns.shape[:k]`` (e.g. ``(instances,)`` or ``(seeds,
+    instances)``); NaN wherever ``R_ref <= R_random`` (the score is undefined there) or a reference
+    is not finite.
     """
     returns = np.asarray(returns, dtype=float)
     r_random = np.asarray(r_random, dtype=float)
     span = np.asarray(r_ref, dtype=float) - r_random
     defined = np.isfinite(span) & (span > 0)
-    shape = (-1,) + (1,) * (returns.ndim - 1)
+    shape = span.shape + (1,) * (returns.ndim - span.ndim)
     safe = np.where(defined, span, 1.0).reshape(shape)
     out = (returns - r_random.reshape(shape)) / safe
     return np.where(defined.reshape(shape), out, np.nan)
 
 
-def bootstrap_mean(
-    values: np.ndarray,
+def score(
+    returns: Mapping[str, np.ndarray],
+    r_random: np.ndarray,
+    r_best: np.ndarray,
     *,
+    pairs: Sequence[tuple[str, str]] = (),
     resample_instances: bool = True,
     seed: int = 0,
-    resamples: int = RESAMPLES,
-    level: float = LEVEL,
-) -> Interval:
-    """Mean and percentile-bootstrap interval of ``values`` ``(seeds, instances, runs)``.
+) -> ScoreSet:
+    """Each policy's score over (seeds, instances, runs) and the paired differences ``pairs``.
 
-    NaN cells (undefined instances) are left out. Seeds are resampled when there are several,
-    instances when ``resample_instances`` (False for a fixed set, e.g. navigation's two classes),
-    runs always. Returns an :class:`Interval`, all None when no cell is defined.
+    ``returns[name]``: ``(seeds, instances, runs)`` raw returns (NaN: none); ``r_random`` and
+    ``r_best``: the references, broadcast to ``(seeds, instances)``. A score is
+    :func:`normalize`'s; its mean's interval is the percentile bootstrap over seeds (when there
+    are several), instances (unless ``resample_instances`` is False: a fixed set) and runs, NaN
+    cells left out. ``(a, b)`` in ``pairs``: ``a - b`` per cell, paired on run means where the
+    two have different runs (e.g. a policy measured once per instance against a method's runs).
     """
-    v = np.asarray(values, dtype=float)
-    if v.ndim != 3:
-        raise ValueError(f"values must be (seeds, instances, runs), got shape {v.shape}")
+    first = np.asarray(next(iter(returns.values())))
+    seeds, n = first.shape[:2]
+    refs = [np.broadcast_to(np.asarray(r, dtype=float), (seeds, n)) for r in (r_random, r_best)]
+    cells = {m: normalize(r, *refs) for m, r in returns.items()}
+    for m, v in cells.items():
+        if v.ndim != 3 or v.shape[:2] != (seeds, n):
+            raise ValueError(f"{m}: expected (seeds, instances, runs) = ({seeds}, {n}, runs), "
+                             f"got {v.shape}")  # fmt: skip
+    kw = dict(resample_instances=resample_instances, seed=seed)
+    methods = {}
+    for m, v in cells.items():
+        ci = _bootstrap(v, **kw)
+        methods[m] = Score(
+            mean=ci.mean, lo=ci.lo, hi=ci.hi,
+            per_seed=tuple(_json_floats(nanmean(v.reshape(seeds, -1), axis=1))),
+            per_instance=tuple(_json_floats(nanmean(nanmean(v, axis=2), axis=0))),
+            per_run=tuple(tuple(tuple(_json_floats(row)) for row in inst) for inst in v),
+            undefined_cells=int((~np.isfinite(v).any(axis=-1)).sum()),
+        )
+    paired = {f"{a} - {b}": _paired(cells[a], cells[b], **kw) for a, b in pairs}
+    over = "instances and runs" if resample_instances else "runs (instances fixed)"
+    spec = IntervalSpec(level=LEVEL, resamples=RESAMPLES, over=("seeds, " * (seeds > 1)) + over)
+    return ScoreSet(methods=methods, paired=paired, ci=spec)
+
+
+def _bootstrap(v: np.ndarray, *, resample_instances: bool, seed: int) -> Interval:
+    """Mean and percentile-bootstrap interval of ``v`` ``(seeds, instances, runs)`` (see
+    :func:`score`); all None when no cell is defined."""
     if not np.isfinite(v).any():
         return Interval(None, None, None)
     s, n, r = v.shape
     rng = np.random.default_rng(seed)
-    si = rng.integers(0, s, (resamples, s)) if s > 1 else np.zeros((resamples, 1), int)
+    si = rng.integers(0, s, (RESAMPLES, s)) if s > 1 else np.zeros((RESAMPLES, 1), int)
     if resample_instances:
-        ii = rng.integers(0, n, (resamples, n))
+        ii = rng.integers(0, n, (RESAMPLES, n))
     else:
-        ii = np.tile(np.arange(n), (resamples, 1))
-    ri = rng.integers(0, r, (resamples, s, n, r))
-    cells = v[si[:, :, None, None], ii[:, None, :, None], ri]  # (B, s, n, r)
-    means = nanmean(cells.reshape(resamples, -1), axis=1)
+        ii = np.tile(np.arange(n), (RESAMPLES, 1))
+    ri = rng.integers(0, r, (RESAMPLES, s, n, r))
+    drawn = v[si[:, :, None, None], ii[:, None, :, None], ri]  # (B, s, n, r)
+    means = nanmean(drawn.reshape(RESAMPLES, -1), axis=1)
     means = means[np.isfinite(means)]
-    tail = (1.0 - level) / 2.0
+    tail = (1.0 - LEVEL) / 2.0
     return Interval(
         mean=float(np.nanmean(v)),
         lo=float(np.quantile(means, tail)),
@@ -115,20 +148,13 @@ def bootstrap_mean(
     )
 
 
-def paired_difference(
-    a: np.ndarray, b: np.ndarray, *, resample_instances: bool = True, seed: int = 0
-) -> PairedDifference:
-    """``a - b`` per (seed, instance), paired, with the mean's bootstrap interval.
-
-    ``a`` and ``b`` are ``(seeds, instances, runs)`` scores of two methods on the same instances
-    and run keys; an instance undefined for either is left out. ``per_instance`` is the
-    difference of run means, averaged over seeds.
-    """
-    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-    if a.shape != b.shape:
-        raise ValueError(f"paired scores must have the same shape, got {a.shape} and {b.shape}")
+def _paired(a: np.ndarray, b: np.ndarray, **kw: Any) -> PairedDifference:
+    """``a - b`` per (seed, instance), with the mean's bootstrap interval; ``per_instance``: the
+    difference of run means, averaged over seeds."""
+    if a.shape[2] != b.shape[2]:
+        a, b = nanmean(a, axis=2)[..., None], nanmean(b, axis=2)[..., None]
     diff = a - b
-    ci = bootstrap_mean(diff, resample_instances=resample_instances, seed=seed)
+    ci = _bootstrap(diff, **kw)
     per = nanmean(nanmean(diff, axis=2), axis=0) if np.isfinite(diff).any() else None
     return PairedDifference(
         mean=ci.mean, lo=ci.lo, hi=ci.hi,
@@ -148,7 +174,8 @@ def score_panel(
     resample_instances: bool = True,
     seed: int = 0,
 ) -> PanelScores:
-    """Both scores of every method on one panel, with intervals and paired differences.
+    """Every score of one test set (one seed): :func:`score` of each method and the oracle, DPT's
+    paired differences, the oracle-ratio score and the oracle's check.
 
     ``returns`` holds ``(instances, runs)`` returns of the methods, ``"oracle"`` and ``"random"``;
     ``reference`` further candidate policies for ``R_best`` (e.g. ``"expert: patient_0"``); the
@@ -161,56 +188,35 @@ def score_panel(
     r_oracle = np.asarray(returns["oracle"], dtype=float).mean(axis=-1)
     n = r_best.shape[0]
     names = list(names) if names is not None else [str(i) for i in range(n)]
+    pairs = [("DPT", m) for m in methods if m != "DPT"] if "DPT" in methods else []
+    kw = dict(resample_instances=resample_instances, seed=seed)
+    raw = {m: np.asarray(returns[m], dtype=float)[None] for m in (*methods, "oracle")}
+    scored = score(raw, rand, r_best, pairs=pairs, **kw)
+    ratio = score({m: raw[m] for m in methods}, rand, r_oracle, **kw) if methods else None
+    oracle_score = np.asarray(scored.methods["oracle"].per_instance, dtype=float)
     defined = np.isfinite(r_best) & (r_best > rand)
-    oracle_defined = r_oracle > rand
-    per_run = {m: normalize(returns[m], rand, r_best) for m in (*methods, "oracle")}
-    scored = {}
-    for m, s in per_run.items():
-        ci = bootstrap_mean(s[None], resample_instances=resample_instances, seed=seed)
-        scored[m] = MethodScore(
-            per_instance=tuple(_json_floats(nanmean(s, axis=-1))),
-            per_run=tuple(tuple(_json_floats(row)) for row in s),
-            mean=ci.mean, lo=ci.lo, hi=ci.hi,
-        )
-    ratios = {}
-    for m in methods:
-        ratio = normalize(returns[m], rand, r_oracle)
-        ratios[m] = OracleRatio(
-            per_instance=tuple(_json_floats(nanmean(ratio, axis=-1))),
-            mean=_nanmean(ratio),
-            undefined=tuple(names[i] for i in np.flatnonzero(~oracle_defined)),
-        )
-    paired = {}
-    if "DPT" in methods:
-        for other in methods:
-            if other != "DPT":
-                paired[f"DPT - {other}"] = paired_difference(
-                    per_run["DPT"][None], per_run[other][None],
-                    resample_instances=resample_instances, seed=seed,
-                )
-    oracle_score = nanmean(per_run["oracle"], axis=-1)
     near = defined & (oracle_score >= 0.95)
     return PanelScores(
         definition=DEFINITION,
-        r_best=tuple(_json_floats(np.where(np.isfinite(r_best), r_best, np.nan))),
+        r_best=tuple(_json_floats(r_best)),
         best_policy=tuple(best_by),
         r_random=tuple(_json_floats(rand)),
         undefined=tuple(names[i] for i in np.flatnonzero(~defined)),
-        ci=IntervalSpec(level=LEVEL, resamples=RESAMPLES, over=_over(resample_instances)),
-        methods=scored,
-        paired=paired,
-        oracle_ratio=ratios,
+        ci=scored.ci,
+        methods={m: MethodScore(s.per_instance, s.per_run[0], s.mean, s.lo, s.hi)
+                 for m, s in scored.methods.items()},  # fmt: skip
+        paired=dict(scored.paired),
+        oracle_ratio={m: OracleRatio(
+            per_instance=ratio.methods[m].per_instance, mean=ratio.methods[m].mean,
+            undefined=tuple(names[i] for i in np.flatnonzero(~(r_oracle > rand))),
+        ) for m in methods},  # fmt: skip
         oracle_check=OracleCheck(
+            note=ORACLE_CHECK_NOTE,
             within_5pct=int(near.sum()),
             defined=int(defined.sum()),
             fraction=float(near.sum() / defined.sum()) if defined.any() else None,
-            note=ORACLE_CHECK_NOTE,
         ),
     )
-
-
-def _over(resample_instances: bool) -> str:
-    return "instances and runs" if resample_instances else "runs (instances fixed)"
 
 
 def nanmean(x: np.ndarray, axis: int | None = None) -> np.ndarray:
@@ -218,11 +224,6 @@ def nanmean(x: np.ndarray, axis: int | None = None) -> np.ndarray:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         return np.nanmean(np.asarray(x, dtype=float), axis=axis)
-
-
-def _nanmean(x: np.ndarray) -> float | None:
-    x = np.asarray(x, dtype=float)
-    return float(np.nanmean(x)) if np.isfinite(x).any() else None
 
 
 def _json_floats(x: Any) -> list[float | None]:

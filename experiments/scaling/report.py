@@ -8,28 +8,35 @@ from typing import Any
 
 import numpy as np
 
-from dpt_jax.transfer.score_types import Interval
+from dpt_jax.transfer import methods
+from dpt_jax.transfer.score_types import Interval, from_json
 from dpt_jax.transfer.stages import BATCH_STAGES
 from experiments import report as run_report
 from experiments.figures import color
 
-SERIES = (  # (score, label, line style, marker) of the figure, in the table's order; colours:
-    # experiments.figures.COLORS
-    ("DPT", "DPT", "-", "o"),
-    ("PCA", "PCA", "-", "s"),
-    ("HiP-MDP", "HiP-MDP", "-", "^"),
-    ("robust", "robust (one latent-free DDQN)", "-", "P"),
-    ("pi_at_best_latent", "pi at the best training latent (hindsight)", "--", "d"),
-    ("best_expert", "best training expert (hindsight)", ":", "v"),
-)
+HINDSIGHT = (("pi_at_best_latent", "pi at the best training latent (hindsight)", "--", "d"),
+             ("best_expert", "best training expert (hindsight)", ":", "v"))
+"""The figure's reference series after the methods: (score, label, line style, marker)."""
+MARKERS = ("o", "^", "s", "P", "*", "X", "h")
+"""The methods' markers, in the registry's order."""
 STAGE_LABELS = {"experts": "experts", "bnn": "BNN", "distill": "distill", "pca": "PCA",
                 "robust": "robust"}
-METHODS = tuple(key for key, *_ in SERIES[:4])
+
+
+def _methods(doc: dict[str, Any]) -> list[str]:
+    """The scored methods of the study, in the registry's order."""
+    return [m for m in methods.REGISTRY if methods.REGISTRY[m].scored
+            and m in doc["rows"][0]["scores"]]  # fmt: skip
+
+
+def _interval(e: dict[str, Any] | None) -> Interval | None:
+    """One of scaling.json's entries (a score or a paired difference) as its interval."""
+    return None if e is None else from_json(Interval, e)
 
 
 def _ci(e: dict[str, Any] | None) -> str:
-    """``mean [lo, hi]`` of one of scaling.json's entries (a plain dict), or ``-``."""
-    return run_report._ci(None if e is None else Interval.from_json(e))
+    """``mean [lo, hi]`` of one of scaling.json's entries, or ``-``."""
+    return run_report._ci(_interval(e))
 
 
 def _seconds(seconds: float | None) -> str:
@@ -54,7 +61,7 @@ def _cost_row(row: dict[str, Any]) -> str:
 
 def write_table(path: Path, doc: dict[str, Any]) -> None:
     """scaling.md: the curve as a table, then the cost per N."""
-    methods = [m for m in METHODS if m in doc["rows"][0]["scores"]]
+    shown = _methods(doc)
     panel = doc["panel"]
     lines = [
         f"# {doc['domain']}: transfer against the number of training instances N",
@@ -65,15 +72,15 @@ def write_table(path: Path, doc: dict[str, Any]) -> None:
         "study, mean [95% bootstrap CI over seeds, instances and runs]. Budgets: "
         f"{doc['budget_rule']}.",
         "",
-        "| N | seeds | " + " | ".join(methods) + " | best training expert | pi at best latent | "
+        "| N | seeds | " + " | ".join(shown) + " | best training expert | pi at best latent | "
         "oracle | DPT - PCA | DPT - robust |",
-        "|---|---|" + "---|" * (len(methods) + 5),
+        "|---|---|" + "---|" * (len(shown) + 5),
     ]
     for row in doc["rows"]:
         s = row["scores"]
         lines.append(
             f"| {row['num_train']} | {len(row['seeds'])} | "
-            + " | ".join(_ci(s[m]) for m in methods)
+            + " | ".join(_ci(s[m]) for m in shown)
             + f" | {_ci(s['best_expert'])} | {_ci(s['pi_at_best_latent'])} | "
             f"{_ci(s['oracle'])} | {_ci(row['paired'].get('DPT - PCA'))} | "
             f"{_ci(row['paired'].get('DPT - robust'))} |"
@@ -100,13 +107,15 @@ def write_figure(path: Path, doc: dict[str, Any]) -> None:
 
     ns = [row["num_train"] for row in doc["rows"]]
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
-    for key, label, style, marker in SERIES:
-        entries = [row["scores"].get(key) for row in doc["rows"]]
-        if any(e is None or e["mean"] is None for e in entries):
+    series = [(m, m, methods.REGISTRY[m].line, MARKERS[i % len(MARKERS)])
+              for i, m in enumerate(_methods(doc))]
+    for key, label, style, marker in (*series, *HINDSIGHT):
+        entries = [_interval(row["scores"].get(key)) for row in doc["rows"]]
+        if any(e is None or e.mean is None for e in entries):
             continue
-        ax.plot(ns, [e["mean"] for e in entries], style, marker=marker, label=label,
+        ax.plot(ns, [e.mean for e in entries], style, marker=marker, label=label,
                 color=color(key))
-        ax.fill_between(ns, [e["lo"] for e in entries], [e["hi"] for e in entries],
+        ax.fill_between(ns, [e.lo for e in entries], [e.hi for e in entries],
                         color=color(key), alpha=0.15)
     ax.set_xscale("log", base=2)
     ax.set_xticks(ns, [str(n) for n in ns])

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from dpt_jax.transfer import scores
+from dpt_jax.transfer.score_types import PairedDifference, Score, to_json
 from experiments.machine import versions
 from experiments.scaling.study import Study
 
@@ -23,80 +24,81 @@ SCORE = (
 def _masked(returns: Any, faults: Any) -> np.ndarray:
     """Returns with faulted (or non-finite) runs as NaN."""
     r = np.asarray(returns, dtype=float)
-    f = np.asarray(faults, dtype=bool)
-    if f.ndim == r.ndim - 1:
-        f = np.broadcast_to(f[..., None], r.shape)
+    f = _faults(faults, r)
     return np.where(f | ~np.isfinite(r), np.nan, r)
 
 
-def _policy_means(point: dict[str, Any]) -> dict[str, np.ndarray]:
-    """Every policy of a point as per-instance mean returns (NaN where a run faulted)."""
-    means = {
-        m: np.mean(_masked(e["returns"], e["faults"]), axis=-1)
-        for m, e in point["methods"].items() if m != "random"
-    }
-    means["held"] = np.mean(_masked(point["held_returns"], point["held_faults"]), axis=-1)
-    means["expert"] = np.mean(_masked(point["expert_returns"], point["expert_faults"]), axis=-1)
-    return means  # held: (instances, N + 1); expert: (instances, N)
+def _faults(faults: Any, r: np.ndarray) -> np.ndarray:
+    """``faults`` (per run, or per instance) broadcast to the returns' shape."""
+    f = np.asarray(faults, dtype=bool)
+    return np.broadcast_to(f[..., None] if f.ndim == r.ndim - 1 else f, r.shape)
 
 
-def _row_max(x: np.ndarray) -> np.ndarray:
-    """Per row, the largest finite entry (NaN where a row has none)."""
-    finite = np.isfinite(x)
-    return np.where(finite.any(axis=1), np.where(finite, x, -np.inf).max(axis=1), np.nan)
+def _best(returns: Any, faults: Any) -> np.ndarray:
+    """Per instance, the best mean return over the columns of ``returns`` ``(instances, policies,
+    runs)`` (:func:`scores.best_reference`; NaN where none is usable)."""
+    r = np.asarray(returns, dtype=float)
+    f = _faults(faults, r)
+    best, _ = scores.best_reference({j: r[:, j] for j in range(r.shape[1])},
+                                    {j: f[:, j] for j in range(r.shape[1])})  # fmt: skip
+    return np.where(np.isfinite(best), best, np.nan)
+
+
+def _policies(point: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """Every policy of a point but random, ``(instances, policies, runs)`` returns and faults:
+    the methods, then pi held at each training latent and their mean, then each expert."""
+    r, f = [], []
+    for m, e in point["methods"].items():
+        if m != "random":
+            r.append(np.asarray(e["returns"], float)[:, None])
+            f.append(_faults(e["faults"], r[-1][:, 0])[:, None])
+    for what in ("held", "expert"):
+        r.append(np.asarray(point[f"{what}_returns"], float))
+        f.append(_faults(point[f"{what}_faults"], r[-1]))
+    return np.concatenate(r, axis=1), np.concatenate(f, axis=1)
 
 
 def _floats(x: Any) -> list[float | None]:
     return [None if not np.isfinite(v) else float(v) for v in np.asarray(x, float).ravel()]
 
 
-def _paired(a: np.ndarray, b: np.ndarray) -> dict[str, Any]:
-    """scaling.json's paired difference: :func:`scores.paired_difference` without per instance."""
-    out = scores.paired_difference(a, b).to_json()
-    out.pop("per_instance")
-    return out
-
-
 def _row(study: Study, n: int, pts: list[dict], r_random, r_best, costs: dict) -> dict:
     """One N's scores (seeds, instances, runs), paired differences and cost."""
-    score = lambda returns: scores.normalize(returns, r_random, r_best)  # noqa: E731
-    per_run = {
-        m: np.stack([score(_masked(p["methods"][m]["returns"], p["methods"][m]["faults"]))
-                     for p in pts])
+    returns = {
+        m: np.stack([_masked(p["methods"][m]["returns"], p["methods"][m]["faults"]) for p in pts])
         for m in (*study.methods, "oracle")
     }
-    means = [_policy_means(p) for p in pts]
-    diag = {  # the training latents only (held's last column is their mean)
-        "best_expert": np.stack([score(_row_max(m["expert"])[:, None]) for m in means]),
-        "pi_at_best_latent": np.stack([score(_row_max(m["held"][:, :-1])[:, None])
-                                       for m in means]),
-    }
-    paired = {f"DPT - {m}": _paired(per_run["DPT"], per_run[m])
-              for m in study.methods if m != "DPT"}
+    # the training latents only (held's last column is their mean); one value per instance
+    returns["best_expert"] = np.stack(
+        [_best(p["expert_returns"], p["expert_faults"]) for p in pts])[..., None]
+    returns["pi_at_best_latent"] = np.stack(
+        [_best(np.asarray(p["held_returns"])[:, :-1], np.asarray(p["held_faults"])[:, :-1])
+         for p in pts])[..., None]  # fmt: skip
+    pairs = [("DPT", m) for m in study.methods if m != "DPT"]
     # pi at the best training latent (hindsight) against DPT, which picks a latent
-    gap = _paired(diag["pi_at_best_latent"], np.nanmean(per_run["DPT"], axis=-1, keepdims=True))
+    sc = scores.score(returns, r_random, r_best, pairs=[*pairs, ("pi_at_best_latent", "DPT")])
     seeds = [p["seed"] for p in pts]
     return {
         "num_train": n,
         "seeds": seeds,
-        "scores": {
-            m: {**scores.bootstrap_mean(v).to_json(),
-                "per_seed": _floats(scores.nanmean(v.reshape(v.shape[0], -1), axis=1))}
-            for m, v in {**per_run, **diag}.items()
-        },
-        "paired": paired,
-        "inference_gap": gap,
+        "scores": {m: _lean(e) for m, e in sc.methods.items()},
+        "paired": {f"{a} - {b}": _lean(sc.paired[f"{a} - {b}"]) for a, b in pairs},
+        "inference_gap": _lean(sc.paired["pi_at_best_latent - DPT"]),
         "cost": {s: costs[(n, s)] for s in seeds},
         "test_phase_s": {p["seed"]: p["test_phase_s"] for p in pts},
     }
+
+
+def _lean(e: Score | PairedDifference) -> dict[str, Any]:
+    """scaling.json's entry of a score or a difference: without its cells and instances."""
+    return {k: v for k, v in to_json(e).items() if k not in ("per_run", "per_instance")}
 
 
 def summarize(study: Study, points: list[dict[str, Any]], costs: dict) -> dict[str, Any]:
     """scaling.json's document: per N, scores with intervals, paired differences, diagnostics,
     the batch phases' cost."""
     by_key = {(p["num_train"], p["seed"]): p for p in points}
-    columns = [v.reshape(v.shape[0], -1) for p in points for v in _policy_means(p).values()]
-    r_best = _row_max(np.concatenate(columns, axis=1))
+    r_best = _best(*(np.concatenate(x, axis=1) for x in zip(*map(_policies, points), strict=True)))
     r_random = np.mean(
         [np.mean(np.asarray(p["methods"]["random"]["returns"], float), axis=-1) for p in points],
         axis=0,
