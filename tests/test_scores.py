@@ -13,6 +13,8 @@ from dpt_jax.transfer.score_types import PanelScores, ScoreSet, from_json, to_js
 from experiments.cli import CLIError
 from experiments.document import RESULTS_FORMAT, check_results_format
 
+METHODS = ("DPT", "HiP-MDP", "PCA")
+
 
 def _returns(*per_instance, runs=2):
     return np.array([[v] * runs for v in per_instance], dtype=float)
@@ -31,7 +33,8 @@ def _panel(**kw):
 
 
 def _score_panel(**kw):
-    return scores.score_panel(_panel(), {"expert a": _returns(60.0, 30.0, 1.0)}, names="xyz", **kw)
+    return scores.score_panel(_panel(), {"expert a": _returns(60.0, 30.0, 1.0)}, names="xyz",
+                              methods=METHODS, **kw)
 
 
 def test_panel_scores_against_r_best_with_undefined_instances_left_out():
@@ -53,7 +56,7 @@ def test_faulted_candidates_do_not_set_the_reference():
     sc = scores.score_panel(
         _panel(DPT=_returns(50.0, 50.0, 5.0), **{"HiP-MDP": _returns(90.0, 10.0, 5.0)}),
         {"expert a": _returns(500.0, 30.0, 1.0)},
-        faults,
+        faults, methods=METHODS,
     )
     assert sc.r_best[0] == 100.0 and sc.best_policy[0] == "oracle"
 

@@ -169,7 +169,7 @@ def score_panel(
     reference: Mapping[str, np.ndarray],
     faults: Mapping[str, np.ndarray] | None = None,
     *,
-    methods: Sequence[str] = ("DPT", "HiP-MDP", "PCA"),
+    methods: Sequence[str],
     names: Sequence[str] | None = None,
     resample_instances: bool = True,
     seed: int = 0,

@@ -16,6 +16,7 @@ from pathlib import Path
 from jax.sharding import Mesh
 
 from dpt_jax import distributed
+from dpt_jax.transfer import methods
 from dpt_jax.transfer.config import TransferConfig
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.families import VALIDATION_TEST_SEED
@@ -108,8 +109,9 @@ class Study(argparse.Namespace):
 
     @property
     def methods(self) -> tuple[str, ...]:
-        """The scored methods, in table order."""
-        return ("DPT", "PCA", "robust") + (("HiP-MDP",) if self.with_hipmdp else ())
+        """The registry's scored default methods, in its order (HiP-MDP only ``--with-hipmdp``)."""
+        scored = methods.scored(methods.names())
+        return tuple(m for m in scored if m != "HiP-MDP" or self.with_hipmdp)
 
     @property
     def oracle_source(self) -> tuple[int, int]:
