@@ -45,7 +45,7 @@ def bench_experts(num_train: int, episodes: int, repeats: int, quick: bool) -> d
     state = jax.jit(jax.vmap(trainer.init))(jax.random.split(k_init, num_train), params)
     norm = jnp.tile(jnp.asarray([0.0, 1.0], jnp.float32), (num_train, 1))
     keys = jax.random.split(k_run, num_train)
-    run = jax.vmap(lambda s, k, p, r: trainer.train_episodes(s, k, p, r, episodes))
+    run = jax.vmap(lambda s, k, p, r: trainer.train_units(s, k, p, r, episodes))
     compile_s, run_s = timing.compile_and_time(run, state, keys, params, norm, repeats=repeats)
     return {
         "num_train": num_train,

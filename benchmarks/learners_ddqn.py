@@ -77,7 +77,7 @@ def _bench_instances(trainer, config, env, n: int, num_updates: int, episodes: i
         return jax.lax.scan(body, state, jax.random.split(key, num_updates))
 
     def run_episodes(states, keys):
-        fn = lambda s, k, p, r: trainer.train_episodes(s, k, p, r, episodes)  # noqa: E731
+        fn = lambda s, k, p, r: trainer.train_units(s, k, p, r, episodes)  # noqa: E731
         return jax.vmap(fn)(states, keys, params, norms)
 
     compile_s, run_s = compile_and_time(jax.vmap(one), states, keys, repeats=repeats)

@@ -7,9 +7,9 @@ python -m experiments.acrobot [--quick] [--out DIR] [--seed N] [--runs N]
 from __future__ import annotations
 
 from dpt_jax.learn.bnn import BNNConfig
-from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.learn.policy import PolicyConfig
 from dpt_jax.transfer.families import (
+    ACROBOT_EXPERT_DDQN,
     ACROBOT_NUM_TRAIN,
     ACROBOT_PANEL_SEED,
     acrobot_domain,
@@ -20,15 +20,8 @@ from experiments.runner import ExperimentSpec, experiment_config, main
 PAPER = {"returns": {"PCA": "-42.7", "HiP-MDP": "-30.8", "DPT": "-27.7"}}
 
 
-# 2-core CPU budget: (128, 128) instead of the paper's (256, 512), 150 episodes per instance
-# (docs/results.md#deviations-from-the-paper).
-EXPERT_DDQN = DDQNConfig(
-    hidden=(128, 128), num_episodes=150, eps_decay=0.98, buffer_capacity=60_000
-)
-
-
 CONFIG = experiment_config(
-    EXPERT_DDQN,
+    ACROBOT_EXPERT_DDQN,
     hipmdp=(3, 30_000),
     oracle_snapshots=5,  # as HIV's oracle, with 5 scoring episodes: episodes start at random
     batch=dict(bnn=BNNConfig(num_alternations=40), policy=PolicyConfig(num_steps=5000),

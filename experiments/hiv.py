@@ -7,9 +7,9 @@ python -m experiments.hiv [--quick] [--out DIR] [--seed N] [--runs N] [--num-tra
 from __future__ import annotations
 
 from dpt_jax.learn.bnn import BNNConfig
-from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.learn.policy import PolicyConfig
 from dpt_jax.transfer.families import (
+    HIV_EXPERT_DDQN,
     HIV_NUM_TRAIN,
     HIV_PANEL_SEED,
     hiv_domain,
@@ -27,17 +27,6 @@ PAPER = {
 }
 
 
-# 2-core CPU budget, symlog learning rewards; the paper's 500 episodes scored lower on the 20
-# validation patients (docs/studies/hiv_expert_budget.md).
-EXPERT_DDQN = DDQNConfig(
-    hidden=(128, 128),
-    num_episodes=200,
-    eps_decay=0.99,
-    normalize_rewards=True,
-    reward_transform="symlog",
-    buffer_capacity=40_000,
-)
-
 # Jitter on the standardized latents keeps pi(s, w) usable beside them; std 1.0 chosen on the 20
 # validation patients (docs/studies/hiv_latent_jitter.md).
 LATENT_NOISE = 1.0
@@ -48,7 +37,7 @@ DISTILL_MEMBERS = 3
 
 
 CONFIG = experiment_config(
-    EXPERT_DDQN,
+    HIV_EXPERT_DDQN,
     hipmdp=(10, 20_000),
     # Oracle: fine-tuned from the best training expert on the patient, best greedy chunk kept
     # (16 of 20 validation patients within 5% of R_best; docs/studies/oracle_study.md).

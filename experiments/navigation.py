@@ -7,20 +7,13 @@ python -m experiments.navigation [--quick] [--out DIR] [--seed N] [--runs N]
 from __future__ import annotations
 
 from dpt_jax.learn.bnn import BNNConfig
-from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.learn.policy import PolicyConfig
-from dpt_jax.transfer.families import navigation_domain
+from dpt_jax.transfer.families import NAV_EXPERT_DDQN, navigation_domain
 from experiments import shutdown
 from experiments.runner import ExperimentSpec, experiment_config, main
 
 PAPER = {"returns": {"PCA": "317.9", "HiP-MDP": "809.9", "DPT": "891.9"}}
 
-
-# 2-core CPU budget: (128, 128) instead of the paper's (256, 512), 300 episodes
-# (docs/results.md#deviations-from-the-paper).
-EXPERT_DDQN = DDQNConfig(
-    hidden=(128, 128), num_episodes=300, eps_decay=0.99, buffer_capacity=30_000
-)
 
 # Jitter on the standardized latents: without it a re-fitted w_b beside the two training latents
 # fell off pi's map (DPT 0.75 against 0.97; docs/studies/navigation_latent_jitter.md).
@@ -31,7 +24,7 @@ LATENT_NOISE = 0.5
 TEST_EPSILON = 0.15
 
 CONFIG = experiment_config(
-    EXPERT_DDQN,
+    NAV_EXPERT_DDQN,
     hipmdp=(10, 20_000),
     oracle_snapshots=5,  # as HIV's oracle, with 5 scoring episodes: episodes start at random
     batch=dict(

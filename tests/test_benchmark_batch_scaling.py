@@ -8,7 +8,7 @@ import json
 import pytest
 
 from benchmarks import batch_scaling
-from experiments import hiv
+from dpt_jax.transfer import families
 
 
 def test_per_instance_ratio_is_against_the_smallest_batch():
@@ -18,10 +18,10 @@ def test_per_instance_ratio_is_against_the_smallest_batch():
 
 
 def test_times_the_hiv_experiments_budgets():
-    assert batch_scaling.hiv_batch(False).ddqn == hiv.EXPERT_DDQN
+    assert batch_scaling.hiv_batch(False).ddqn == families.HIV_EXPERT_DDQN
     assert batch_scaling.hiv_batch(False).bnn.num_alternations == 40
     quick = batch_scaling.hiv_batch(True)
-    assert quick.ddqn.num_episodes < hiv.EXPERT_DDQN.num_episodes
+    assert quick.ddqn.num_episodes < families.HIV_EXPERT_DDQN.num_episodes
     assert quick.bnn.num_alternations < 40
 
 

@@ -12,7 +12,7 @@ import pytest
 from flax import struct
 
 from dpt_jax import compile_cache
-from dpt_jax.envs.core import batch_rollout
+from dpt_jax.envs.core import batch_rollout, stack_trees
 from dpt_jax.learn import bnn, policy
 from dpt_jax.learn.bnn import BNNConfig
 from dpt_jax.learn.ddqn import DDQNConfig
@@ -45,7 +45,7 @@ def _artifacts(domain, seed: int) -> _Art:
     traj = batch_rollout(env, rand, jax.random.split(roll_key, 2), domain.train_params)
     state = bnn.init(bnn_key, BNN, bnn.TransitionData.from_trajectory(traj), env.num_actions, 2)
     inputs = jnp.zeros((4, env.obs_dim + BNN.latent_dim))
-    members = policy.stack([policy.init(pol_key, PolicyConfig(hidden=(8,)), inputs,
+    members = stack_trees([policy.init(pol_key, PolicyConfig(hidden=(8,)), inputs,
                                         env.num_actions, latent_dim=BNN.latent_dim)])
     return _Art(bnn_state=state, distill=_Distill(policy_state=members))
 

@@ -379,8 +379,8 @@ def test_greedy_policy_with_core_rollout(probe_run):
     @jax.jit
     def run(key):
         k_roll, k_eps = jax.random.split(key)
-        traj = rollout(ENV, trainer.greedy_policy(st), k_roll, params)
-        explore = jax.vmap(lambda k: trainer.epsilon_policy(st, 1.0)(k, jnp.eye(3)[0]))(
+        traj = rollout(ENV, trainer.policy(st), k_roll, params)
+        explore = jax.vmap(lambda k: trainer.policy(st, 1.0)(k, jnp.eye(3)[0]))(
             jax.random.split(k_eps, 600)
         )
         return traj, explore

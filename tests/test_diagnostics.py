@@ -37,7 +37,7 @@ def _fake_artifacts(env, n_train: int, latent_dim: int, ddqn_cfg: ddqn.DDQNConfi
     q_keys = jax.random.split(k_q, n_train)
     experts = stack_trees([trainer.init(k, None).online_params for k in q_keys])
     return types.SimpleNamespace(
-        distill=types.SimpleNamespace(policy_state=policy.stack(members)),
+        distill=types.SimpleNamespace(policy_state=stack_trees(members)),
         bnn_state=types.SimpleNamespace(latents=jax.random.normal(k_lat, (n_train, latent_dim))),
         experts=types.SimpleNamespace(q_params=experts),
     )

@@ -213,7 +213,7 @@ traj = batch_rollout(env, policy_fn, jax.random.split(jax.random.key(0), 2), dom
 bnn_state = bnn.init(jax.random.key(1), bnn_cfg, bnn.TransitionData.from_trajectory(traj),
                      env.num_actions, 2)
 inputs = jnp.concatenate([traj.obs.reshape(-1, 2), jnp.zeros((200, 2)) + bnn_state.latents[0]], 1)
-pol = policy.stack([policy.init(jax.random.key(2), pol_cfg, inputs, env.num_actions,
+pol = stack_trees([policy.init(jax.random.key(2), pol_cfg, inputs, env.num_actions,
                                 latent_dim=2)])
 
 
@@ -255,7 +255,7 @@ norm = jnp.mean(art.experts.reward_norm, axis=0)
 
 def plan(k, w):
     mp = ModelParams(bnn_state=art.bnn_state, w=w)
-    return trainer.train_episodes(trainer.init(k, mp), k, mp, norm, 2)[0].online_params
+    return trainer.train_units(trainer.init(k, mp), k, mp, norm, 2)[0].online_params
 
 
 w = bnn.latent_mean(art.bnn_state) + jax.random.normal(jax.random.key(2), (n, bnn_cfg.latent_dim))

@@ -13,18 +13,10 @@ from gymnasium.utils.env_checker import check_env
 import dpt_jax  # noqa: F401  (registers the ids)
 from dpt_jax.envs import acrobot, navigation
 from dpt_jax.envs.core import index_tree
-from dpt_jax.envs.gym import (
-    AcrobotGymEnv,
-    HIVGymEnv,
-    JaxGymEnv,
-    JaxVectorEnv,
-    NavigationGymEnv,
-    _family,
-    key_from_seed,
-)
+from dpt_jax.envs.gym import JaxGymEnv, JaxVectorEnv, family_env, key_from_seed
 
-ACRO = _family("acrobot")
-NAV = _family("navigation")
+ACRO = acrobot.Acrobot()
+NAV = navigation.Navigation()
 
 
 def hiv_module():
@@ -60,7 +52,7 @@ def test_hiv_check_env_and_instance_forwarding():
     obs0, r0, *_ = base.step(0)
     assert np.abs(obs3 - obs0).max() > 1e-3 and r3 != r0
     with pytest.raises(ValueError, match="instance"):
-        HIVGymEnv(instance=hiv.HIV().num_presets)
+        family_env("hiv", instance=hiv.HIV().num_presets)
 
 
 def _raw(family: str, state) -> np.ndarray:
@@ -133,7 +125,7 @@ def test_instance_forwarding_changes_the_dynamics():
     np.testing.assert_allclose(obs3, np.asarray(acrobot.observe(s)), atol=1e-6)
     assert np.abs(obs3 - obs0).max() > 1e-3
     # Explicit params are forwarded too: theta=1 maps action 0 to East.
-    nav_env = NavigationGymEnv(params=navigation.NavParams(theta=1, beta=0.0))
+    nav_env = family_env("navigation", params=navigation.NavParams(theta=1, beta=0.0))
     start, _ = nav_env.reset(seed=0)
     after, reward, *_ = nav_env.step(0)
     np.testing.assert_allclose(after - start, [0.3, 0.0], atol=1e-6)
@@ -144,16 +136,16 @@ def test_adapter_validation():
     with pytest.raises(ValueError, match="instance"):
         gymnasium.make("dpt_jax/Acrobot-v0", instance=100)
     with pytest.raises(ValueError, match="instance"):
-        AcrobotGymEnv(instance=-1)
+        family_env("acrobot", instance=-1)
     with pytest.raises(ValueError, match="instance"):
-        NavigationGymEnv(instance=2)
+        family_env("navigation", instance=2)
     with pytest.raises(ValueError, match="instance"):
-        NavigationGymEnv(instance=1.0)
+        family_env("navigation", instance=1.0)
     with pytest.raises(ValueError, match="instance or params"):
-        AcrobotGymEnv(instance=0, params=acrobot.AcrobotParams())
+        family_env("acrobot", instance=0, params=acrobot.AcrobotParams())
     with pytest.raises(ValueError, match="render_mode"):
-        AcrobotGymEnv(render_mode="human")
-    env = NavigationGymEnv()
+        family_env("acrobot", render_mode="human")
+    env = family_env("navigation")
     with pytest.raises(RuntimeError, match="reset"):
         env.step(0)
     env.reset(seed=0)
@@ -162,7 +154,7 @@ def test_adapter_validation():
 
 
 def test_seeding_is_reproducible_and_compiles_once():
-    a, b = AcrobotGymEnv(instance=2), AcrobotGymEnv(instance=2)
+    a, b = family_env("acrobot", instance=2), family_env("acrobot", instance=2)
     np.testing.assert_array_equal(a.reset(seed=5)[0], b.reset(seed=5)[0])
     assert not np.array_equal(a.reset(seed=5)[0], a.reset(seed=6)[0])
     a.reset(seed=9)
@@ -171,7 +163,7 @@ def test_seeding_is_reproducible_and_compiles_once():
     for action in (0, np.int64(1), 2, np.int32(0)):
         np.testing.assert_array_equal(a.step(action)[0], b.step(action)[0])
     assert a._step_fn._cache_size() == 1  # one compiled step for ints, numpy ints, instances
-    AcrobotGymEnv(instance=7).reset(seed=1)
+    family_env("acrobot", instance=7).reset(seed=1)
     assert a._reset_fn._cache_size() == 1
 
 
@@ -179,7 +171,7 @@ def test_make_vec_sync():
     envs = gymnasium.make_vec("dpt_jax/Acrobot-v0", num_envs=2, vectorization_mode="sync")
     obs, _ = envs.reset(seed=0)
     assert obs.shape == (2, 6) and obs.dtype == np.float32
-    singles = [AcrobotGymEnv() for _ in range(2)]
+    singles = [family_env("acrobot") for _ in range(2)]
     for i, env in enumerate(singles):
         np.testing.assert_array_equal(env.reset(seed=i)[0], obs[i])
     for _ in range(3):

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from dpt_jax.artifacts import config_document
-from dpt_jax.envs.core import batch_rollout
+from dpt_jax.envs.core import batch_rollout, stack_trees
 from dpt_jax.learn import bnn, bnn_inference, pca, policy
 from dpt_jax.transfer import batch as training
 from dpt_jax.transfer import batch_data, methods, stages
@@ -377,7 +377,7 @@ def test_pca_keeps_its_own_schedule():
     # latents standardized by a small std: pi's action turns with w_PCA, so the schedule shows
     scale = jnp.array([1.0] * env.obs_dim + [1e-2] * 2)
     inputs = jax.random.normal(k_in, (64, env.obs_dim + 2)) * scale
-    members = policy.stack([
+    members = stack_trees([
         policy.init(k, policy.PolicyConfig(), inputs, env.num_actions, latent_dim=2)
         for k in jax.random.split(k_pol, 2)
     ])

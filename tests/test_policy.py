@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from dpt_jax.envs.core import stack_trees
 from dpt_jax.learn import policy as P
 
 FAST = P.PolicyConfig(learning_rate=1e-2, num_steps=2000, batch_size=256)
@@ -240,12 +241,11 @@ def test_ensemble_acts_on_the_mean_log_probabilities(fitted):
     bias = params["params"]["Dense_1"]["bias"].at[3].set(2.0)
     params["params"]["Dense_1"]["bias"] = bias
     biased = state.replace(params=params)
-    members = P.stack([state, biased])
+    members = stack_trees([state, biased])
     chex.assert_shape(members.input_mean, (2,) + state.input_mean.shape)
     rng = np.random.default_rng(3)
     obs = rng.uniform(-1, 1, (64, 2)).astype(np.float32)
     w = np.array([0.5], np.float32)
-    got = np.asarray(P.ensemble_logits(members, obs, w))
     # Reference: numpy log-softmax of each member's logits, averaged.
     def log_softmax(z):
         z = np.asarray(z, np.float64)
@@ -253,13 +253,10 @@ def test_ensemble_acts_on_the_mean_log_probabilities(fitted):
         return z - np.log(np.exp(z).sum(-1, keepdims=True))
 
     want = 0.5 * (log_softmax(P.logits(state, obs, w)) + log_softmax(P.logits(biased, obs, w)))
-    np.testing.assert_allclose(got, want, atol=1e-5)
     np.testing.assert_array_equal(np.asarray(P.ensemble_act(members, obs, w)), want.argmax(-1))
     # The bias pulls some, not all, of the first member's choices to action 3.
     alone = np.asarray(P.act(state, obs, w))
     mixed = np.asarray(P.ensemble_act(members, obs, w))
     assert 0 < np.sum(mixed != alone) < len(obs) and np.all(mixed[mixed != alone] == 3)
     # One member acts exactly as the network itself.
-    np.testing.assert_array_equal(np.asarray(P.ensemble_act(P.stack([state]), obs, w)), alone)
-    with pytest.raises(ValueError, match="at least one"):
-        P.stack([])
+    np.testing.assert_array_equal(np.asarray(P.ensemble_act(stack_trees([state]), obs, w)), alone)

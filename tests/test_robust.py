@@ -57,6 +57,18 @@ def test_mixture_draws_every_instance_evenly_and_steps_the_one_it_drew():
         np.testing.assert_allclose(np.asarray(reward), want)
         assert np.all(np.asarray(terminated))
     assert Mixture(ENV) == env and hash(Mixture(ENV)) == hash(env)  # one compiled program
+    # The hook: each instance's context row appended to the observation, its own (mu, sigma).
+    wide = Mixture(ENV, context_dim=2)
+    context, norm = np.asarray([[1.0, 2.0], [3.0, 4.0]]), np.asarray([[0.5, 2.0], [-1.0, 4.0]])
+    hooked = MixtureParams(instances=INSTANCES, context=context, reward_norm=norm)
+    obs, states = jax.vmap(lambda k: wide.reset(k, hooked))(keys)
+    assert wide.obs_dim == 5 and wide != env
+    np.testing.assert_array_equal(np.asarray(obs)[:, 3:], context[picked])
+    _, _, reward, *_ = jax.vmap(lambda k, s: wide.step(k, s, 1, hooked))(keys, states)
+    want = (np.asarray(REWARDS)[picked, 1] - norm[picked, 0]) / norm[picked, 1]
+    np.testing.assert_allclose(np.asarray(reward), want, rtol=1e-6)
+    with pytest.raises(ValueError, match="2 columns"):
+        wide.reset(keys[0], params)
 
 
 def test_budget_rule_is_the_whole_batchs_with_the_experts_exploration_curve():

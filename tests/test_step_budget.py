@@ -72,7 +72,7 @@ def test_epsilon_follows_the_transitions_not_the_episodes(anneal, expected):
 @pytest.mark.pipeline
 def test_segments_compile_once_and_a_budget_in_episodes_has_no_carry():
     trainer = ddqn.make_train(CFG, ENV)
-    step = jax.jit(jax.vmap(functools.partial(trainer.train_segments, num_segments=1)))
+    step = jax.jit(jax.vmap(functools.partial(trainer.train_units, num=1)))
     params = stack_trees(list(PROBES))
     state = jax.vmap(trainer.init)(jax.random.split(jax.random.key(1), 3), params)
     norm = np.tile(np.asarray([0.0, 1.0], np.float32), (3, 1))
@@ -82,9 +82,6 @@ def test_segments_compile_once_and_a_budget_in_episodes_has_no_carry():
     np.testing.assert_array_equal(state.total_steps, [7, 7, 7])
     episodes = ddqn.make_train(dataclasses.replace(CFG, num_steps=0), ENV)
     assert episodes.init(jax.random.key(0), PROBES[0]).segment is None
-    with pytest.raises(ValueError, match="num_steps > 0"):
-        episodes.train_segments(episodes.init(jax.random.key(0), PROBES[0]),
-                                jax.random.key(0), PROBES[0], np.asarray([0.0, 1.0]), 1)
 
 
 def test_a_budget_in_transitions_is_part_of_the_identity():

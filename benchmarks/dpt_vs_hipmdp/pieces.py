@@ -100,9 +100,9 @@ class HipmdpPieces:
         return jax.jit(self.trainer.init)(key, self._model(art)[0])
 
     def plan(self, art, q_state, key):
-        """``trainer.train_episodes`` for the plan's simulated-episode count."""
+        """``trainer.train_units`` for the plan's simulated-episode count."""
         mparams, norm = self._model(art)
-        return self.trainer.train_episodes(q_state, key, mparams, norm, self.episodes)[0]
+        return self.trainer.train_units(q_state, key, mparams, norm, self.episodes)[0]
 
     def bnn_rollouts(self, art, q_params, key):
         """The plan's simulated episodes, epsilon-greedy at ``eps_min``, without learning."""

@@ -7,7 +7,6 @@ Design notes: docs/design_notes/envs.md#dpt_jaxenvsgympy
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -38,20 +37,32 @@ def key_from_seed(seed: int) -> jax.Array:
 
 
 @compile_cache.builder
-def _compiled(env: Environment) -> tuple[Any, Any]:
-    """Jitted ``(reset, step)`` for ``env`` (shared by every adapter over the same object)."""
+def _compiled(env: Environment) -> tuple[Any, Any, Any, Any]:
+    """Jitted ``(reset, step)`` of one instance and of a batch (vmapped), for ``env``: ``step``
+    resets instead where its ``needs_reset`` is true (next-step autoreset)."""
 
     def reset(key, params):
         key, sub = jax.random.split(key)
         obs, state = env.reset(sub, params)
         return key, obs, state
 
-    def step(key, state, action, params):
-        key, sub = jax.random.split(key)
-        obs, state, reward, terminated, truncated, info = env.step(sub, state, action, params)
-        return key, obs, state, reward, terminated, truncated, info["fault"]
+    def step(key, state, action, params, needs_reset):
+        def do_reset(_):
+            k, obs, st = reset(key, params)
+            zero = jnp.zeros((), jnp.bool_)
+            return k, obs, st, jnp.zeros((), jnp.float32), zero, zero, zero
 
-    return jax.jit(reset), jax.jit(step)
+        def do_step(_):
+            k, sub = jax.random.split(key)
+            obs, st, reward, term, trunc, info = env.step(sub, state, action, params)
+            return (
+                k, obs, st, jnp.asarray(reward, jnp.float32), jnp.asarray(term, jnp.bool_),
+                jnp.asarray(trunc, jnp.bool_), jnp.asarray(info["fault"], jnp.bool_),
+            )
+
+        return jax.lax.cond(needs_reset, do_reset, do_step, None)
+
+    return jax.jit(reset), jax.jit(step), jax.jit(jax.vmap(reset)), jax.jit(jax.vmap(step))
 
 
 RawStateFn = Callable[[PyTree], jax.Array]
@@ -91,7 +102,8 @@ def _observation_space(env: Environment) -> spaces.Box:
 
 
 class JaxGymEnv(gymnasium.Env):
-    """One instance (``params``) of a JAX HiP-MDP family as a ``gymnasium.Env``.
+    """One instance of a JAX HiP-MDP family as a ``gymnasium.Env``: ``params``, preset
+    ``instance``, or the family's ``default_params``.
 
     The observation is ``env``'s own (the family's observation map of its state). ``info`` carries
     ``"raw_state"`` (from ``raw_state(env_state)``; by default :func:`default_raw_state`, omitted
@@ -103,19 +115,27 @@ class JaxGymEnv(gymnasium.Env):
     def __init__(
         self,
         env: Environment,
-        params: PyTree,
+        params: PyTree | None = None,
+        *,
+        instance: int | None = None,
         render_mode: str | None = None,
         raw_state: RawStateFn | None = None,
     ):
         if render_mode is not None:
             raise ValueError(f"render_mode must be None (no rendering), got {render_mode!r}")
+        if instance is not None:
+            if params is not None:
+                raise ValueError("give either instance or params, not both")
+            check_int("instance", instance, 0, env.num_presets - 1)
+            params = env.preset(int(instance))
+        params = env.default_params if params is None else params
         self.render_mode = render_mode
         self.jax_env = env
         self.params = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)), params)
         self.observation_space = _observation_space(env)
         self.action_space = spaces.Discrete(env.num_actions)
         self._raw_state = raw_state if raw_state is not None else default_raw_state(env)
-        self._reset_fn, self._step_fn = _compiled(env)
+        self._reset_fn, self._step_fn = _compiled(env)[:2]
         self._key: jax.Array | None = None
         self._state: PyTree = None
 
@@ -135,7 +155,7 @@ class JaxGymEnv(gymnasium.Env):
             raise ValueError(f"action must be an integer in [0, {self.action_space.n - 1}]")
         action = jnp.asarray(action, dtype=jnp.int32)
         self._key, obs, self._state, reward, term, trunc, fault = self._step_fn(
-            self._key, self._state, action, self.params
+            self._key, self._state, action, self.params, False
         )
         info = {"fault": bool(fault), **_raw_info(self._raw_state, self._state)}
         return np.asarray(obs, dtype=np.float32), float(reward), bool(term), bool(trunc), info
@@ -146,108 +166,16 @@ class JaxGymEnv(gymnasium.Env):
         return self._state
 
 
-def _choose_params(env: Environment, instance: int | None, params: PyTree | None) -> PyTree:
-    """Explicit ``params``, else preset ``instance``, else the family's defaults."""
-    if instance is not None and params is not None:
-        raise ValueError("give either instance or params, not both")
-    if params is not None:
-        return params
-    if instance is not None:
-        check_int("instance", instance, 0, env.num_presets - 1)
-        return env.preset(int(instance))
-    return env.default_params
+def family_env(
+    family: str, instance: int | None = None, params: PyTree | None = None,
+    render_mode: str | None = None, **env_kwargs: Any,
+) -> JaxGymEnv:
+    """The entry point of ``dpt_jax/<Family>-v0``: ``family`` ("hiv", "acrobot", "navigation")
+    built with ``env_kwargs`` (e.g. HIV's ``integrator``), as a :class:`JaxGymEnv`."""
+    from dpt_jax.envs import acrobot, hiv, navigation
 
-
-@functools.cache
-def _family(name: str) -> Environment:
-    """One shared environment object per family, so adapters share compiled functions."""
-    if name == "hiv":
-        from dpt_jax.envs import hiv
-
-        return hiv.HIV()
-    if name == "acrobot":
-        from dpt_jax.envs import acrobot
-
-        return acrobot.Acrobot()
-    if name == "navigation":
-        from dpt_jax.envs import navigation
-
-        return navigation.Navigation()
-    raise ValueError(f"unknown family {name!r}")
-
-
-class HIVGymEnv(JaxGymEnv):
-    """HIV treatment: preset patient ``instance`` (0-5), explicit ``params``, or the baseline.
-
-    The observation is :func:`dpt_jax.envs.hiv.observe` of the raw state ``info["raw_state"]``;
-    rewards are raw. ``integrator`` is passed to :class:`~dpt_jax.envs.hiv.HIV`.
-    """
-
-    def __init__(
-        self, instance: int | None = None, params: PyTree | None = None,
-        render_mode: str | None = None, integrator: str = "etdrk4",
-    ):
-        from dpt_jax.envs import hiv
-
-        env = hiv.HIV(integrator=integrator)
-        super().__init__(env, _choose_params(env, instance, params), render_mode)
-
-
-class AcrobotGymEnv(JaxGymEnv):
-    """Acrobot: preset ``instance`` (0-99), explicit ``params``, or the defaults.
-
-    The observation is Gymnasium Acrobot-v1's (:func:`dpt_jax.envs.acrobot.observe`); the raw
-    state ``[t1, t2, dt1, dt2]`` is ``info["raw_state"]``.
-    """
-
-    def __init__(
-        self, instance: int | None = None, params: PyTree | None = None,
-        render_mode: str | None = None,
-    ):
-        env = _family("acrobot")
-        super().__init__(env, _choose_params(env, instance, params), render_mode)
-
-
-class NavigationGymEnv(JaxGymEnv):
-    """2D navigation: preset ``instance`` (0: theta=0, 1: theta=1), ``params``, or theta=0.
-
-    Observation: the raw position ``(x, y)`` itself, unscaled; ``info["raw_state"]`` is the same
-    position (kept so that every family's adapter has it).
-    """
-
-    def __init__(
-        self, instance: int | None = None, params: PyTree | None = None,
-        render_mode: str | None = None,
-    ):
-        env = _family("navigation")
-        super().__init__(env, _choose_params(env, instance, params), render_mode)
-
-
-@compile_cache.builder
-def _compiled_vector(env: Environment) -> tuple[Any, Any]:
-    """Jitted, vmapped ``(reset, step)`` over a batch of instances, with next-step autoreset."""
-    def reset_one(key, params):
-        key, sub = jax.random.split(key)
-        obs, state = env.reset(sub, params)
-        return key, obs, state
-
-    def step_one(key, state, action, params, needs_reset):
-        def do_reset(_):
-            k, obs, st = reset_one(key, params)
-            zero = jnp.zeros((), jnp.bool_)
-            return k, obs, st, jnp.zeros((), jnp.float32), zero, zero, zero
-
-        def do_step(_):
-            k, sub = jax.random.split(key)
-            obs, st, reward, term, trunc, info = env.step(sub, state, action, params)
-            return (
-                k, obs, st, jnp.asarray(reward, jnp.float32), jnp.asarray(term, jnp.bool_),
-                jnp.asarray(trunc, jnp.bool_), jnp.asarray(info["fault"], jnp.bool_),
-            )
-
-        return jax.lax.cond(needs_reset, do_reset, do_step, None)
-
-    return jax.jit(jax.vmap(reset_one)), jax.jit(jax.vmap(step_one))
+    kind = {"hiv": hiv.HIV, "acrobot": acrobot.Acrobot, "navigation": navigation.Navigation}
+    return JaxGymEnv(kind[family](**env_kwargs), params, instance=instance, render_mode=render_mode)
 
 
 class JaxVectorEnv(VectorEnv):
@@ -284,7 +212,7 @@ class JaxVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._raw_state = raw_state if raw_state is not None else default_raw_state(env)
-        self._reset_fn, self._step_fn = _compiled_vector(env)
+        self._reset_fn, self._step_fn = _compiled(env)[2:]
         self._keys: jax.Array | None = None
         self._state: PyTree = None
         self._autoreset = np.zeros((self.num_envs,), dtype=np.bool_)

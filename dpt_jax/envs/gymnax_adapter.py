@@ -66,10 +66,25 @@ MODEL_REWARD_HELP = (
 
 
 class GymnaxFamily(Environment):
-    """A gymnax environment whose varied ``EnvParams`` fields are a HiP-MDP's hidden parameters.
+    """A HiP-MDP family from the registered gymnax env ``env_id``: its varied ``EnvParams``
+    fields are the hidden parameters. Stateless after construction; ``reset``, ``step`` and
+    ``sample_params`` are pure and jittable.
 
-    Stateless after construction; ``reset``, ``step`` and ``sample_params`` are pure and jittable.
-    See :func:`gymnax_family` for the arguments.
+    Args:
+        env_id: a gymnax id with discrete actions and flat observations, e.g. ``"CartPole-v1"``.
+        vary: ``{field: prior std}`` of the ``EnvParams`` float fields to perturb.
+        presets: the reference instances: a count of seeded draws (seed ``PRESET_SEED``), a list
+            of ``{field: delta}``, or ``{name: {field: delta}}``.
+        nominal: overrides of gymnax's default ``EnvParams`` fields (e.g. the time limit).
+        model_reward: ``(obs, action, next_obs) -> (reward, terminated)``; built in for
+            CartPole-v1, Acrobot-v1 and MountainCar-v0.
+        derive: ``EnvParams -> EnvParams`` recomputing fields derived from others after a
+            perturbation (built in for CartPole-v1); replaces the built-in one, and the fields it
+            writes should not be varied.
+        name: the family's name in reports (default ``gymnax-<env_id>``).
+        env_kwargs: keyword arguments for ``gymnax.make``.
+        flip: varied fields whose sign is hidden too: each drawn instance negates them with
+            probability 1/2 (e.g. ``("force_mag",)``: the best action depends on the instance).
     """
 
     def __init__(
@@ -333,44 +348,5 @@ class GymnaxFamily(Environment):
         return self._model_reward
 
 
-def gymnax_family(
-    env_id: str,
-    vary: Mapping[str, float],
-    *,
-    presets: int | Sequence[Mapping[str, float]] | Mapping[str, Mapping[str, float]] = NUM_PRESETS,
-    nominal: Mapping[str, Any] | None = None,
-    model_reward: ModelReward | None = None,
-    derive: Callable[[EnvParams], EnvParams] | None = None,
-    name: str | None = None,
-    env_kwargs: Mapping[str, Any] | None = None,
-    flip: Sequence[str] = (),
-) -> GymnaxFamily:
-    """A HiP-MDP family from the registered gymnax env ``env_id``.
-
-    Args:
-        env_id: a gymnax id with discrete actions and flat observations, e.g. ``"CartPole-v1"``.
-        vary: ``{field: prior std}`` of the ``EnvParams`` float fields to perturb.
-        presets: the reference instances: a count of seeded draws (seed ``PRESET_SEED``), a list
-            of ``{field: delta}``, or ``{name: {field: delta}}``.
-        nominal: overrides of gymnax's default ``EnvParams`` fields (e.g. the time limit).
-        model_reward: ``(obs, action, next_obs) -> (reward, terminated)``; built in for
-            CartPole-v1, Acrobot-v1 and MountainCar-v0.
-        derive: ``EnvParams -> EnvParams`` recomputing fields derived from others after a
-            perturbation (built in for CartPole-v1); replaces the built-in one, and the fields it
-            writes should not be varied.
-        name: the family's name in reports (default ``gymnax-<env_id>``).
-        env_kwargs: keyword arguments for ``gymnax.make``.
-        flip: varied fields whose sign is hidden too: each drawn instance negates them with
-            probability 1/2 (e.g. ``("force_mag",)``: the best action depends on the instance).
-    """
-    return GymnaxFamily(
-        env_id,
-        vary,
-        presets=presets,
-        nominal=nominal,
-        model_reward=model_reward,
-        derive=derive,
-        name=name,
-        env_kwargs=env_kwargs,
-        flip=flip,
-    )
+gymnax_family = GymnaxFamily
+"""The family constructor (:class:`GymnaxFamily`'s arguments)."""

@@ -4,15 +4,15 @@ from __future__ import annotations
 
 import gymnasium
 
-GYM_IDS = {
-    "dpt_jax/HIV-v0": "dpt_jax.envs.gym:HIVGymEnv",
-    "dpt_jax/Acrobot-v0": "dpt_jax.envs.gym:AcrobotGymEnv",
-    "dpt_jax/Navigation-v0": "dpt_jax.envs.gym:NavigationGymEnv",
-}
+GYM_IDS = {"dpt_jax/HIV-v0": "hiv", "dpt_jax/Acrobot-v0": "acrobot",
+           "dpt_jax/Navigation-v0": "navigation"}
+"""Gymnasium id -> family of :func:`dpt_jax.envs.gym.family_env`."""
 
 
 def register_gymnasium_envs() -> None:
     """Register every ``dpt_jax/*`` id with Gymnasium (idempotent)."""
-    for env_id, entry_point in GYM_IDS.items():
+    for env_id, family in GYM_IDS.items():
         if env_id not in gymnasium.registry:
-            gymnasium.register(id=env_id, entry_point=entry_point)
+            gymnasium.register(
+                id=env_id, entry_point="dpt_jax.envs.gym:family_env", kwargs={"family": family}
+            )

@@ -80,14 +80,11 @@ class DDQNTrainer(NamedTuple):
     """The pure functions returned by :func:`make_train` (jit/vmap them as needed)."""
 
     init: Callable[[jax.Array, PyTree], DDQNState]
-    train_episodes: Callable[..., tuple[DDQNState, jax.Array, Trajectory]]
-    train_segments: Callable[..., tuple[DDQNState, jax.Array, Trajectory]]
     train_units: Callable[..., tuple[DDQNState, jax.Array, Trajectory]]
     train: Callable[[jax.Array, PyTree, jax.Array], tuple[DDQNState, jax.Array, Trajectory]]
     update: Callable[[DDQNState, jax.Array, jax.Array], tuple[DDQNState, jax.Array]]
     act: Callable[[PyTree, jax.Array, jax.Array, jax.Array], jax.Array]
-    greedy_policy: Callable[[DDQNState], Callable[[jax.Array, jax.Array], jax.Array]]
-    epsilon_policy: Callable[[DDQNState, Any], Callable[[jax.Array, jax.Array], jax.Array]]
+    policy: Callable[..., Callable[[jax.Array, jax.Array], jax.Array]]
     q_values: Callable[[PyTree, jax.Array], jax.Array]
 
 
@@ -114,10 +111,8 @@ def make_train(config: DDQNConfig, env: Environment) -> DDQNTrainer:
     def act(net_params: PyTree, key: jax.Array, obs: jax.Array, eps: jax.Array) -> jax.Array:
         return epsilon_greedy(key, jnp.argmax(qv(net_params, obs), axis=-1), eps, num_actions)
 
-    def greedy_policy(state: DDQNState) -> Callable[[jax.Array, jax.Array], jax.Array]:
-        return lambda key, obs: act(state.online_params, key, obs, jnp.float32(0.0))
-
-    def epsilon_policy(state: DDQNState, eps: Any) -> Callable[[jax.Array, jax.Array], jax.Array]:
+    def policy(state: DDQNState, eps: Any = 0.0) -> Callable[[jax.Array, jax.Array], jax.Array]:
+        """The ``(key, obs) -> action`` policy of ``state``: ε-greedy, greedy by default."""
         return lambda key, obs: act(state.online_params, key, obs, jnp.asarray(eps, jnp.float32))
 
     def new_episode(key: jax.Array, env_params: PyTree) -> SegmentCarry:
@@ -308,8 +303,14 @@ def make_train(config: DDQNConfig, env: Environment) -> DDQNTrainer:
         segment_return = jnp.where(ended > 0, ended_sum / jnp.maximum(ended, 1), seg.episode_return)
         return state, segment_return, traj
 
-    def scan_units(run_unit: Callable, state, key, env_params, reward_norm, num: int):
-        """``num`` (static) episodes or segments in a scan: the state, returns, transitions."""
+    run_unit = run_segment if config.num_steps else run_episode
+
+    def train_units(
+        state: DDQNState, key: jax.Array, env_params: PyTree, reward_norm: jax.Array, num: int
+    ) -> tuple[DDQNState, jax.Array, Trajectory]:
+        """``num`` (static) training episodes, or segments of ``max_steps`` transitions with a
+        budget in transitions: the state, each unit's raw return (a segment's: the mean over the
+        episodes that ended in it) and its transitions (leaves ``(num, max_steps, ...)``)."""
         reward_norm = jnp.asarray(reward_norm, jnp.float32)
         chex.assert_shape(reward_norm, (2,))
 
@@ -319,33 +320,6 @@ def make_train(config: DDQNConfig, env: Environment) -> DDQNTrainer:
 
         state, (returns, traj) = jax.lax.scan(body, state, jax.random.split(key, num))
         return state, returns, traj
-
-    def train_episodes(
-        state: DDQNState,
-        key: jax.Array,
-        env_params: PyTree,
-        reward_norm: jax.Array,
-        num_episodes: int,
-    ) -> tuple[DDQNState, jax.Array, Trajectory]:
-        """Run ``num_episodes`` (static) ε-greedy training episodes; raw returns and all
-        transitions (leaves ``(num_episodes, max_steps, ...)``)."""
-        return scan_units(run_episode, state, key, env_params, reward_norm, num_episodes)
-
-    def train_segments(
-        state: DDQNState,
-        key: jax.Array,
-        env_params: PyTree,
-        reward_norm: jax.Array,
-        num_segments: int,
-    ) -> tuple[DDQNState, jax.Array, Trajectory]:
-        """Run ``num_segments`` (static) segments of a budget in transitions (``state`` from
-        ``init`` of a config with ``num_steps > 0``); each segment's return (the mean over the
-        episodes that ended in it) and its transitions."""
-        if state.segment is None:
-            raise ValueError("train_segments needs a DDQNConfig with num_steps > 0")
-        return scan_units(run_segment, state, key, env_params, reward_norm, num_segments)
-
-    train_units = train_segments if config.num_steps else train_episodes
 
     def train(
         key: jax.Array, env_params: PyTree, reward_norm: jax.Array
@@ -357,13 +331,10 @@ def make_train(config: DDQNConfig, env: Environment) -> DDQNTrainer:
 
     return DDQNTrainer(
         init=init,
-        train_episodes=train_episodes,
-        train_segments=train_segments,
         train_units=train_units,
         train=train,
         update=update,
         act=act,
-        greedy_policy=greedy_policy,
-        epsilon_policy=epsilon_policy,
+        policy=policy,
         q_values=qv,
     )

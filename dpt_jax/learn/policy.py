@@ -8,7 +8,6 @@ Design notes: docs/design_notes/learn.md#dpt_jaxlearnpolicypy
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
 
 import flax.linen as nn
 import jax
@@ -16,7 +15,6 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from dpt_jax.envs.core import stack_trees
 from dpt_jax.validation import check_int, check_range
 
 _STD_FLOOR = 1e-6
@@ -144,23 +142,11 @@ def act(state: PolicyState, obs: jax.Array, w: jax.Array) -> jax.Array:
     return jnp.argmax(logits(state, obs, w), axis=-1).astype(jnp.int32)
 
 
-def stack(states: Sequence[PolicyState]) -> PolicyState:
-    """Fitted ``states`` of one architecture as one ensemble: each array leaf gains a leading
-    member axis (what :func:`ensemble_logits` and :func:`ensemble_act` take)."""
-    if not states:
-        raise ValueError("stack needs at least one policy state")
-    return stack_trees(list(states))
-
-
-def ensemble_logits(members: PolicyState, obs: jax.Array, w: jax.Array) -> jax.Array:
-    """Mean over the members (leading axis, see :func:`stack`) of log pi(a | s, w): (..., A)."""
-    log_probs = jax.vmap(lambda m: jax.nn.log_softmax(logits(m, obs, w), axis=-1))(members)
-    return jnp.mean(log_probs, axis=0)
-
-
 def ensemble_act(members: PolicyState, obs: jax.Array, w: jax.Array) -> jax.Array:
-    """Greedy action of the members' mean log-probabilities (int32); one member: :func:`act`."""
-    return jnp.argmax(ensemble_logits(members, obs, w), axis=-1).astype(jnp.int32)
+    """Greedy action (int32) of the mean over ``members`` (states stacked along a leading axis by
+    :func:`~dpt_jax.envs.core.stack_trees`) of log pi(a | s, w); one member: :func:`act`."""
+    log_probs = jax.vmap(lambda m: jax.nn.log_softmax(logits(m, obs, w), axis=-1))(members)
+    return jnp.argmax(jnp.mean(log_probs, axis=0), axis=-1).astype(jnp.int32)
 
 
 def _fit_impl(

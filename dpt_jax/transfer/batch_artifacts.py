@@ -33,7 +33,7 @@ class DistillStage:
     """Stage 3's output."""
 
     policy_state: policy.PolicyState
-    """The distilled members, stacked (leading axis ``distill_members``; see policy.stack)."""
+    """The distilled members, stacked (leading axis ``distill_members``; ``stack_trees``)."""
     greedy_returns: jax.Array
     accuracy: jax.Array
 

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 
 from dpt_jax import compile_cache
-from dpt_jax.envs.core import Trajectory, batch_rollout, rollout
+from dpt_jax.envs.core import Trajectory, batch_rollout, rollout, stack_trees
 from dpt_jax.learn import ddqn, policy
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.progress import Progress, null_progress
@@ -195,7 +195,7 @@ def distill_ensemble(
     desc: str = "distill pi(s, w)",
     relabelling: Relabelling | None = None,
 ) -> tuple[policy.PolicyState, jax.Array]:
-    """``members`` runs of :func:`distill`, stacked (see policy.stack): (members, mean accuracy).
+    """``members`` runs of :func:`distill`, stacked (``stack_trees``): (members, mean accuracy).
 
     Member 0 uses ``key`` itself (so one member is exactly :func:`distill`), member ``j`` the key
     ``fold_in(key, j)``: its own initialization, minibatches, jitter and relabelling episodes.
@@ -209,7 +209,7 @@ def distill_ensemble(
         )
         states.append(state)
         accuracies.append(acc)
-    return policy.stack(states), jnp.mean(jnp.stack(accuracies))
+    return stack_trees(states), jnp.mean(jnp.stack(accuracies))
 
 
 def policy_template(
@@ -219,4 +219,4 @@ def policy_template(
     inputs = jnp.zeros((2, env.obs_dim + latent_dim), jnp.float32)
     key = jax.random.key(0)
     one = lambda: policy.init(key, config, inputs, env.num_actions, latent_dim=latent_dim)  # noqa: E731
-    return jax.eval_shape(lambda: policy.stack([one()] * members))
+    return jax.eval_shape(lambda: stack_trees([one()] * members))

@@ -16,6 +16,7 @@ import numpy as np
 
 from dpt_jax.envs import acrobot, hiv, navigation
 from dpt_jax.envs.core import Environment, stack_trees
+from dpt_jax.learn.double_q import DDQNConfig
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.model_env import ModelReward
 from dpt_jax.validation import check_int
@@ -48,6 +49,23 @@ VALIDATION_TEST_SEED = 777
 """The test seed settings are chosen on (``--num-test 20 --test-seed 777``): validation only."""
 NAV_STUCK = 0.05
 """Navigation model reward: a predicted move shorter than this counts as invalid (-5)."""
+
+# The experts' Double DQNs on a 2-core CPU budget: (128, 128) instead of the paper's (256, 512)
+# (docs/results.md#deviations-from-the-paper).
+HIV_EXPERT_DDQN = DDQNConfig(
+    hidden=(128, 128), num_episodes=200, eps_decay=0.99, normalize_rewards=True,
+    reward_transform="symlog", buffer_capacity=40_000,
+)
+"""HIV's experts: symlog learning rewards; the paper's 500 episodes scored lower on the 20
+validation patients (docs/studies/hiv_expert_budget.md)."""
+ACROBOT_EXPERT_DDQN = DDQNConfig(
+    hidden=(128, 128), num_episodes=150, eps_decay=0.98, buffer_capacity=60_000
+)
+"""Acrobot's experts: 150 episodes per instance."""
+NAV_EXPERT_DDQN = DDQNConfig(
+    hidden=(128, 128), num_episodes=300, eps_decay=0.99, buffer_capacity=30_000
+)
+"""Navigation's experts: 300 episodes per instance."""
 
 
 @functools.cache

@@ -160,7 +160,7 @@ def hipmdp(
         reward_norm = jnp.mean(art.experts.reward_norm, axis=0)
 
         def plan(q_state, k, w):
-            q_state, _, _ = trainer.train_episodes(
+            q_state, _, _ = trainer.train_units(
                 q_state, k, ModelParams(bnn_state=bnn_state, w=w), reward_norm, sim_episodes
             )
             return q_state
