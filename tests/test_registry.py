@@ -15,7 +15,7 @@ from dpt_jax.transfer.score_types import scores_of
 from experiments import figures, report
 from experiments import navigation as nav_exp
 from experiments.runner import run_experiment
-from tests.test_benchmark_dpt_vs_hipmdp import TINY
+from tests.test_benchmarks import TINY
 
 NAME = "held-mean"
 
