@@ -72,8 +72,8 @@ def bnn_fit(config, env, n: int, repeats: int) -> tuple[dict[str, Any], bnn.BNNS
     k_data, k_init, k_fit = jax.random.split(jax.random.key(1), 3)
     data = synthetic_transitions(k_data, n, TRANSITIONS_PER_INSTANCE, env)
     state = bnn.init(k_init, cfg, data, env.num_actions, n)
-    r = timing.timed(lambda k, s, d: bnn.fit(k, cfg, s, d, 1),
-                     [(k, state, data) for k in jax.random.split(k_fit, repeats)])
+    r = timing.timed(lambda k, s, d: bnn.fit(k, cfg, s, d),  # one alternation
+                     [(k[None], state, data) for k in jax.random.split(k_fit, repeats)])
     return {"compile_s": r["compile_s"], "run_s": r["median_s"]}, state
 
 

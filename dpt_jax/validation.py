@@ -77,6 +77,16 @@ def check_int(name: str, value: Any, low: int = 0, high: float = math.inf) -> No
         raise ValueError(f"{name} must be an integer in [{low}, {high}], got {value!r}")
 
 
+def check_widths(name: str, value: Any) -> tuple[int, ...]:
+    """``value`` as a tuple of layer widths, or raise unless it is a non-empty list or tuple of
+    integers >= 1 (a config's ``hidden``)."""
+    if not isinstance(value, (list, tuple)) or not value:
+        raise ValueError(f"{name} must be a non-empty tuple of integers >= 1, got {value!r}")
+    for i, width in enumerate(value):
+        check_int(f"{name}[{i}]", width, 1)
+    return tuple(value)
+
+
 def check_choice(name: str, value: Any, choices: tuple) -> None:
     """Raise unless ``value`` is one of ``choices``."""
     if value not in choices:

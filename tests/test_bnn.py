@@ -204,9 +204,9 @@ def family():
     test = _flat_data(*_family_data(TRAIN_C, 100, 1))
     state0 = bnn.init(jax.random.key(0), FAMILY, train, 3, TRAIN_C.size)
     mse0 = _mse(state0, test, jax.random.key(5))
-    state1, hist1 = bnn.fit(jax.random.key(1), FAMILY, state0, train, CHUNK)
+    state1, hist1 = bnn.fit(jax.random.split(jax.random.key(1), CHUNK), FAMILY, state0, train)
     cache = bnn._fit_jit._cache_size()
-    state2, hist2 = bnn.fit(jax.random.key(2), FAMILY, state1, train, CHUNK)
+    state2, hist2 = bnn.fit(jax.random.split(jax.random.key(2), CHUNK), FAMILY, state1, train)
     return dict(
         train=train,
         test=test,
@@ -235,10 +235,11 @@ def test_fit_compiles_once_per_chunk(family):
 
 @pytest.mark.pipeline
 def test_same_key_same_fit(family):
-    a, ha = bnn.fit(jax.random.key(1), FAMILY, family["state0"], family["train"], CHUNK)
+    state0, train = family["state0"], family["train"]
+    a, ha = bnn.fit(jax.random.split(jax.random.key(1), CHUNK), FAMILY, state0, train)
     chex.assert_trees_all_equal(a, family["state1"])
     chex.assert_trees_all_equal(ha, family["hist"][0])
-    b, _ = bnn.fit(jax.random.key(9), FAMILY, family["state0"], family["train"], CHUNK)
+    b, _ = bnn.fit(jax.random.split(jax.random.key(9), CHUNK), FAMILY, state0, train)
     assert not np.allclose(np.asarray(b.latents), np.asarray(a.latents))
 
 
@@ -248,10 +249,10 @@ def test_fit_one_alternation_at_a_time_equals_one_call(family):
     keys = jax.random.split(jax.random.key(1), CHUNK)
     state = family["state0"]
     for k in keys:
-        state, _ = bnn.fit_alternations(k[None], FAMILY, state, family["train"])
+        state, _ = bnn.fit(k[None], FAMILY, state, family["train"])
     chex.assert_trees_all_close(state, family["state1"], rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="alt_keys"):
-        bnn.fit_alternations(keys[:0], FAMILY, state, family["train"])
+        bnn.fit(keys[:0], FAMILY, state, family["train"])
 
 
 @pytest.mark.pipeline
@@ -423,8 +424,6 @@ def test_init_and_fit_validation(family):
         bnn.init(jax.random.key(0), FAMILY, data, 3, 1)
     with pytest.raises(ValueError, match="valid"):
         bnn.init(jax.random.key(0), FAMILY, data.replace(valid=jnp.zeros(8, bool)), 3, 2)
-    with pytest.raises(ValueError, match="num_alternations"):
-        bnn.fit(jax.random.key(0), FAMILY, family["state"], family["train"], 0)
 
 
 @pytest.mark.slow
@@ -434,7 +433,7 @@ def test_default_config_fit_improves():
     train = _flat_data(*_family_data(TRAIN_C, 400, 0))
     test = _flat_data(*_family_data(TRAIN_C, 100, 1))
     state = bnn.init(jax.random.key(0), config, train, 3, TRAIN_C.size)
-    state, hist = bnn.fit(jax.random.key(1), config, state, train, 30)
+    state, hist = bnn.fit(jax.random.split(jax.random.key(1), 30), config, state, train)
     pred = bnn_inference.predict(
         jax.random.key(2), config, state, test.obs, test.action, state.latents[test.instance]
     )

@@ -101,6 +101,22 @@ def _observation_space(env: Environment) -> spaces.Box:
     return spaces.Box(low=-high, high=high, shape=(env.obs_dim,), dtype=np.float32)
 
 
+def _attach(
+    adapter: Any, env: Environment, params: PyTree, render_mode: str | None,
+    raw_state: RawStateFn | None, batched: bool,
+) -> None:
+    """What both adapters hold: ``env``, ``params`` as JAX arrays, the raw-state accessor and the
+    compiled ``(reset, step)`` (vmapped when ``batched``)."""
+    if render_mode is not None:
+        raise ValueError(f"render_mode must be None (no rendering), got {render_mode!r}")
+    adapter.render_mode = render_mode
+    adapter.jax_env = env
+    adapter.params = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)), params)
+    adapter._raw_state = raw_state if raw_state is not None else default_raw_state(env)
+    adapter._reset_fn, adapter._step_fn = _compiled(env)[2:] if batched else _compiled(env)[:2]
+    adapter._state = None
+
+
 class JaxGymEnv(gymnasium.Env):
     """One instance of a JAX HiP-MDP family as a ``gymnasium.Env``: ``params``, preset
     ``instance``, or the family's ``default_params``.
@@ -121,23 +137,16 @@ class JaxGymEnv(gymnasium.Env):
         render_mode: str | None = None,
         raw_state: RawStateFn | None = None,
     ):
-        if render_mode is not None:
-            raise ValueError(f"render_mode must be None (no rendering), got {render_mode!r}")
         if instance is not None:
             if params is not None:
                 raise ValueError("give either instance or params, not both")
             check_int("instance", instance, 0, env.num_presets - 1)
             params = env.preset(int(instance))
         params = env.default_params if params is None else params
-        self.render_mode = render_mode
-        self.jax_env = env
-        self.params = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)), params)
+        _attach(self, env, params, render_mode, raw_state, batched=False)
         self.observation_space = _observation_space(env)
         self.action_space = spaces.Discrete(env.num_actions)
-        self._raw_state = raw_state if raw_state is not None else default_raw_state(env)
-        self._reset_fn, self._step_fn = _compiled(env)[:2]
         self._key: jax.Array | None = None
-        self._state: PyTree = None
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -195,26 +204,19 @@ class JaxVectorEnv(VectorEnv):
         render_mode: str | None = None,
         raw_state: RawStateFn | None = None,
     ):
-        if render_mode is not None:
-            raise ValueError(f"render_mode must be None (no rendering), got {render_mode!r}")
         leaves = jax.tree_util.tree_leaves(params_batch)
         sizes = {int(np.shape(leaf)[0]) if np.ndim(leaf) else -1 for leaf in leaves}
         if len(sizes) != 1 or -1 in sizes or 0 in sizes:
             raise ValueError(
                 "params_batch must have one leading instance axis of equal size on every leaf"
             )
-        self.render_mode = render_mode
-        self.jax_env = env
-        self.params = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)), params_batch)
+        _attach(self, env, params_batch, render_mode, raw_state, batched=True)
         self.num_envs = sizes.pop()
         self.single_observation_space = _observation_space(env)
         self.single_action_space = spaces.Discrete(env.num_actions)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self._raw_state = raw_state if raw_state is not None else default_raw_state(env)
-        self._reset_fn, self._step_fn = _compiled(env)[2:]
         self._keys: jax.Array | None = None
-        self._state: PyTree = None
         self._autoreset = np.zeros((self.num_envs,), dtype=np.bool_)
 
     def reset(

@@ -38,7 +38,6 @@ __all__ = [
     "TransitionData",
     "energy",
     "fit",
-    "fit_alternations",
     "flat_weights",
     "forward",
     "init",
@@ -311,23 +310,15 @@ _fit_jit = jax.jit(_fit_impl, static_argnames=("config",))
 
 
 def fit(
-    key: jax.Array, config: BNNConfig, state: BNNState, data: TransitionData, num_alternations: int
-) -> tuple[BNNState, dict[str, jax.Array]]:
-    """Alternate posterior and latent updates ``num_alternations`` times (one jitted scan).
-
-    Returns the new state (its normalization kept) and the history ``energy`` and
-    ``latent_objective``, one value per alternation. Compiles once per
-    ``(config, num_alternations, data shape)``, so callers may chunk.
-    """
-    check_int("num_alternations", num_alternations, 1)
-    return _fit_jit(jax.random.split(key, num_alternations), config, state, data)
-
-
-def fit_alternations(
     alt_keys: jax.Array, config: BNNConfig, state: BNNState, data: TransitionData
 ) -> tuple[BNNState, dict[str, jax.Array]]:
-    """:func:`fit` with one given key per alternation: ``fit(key, ..., n)`` equals calls of this
-    on consecutive slices of ``jax.random.split(key, n)`` (callers report progress per slice)."""
+    """Alternate posterior and latent updates once per key of ``alt_keys`` (one jitted scan).
+
+    Returns the new state (its normalization kept) and the history ``energy`` and
+    ``latent_objective``, one value per alternation. Compiles once per ``(config, number of keys,
+    data shape)``; calls on consecutive slices of one key array equal one call on all of it, so
+    callers may chunk (and report progress per chunk).
+    """
     if alt_keys.ndim != 1 or alt_keys.shape[0] < 1:
         raise ValueError(f"alt_keys must be a non-empty 1-D key array, got shape {alt_keys.shape}")
     return _fit_jit(alt_keys, config, state, data)

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from dpt_jax.validation import check_int, check_range
+from dpt_jax.validation import check_int, check_range, check_widths
 
 PyTree = Any
 LOG_2PI = math.log(2.0 * math.pi)
@@ -58,10 +58,7 @@ class BNNConfig:
     """Default number of posterior/latent alternations of a full batch fit."""
 
     def __post_init__(self) -> None:
-        if not isinstance(self.hidden, tuple) or len(self.hidden) < 1:
-            raise ValueError(f"hidden must be a non-empty tuple of ints >= 1, got {self.hidden!r}")
-        for width in self.hidden:
-            check_int("hidden", width, 1)
+        object.__setattr__(self, "hidden", check_widths("hidden", self.hidden))
         check_range("alpha", self.alpha, 0.0, 1.0, low_inclusive=False)
         check_int("num_samples", self.num_samples, 1)
         check_range("learning_rate", self.learning_rate, 0.0, low_inclusive=False)

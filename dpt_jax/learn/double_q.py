@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from dpt_jax.envs.core import Environment, Trajectory, rollout
-from dpt_jax.validation import check_choice, check_int, check_range
+from dpt_jax.validation import check_choice, check_int, check_range, check_widths
 
 PyTree = Any
 
@@ -75,12 +75,7 @@ class DDQNConfig:
         return self.eps_anneal_steps or self.num_steps // 2
 
     def __post_init__(self) -> None:
-        hidden = tuple(self.hidden) if isinstance(self.hidden, (list, tuple)) else self.hidden
-        if not isinstance(hidden, tuple) or not hidden:
-            raise ValueError(f"hidden must be a non-empty tuple of integers >= 1, got {hidden!r}")
-        for width in hidden:
-            check_int("hidden", width, low=1)
-        object.__setattr__(self, "hidden", hidden)
+        object.__setattr__(self, "hidden", check_widths("hidden", self.hidden))
         check_range("gamma", self.gamma, 0.0, 1.0)
         check_range("learning_rate", self.learning_rate, 0.0, low_inclusive=False)
         check_range("max_grad_norm", self.max_grad_norm, 0.0, low_inclusive=False)

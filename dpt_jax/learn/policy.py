@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from dpt_jax.validation import check_int, check_range
+from dpt_jax.validation import check_int, check_range, check_widths
 
 _STD_FLOOR = 1e-6
 
@@ -38,10 +38,7 @@ class PolicyConfig:
     """Std of Gaussian noise on the standardized latent inputs of each minibatch, in [0, 10]."""
 
     def __post_init__(self) -> None:
-        hidden = tuple(self.hidden)
-        object.__setattr__(self, "hidden", hidden)
-        for i, width in enumerate(hidden):
-            check_int(f"hidden[{i}]", width, 1)
+        object.__setattr__(self, "hidden", check_widths("hidden", self.hidden))
         check_range("learning_rate", self.learning_rate, 0.0, 1.0, low_inclusive=False)
         check_int("batch_size", self.batch_size, 1)
         check_int("num_steps", self.num_steps, 1)

@@ -104,7 +104,7 @@ def fit_model(
         size = min(chunk, total - done)
         # one call per alternation (the bar advances), keys as one call for the whole chunk
         for alt_key in jax.random.split(chunk_key, size):
-            state, _ = bnn.fit_alternations(alt_key[None], config, state, data)
+            state, _ = bnn.fit(alt_key[None], config, state, data)
             bar.update(1)
         done += size
     bar.close()
