@@ -24,12 +24,6 @@ def rk4_step(f: Derivative, y: jax.Array, h: float | jax.Array) -> jax.Array:
     return y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
-def rk4(f: Derivative, y0: jax.Array, duration: float, num_steps: int) -> jax.Array:
-    """Integrate ``dy/dt = f(y)`` over ``duration`` with ``num_steps`` equal RK4 steps."""
-    h = jnp.asarray(duration / num_steps, dtype=jnp.result_type(y0))
-    return jax.lax.fori_loop(0, num_steps, lambda _, y: rk4_step(f, y, h), y0)
-
-
 def _two_sum_error(a: jax.Array, b: jax.Array, s: jax.Array) -> jax.Array:
     """Knuth's TwoSum: the exact rounding error ``e = (a + b) - s`` of ``s = fl(a + b)``."""
     bb = s - a
@@ -37,7 +31,8 @@ def _two_sum_error(a: jax.Array, b: jax.Array, s: jax.Array) -> jax.Array:
 
 
 def rk4_compensated(f: Callable[[Any], Any], y0: Any, duration: float, num_steps: int) -> Any:
-    """RK4 like :func:`rk4` for a pytree state, with compensated (Kahan/TwoSum) accumulation.
+    """Classical RK4 (as :func:`rk4_step`) in ``num_steps`` equal steps, for a pytree state, with
+    compensated (Kahan/TwoSum) accumulation.
 
     ``f`` maps a pytree to a pytree of the same structure. Rounding does not accumulate with the
     step count.
