@@ -97,7 +97,7 @@ def run_domain(name: str, args: Any) -> tuple[list[dict[str, Any]], dict[str, An
     cache = StageCache(directory, on_event=log, on_stage=records.append)
     art, _ = train_batch(domain, config.batch, stage_keys(args.seed).batch, cache)
     trained = [r.name for r in records if r.status == "computed"]
-    log(f"artifacts {directory}: trained {trained or 'none'}, the rest loaded")
+    log(f"artifacts {directory}: trained {trained or 'none'}")
     env, e, params = domain.env, config.eval, domain.test_instance(0)
 
     def episode(method: str) -> Callable:
@@ -119,12 +119,17 @@ def run_domain(name: str, args: Any) -> tuple[list[dict[str, Any]], dict[str, An
     hip = {"HiP-MDP": (jax.jit(episode("HiP-MDP")), hip_sets),
            f"HiP-MDP: 1 of {plans} plans": (hipmdp_plan(domain, config), [s[:2] for s in hip_sets])}
     rest = {m: (jax.jit(episode(m)), whole) for m in ("PCA", "robust")}
-    times = {**timing.timed_together(dpt), **timing.timed_together(hip),
-             **timing.timed_together(rest)}
-    dpt_s = times["DPT"]["median_s"]
-    rows = [{"domain": name, "timed": t, "instances": 1, "compile_s": r["compile_s"],
-             "median_s": r["median_s"], "over_DPT": r["median_s"] / dpt_s, "runs_s": r["runs_s"]}
-            for t, r in times.items()]
+    rows: list[dict[str, Any]] = []
+    for group, count in ((dpt, 1), (hip, plans), (rest, 0)):  # count: the piece's per episode
+        times = timing.timed_together(group)
+        whole_s = next(iter(times.values()))["median_s"]
+        for i, (t, r) in enumerate(times.items()):
+            dpt_s = rows[0]["median_s"] if rows else r["median_s"]  # DPT's episode is first
+            rows.append({"domain": name, "timed": t, "instances": 1, "compile_s": r["compile_s"],
+                         "median_s": r["median_s"], "over_DPT": r["median_s"] / dpt_s,
+                         "runs_s": r["runs_s"]})
+            if i and count:  # a piece: its share of its method's episode
+                rows[-1]["of_episode"] = count * r["median_s"] / whole_s
     log(f"timing DPT and PCA on {args.scaling} instances at once")
     for m in ("DPT", "PCA"):
         fn = jax.jit(jax.vmap(episode(m), in_axes=(None, 0, 0)))

@@ -102,6 +102,8 @@ def test_dpt_against_hipmdp_on_tiny_budgets(tmp_path):
                           ("PCA, vmapped", 2)}
     assert all(r["median_s"] > 0 and r["compile_s"] > 0 for r in doc["rows"])
     assert timed[("DPT", 1)]["over_DPT"] == 1.0
+    plan, hip = timed[("HiP-MDP: 1 of 4 plans", 1)], timed[("HiP-MDP", 1)]
+    assert plan["of_episode"] == pytest.approx(4 * plan["median_s"] / hip["median_s"])
 
 
 def test_compile_log_is_read_by_function(tmp_path):
