@@ -35,7 +35,6 @@ from dpt_jax.envs.gymnax_params import (
     ModelReward,
     as_leaf,
     checked_vary,
-    is_float,
     kind_of,
     leaf_fields,
     strong,
@@ -127,16 +126,7 @@ class GymnaxFamily(Environment):
         self._check_spaces()
         self.max_steps = self._time_limit()
 
-        # the fields that may be varied: scalar floats, nonzero at the nominal instance
-        self.float_fields = tuple(
-            f
-            for f in fields
-            if f != TIME_LIMIT_FIELD
-            and f not in derived
-            and is_float(getattr(base, f))
-            and float(getattr(params, f)) != 0.0
-        )
-        self.vary = checked_vary(env_id, vary, base, fields, derived, self.float_fields)
+        self.vary = checked_vary(env_id, vary, base, params, derived)
         self.vary_fields = tuple(self.vary)
         self._stds = jnp.asarray([self.vary[f] for f in self.vary_fields], jnp.float32)
         if isinstance(flip, str) or not all(f in self.vary for f in flip):

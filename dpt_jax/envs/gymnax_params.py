@@ -138,16 +138,17 @@ def kind_of(value: Any) -> str:
 
 
 def checked_vary(
-    env_id: str,
-    vary: Mapping[str, float],
-    base: EnvParams,
-    fields: list[str],
-    derived: tuple,
-    float_fields: tuple[str, ...],
+    env_id: str, vary: Mapping[str, float], base: EnvParams, nominal: EnvParams, derived: tuple
 ) -> dict[str, float]:
-    """``vary`` as ``{field: std}``, or a one-line ValueError naming the bad field; ``float_fields``
-    are the fields that may be varied."""
-    allowed = list(float_fields)
+    """``vary`` as ``{field: std}``, or a one-line ValueError naming the bad field. The fields that
+    may be varied: ``base``'s scalar floats but the time limit and ``derived``, nonzero at
+    ``nominal``."""
+    fields = leaf_fields(base)
+    allowed = [
+        f for f in fields
+        if f != TIME_LIMIT_FIELD and f not in derived and is_float(getattr(base, f))
+        and float(getattr(nominal, f)) != 0.0
+    ]
     if not isinstance(vary, Mapping) or not vary:
         raise ValueError(
             f"vary must map at least one {env_id} EnvParams field to its prior std; "
