@@ -51,7 +51,9 @@ def executable(fn: Callable, *args: Any) -> tuple[Any, float]:
 
 
 def clear() -> None:
-    """Forget every cached builder result and executable (the next call compiles again)."""
+    """Forget every cached builder result and executable, and JAX's own caches (module-level
+    jits with static arguments included): the next call traces and compiles again."""
     for cached in _BUILDERS:
         cached.cache_clear()
     _EXECUTABLES.clear()
+    jax.clear_caches()

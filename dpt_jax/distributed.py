@@ -16,8 +16,6 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from dpt_jax import compile_cache
-
 PyTree = Any
 AXIS = "instances"
 """Name of the mesh axis the instance axis is sharded over."""
@@ -194,23 +192,25 @@ def _shard_map() -> tuple[Callable, dict[str, bool]]:
     return smap, ({"check_vma": False} if "check_vma" in names else {"check_rep": False})
 
 
-@compile_cache.builder
 def map_sharded(
-    fn: Callable[..., PyTree], mesh: Mesh, num_shared: int = 0
+    fn: Callable[..., PyTree], mesh: Mesh | None, num_shared: int = 0
 ) -> Callable[..., PyTree]:
-    """Jitted ``fn`` over the leading axis of its arguments, each device looping over its shard.
+    """Jitted ``fn`` over the leading axis of its arguments, item after item (``lax.map``).
 
-    The first ``num_shared`` arguments are not mapped: every item gets them whole. The mapped axis
-    is split over ``mesh`` (a multiple of its device count: :func:`pad_and_shard`); the results are
-    those of ``jax.jit(fn)(*item)`` item by item, bit for bit. Built once per
-    ``(fn, mesh, num_shared)``.
+    The first ``num_shared`` arguments are not mapped: every item gets them whole. With ``mesh``
+    the mapped axis is split over it (a multiple of its device count: :func:`pad_and_shard`),
+    each device looping over its shard; the results are those of ``jax.jit(fn)(*item)`` item by
+    item, bit for bit.
     """
-    smap, no_check = _shard_map()
-    spec = PartitionSpec(AXIS)
 
     def local(*args: PyTree) -> PyTree:
         shared, mapped = args[:num_shared], args[num_shared:]
         return jax.lax.map(lambda item: fn(*shared, *item), mapped)
+
+    if mesh is None:
+        return jax.jit(local)
+    smap, no_check = _shard_map()
+    spec = PartitionSpec(AXIS)
 
     def run(*args: PyTree) -> PyTree:
         specs = (PartitionSpec(),) * num_shared + (spec,) * (len(args) - num_shared)
@@ -221,50 +221,3 @@ def map_sharded(
 
 def _is_key(x: Any) -> bool:
     return hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
-
-
-class PrimaryWritesCache:
-    """A :class:`dpt_jax.artifacts.StageCache` for multi-process runs: process 0 alone reads and
-    writes checkpoints and broadcasts what it loaded, so every process makes the same
-    load-or-compute decision (and takes part in the same collectives) without a shared disk."""
-
-    def __init__(self, cache: Any):
-        self.cache = cache
-
-    def run(
-        self,
-        name: str,
-        config: Any,
-        compute: Callable[[], PyTree],
-        template: Callable[[], PyTree],
-    ) -> PyTree:
-        """Like ``StageCache.run``: load (on process 0, then broadcast) or compute everywhere
-        (a read-only cache: :class:`~dpt_jax.artifacts.MissingStage` on every process)."""
-        loaded = self.try_load(name, config, template)
-        if loaded is not None:
-            return loaded
-        if self.mode != "compute":  # a read-only cache: every process stops alike
-            from dpt_jax.artifacts import MissingStage
-
-            raise MissingStage(name, self.cache.path(name, config))
-        out = compute()
-        if is_primary():
-            self.cache.store(name, config, out)
-        return out
-
-    @property
-    def mode(self) -> str:
-        """The wrapped cache's mode."""
-        return self.cache.mode
-
-    def try_load(self, name: str, config: Any, template: Callable[[], PyTree]) -> PyTree | None:
-        """Like ``StageCache.try_load``, the same answer on every process."""
-        from jax.experimental import multihost_utils
-
-        loaded = self.cache.try_load(name, config, template) if is_primary() else None
-        hit = multihost_utils.broadcast_one_to_all(np.int32(loaded is not None))
-        if not int(hit):
-            return None
-        zeros = jax.tree_util.tree_map(lambda t: np.zeros(t.shape, t.dtype), template())
-        tree = multihost_utils.broadcast_one_to_all(loaded if is_primary() else zeros)
-        return jax.tree_util.tree_map(jnp.asarray, tree)

@@ -87,13 +87,12 @@ def worker(args: argparse.Namespace) -> int:
         float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))))
         for a, b in pairs
     )
-    # stage checkpoints: process 0 alone writes, and broadcasts what it loads
-    cache = distributed.PrimaryWritesCache(StageCache(Path(tempfile.mkdtemp(prefix="demo"))))
+    # stage checkpoints: process 0 alone reads and writes, and broadcasts what it loads
+    cache = StageCache(Path(tempfile.mkdtemp(prefix="demo")))
     returns = np.asarray(sharded.reward * sharded.valid).sum(axis=1).astype(np.float32)
-    template = lambda: {"returns": jax.ShapeDtypeStruct((n,), np.float32)}  # noqa: E731
     stage = {"instances": n, "seed": 1}
-    cache.run("demo", stage, lambda: {"returns": jax.numpy.asarray(returns)}, template)
-    again = cache.run("demo", stage, lambda: {"returns": jax.numpy.full(n, np.nan)}, template)
+    cache.run("demo", lambda s: {"returns": jax.numpy.asarray(returns)}, stage)
+    again = cache.run("demo", lambda s: {"returns": jax.numpy.full(n, np.nan)}, stage).value
     cache_ok = bool(np.array_equal(np.asarray(again["returns"]), returns))
     ok = diff <= 1e-5 and cache_ok
     if distributed.is_primary():

@@ -8,9 +8,6 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import jax
-
-from dpt_jax import distributed
 from dpt_jax.artifacts import StageCache, atomic_write_json, config_key
 from dpt_jax.transfer.config import TransferConfig
 from dpt_jax.transfer.domain import Domain
@@ -63,8 +60,7 @@ def source_cache(artifacts: Path | None, seed: int, log: Callable) -> Any:
         return None
     source = artifacts_dir(artifacts, seed)
     log(f"batch phase: read-only from {source}")
-    cache = StageCache(source, mode="load", on_event=log)
-    return distributed.PrimaryWritesCache(cache) if jax.process_count() > 1 else cache
+    return StageCache(source, mode="load", on_event=log)
 
 
 def write_report(

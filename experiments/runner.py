@@ -337,8 +337,6 @@ def _run_one(
     progress = cli.progress_factory(not args.no_progress and primary)
     log = lambda msg: primary and print(f"[{spec.name}] {msg}", flush=True)  # noqa: E731
     cache = StageCache(out / "artifacts", on_event=log)
-    if jax.process_count() > 1:
-        cache = distributed.PrimaryWritesCache(cache)
     panel_runs = args.panel_runs
     if panel_runs is None:
         panel_runs = min(spec.panel_runs, config.eval.num_runs)

@@ -1,7 +1,9 @@
-"""Checkpoints: round trip, config keys, corruption and half-written files are never loaded."""
+"""Checkpoints and the stage runner: round trip without a template, keys by value, corruption,
+half-written files and payloads that do not fit their recorded structure are never loaded."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import stat
@@ -10,10 +12,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from flax import struct
+from flax import serialization, struct
 
 from dpt_jax.artifacts import (
     ArtifactError,
+    MissingStage,
     StageCache,
     atomic_write_bytes,
     atomic_write_json,
@@ -21,35 +24,50 @@ from dpt_jax.artifacts import (
     load,
     save,
 )
+from dpt_jax.transfer.episode_runs import MethodResults
 
 
 @struct.dataclass
 class _State:
     a: jax.Array
     b: dict
+    n: int = struct.field(pytree_node=False, default=3)
 
 
 def _state(scale: float = 1.0) -> _State:
-    return _State(a=jnp.arange(4.0) * scale, b={"w": jnp.ones((2, 3)) * scale})
+    return _State(a=jnp.arange(4.0) * scale, b={"w": jnp.ones((2, 3)) * scale, "none": None})
 
 
-def _template() -> _State:
-    return jax.eval_shape(_state)
-
-
-def test_round_trip_and_key(tmp_path):
+def test_round_trip_without_a_template_and_key(tmp_path):
     save(tmp_path / "s", _state(2.0), {"lr": 1})
-    out = load(tmp_path / "s", _template(), {"lr": 1})
+    out = load(tmp_path / "s", {"lr": 1})
+    assert isinstance(out, _State) and out.n == 3 and out.b["none"] is None
     np.testing.assert_array_equal(out.a, np.arange(4.0) * 2)
     np.testing.assert_array_equal(out.b["w"], np.full((2, 3), 2.0))
-    with pytest.raises(ArtifactError, match="another configuration"):
-        load(tmp_path / "s", _template(), {"lr": 2})
+    with pytest.raises(ArtifactError, match="another identity"):
+        load(tmp_path / "s", {"lr": 2})
 
 
-def test_config_key_is_canonical():
+def test_plain_dataclasses_tuples_and_python_numbers_come_back_as_they_were(tmp_path):
+    res = MethodResults(
+        returns=np.arange(6, dtype=np.float32).reshape(2, 3), compute_s=np.ones((2, 3)),
+        rewards=np.zeros((2, 3, 4)), faults=np.zeros((2, 3), bool), compile_s=1.25,
+        paths=(np.ones((2, 2), np.float32), None),
+    )
+    save(tmp_path / "r", {"DPT": res}, {})
+    back = load(tmp_path / "r", {})["DPT"]
+    assert back.compile_s == 1.25 and isinstance(back.compile_s, float)
+    assert back.paths[1] is None and back.returns.dtype == np.float32
+    np.testing.assert_array_equal(back.paths[0], res.paths[0])
+
+
+def test_config_key_is_canonical_and_a_function_has_none():
     assert config_key({"a": 1, "b": [1, 2]}) == config_key({"b": [1, 2], "a": 1})
     assert config_key({"a": 1}) != config_key({"a": 2})
     assert config_key({"x": np.arange(3)}) == config_key({"x": [0, 1, 2]})
+    assert config_key(jax.random.key(1)) != config_key(jax.random.key(2))
+    with pytest.raises(ValueError, match="function"):
+        config_key({"f": lambda x: x})
 
 
 def test_corrupted_bytes_are_refused(tmp_path):
@@ -58,43 +76,70 @@ def test_corrupted_bytes_are_refused(tmp_path):
     data[len(data) // 2] ^= 0xFF
     (tmp_path / "s.msgpack").write_bytes(bytes(data))
     with pytest.raises(ArtifactError, match="checksum"):
-        load(tmp_path / "s", _template(), {})
+        load(tmp_path / "s", {})
 
 
 def test_missing_metadata_means_incomplete(tmp_path):
     save(tmp_path / "s", _state(), {})
     (tmp_path / "s.json").unlink()  # as if killed between the data and the metadata write
     with pytest.raises(ArtifactError, match="incomplete"):
-        load(tmp_path / "s", _template(), {})
+        load(tmp_path / "s", {})
 
 
-def test_wrong_shapes_are_refused(tmp_path):
+def test_arrays_that_do_not_fit_the_recorded_structure_are_refused(tmp_path):
     save(tmp_path / "s", _state(), {})
-    wrong = _State(a=jax.ShapeDtypeStruct((5,), jnp.float32), b=_template().b)
-    with pytest.raises(ArtifactError, match="shapes"):
-        load(tmp_path / "s", wrong, {})
+    doc = serialization.msgpack_restore((tmp_path / "s.msgpack").read_bytes())
+    doc["leaves"]["0"] = np.zeros(5, np.float32)  # the description says (4,)
+    data = serialization.msgpack_serialize(doc)
+    (tmp_path / "s.msgpack").write_bytes(data)
+    meta = json.loads((tmp_path / "s.json").read_text())
+    meta["sha256"] = hashlib.sha256(data).hexdigest()  # a consistent checksum, a wrong shape
+    (tmp_path / "s.json").write_text(json.dumps(meta))
+    with pytest.raises(ArtifactError, match="shape"):
+        load(tmp_path / "s", {})
 
 
-def test_stage_cache_runs_once_and_retrains_corrupt(tmp_path):
-    events, calls = [], []
-    cache = StageCache(tmp_path, on_event=events.append)
+def test_stage_cache_runs_once_keys_by_arguments_and_retrains_corrupt(tmp_path):
+    events, calls, records = [], [], []
+    cache = StageCache(tmp_path, on_event=events.append, on_stage=records.append)
 
-    def compute():
-        calls.append(1)
-        return _state(3.0)
+    def compute(k, scale):
+        calls.append(k)
+        return _state(scale)
 
-    first = cache.run("stage", {"k": 1}, compute, _template)
-    second = cache.run("stage", {"k": 1}, compute, _template)
-    assert len(calls) == 1 and "reused checkpoint" in events[-1]
-    np.testing.assert_array_equal(first.a, second.a)
-    cache.run("stage", {"k": 2}, compute, _template)  # another config: computed again
-    assert len(calls) == 2
-    meta = cache.path("stage", {"k": 1}).with_suffix(".json")
+    first = cache.run("stage", compute, 1, 3.0)
+    second = cache.run("stage", compute, 1, 3.0)
+    assert calls == [1] and "reused checkpoint" in events[-1] and first.key == second.key
+    assert [r.status for r in records] == ["computed", "loaded"]
+    np.testing.assert_array_equal(first.value.a, second.value.a)
+    cache.run("stage", compute, 2, 3.0)  # another argument: computed again
+    cache.run("stage", compute, 1, 3.0, version=2)  # another format: computed again
+    assert calls == [1, 2, 1]
+    # a later stage keys on an upstream stage's key, and its compute gets the value
+    down = cache.run("down", lambda up: {"sum": jnp.sum(up.a)}, first)
+    assert float(down.value["sum"]) == 18.0
+    meta = tmp_path / f"stage-{first.key[:16]}.json"
     doc = json.loads(meta.read_text())
     doc["sha256"] = "0" * 64
     meta.write_text(json.dumps(doc))
-    cache.run("stage", {"k": 1}, compute, _template)
-    assert len(calls) == 3 and "not used" in events[-1]
+    cache.run("stage", compute, 1, 3.0)
+    assert calls == [1, 2, 1, 1] and any("not used" in e for e in events)
+    # a read-only cache never computes; one reading another's folder finds its stages
+    with pytest.raises(MissingStage, match="stage"):
+        StageCache(tmp_path, mode="load").run("stage", compute, 9, 3.0)
+    other = StageCache(tmp_path / "other").reading(StageCache(tmp_path, mode="load"))
+    other.run("stage", compute, 2, 3.0)
+    assert calls == [1, 2, 1, 1] and not (tmp_path / "other").exists()
+    with pytest.raises(ValueError, match="mode"):
+        StageCache(tmp_path, mode="sometimes")
+
+
+def test_an_argument_without_an_identity_is_computed_and_not_kept(tmp_path):
+    events = []
+    cache = StageCache(tmp_path, on_event=events.append)
+    out = cache.run("f", lambda g: {"x": np.asarray(g(2.0))}, lambda v: v * 2)
+    assert out.key is None and float(out.value["x"]) == 4.0 and not list(tmp_path.iterdir())
+    assert "not cached" in events[-1]
 
 
 @pytest.mark.parametrize("umask, want", [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)])

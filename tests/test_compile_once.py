@@ -60,7 +60,13 @@ def test_one_compiled_dpt_episode_serves_every_seed():
                                BNNConfig(hidden=(8,), latent_dim=2, num_samples=2),
                                DDQNConfig(), domain.model_reward)
     assert again is fn
-    jitted = methods.jitted(fn)
+    traces = []
+
+    def episode(art, key, params):
+        traces.append(1)
+        return fn(art, key, params)
+
+    jitted = jax.jit(episode)
     key, params = jax.random.key(1), domain.test_instance(0)
     returns = []
     for seed in range(3):
@@ -69,7 +75,9 @@ def test_one_compiled_dpt_episode_serves_every_seed():
         assert (compile_s > 0) == (seed == 0), (seed, compile_s)  # compiled for the first only
         returns.append(float(exe(art, key, params).episode_return))
         assert float(jitted(art, key, params).episode_return) == returns[-1]
-    assert jitted._cache_size() == 1  # three seeds' weights, one trace
+        if seed == 0:
+            first = len(traces)
+    assert len(traces) == first  # the other seeds' weights traced nothing again
     assert len(set(returns)) > 1  # the weights really are inputs: other weights, other episodes
 
 
@@ -108,14 +116,27 @@ def test_equal_environments_built_apart_share_every_compile():
     assert len(traces) == 1  # the second domain's equal env hit the first one's compile
 
 
-def test_builders_share_equal_arguments_and_clear_forgets_both_kinds():
+def test_equal_gymnax_families_are_one_environment_by_value():
+    """A gymnax family is identified by its spec, for compiling and for stage keys alike."""
+    from dpt_jax.artifacts import config_key
+    from dpt_jax.envs.gymnax_adapter import GymnaxFamily
+
+    a = GymnaxFamily("CartPole-v1", vary={"length": 0.1})
+    b = GymnaxFamily("CartPole-v1", vary={"length": 0.1})
+    c = GymnaxFamily("CartPole-v1", vary={"length": 0.2})
+    assert a is not b and a == b and hash(a) == hash(b) and config_key(a) == config_key(b)
+    assert a != c and config_key(a) != config_key(c)
+
+
+def test_builders_share_equal_arguments_and_clear_forgets_everything():
     """One cache: a builder runs once for equal arguments built apart, and ``clear`` makes the
-    next builder call and the next executable compile again (in a child process: ``clear``
-    would make this worker's later tests compile everything again)."""
+    next builder call, the next executable and a static-argument jit compile again (in a child
+    process: ``clear`` would make this worker's later tests compile everything again)."""
     import subprocess
     import sys
 
     code = """
+import functools
 import jax, numpy as np
 from dpt_jax import compile_cache
 from dpt_jax.envs import navigation
@@ -127,14 +148,25 @@ def build(env):
     built.append(env)
     return jax.jit(lambda x: x + 1)
 
+traced = []
+
+@functools.partial(jax.jit, static_argnames=("n",))
+def static(x, n):
+    traced.append(n)
+    return x * n
+
 first = build(navigation.Navigation())
 assert build(navigation.Navigation()) is first and len(built) == 1
 f = jax.jit(lambda x: x - 1)
 _, compile_s = compile_cache.executable(f, np.ones(5, np.float32))
 assert compile_s > 0 and compile_cache.executable(f, np.ones(5, np.float32))[1] == 0.0
+static(np.ones(2), n=3); static(np.ones(2), n=3)
+assert traced == [3]
 compile_cache.clear()
 assert build(navigation.Navigation()) is not first and len(built) == 2
 assert compile_cache.executable(f, np.ones(5, np.float32))[1] > 0
+static(np.ones(2), n=3)
+assert traced == [3, 3]  # a module-level jit with a static argument is forgotten too
 print("ok")
 """
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)

@@ -180,12 +180,12 @@ def shared_batch():
 def test_every_test_phase_and_oracle_leaf_runs(shared_batch, index):
     """Each test-phase and oracle group runs the oracle and every method (and the options)
     from the shared batch phase."""
-    domain, (art, ids) = shared_batch
+    domain, (art, stages) = shared_batch
     combo = _groups(("eval", "oracle"))[0][index]
     cfg = BASE.replace(**combo)
     # a group of oracle leaves alone needs the oracle only (the methods read no oracle field)
     include = tuple(REGISTRY) if any(p.startswith("eval.") for p in combo) else ("oracle",)
-    results = evaluate(domain, art, cfg, stage_keys(0).default, batch_ids=ids, include=include)
+    results = evaluate(domain, art, cfg, stage_keys(0).default, batch=stages, include=include)
     _finite_results(results)
 
 

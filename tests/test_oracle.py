@@ -37,7 +37,7 @@ def test_expert_start_is_the_best_expert_and_never_lost():
         batch=BatchConfig(ddqn=DDQN),
         oracle=OracleConfig(starts=("fresh", "expert"), snapshot_episodes=1),
     )
-    stage = oracle_mod.train_oracle(domain, cfg, jax.random.key(0), experts)
+    stage = oracle_mod.train_oracle(domain, cfg.oracle, cfg.batch.ddqn, jax.random.key(0), experts)
     keys = oracle_keys(jax.random.key(0))
     n = domain.num_test
     assert np.asarray(stage.seed_index).shape == (n,)
@@ -58,17 +58,15 @@ def test_expert_start_is_the_best_expert_and_never_lost():
 
 
 @pytest.mark.slow  # moved out of the default suite to keep it under 10 minutes
-def test_fresh_start_matches_train_experts_and_template():
+def test_fresh_start_matches_train_experts():
     domain = navigation_domain()
     cfg = TransferConfig(batch=BatchConfig(ddqn=DDQN))
-    stage = oracle_mod.train_oracle(domain, cfg, jax.random.key(3))
+    stage = oracle_mod.train_oracle(domain, cfg.oracle, cfg.batch.ddqn, jax.random.key(3))
     assert np.asarray(stage.warm_start_expert).tolist() == [-1] * domain.num_test
     assert np.asarray(stage.seed_index).tolist() == [0] * domain.num_test
-    shapes = jax.tree_util.tree_map(lambda x: x.shape, oracle_mod.oracle_template(domain, cfg))
-    assert shapes == jax.tree_util.tree_map(lambda x: np.asarray(x).shape, stage)
     with pytest.raises(ValueError, match="needs the training experts"):
         oracle_mod.train_oracle(
-            domain, cfg.replace(**{"oracle.starts": ("expert",)}), jax.random.key(3)
+            domain, OracleConfig(starts=("expert",)), cfg.batch.ddqn, jax.random.key(3)
         )
 
 

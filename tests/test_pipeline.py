@@ -17,7 +17,7 @@ from dpt_jax.artifacts import config_document
 from dpt_jax.envs.core import batch_rollout, stack_trees
 from dpt_jax.learn import bnn, bnn_inference, pca, policy
 from dpt_jax.transfer import batch as training
-from dpt_jax.transfer import batch_data, methods, stages
+from dpt_jax.transfer import batch_data, methods
 from dpt_jax.transfer.config import EvalConfig, TransferConfig
 from dpt_jax.transfer.episode import SeenTransitions
 from dpt_jax.transfer.families import navigation_domain
@@ -100,7 +100,7 @@ def test_navigation_quick_end_to_end_and_resume(tmp_path, monkeypatch, capsys):
 
     doc = run_experiment(nav_exp.SPEC, argv)
     log = capsys.readouterr().out
-    assert "experts: reused checkpoint" in log and f"format {stages.FORMAT['experts']}" in log
+    assert "experts: reused checkpoint" in log
     _check_results(doc, "navigation", 2, 1)
     for name in ("results.json", "table.md", "figure2_cumulative_reward.png", "figure1_paths.png"):
         assert (out / name).stat().st_size > 0

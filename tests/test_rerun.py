@@ -8,24 +8,17 @@ import pytest
 
 from dpt_jax.artifacts import StageCache
 from dpt_jax.transfer import diagnostics
-from dpt_jax.transfer.config import TransferConfig
-from dpt_jax.transfer.evaluate import (
-    MethodResults,
-    evaluation_stage,
-    evaluation_template,
-    method_results,
-)
+from dpt_jax.transfer.episode_runs import MethodResults
 from dpt_jax.transfer.families import hiv_domain, navigation_domain
 from experiments import machine, outputs, runner
 from experiments import navigation as nav_exp
 from experiments.cli import CLIError
 
 
-def _results(rng, n, runs, T, *, paths: bool, float64: bool) -> MethodResults:
+def _results(rng, n, runs, T, *, paths: bool) -> MethodResults:
     rewards = rng.normal(size=(n, runs, T)).astype(np.float32)
-    returns = rewards.sum(axis=-1)
     return MethodResults(
-        returns=returns.astype(np.float64) if float64 else returns,
+        returns=rewards.sum(axis=-1),
         compute_s=rng.uniform(size=(n, runs)),
         rewards=rewards.astype(np.float64),
         faults=rng.uniform(size=(n, runs)) < 0.3,
@@ -45,27 +38,21 @@ def _gap(rng, n, n_train, runs) -> diagnostics.TransferGap:
     )
 
 
-@pytest.mark.parametrize("family,timed", [(navigation_domain, True), (hiv_domain, False)])
-def test_evaluation_stage_round_trips_bit_for_bit(tmp_path, family, timed):
+@pytest.mark.parametrize("family", [navigation_domain, hiv_domain])
+def test_the_test_stage_round_trips_bit_for_bit(tmp_path, family):
+    """The test stage keeps each method's :class:`MethodResults` as they are (no conversion)."""
     domain = family()
-    config = TransferConfig().replace(**{"eval.num_runs": 3})
     n, runs, T = domain.num_test, 3, domain.env.max_steps
     rng = np.random.default_rng(0)
     paths = domain.env.obs_dim <= 2  # navigation keeps its paths, HIV none
     include = ("DPT", "oracle", "random")
-    results = {
-        m: _results(rng, n, runs, T, paths=paths, float64=timed and m != "oracle")
-        for m in include
-    }
+    results = {m: _results(rng, n, runs, T, paths=paths) for m in include}
     gap = _gap(rng, n, domain.num_train, runs)
-    cache = StageCache(tmp_path)
-    identity = {"stage": "test", "x": 1}
-    template = lambda: evaluation_template(domain, config, include, timed, None)  # noqa: E731
-    stored = cache.run("test", identity, lambda: evaluation_stage(domain.env.obs_dim, results,
-                                                                  gap), template)  # fmt: skip
-    loaded = StageCache(tmp_path, mode="load").run("test", identity, lambda: None, template)
+    compute = lambda: {"methods": results, "gap": gap}  # noqa: E731
+    stored = StageCache(tmp_path).run("test", compute).value
+    loaded = StageCache(tmp_path, mode="load").run("test", lambda: None).value
     for stage in (stored, loaded):
-        back = method_results(stage)
+        back = stage["methods"]
         assert list(back) == list(include)
         for m, want in results.items():
             got = back[m]
@@ -79,11 +66,9 @@ def test_evaluation_stage_round_trips_bit_for_bit(tmp_path, family, timed):
                 assert (p is None) == (q is None) == (not paths)
                 if p is not None:
                     assert p.dtype == q.dtype and p.tobytes() == q.tobytes()
-        for a, b in zip(stage.gap, gap, strict=True):
+        assert isinstance(stage["gap"], diagnostics.TransferGap)
+        for a, b in zip(stage["gap"], gap, strict=True):
             assert np.asarray(a).tobytes() == b.tobytes()
-    # the template names the dtypes a multi-process run broadcasts with
-    for name, sds in template().returns.items():
-        assert np.dtype(sds.dtype) == results[name].returns.dtype, name
 
 
 def test_artifacts_flag_resolves_a_run_directory(tmp_path):

@@ -103,8 +103,8 @@ class _Recorder:
     def __init__(self):
         self.keys = []
 
-    def run(self, name, config, compute, template):
-        self.keys.append((name, config_key(config)))
+    def run(self, name, fn, *args, **aside):
+        self.keys.append((name, config_key(list(args))))
         raise self.Stop
 
 

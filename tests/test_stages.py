@@ -1,23 +1,20 @@
 """Stage cache keys that cannot go stale: every setting and domain field retrains exactly the stages
-that read it (the batch phase, the oracle, the checks and the default test set's test phase), and a
-checkpoint of another format is not reused."""
+that read it (the batch phase, the oracle, the checks and the default test set's test phase), read
+from the pipeline's own wiring (:func:`dpt_jax.transfer.pipeline.run`, no stage computed)."""
 
 from __future__ import annotations
 
 import dataclasses
-import json
+from types import SimpleNamespace
 
 import jax
 import numpy as np
 import pytest
 
-from dpt_jax.artifacts import MissingStage, StageCache, config_key
-from dpt_jax.transfer import preflight, stages
+from dpt_jax.artifacts import StageCache
+from dpt_jax.transfer import pipeline, stages
 from dpt_jax.transfer.config import OracleConfig, TransferConfig
 from dpt_jax.transfer.families import hiv_domain, navigation_domain
-from dpt_jax.transfer.keys import preflight_key, stage_keys
-from dpt_jax.transfer.methods import names
-from dpt_jax.transfer.pipeline import CHECK_EPISODES
 
 ALL = {"experts", "bnn", "distill", "pca", "robust", "oracle", "preflight", "checks", "test"}
 DOWNSTREAM = {  # who hashes whose key (the oracle reads the experts when it starts from one)
@@ -69,21 +66,31 @@ def _set(config, path: str, value):
     return dataclasses.replace(config, **{head: _set(getattr(config, head), rest, value)})
 
 
+_STUBS = {  # stand-ins for what the pipeline reads between stages
+    "experts": lambda view, *a, **k: SimpleNamespace(faults=np.zeros(view.num_train)),
+    "preflight": lambda *a, **k: SimpleNamespace(learned=np.ones(1, bool), summary=str),
+    "test": lambda *a, **k: {"methods": {}, "gap": (np.zeros(1),) * 4},
+}
+
+
+class _Keys(StageCache):
+    """The pipeline's own wiring, no compute: every stage's key, by name."""
+
+    def __init__(self):
+        super().__init__(None)
+        self.keys: dict[str, str] = {}
+
+    def run(self, name, fn, *args, version=1, **aside):
+        stage = super().run(name, _STUBS.get(name, lambda *a, **k: None), *args,
+                            version=version)
+        self.keys[name] = stage.key
+        return stage
+
+
 def _keys(domain, config, seed=0) -> dict[str, str]:
-    k = stage_keys(seed)
-    ids = stages.batch_identities(domain, config.batch, k.batch)
-    oracle = stages.oracle_identity(domain, config.batch, config.oracle, k.default.oracle,
-                                    ids.experts)
-    test = stages.evaluation_identity(
-        domain, config.eval, k.default.test, ids, oracle, methods=names(), timed=True,
-        sharded=False,
-    )
-    checks = stages.checks_identity(domain, config.eval, CHECK_EPISODES, k.default.test, ids)
-    pre = stages.preflight_identity(
-        domain, config.batch, preflight.EPISODES, preflight_key(k.batch), ids.experts
-    )
-    return {**ids.keys(), "oracle": config_key(oracle), "test": config_key(test),
-            "checks": config_key(checks), "preflight": config_key(pre)}
+    cache = _Keys()
+    pipeline.run(domain, config, seed=seed, cache=cache, force=True)
+    return cache.keys
 
 
 def _retrained(before: dict, after: dict) -> set[str]:
@@ -143,6 +150,7 @@ def test_every_domain_field_and_the_seed_retrain_what_read_them():
         "normalize_rewards": (dataclasses.replace(domain, normalize_rewards=False), ALL),
         "env": (dataclasses.replace(domain, env=type(domain.env)(integrator="rk4")), ALL),
         "name": (dataclasses.replace(domain, name="renamed"), set()),  # a label only
+        "model_reward_id": (dataclasses.replace(domain, model_reward_id="hiv v2"), {"test"}),
     }
     for field, (other, expected) in cases.items():
         assert _retrained(base, _keys(other, BASE)) == expected, field
@@ -151,37 +159,6 @@ def test_every_domain_field_and_the_seed_retrain_what_read_them():
     fresh = BASE.replace(**{"oracle.starts": ("fresh",)})
     snap = fresh.replace(**{"batch.expert_snapshot_episodes": 2})
     assert "oracle" not in _retrained(_keys(domain, fresh), _keys(domain, snap))
-
-
-def test_another_format_version_is_retrained_and_the_log_names_the_reused(tmp_path, monkeypatch):
-    events: list[str] = []
-    records = []
-    cache = StageCache(tmp_path, on_event=events.append, on_stage=records.append)
-    identity = {"stage": "experts", "format": stages.FORMAT["experts"], "x": 1}
-    tree = {"w": np.arange(3.0)}
-    calls = []
-
-    def compute():
-        calls.append(1)
-        return tree
-
-    cache.run("experts", identity, compute, lambda: tree)
-    again = cache.run("experts", identity, compute, lambda: tree)
-    assert len(calls) == 1 and np.array_equal(again["w"], tree["w"])
-    assert [r.status for r in records] == ["computed", "loaded"]
-    meta = json.loads(cache.path("experts", identity).with_suffix(".json").read_text())
-    assert "written" in meta and meta["dpt_jax_version"]
-    assert any("reused checkpoint" in e and f"format {identity['format']}" in e
-               and meta["written"] in e for e in events)
-    # A stage whose format was bumped has another key: trained again, the old file unused.
-    bumped = {**identity, "format": identity["format"] + 1}
-    cache.run("experts", bumped, compute, lambda: tree)
-    assert len(calls) == 2
-    # load and probe modes never compute.
-    for mode in ("load", "probe"):
-        with pytest.raises(MissingStage, match="experts"):
-            StageCache(tmp_path, mode=mode).run("experts", {**identity, "x": 2}, compute,
-                                                lambda: tree)
-    assert len(calls) == 2
-    with pytest.raises(ValueError, match="mode"):
-        StageCache(tmp_path, mode="sometimes")
+    # A model reward without a name: the test stage, which reads it, is not cached.
+    unnamed = _keys(dataclasses.replace(domain, model_reward_id=None), BASE)
+    assert unnamed["test"] is None and _retrained(base, unnamed) == {"test"}

@@ -27,17 +27,22 @@ class Environment:
     max_steps: int
 
     def __eq__(self, other: object) -> bool:
-        """Equal when of one type with equal attributes: an environment is stateless, so two
-        equal ones simulate the same family and share every compiled function."""
-        return type(other) is type(self) and _frozen(vars(self)) == _frozen(vars(other))
+        """Equal when of one type with equal :attr:`spec`: an environment is stateless, so two
+        equal ones simulate the same family and share every compiled function and stage."""
+        return type(other) is type(self) and _frozen(other.spec) == _frozen(self.spec)
 
     def __hash__(self) -> int:
-        return hash((type(self), _frozen(vars(self))))
+        return hash((type(self), _frozen(self.spec)))
 
     @property
     def spec(self) -> dict[str, Any]:
-        """What identifies the dynamics besides ``params`` (name, numerical scheme): cache keys."""
+        """What identifies the dynamics besides ``params`` (name, numerical scheme): the one
+        identity of the family, for compiling and for cache keys."""
         return {"name": self.name}
+
+    def cache_identity(self) -> dict[str, Any]:
+        """What a stage's key hashes of the family (:func:`dpt_jax.artifacts.config_key`)."""
+        return self.spec
 
     @property
     def default_params(self) -> PyTree:
@@ -76,8 +81,7 @@ class Environment:
 
 
 def _frozen(value: Any) -> Any:
-    """A hashable value standing for ``value``: containers by their items, arrays by their
-    bytes, anything else unhashable by its identity (equal only to itself)."""
+    """A hashable value standing for ``value`` (a spec: containers, numbers, strings, arrays)."""
     if isinstance(value, dict):
         return tuple(sorted((str(k), _frozen(v)) for k, v in value.items()))
     if isinstance(value, (list, tuple)):
@@ -85,10 +89,7 @@ def _frozen(value: Any) -> Any:
     if isinstance(value, (np.ndarray, jax.Array)):
         x = np.asarray(value)
         return ("array", x.shape, str(x.dtype), x.tobytes())
-    try:
-        hash(value)
-    except TypeError:
-        return ("id", id(value))
+    hash(value)  # a TypeError names what a spec may not hold
     return value
 
 

@@ -137,9 +137,12 @@ class GymnaxFamily(Environment):
 
         if model_reward is not None and not callable(model_reward):
             raise ValueError(f"model_reward must be callable, got {model_reward!r}")
-        if model_reward is None and env_id in MODEL_REWARDS:
+        builtin = model_reward is None and env_id in MODEL_REWARDS
+        if builtin:
             model_reward = MODEL_REWARDS[env_id](self._nominal)
         self._model_reward = model_reward
+        self.model_reward_id = f"gymnax built-in {env_id}" if builtin else None
+        """The built-in model reward's name in stage keys (a passed one: name it in make_domain)."""
 
         self._presets, self._preset_names = self._build_presets(presets)
 

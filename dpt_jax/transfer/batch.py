@@ -14,22 +14,17 @@ import numpy as np
 from jax.sharding import Mesh
 
 from dpt_jax import distributed
-from dpt_jax.artifacts import StageCache
+from dpt_jax.artifacts import Stage, StageCache
 from dpt_jax.envs.core import Trajectory
 from dpt_jax.learn import bnn, pca
 from dpt_jax.transfer import batch_data, distill, robust
 from dpt_jax.transfer.batch_artifacts import BatchArtifacts, DistillStage, ExpertStage, PCAStage
 from dpt_jax.transfer.config import BatchConfig
 from dpt_jax.transfer.domain import Domain
-from dpt_jax.transfer.experts import dqn_template, snapshot_key, train_dqns
+from dpt_jax.transfer.experts import snapshot_key, train_dqns
 from dpt_jax.transfer.keys import BatchKeys, batch_keys, expert_keys, robust_key
 from dpt_jax.transfer.progress import Progress, null_progress
-from dpt_jax.transfer.stages import (
-    BatchIdentities,
-    batch_identities,
-    batch_view,
-    stage_slices,
-)
+from dpt_jax.transfer.stages import batch_view, stage_slices
 
 PyTree = Any
 BNN_CHUNK_ALTERNATIONS = 5
@@ -118,145 +113,109 @@ def train_batch(
     cache: StageCache | None = None,
     progress: Progress = null_progress,
     mesh: Mesh | None = None,
-    after_experts: Callable[[ExpertStage, BatchIdentities], None] | None = None,
-) -> tuple[BatchArtifacts, BatchIdentities]:
+    after_experts: Callable[[Stage], None] | None = None,
+) -> tuple[BatchArtifacts, dict[str, Stage]]:
     """Run (or resume from ``cache``) the batch-phase stages for ``domain``.
 
     ``key``: the batch phase's key or its stage keys; ``cache``: where the stages are checkpointed
-    (default: nothing kept); ``mesh``: shards the experts. ``after_experts(experts, ids)`` runs once
+    (default: nothing kept); ``mesh``: shards the experts. ``after_experts(experts)`` runs once
     the experts are checkpointed; an exception there stops the phase with the experts kept.
-    Returns the artifacts and the stages' identities (the later stages name them as upstream).
+    Each stage is handed its slice of ``config`` (:func:`~.stages.stage_slices`), the training
+    side of ``domain`` (:func:`~.stages.batch_view`), its keys and its upstream stages, and is
+    keyed by exactly those. Returns the artifacts and the stages (later stages name them).
     """
     keys = key if isinstance(key, BatchKeys) else batch_keys(key)
     cache = StageCache(None) if cache is None else cache
-    ids = batch_identities(domain, config, keys)
     cut, view = stage_slices(config), batch_view(domain)
-    del config, domain  # each stage reads its slice and the training side only (stages.py)
-    env, n = view.env, view.num_train
     experts = cache.run(
-        "experts", ids.experts,
-        lambda: train_experts(view, keys.experts, cut["experts"], progress, mesh),
-        lambda: expert_template(view, cut["experts"]),
+        "experts", train_experts, view, keys.experts, cut["experts"], progress=progress,
+        mesh=mesh,
     )
-    check_faults("batch training", experts.faults, view.train_names)
+    check_faults("batch training", experts.value.faults, view.train_names)
     if after_experts is not None:
-        after_experts(experts, ids)
-    bnn_cfg = cut["bnn"].bnn
-    bnn_state = cache.run(
-        "bnn", ids.bnn,
-        lambda: fit_model(keys.bnn, bnn_cfg, experts.bnn_data, env.num_actions, n, progress),
-        lambda: jax.eval_shape(
-            lambda: bnn.init(keys.bnn, bnn_cfg, experts.bnn_data, env.num_actions, n)
-        ),
+        after_experts(experts)
+    memo: dict[str, Trajectory] = {}  # the distillation's and pi_PCA's rollouts, made once
+    bnn_state = cache.run("bnn", _bnn, view, keys.bnn, cut["bnn"], experts, progress=progress)
+    distilled = cache.run(
+        "distill", _distill, view, keys.rollouts, keys.distill, cut["distill"], experts,
+        bnn_state, progress=progress, memo=memo,
     )
-    rollouts_memo: dict[str, Trajectory] = {}
-
-    def rollouts(cfg) -> Trajectory:  # the distillation's and pi_PCA's (same fields of each)
-        if "r" not in rollouts_memo:
-            rollouts_memo["r"] = distill.expert_rollouts(
-                view, keys.rollouts, experts.q_params, cfg.ddqn,
-                cfg.expert_rollout_episodes, cfg.expert_rollout_epsilon,
-            )
-        return rollouts_memo["r"]
-
-    def relabelling(cfg, latents: jax.Array):
-        if cfg.dagger_rounds == 0:
-            return None
-        run = distill.make_student_rollouts(
-            view, latents, experts.q_params, cfg.ddqn, cfg.dagger_episodes, cfg.dagger_epsilon,
-        )
-        return distill.Relabelling(run, cfg.dagger_rounds, cfg.dagger_steps)
-
-    def run_distill(cfg) -> DistillStage:
-        r = rollouts(cfg)
-        state, acc = distill.distill_ensemble(
-            keys.distill, cfg.policy, r, bnn_state.latents, env.num_actions,
-            cfg.distill_members, progress,
-            relabelling=relabelling(cfg, bnn_state.latents),
-        )
-        greedy = r
-        if cfg.expert_rollout_epsilon > 0:
-            greedy = distill.expert_rollouts(
-                view, keys.rollouts, experts.q_params, cfg.ddqn,
-                min(cfg.expert_rollout_episodes, GREEDY_EVAL_EPISODES),
-            )
-        return DistillStage(
-            policy_state=state,
-            greedy_returns=jnp.mean(greedy.episode_return, axis=1),
-            accuracy=acc,
-        )
-
-    dcfg = cut["distill"]
-    distill_stage = cache.run(
-        "distill", ids.distill, lambda: run_distill(dcfg),
-        lambda: DistillStage(
-            policy_state=distill.policy_template(
-                dcfg.policy, env, bnn_state.latents.shape[1], dcfg.distill_members
-            ),
-            greedy_returns=_sds((n,)),
-            accuracy=_sds(()),
-        ),
-    )
-
-    def run_pca(cfg) -> PCAStage:
-        k = pca_template(cfg, env, experts.psi).latents.shape[1]
-        emb = pca.fit_pca(experts.psi, k)
-        latents = pca.project(emb, experts.psi)
-        state, acc = distill.distill_ensemble(
-            keys.pca, cfg.policy, rollouts(cfg), latents, env.num_actions,
-            cfg.distill_members, progress, "distill pi_PCA(s, w_PCA)",
-            relabelling(cfg, latents),
-        )
-        return PCAStage(embedding=emb, latents=latents, policy_state=state, accuracy=acc)
-
-    pcfg = cut["pca"]
     pca_stage = cache.run(
-        "pca", ids.pca, lambda: run_pca(pcfg), lambda: pca_template(pcfg, env, experts.psi)
+        "pca", _pca, view, keys.rollouts, keys.pca, cut["pca"], experts, progress=progress,
+        memo=memo,
     )
-    robust_cfg = cut["robust"]
     robust_stage = cache.run(
-        "robust", ids.robust,
-        lambda: robust.train_robust(view, robust_key(keys), robust_cfg, progress),
-        lambda: robust.robust_template(view, robust_cfg),
+        "robust", robust.train_robust, view, robust_key(keys), cut["robust"], progress=progress
     )
-    art = BatchArtifacts(
-        experts=experts, bnn_state=bnn_state, distill=distill_stage, pca=pca_stage,
-        robust=robust_stage,
+    stages = {"experts": experts, "bnn_state": bnn_state, "distill": distilled, "pca": pca_stage,
+              "robust": robust_stage}
+    return BatchArtifacts(**{k: s.value for k, s in stages.items()}), stages
+
+
+def _bnn(
+    view: Domain, key: jax.Array, cfg: Any, experts: ExpertStage, *, progress: Progress
+) -> bnn.BNNState:
+    """Stage 2's compute: :func:`fit_model` on the experts' rows."""
+    return fit_model(key, cfg.bnn, experts.bnn_data, view.env.num_actions, view.num_train,
+                     progress)
+
+
+def _rollouts(view: Domain, key: jax.Array, cfg: Any, experts: ExpertStage,
+              memo: dict[str, Trajectory]) -> Trajectory:
+    """The experts' rollouts the distillation and pi_PCA learn from (the same fields of each)."""
+    if "r" not in memo:
+        memo["r"] = distill.expert_rollouts(
+            view, key, experts.q_params, cfg.ddqn, cfg.expert_rollout_episodes,
+            cfg.expert_rollout_epsilon,
+        )
+    return memo["r"]
+
+
+def _relabelling(view: Domain, cfg: Any, experts: ExpertStage,
+                 latents: jax.Array) -> distill.Relabelling | None:
+    if cfg.dagger_rounds == 0:
+        return None
+    run = distill.make_student_rollouts(
+        view, latents, experts.q_params, cfg.ddqn, cfg.dagger_episodes, cfg.dagger_epsilon,
     )
-    return art, ids
+    return distill.Relabelling(run, cfg.dagger_rounds, cfg.dagger_steps)
 
 
-def _sds(shape: tuple[int, ...], dtype: Any = jnp.float32) -> jax.ShapeDtypeStruct:
-    return jax.ShapeDtypeStruct(shape, dtype)
-
-
-def expert_template(domain: Domain, config: BatchConfig) -> ExpertStage:
-    """The structure and shapes of :func:`train_experts`' output, computed without training."""
-    dqn = dqn_template(domain, domain.train_params, config.ddqn)
-    n, d = domain.num_train, domain.env.obs_dim
-    return ExpertStage(
-        q_params=dqn.q_params,
-        episode_returns=dqn.episode_returns,
-        reward_norm=dqn.reward_norm,
-        bnn_data=batch_data.data_template(n, d, config.bnn_max_transitions),
-        psi=_sds((n, domain.env.num_actions * d)),
-        faults=dqn.faults,
-        train_seconds=dqn.train_seconds,
+def _distill(
+    view: Domain, rollouts_key: jax.Array, key: jax.Array, cfg: Any, experts: ExpertStage,
+    bnn_state: bnn.BNNState, *, progress: Progress, memo: dict[str, Trajectory],
+) -> DistillStage:
+    """Stage 3's compute: pi(s, w) distilled from the experts at the BNN's latents."""
+    r = _rollouts(view, rollouts_key, cfg, experts, memo)
+    state, acc = distill.distill_ensemble(
+        key, cfg.policy, r, bnn_state.latents, view.env.num_actions, cfg.distill_members,
+        progress, relabelling=_relabelling(view, cfg, experts, bnn_state.latents),
+    )
+    greedy = r
+    if cfg.expert_rollout_epsilon > 0:
+        greedy = distill.expert_rollouts(
+            view, rollouts_key, experts.q_params, cfg.ddqn,
+            min(cfg.expert_rollout_episodes, GREEDY_EVAL_EPISODES),
+        )
+    return DistillStage(
+        policy_state=state, greedy_returns=jnp.mean(greedy.episode_return, axis=1), accuracy=acc
     )
 
 
-def pca_template(config: BatchConfig, env: Any, psi: jax.Array) -> PCAStage:
-    """The structure of :func:`train_batch`'s PCA stage."""
-    n, dim = psi.shape
-    k = min(config.pca_components, max(1, n - 1), dim)
-    return PCAStage(
-        embedding=pca.PCAEmbedding(
-            mean=_sds((dim,)), components=_sds((dim, k)), singular_values=_sds((k,))
-        ),
-        latents=_sds((n, k)),
-        policy_state=distill.policy_template(config.policy, env, k, config.distill_members),
-        accuracy=_sds(()),
+def _pca(
+    view: Domain, rollouts_key: jax.Array, key: jax.Array, cfg: Any, experts: ExpertStage, *,
+    progress: Progress, memo: dict[str, Trajectory],
+) -> PCAStage:
+    """Stage 4's compute: the PCA embedding of psi and pi_PCA(s, w_PCA) distilled on it."""
+    n, dim = experts.psi.shape
+    emb = pca.fit_pca(experts.psi, min(cfg.pca_components, max(1, n - 1), dim))
+    latents = pca.project(emb, experts.psi)
+    state, acc = distill.distill_ensemble(
+        key, cfg.policy, _rollouts(view, rollouts_key, cfg, experts, memo), latents,
+        view.env.num_actions, cfg.distill_members, progress, "distill pi_PCA(s, w_PCA)",
+        _relabelling(view, cfg, experts, latents),
     )
+    return PCAStage(embedding=emb, latents=latents, policy_state=state, accuracy=acc)
 
 
 def check_faults(stage: str, faults: jax.Array, names: tuple[str, ...]) -> None:

@@ -32,6 +32,9 @@ class Domain:
     """Reward and termination from observations, for simulated (BNN) transitions."""
     normalize_rewards: bool = False
     """Standardize rewards per instance (random-policy mean and std) inside the DDQN learner."""
+    model_reward_id: str | None = None
+    """The name :attr:`model_reward` enters stage keys by (change it when the function changes);
+    None: a stage that reads the model reward is not cached."""
 
     def __post_init__(self) -> None:
         for field, params, names in (
@@ -41,6 +44,19 @@ class Domain:
             n = _leading(params)
             if n != len(names):
                 raise ValueError(f"{field}_names has {len(names)} names for {n} instances")
+
+    def cache_identity(self) -> dict[str, Any]:
+        """What a stage's key hashes of the domain: every field but the name (a label), the
+        model reward by its name (:class:`~dpt_jax.artifacts.Uncacheable` without one)."""
+        from dpt_jax.artifacts import Uncacheable
+
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        del fields["name"]
+        if fields.pop("model_reward") is not None:
+            if self.model_reward_id is None:
+                raise Uncacheable(f"domain {self.name!r}: its model_reward has no "
+                                  "model_reward_id (the name it enters stage keys by)")
+        return fields
 
     @property
     def num_train(self) -> int:

@@ -12,28 +12,22 @@ from typing import Any
 
 import jax
 import numpy as np
-from flax import struct
 from jax.sharding import Mesh
 
-from dpt_jax.artifacts import StageCache
+from dpt_jax.artifacts import Stage, StageCache, bundle
+from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.transfer import diagnostics, methods, scores
 from dpt_jax.transfer.batch import BatchArtifacts
-from dpt_jax.transfer.config import TransferConfig
+from dpt_jax.transfer.config import OracleConfig, TransferConfig
 from dpt_jax.transfer.domain import Domain
-from dpt_jax.transfer.episode_runs import (
-    MethodResults,
-    batched_episodes,
-    time_episodes,
-    with_clock,
-)
+from dpt_jax.transfer.episode_runs import MethodResults, play
 from dpt_jax.transfer.keys import EvalKeys, run_keys
-from dpt_jax.transfer.oracle import OracleStage, oracle_template, train_oracle
+from dpt_jax.transfer.oracle import OracleStage, train_oracle
 from dpt_jax.transfer.progress import Progress, null_progress
 from dpt_jax.transfer.score_types import PanelScores
-from dpt_jax.transfer.stages import BatchIdentities, evaluation_identity, oracle_identity
+from dpt_jax.transfer.stages import oracle_view
 
 PyTree = Any
-
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,25 +44,26 @@ class EvalResults:
     """(n, runs) raw data of the test phase's episode keys."""
 
 
-def cached_oracle(
-    domain: Domain,
-    art: BatchArtifacts,
-    config: TransferConfig,
-    key: jax.Array,
-    experts_id: dict,
-    cache: StageCache,
-    progress: Progress = null_progress,
-    mesh: Mesh | None = None,
-) -> tuple[OracleStage, dict]:
-    """The oracle on ``domain``'s test instances (trained, or loaded from ``cache``), warm-started
-    from ``art``'s experts, and its identity; ``experts_id``: the experts' identity."""
-    identity = oracle_identity(domain, config.batch, config.oracle, key, experts_id)
-    oracle = cache.run(
-        "oracle", identity,
-        lambda: train_oracle(domain, config, key, art.experts.q_params, progress, mesh),
-        lambda: oracle_template(domain, config),
+def _oracle(
+    domain: Domain, oracle: OracleConfig, ddqn: DDQNConfig, key: jax.Array,
+    experts: Any, *, progress: Progress, mesh: Mesh | None,
+) -> OracleStage:
+    return train_oracle(
+        domain, oracle, ddqn, key, None if experts is None else experts.q_params, progress, mesh
     )
-    return oracle, identity
+
+
+def oracle_stage(
+    cache: StageCache, domain: Domain, config: TransferConfig, key: jax.Array, experts: Stage,
+    progress: Progress = null_progress, mesh: Mesh | None = None,
+) -> Stage:
+    """The oracle on ``domain``'s test instances, a stage of ``cache``; it reads the experts'
+    stage (``experts``) only when it may start from an expert."""
+    upstream = experts if "expert" in config.oracle.starts else None
+    return cache.run(
+        "oracle", _oracle, oracle_view(domain), config.oracle, config.batch.ddqn, key, upstream,
+        version=4, progress=progress, mesh=mesh,
+    )
 
 
 def evaluate(
@@ -77,218 +72,102 @@ def evaluate(
     config: TransferConfig,
     keys: EvalKeys,
     *,
-    batch_ids: BatchIdentities,
+    batch: dict[str, Stage],
     cache: StageCache | None = None,
     timed: bool = True,
     progress: Progress = null_progress,
     mesh: Mesh | None = None,
     include: tuple[str, ...] | None = None,
     log: Callable[[str], Any] = lambda msg: None,
-    per_episode_s: dict[str, float] | None = None,
 ) -> EvalResults:
     """The oracle, every method of ``include`` (default: the registry's default ones) and the
     diagnostics on ``test_set``'s instances.
 
-    ``keys``: the test set's (:func:`dpt_jax.transfer.keys.stage_keys`); ``batch_ids``: the batch
-    stages' identities from :func:`~dpt_jax.transfer.batch.train_batch`; ``timed``, ``mesh`` and
-    ``per_episode_s``: see :func:`test_phase`. ``cache`` keeps the oracle and the test phase as
-    stages; a read-only one (``mode="load"``) computes a missing test phase and keeps nothing.
+    ``keys``: the test set's (:func:`dpt_jax.transfer.keys.stage_keys`); ``batch``: the batch
+    stages from :func:`~dpt_jax.transfer.batch.train_batch`; ``timed`` and ``mesh``: see
+    :func:`test_phase`. ``cache`` keeps the oracle and the test phase as stages.
     """
+    del artifacts  # the test stage reads them through ``batch``
     cache = StageCache(None) if cache is None else cache
     include = methods.names(include)
     log(f"oracle: DDQN on each of {test_set.num_test} test instance(s)")
-    oracle, oracle_id = cached_oracle(
-        test_set, artifacts, config, keys.oracle, batch_ids.experts, cache, progress, mesh
-    )
+    oracle = oracle_stage(cache, test_set, config, keys.oracle, batch["experts"], progress, mesh)
+    art = bundle("batch", BatchArtifacts, **batch)
+    stage = cache.run(
+        "test", _test_stage, test_set, config, keys.test, include, timed, art, oracle,
+        version=2, progress=progress, mesh=mesh, log=log,
+    ).value
     episode_keys = run_keys(keys.test, test_set.num_test, config.eval.num_runs)
-
-    def compute() -> EvaluationStage:
-        if "HiP-MDP" in include:  # its cost is fixed by the schedule: say it before it is spent
-            plans, steps = methods.hipmdp_cost(test_set.env, config.eval)
-            episodes = test_set.num_test * config.eval.num_runs
-            log(f"HiP-MDP: {episodes} first episode(s), each {plans} plans of "
-                f"{config.eval.hipmdp_ddqn.num_episodes} simulated episodes ({steps:,} model "
-                "steps)")
-        results = test_phase(
-            test_set, artifacts, config, oracle, episode_keys, timed=timed, progress=progress,
-            mesh=mesh, include=include, per_episode_s=per_episode_s,
-        )
-        log("diagnostics: pi(s, w) held at each training latent; each training expert")
-        gap = diagnostics.transfer_gap(
-            test_set, artifacts, config.eval.epsilon, config.batch.ddqn, episode_keys
-        )
-        return evaluation_stage(test_set.env.obs_dim, results, gap)
-
-    identity = evaluation_identity(
-        test_set, config.eval, keys.test, batch_ids, oracle_id, methods=include, timed=timed,
-        sharded=mesh is not None,
-    )
-    template = lambda: evaluation_template(test_set, config, include, timed, mesh)  # noqa: E731
-    stage = _stage(cache, identity, compute, template)
     return EvalResults(
-        methods=method_results(stage),
-        gap=diagnostics.TransferGap(*(np.asarray(x) for x in stage.gap)),
-        oracle=jax.device_get(oracle),
+        methods=stage["methods"],
+        gap=diagnostics.TransferGap(*(np.asarray(x) for x in stage["gap"])),
+        oracle=jax.device_get(oracle.value),
         keys=np.asarray(jax.random.key_data(episode_keys)),
     )
 
 
-def _stage(
-    cache: StageCache, identity: dict, compute: Callable[[], EvaluationStage],
-    template: Callable[[], EvaluationStage],
-) -> EvaluationStage:
-    """The test stage from ``cache``: a read-only cache (``load``) computes it and keeps nothing
-    when it lacks it (the test phase is not a trained stage a caller must have)."""
-    if getattr(cache, "mode", "compute") == "load":
-        stage = cache.try_load("test", identity, template)
-        return compute() if stage is None else stage
-    return cache.run("test", identity, compute, template)
-
-
-@struct.dataclass
-class EvaluationStage:
-    """The test phase's checkpoint on one test set: per method (by name) the arrays of its
-    :class:`MethodResults`, and the transfer gap. Paths are stored padded: the first
-    ``path_len[i]`` rows of ``path_obs[i]`` (no rows where observations are not 2-D)."""
-
-    returns: dict
-    compute_s: dict
-    rewards: dict
-    faults: dict
-    compile_s: dict
-    """0-d float64 arrays."""
-    path_obs: dict
-    path_len: dict
-    has_paths: dict
-    """0-d bool: the method's paths are kept (2-D observations)."""
-    gap: diagnostics.TransferGap
-
-
-def evaluation_stage(
-    obs_dim: int, results: dict[str, MethodResults], gap: diagnostics.TransferGap
-) -> EvaluationStage:
-    """``results`` and ``gap`` as the test stage's arrays (lossless: :func:`method_results`)."""
-    fields: dict[str, dict] = {f: {} for f in (
-        "returns", "compute_s", "rewards", "faults", "compile_s", "path_obs", "path_len",
-        "has_paths",
-    )}  # fmt: skip
-    for name, res in results.items():
-        n, _, T = res.rewards.shape
-        keep = all(p is not None for p in res.paths)
-        obs = np.zeros((n, T if keep else 0, obs_dim), np.float32)
-        lens = np.zeros((n,), np.int32)
-        for i, p in enumerate(res.paths if keep else ()):
-            obs[i, : len(p)], lens[i] = p, len(p)
-        for f, v in (("returns", res.returns), ("compute_s", res.compute_s),
-                     ("rewards", res.rewards), ("faults", res.faults),
-                     ("compile_s", np.float64(res.compile_s)), ("path_obs", obs),
-                     ("path_len", lens), ("has_paths", np.bool_(keep))):  # fmt: skip
-            fields[f][name] = np.asarray(v)
-    return EvaluationStage(**fields, gap=diagnostics.TransferGap(*(np.asarray(x) for x in gap)))
-
-
-def method_results(stage: EvaluationStage) -> dict[str, MethodResults]:
-    """The test stage's :class:`MethodResults` by method, in :data:`methods.REGISTRY` order."""
-    out = {}
-    for name in (m for m in methods.REGISTRY if m in stage.returns):
-        obs, lens = np.asarray(stage.path_obs[name]), np.asarray(stage.path_len[name])
-        paths = tuple(
-            obs[i, : lens[i]] if bool(stage.has_paths[name]) else None for i in range(len(lens))
-        )
-        out[name] = MethodResults(
-            returns=np.asarray(stage.returns[name]),
-            compute_s=np.asarray(stage.compute_s[name]),
-            rewards=np.asarray(stage.rewards[name]),
-            faults=np.asarray(stage.faults[name]),
-            compile_s=float(stage.compile_s[name]),
-            paths=paths,
-        )
-    return out
-
-
-def evaluation_template(
-    domain: Domain, config: TransferConfig, include: tuple[str, ...], timed: bool,
-    mesh: Mesh | None,
-) -> EvaluationStage:
-    """The structure, shapes and dtypes of :func:`evaluation_stage`'s output, computed without
-    running (returns of episodes timed one at a time are float64; batched, float32)."""
-    sds = jax.ShapeDtypeStruct
-    n, runs, T = domain.num_test, config.eval.num_runs, domain.env.max_steps
-    d, n_train = domain.env.obs_dim, domain.num_train
-    keep = d <= 2
-    one = lambda shape, dtype: {m: sds(shape, dtype) for m in include}  # noqa: E731
-    returns = {
-        m: sds((n, runs), np.float64 if timed and mesh is None and m != "oracle" else np.float32)
-        for m in include
-    }
-    return EvaluationStage(
-        returns=returns,
-        compute_s=one((n, runs), np.float64),
-        rewards=one((n, runs, T), np.float64),
-        faults=one((n, runs), np.bool_),
-        compile_s=one((), np.float64),
-        path_obs=one((n, T if keep else 0, d), np.float32),
-        path_len=one((n,), np.int32),
-        has_paths=one((), np.bool_),
-        gap=diagnostics.TransferGap(
-            held_returns=sds((n, n_train + 1, runs), np.float32),
-            held_faults=sds((n, n_train + 1, runs), np.bool_),
-            expert_returns=sds((n, n_train, runs), np.float32),
-            expert_faults=sds((n, n_train, runs), np.bool_),
-        ),
+def _test_stage(
+    test_set: Domain, config: TransferConfig, key: jax.Array, include: tuple[str, ...],
+    timed: bool, art: BatchArtifacts, oracle: OracleStage, *, progress: Progress,
+    mesh: Mesh | None, log: Callable[[str], Any],
+) -> dict[str, Any]:
+    """The test stage: every method's first episodes and the transfer gap on ``test_set``."""
+    if "HiP-MDP" in include:  # its cost is fixed by the schedule: say it before it is spent
+        plans, steps = methods.hipmdp_cost(test_set.env, config.eval)
+        episodes = test_set.num_test * config.eval.num_runs
+        log(f"HiP-MDP: {episodes} first episode(s), each {plans} plans of "
+            f"{config.eval.hipmdp_ddqn.num_episodes} simulated episodes ({steps:,} model steps)")
+    episode_keys = run_keys(key, test_set.num_test, config.eval.num_runs)
+    results = test_phase(
+        test_set, art, config, oracle, episode_keys, timed=timed, progress=progress, mesh=mesh,
+        include=include,
     )
+    log("diagnostics: pi(s, w) held at each training latent; each training expert")
+    gap = diagnostics.transfer_gap(
+        test_set, art, config.eval.epsilon, config.batch.ddqn, episode_keys
+    )
+    return {"methods": results, "gap": diagnostics.TransferGap(*(np.asarray(x) for x in gap))}
 
 
 def test_phase(
     domain: Domain,
     art: BatchArtifacts,
     config: TransferConfig,
-    oracle: OracleStage,
+    oracle: OracleStage | None,
     keys: jax.Array,
     *,
     timed: bool = True,
     progress: Progress = null_progress,
     mesh: Mesh | None = None,
     include: tuple[str, ...] | None = None,
-    per_episode_s: dict[str, float] | None = None,
 ) -> dict[str, MethodResults]:
     """Every method's first episode on every test instance, ``keys`` ``(num_test, runs)``.
 
     ``include``: the methods to run (default: the registry's default ones), returned in the
-    registry's order (:func:`dpt_jax.transfer.methods.names`). ``timed``: each
-    episode timed on its own (with ``mesh``: one sharded call, bit for bit the unsharded returns);
-    else one vmapped call per method. ``per_episode_s[name]``: the seconds per episode a batched
-    call's bar predicts its time with.
+    registry's order (:func:`dpt_jax.transfer.methods.names`). ``timed``:
+    each episode timed on its own (Table 1's time column); else one vmapped call per method
+    (:func:`~.episode_runs.play`). With ``mesh``, sharded (the same returns). The oracle (one
+    network per instance) is vmapped and timed by its training.
     """
     oracle_ddqn = config.oracle.ddqn(config.batch.ddqn)
     n, runs = keys.shape
     results: dict[str, MethodResults] = {}
     for name in methods.names(include):
-        # one bar per method: its rate and time left are HiP-MDP's cost, measured as it goes
         bar = progress(n * runs, f"test phase, {name}: {n} instance(s) x {runs} run(s)")
         fn = methods.episode_fn(
             name, domain.env, config.eval, config.batch.bnn, oracle_ddqn, domain.model_reward
         )
-        if name == "oracle":  # one network per instance: its artifacts are batched too
-            out = batched_episodes(fn, oracle.q_params, keys, domain.test_params, mesh,
-                                    shared=False)
-            seconds = np.full((n, runs), float(oracle.train_seconds) / n)
-            out = dataclasses.replace(out, compute_s=seconds)
-            bar.update(n * runs)
-        elif timed and mesh is None:
-            out = time_episodes(fn, art, keys, domain, bar)
-        else:
-            rate = (per_episode_s or {}).get(name)
-            out = with_clock(
-                bar, None if rate is None else (rate, n * runs), batched_episodes,
-                fn, art, keys, domain.test_params, mesh, one_at_a_time=timed,
+        if name == "oracle":  # one network per instance, timed by its training
+            out = play(fn, oracle.q_params, keys, domain.test_params, mesh=mesh, shared=False,
+                       each=False, bar=bar)
+            out = dataclasses.replace(
+                out, compute_s=np.full((n, runs), float(oracle.train_seconds) / n)
             )
-            bar.update(n * runs)
-        results[name] = out
+        else:
+            out = play(fn, art, keys, domain.test_params, mesh=mesh, each=timed, bar=bar)
         bar.close()
+        results[name] = out
     return results
-
-
 
 
 def _reference_candidates(train_names: tuple[str, ...], gap: diagnostics.TransferGap):

@@ -174,7 +174,7 @@ def hiv_domain(
         n = 2 if num_test is None else num_test
         test = env.sample_params(jax.random.key(_seed(test_seed, HIV_TEST_SEED)), n)
         test_names = tuple(f"new_patient_{i}" for i in range(n))
-    return Domain("hiv", env, train, train_names, test, test_names, hiv_model_reward, True)
+    return Domain("hiv", env, train, train_names, test, test_names, hiv_model_reward, True, "hiv")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -219,7 +219,7 @@ def acrobot_domain(
         test = jax.tree_util.tree_map(lambda x: x[8:10], presets)
         test_names = tuple(names[8:10])
     return Domain(
-        "acrobot", env, train, train_names, test, test_names, acrobot_model_reward, False
+        "acrobot", env, train, train_names, test, test_names, acrobot_model_reward, False, "acrobot"
     )
 
 
@@ -261,7 +261,10 @@ def navigation_domain(
         test_names = tuple(f"new_theta{int(t)}_{i}" for i, t in enumerate(np.asarray(test.theta)))
     else:
         test, test_names = train, names
-    return Domain("navigation", env, train, names, test, test_names, navigation_model_reward, False)
+    return Domain(
+        "navigation", env, train, names, test, test_names, navigation_model_reward, False,
+        "navigation",
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -281,6 +284,7 @@ def make_domain(
     test_names: Sequence[str] | None = None,
     test_seed: int = FAMILY_TEST_SEED,
     normalize_rewards: bool = False,
+    model_reward_id: str | None = None,
 ) -> Domain:
     """A :class:`Domain` of any family, for :func:`dpt_jax.transfer.pipeline.run`.
 
@@ -297,6 +301,8 @@ def make_domain(
             presets, else ``train_0``, ... and ``test_0``, ...).
         test_seed: the seed of a counted test draw.
         normalize_rewards: the DDQNs learn from per-instance standardized rewards (as HIV's).
+        model_reward_id: the name the model reward enters the test stage's key by (default
+            ``env.model_reward_id`` where the reward is the env's; None: that stage is not cached).
     """
     missing = [a for a in _ENV_ATTRIBUTES if not hasattr(env, a)]
     if missing:
@@ -306,6 +312,7 @@ def make_domain(
         )
     name = name or getattr(env, "name", None) or type(env).__name__
     if model_reward is None:
+        model_reward_id = model_reward_id or getattr(env, "model_reward_id", None)
         model_reward = getattr(env, "model_reward", None)  # a GymnaxFamily raises its own error
         if model_reward is None:
             raise ValueError(
@@ -336,7 +343,7 @@ def make_domain(
             raise ValueError(f"{field}_names must be unique, got {list(names[field])}")
     return Domain(
         name, env, train_params, names["train"], test_params, names["test"], model_reward,
-        normalize_rewards,
+        normalize_rewards, model_reward_id,
     )
 
 

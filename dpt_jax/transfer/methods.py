@@ -258,15 +258,3 @@ REGISTRY: dict[str, Method] = {
 """Every test-phase method by name, in results.json's order (:func:`register` adds one): the one
 table the test phase, the scores, the reports, the figures and ``variants`` read."""
 
-
-@compile_cache.builder
-def jitted(fn: EpisodeFn) -> Callable:
-    """``jax.jit(fn)``, one object per episode function (its compilations are reused)."""
-    return jax.jit(fn)
-
-
-@compile_cache.builder
-def vmapped(fn: EpisodeFn, shared_artifacts: bool = True) -> Callable:
-    """``jax.jit(jax.vmap(fn))`` over keys and instances; the artifacts shared by every episode
-    (``shared_artifacts``) or one per episode."""
-    return jax.jit(jax.vmap(fn, in_axes=(None if shared_artifacts else 0, 0, 0)))

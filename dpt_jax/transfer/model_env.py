@@ -54,6 +54,12 @@ class ModelEnv(Environment):
         self.obs_dim = real_env.obs_dim
         self.max_steps = real_env.max_steps
 
+    @property
+    def spec(self) -> dict[str, Any]:
+        """The real family, the BNN's settings, the reward function and the sample count."""
+        return {"name": self.name, "real_env": self.real_env.spec, "bnn": self.bnn_config,
+                "model_reward": self.model_reward, "num_samples": self.num_samples}
+
     def reset(self, key: jax.Array, params: ModelParams) -> tuple[jax.Array, ModelState]:
         """Start where the real environment starts (its nominal instance's start distribution)."""
         obs, _ = self.real_env.reset(key, self.real_env.default_params)

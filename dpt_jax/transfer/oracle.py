@@ -16,9 +16,9 @@ from jax.sharding import Mesh
 
 from dpt_jax import compile_cache
 from dpt_jax.learn import ddqn
-from dpt_jax.transfer.config import TransferConfig
+from dpt_jax.transfer.config import OracleConfig
 from dpt_jax.transfer.domain import Domain
-from dpt_jax.transfer.experts import dqn_template, init_networks, train_dqns
+from dpt_jax.transfer.experts import init_networks, train_dqns
 from dpt_jax.transfer.keys import expert_keys, oracle_keys
 from dpt_jax.transfer.progress import Progress, null_progress
 
@@ -94,22 +94,23 @@ def _scores(returns: jax.Array, faults: jax.Array) -> np.ndarray:
 
 def train_oracle(
     domain: Domain,
-    config: TransferConfig,
+    oracle: OracleConfig,
+    experts_ddqn: ddqn.DDQNConfig,
     key: jax.Array,
     expert_q_params: PyTree | None = None,
     progress: Progress = null_progress,
     mesh: Mesh | None = None,
 ) -> OracleStage:
     """Train the oracle on every test instance of ``domain`` (all in one vmapped call), with
-    ``config.oracle`` and the experts' DDQN settings ``config.batch.ddqn``.
+    ``oracle`` and the experts' DDQN settings ``experts_ddqn``.
 
     ``expert_q_params`` (leading axis num_train) are the batch phase's experts; needed when
-    ``config.oracle.starts`` has an ``"expert"`` entry.
+    ``oracle.starts`` has an ``"expert"`` entry.
     """
-    starts = config.oracle.starts
+    starts = oracle.starts
     n, seeds = domain.num_test, len(starts)
-    cfg = config.oracle.ddqn(config.batch.ddqn)
-    select_episodes = max(1, config.oracle.snapshot_episodes)
+    cfg = oracle.ddqn(experts_ddqn)
+    select_episodes = max(1, oracle.snapshot_episodes)
     okeys = oracle_keys(key)
     train_key, warm_key, select_key = okeys.train, okeys.warm, okeys.select
     started = time.perf_counter()
@@ -121,7 +122,7 @@ def train_oracle(
             raise ValueError("oracle_starts 'expert' needs the training experts' q_params")
         keys = jax.random.split(warm_key, n * select_episodes).reshape(n, select_episodes)
         ret, flt = greedy_returns(
-            domain, config.batch.ddqn, expert_q_params, domain.test_params, keys
+            domain, experts_ddqn, expert_q_params, domain.test_params, keys
         )
         best = np.argmax(_scores(ret, flt), axis=1).astype(np.int32)
         start_expert[:, [i for i, s in enumerate(starts) if s == "expert"]] = best[:, None]
@@ -137,7 +138,7 @@ def train_oracle(
         )
     stage = train_dqns(
         domain, expert_keys(train_key), params, cfg, progress,
-        f"oracle x{seeds}" if seeds > 1 else "oracle", mesh, config.oracle.snapshot_episodes, init,
+        f"oracle x{seeds}" if seeds > 1 else "oracle", mesh, oracle.snapshot_episodes, init,
     )
     # choose among seeds on fresh greedy episodes of the true instance (every seed the same keys)
     keys = jax.random.split(select_key, n * select_episodes).reshape(n, select_episodes)
@@ -154,18 +155,4 @@ def train_oracle(
         seed_index=jnp.asarray(pick),
         warm_start_expert=jnp.asarray(warm_index),
         train_seconds=jnp.asarray(time.perf_counter() - started, jnp.float32),
-    )
-
-
-def oracle_template(domain: Domain, config: TransferConfig) -> OracleStage:
-    """The structure of :func:`train_oracle`'s output, computed without training."""
-    n = domain.num_test
-    q = dqn_template(domain, domain.test_params, config.oracle.ddqn(config.batch.ddqn)).q_params
-    sds = jax.ShapeDtypeStruct
-    return OracleStage(
-        q_params=q,
-        score=sds((n,), jnp.float32),
-        seed_index=sds((n,), jnp.int32),
-        warm_start_expert=sds((n,), jnp.int32),
-        train_seconds=sds((), jnp.float32),
     )

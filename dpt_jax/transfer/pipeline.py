@@ -15,15 +15,16 @@ import numpy as np
 from flax import struct
 from jax.sharding import Mesh
 
-from dpt_jax.artifacts import StageCache
+from dpt_jax.artifacts import Stage, StageCache
+from dpt_jax.learn import bnn
 from dpt_jax.transfer import diagnostics, preflight
-from dpt_jax.transfer.batch import BatchArtifacts, ExpertStage, train_batch
+from dpt_jax.transfer.batch import BatchArtifacts, DistillStage, ExpertStage, train_batch
 from dpt_jax.transfer.config import TransferConfig
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.evaluate import EvalResults, evaluate
-from dpt_jax.transfer.keys import BatchKeys, fidelity_keys, preflight_key, stage_keys
+from dpt_jax.transfer.keys import fidelity_keys, preflight_key, stage_keys
 from dpt_jax.transfer.progress import Progress, null_progress
-from dpt_jax.transfer.stages import BatchIdentities, checks_identity, preflight_identity
+from dpt_jax.transfer.stages import batch_view
 
 PyTree = Any
 CHECK_EPISODES = 5
@@ -94,12 +95,14 @@ def run(
     keys = stage_keys(seed)
     started = time.perf_counter()
     log(f"batch phase: {domain.num_train} training instances ({', '.join(domain.train_names)})")
+    checks_cache = cache.reading(batch_cache)  # the batch phase's checks: from there if kept
     checked: list[preflight.ExpertPreflight] = []
 
-    def check(experts: ExpertStage, ids: BatchIdentities) -> None:
-        report = preflight_stage(
-            domain, config, keys.batch, experts, ids.experts, cache, batch_cache
-        )
+    def check(experts: Stage) -> None:
+        report = checks_cache.run(
+            "preflight", _preflight, batch_view(domain), experts, config.batch.ddqn,
+            preflight_key(keys.batch),
+        ).value
         checked.append(report)
         log(f"pre-flight: {report.summary()}")
         if force and not report.learned.any():
@@ -110,28 +113,25 @@ def run(
                 report, what_to_change or f"the experts' budget (config.batch.ddqn.{budget})"
             )
 
-    art, ids = train_batch(
+    art, stages = train_batch(
         domain, config.batch, keys.batch, cache if batch_cache is None else batch_cache,
         progress, mesh, check,
     )
     batch_s = time.perf_counter() - started
-    common = dict(batch_ids=ids, cache=cache, progress=progress, mesh=mesh, log=log)
+    common = dict(batch=stages, cache=cache, progress=progress, mesh=mesh, log=log)
     default = evaluate(domain, art, config, keys.default, timed=True, **common)
     log("diagnostics: experts against the best constant action; pi on the training instances")
-    checks = _stage(
-        cache, batch_cache, "checks",
-        checks_identity(domain, config.eval, CHECK_EPISODES, keys.default.test, ids),
-        lambda: expert_checks(domain, art, config, keys.default.test),
-        lambda: checks_template(domain),
-    )
+    checks = checks_cache.run(
+        "checks", expert_checks, batch_view(domain), config.eval.epsilon, keys.default.test,
+        stages["experts"], stages["bnn_state"], stages["distill"],
+    ).value
     panel_results = None
     if panel is not None:
         log(f"panel: {panel.num_test} more test instances, every episode of a method in one call")
         runs = config.eval.num_runs if panel_runs is None else panel_runs
-        rates = {m: float(np.mean(r.compute_s)) for m, r in default.methods.items()}
-        panel_results = evaluate(  # its bars: each call's time against the default set's rate
+        panel_results = evaluate(
             panel, art, config.replace(**{"eval.num_runs": runs}), keys.panel, timed=False,
-            per_episode_s=rates, **common,
+            **common,
         )
     return RunResult(
         domain=domain, config=config, seed=seed, artifacts=art, default=default,
@@ -140,96 +140,25 @@ def run(
     )
 
 
+def _preflight(
+    domain: Domain, experts: ExpertStage, ddqn_cfg: Any, key: jax.Array
+) -> preflight.ExpertPreflight:
+    return preflight.check_experts(domain, experts.q_params, ddqn_cfg, key)
+
+
 def expert_checks(
-    domain: Domain, art: BatchArtifacts, config: TransferConfig, key: jax.Array
+    domain: Domain, epsilon: float, key: jax.Array, experts: ExpertStage,
+    bnn_state: bnn.BNNState, distilled: DistillStage,
 ) -> ExpertChecks:
     """pi held at each training instance's own latent and at the mean latent (acting as DPT
-    acts), ``CHECK_EPISODES`` keys each (:func:`~dpt_jax.transfer.keys.fidelity_keys`)."""
+    acts, ``epsilon``), ``CHECK_EPISODES`` keys each
+    (:func:`~dpt_jax.transfer.keys.fidelity_keys`)."""
     env, n = domain.env, domain.num_train
+    art = BatchArtifacts(experts, bnn_state, distilled, None, None)
     fid = diagnostics.distillation_fidelity(
-        domain, art, config.eval.epsilon, fidelity_keys(key, env.num_actions, n, CHECK_EPISODES)
+        domain, art, epsilon, fidelity_keys(key, env.num_actions, n, CHECK_EPISODES)
     )
     return ExpertChecks(
         fidelity=diagnostics.DistillFidelity(*(np.asarray(x) for x in fid)),
-        greedy_returns=np.asarray(art.distill.greedy_returns),
-    )
-
-
-def _stage(
-    cache: StageCache, source: StageCache | None, name: str, identity: dict,
-    compute: Callable[[], Any], template: Callable[[], Any],
-) -> Any:
-    """A check of the batch phase: from ``source`` (another run's batch phase) where it holds
-    it, else a stage of ``cache``."""
-    loaded = None if source is None else source.try_load(name, identity, template)
-    return cache.run(name, identity, compute, template) if loaded is None else loaded
-
-
-def checks_template(domain: Domain) -> ExpertChecks:
-    """The structure, shapes and dtypes of :func:`expert_checks`' output."""
-    n, e = domain.num_train, CHECK_EPISODES
-    sds = jax.ShapeDtypeStruct
-    pair = lambda: (sds((n, e), np.float32), sds((n, e), np.bool_))  # noqa: E731
-    (own_r, own_f), (mean_r, mean_f) = pair(), pair()
-    return ExpertChecks(
-        fidelity=diagnostics.DistillFidelity(own_r, own_f, mean_r, mean_f),
-        greedy_returns=sds((n,), np.float32),
-    )
-
-
-@struct.dataclass
-class _PreflightStage:
-    """:class:`~.preflight.ExpertPreflight`'s arrays (its names are the domain's)."""
-
-    greedy: np.ndarray
-    random: np.ndarray
-    best_constant: np.ndarray
-    best_constant_action: np.ndarray
-    greedy_se: np.ndarray
-    random_se: np.ndarray
-    best_constant_se: np.ndarray
-    constant_faulted: np.ndarray
-
-
-def preflight_stage(
-    domain: Domain, config: TransferConfig, keys: BatchKeys, experts: ExpertStage,
-    experts_identity: dict, cache: StageCache, source: StageCache | None = None,
-) -> preflight.ExpertPreflight:
-    """The experts' pre-flight check (:func:`~.preflight.check_experts`), a stage of ``cache``
-    (or loaded from ``source``, the batch phase's cache, where it holds it)."""
-
-    def compute() -> _PreflightStage:
-        r = preflight.check_experts(
-            domain, experts.q_params, config.batch.ddqn, preflight_key(keys)
-        )
-        return _PreflightStage(
-            r.greedy, r.random, r.best_constant, r.best_constant_action.astype(np.int32),
-            *(np.asarray(x, np.float64) for x in (r.greedy_se, r.random_se, r.best_constant_se)),
-            np.asarray(r.constant_faulted, np.bool_),
-        )
-
-    n, sds = domain.num_train, jax.ShapeDtypeStruct
-    stage = _stage(
-        cache, source, "preflight",
-        preflight_identity(
-            domain, config.batch, preflight.EPISODES, preflight_key(keys), experts_identity
-        ),
-        compute,
-        lambda: _PreflightStage(
-            sds((n,), np.float32), sds((n,), np.float32), sds((n,), np.float64),
-            sds((n,), np.int32), *(sds((n,), np.float64) for _ in range(3)),
-            sds((n, domain.env.num_actions), np.bool_),
-        ),
-    )
-    return preflight.ExpertPreflight(
-        names=tuple(domain.train_names),
-        greedy=np.asarray(stage.greedy),
-        random=np.asarray(stage.random),
-        best_constant=np.asarray(stage.best_constant),
-        best_constant_action=np.asarray(stage.best_constant_action).astype(np.int64),
-        greedy_se=np.asarray(stage.greedy_se),
-        random_se=np.asarray(stage.random_se),
-        best_constant_se=np.asarray(stage.best_constant_se),
-        constant_faulted=np.asarray(stage.constant_faulted),
-        episodes=preflight.EPISODES,
+        greedy_returns=np.asarray(distilled.greedy_returns),
     )

@@ -1,4 +1,4 @@
-"""The identity of every checkpointed stage: what its cache key is a hash of.
+"""What each stage reads: the batch stages' slices of the configuration and the domain's views.
 
 Design notes: docs/design_notes/transfer.md#dpt_jaxtransferstagespy
 """
@@ -9,20 +9,10 @@ import dataclasses
 from typing import Any
 
 import jax
-import numpy as np
-from flax import struct
 
-from dpt_jax.artifacts import config_key
-from dpt_jax.transfer.config import BatchConfig, EvalConfig, OracleConfig
+from dpt_jax.transfer.config import BatchConfig
 from dpt_jax.transfer.domain import Domain
-from dpt_jax.transfer.keys import BatchKeys, robust_key
 
-FORMAT = {
-    "experts": 4, "bnn": 4, "distill": 4, "pca": 4, "robust": 2, "oracle": 3,
-    "preflight": 3, "test": 1, "checks": 2,
-}
-"""Cache format version of each stage (4: the stage slices of :data:`STAGE_FIELDS`; preflight 3
-and checks 2: the best constant action is the pre-flight check's alone)."""
 BATCH_STAGES = ("experts", "bnn", "distill", "pca", "robust")
 """The batch phase's stages, in training order."""
 
@@ -60,7 +50,7 @@ class ConfigSlice:
             "STAGE_FIELDS in dpt_jax/transfer/stages.py (its key then hashes it too)"
         )
 
-    def fields(self) -> dict[str, Any]:
+    def cache_identity(self) -> dict[str, Any]:
         """The fields it holds: what the stage's key hashes."""
         return dict(self._values)
 
@@ -71,128 +61,14 @@ def stage_slices(config: BatchConfig) -> dict[str, ConfigSlice]:
 
 
 def batch_view(domain: Domain) -> Domain:
-    """``domain`` as the batch phase sees it: the training instances, no test instance (a batch
-    stage cannot read what its key does not hash)."""
+    """``domain`` as the batch phase sees it: the training instances, no test instance and no
+    model reward (a batch stage cannot read what its key does not hash)."""
     empty = jax.tree_util.tree_map(lambda x: x[:0], domain.test_params)
-    return dataclasses.replace(domain, test_params=empty, test_names=())
-
-
-def key_data(key: jax.Array) -> list[int]:
-    """A random key's raw bits, for an identity."""
-    return np.asarray(jax.random.key_data(key)).tolist()
-
-
-def _identity(name: str, **parts: Any) -> dict[str, Any]:
-    return {"stage": name, "format": FORMAT[name], **parts}
-
-
-def _batch_domain(domain: Domain) -> dict[str, Any]:
-    """What the batch stages read of ``domain``: the family and its training instances."""
-    return {"env": domain.env.spec, "train_params": domain.train_params,
-            "normalize_rewards": domain.normalize_rewards}
-
-
-def _test_domain(domain: Domain) -> dict[str, Any]:
-    """What the oracle and the test phase read of ``domain``: the family and its test instances."""
-    return {"env": domain.env.spec, "test_params": domain.test_params,
-            "normalize_rewards": domain.normalize_rewards}
-
-
-@struct.dataclass
-class BatchIdentities:
-    """The identities of the batch-phase stages of one (domain, config, key)."""
-
-    experts: dict = struct.field(pytree_node=False)
-    bnn: dict = struct.field(pytree_node=False)
-    distill: dict = struct.field(pytree_node=False)
-    pca: dict = struct.field(pytree_node=False)
-    robust: dict = struct.field(pytree_node=False)
-
-    def keys(self) -> dict[str, str]:
-        """Each stage's cache key."""
-        return {s: config_key(getattr(self, s)) for s in BATCH_STAGES}
-
-
-def batch_identities(domain: Domain, config: BatchConfig, keys: BatchKeys) -> BatchIdentities:
-    """The batch-phase stages' identities: each hashes its :func:`stage_slices` slice, the
-    training side of ``domain``, its keys and its upstream stages' keys."""
-    sl = {stage: cut.fields() for stage, cut in stage_slices(config).items()}
-    batch_domain = _batch_domain(domain)
-    experts = _identity(
-        "experts", config=sl["experts"], domain=batch_domain, key=key_data(keys.experts),
-    )
-    upstream = {"experts": config_key(experts)}
-    bnn = _identity("bnn", config=sl["bnn"], key=key_data(keys.bnn), upstream=upstream)
-    distill = _identity(
-        "distill", config=sl["distill"],
-        key={"rollouts": key_data(keys.rollouts), "distill": key_data(keys.distill)},
-        upstream={**upstream, "bnn": config_key(bnn)},
-    )
-    pca = _identity(
-        "pca", config=sl["pca"],
-        key={"rollouts": key_data(keys.rollouts), "pca": key_data(keys.pca)},
-        upstream=upstream,
-    )
-    robust = _identity(
-        "robust", config=sl["robust"], domain=batch_domain, key=key_data(robust_key(keys)),
-    )
-    return BatchIdentities(experts=experts, bnn=bnn, distill=distill, pca=pca, robust=robust)
-
-
-def oracle_identity(
-    domain: Domain, batch: BatchConfig, oracle: OracleConfig, key: jax.Array, experts: dict
-) -> dict[str, Any]:
-    """The oracle's identity on ``domain``'s test instances; it reads the experts' stage
-    (``experts``, its identity) only when it may start from an expert."""
-    upstream = {"experts": config_key(experts)} if "expert" in oracle.starts else {}
-    return _identity(
-        "oracle",
-        config={"oracle": oracle, "ddqn": oracle.ddqn(batch.ddqn)},
-        domain=_test_domain(domain),
-        key=key_data(key),
-        upstream=upstream,
+    return dataclasses.replace(
+        domain, test_params=empty, test_names=(), model_reward=None, model_reward_id=None
     )
 
 
-
-
-def preflight_identity(
-    domain: Domain, batch: BatchConfig, episodes: int, key: jax.Array, experts: dict
-) -> dict[str, Any]:
-    """The experts' pre-flight check (:mod:`~dpt_jax.transfer.preflight`): ``episodes`` per
-    policy on the training instances, the experts' DDQN, its key and the experts' stage."""
-    return _identity(
-        "preflight", config={"ddqn": batch.ddqn, "episodes": episodes},
-        domain=_batch_domain(domain), key=key_data(key),
-        upstream={"experts": config_key(experts)},
-    )
-
-
-def evaluation_identity(
-    domain: Domain, config: EvalConfig, key: jax.Array, batch: BatchIdentities, oracle: dict,
-    *, methods: tuple[str, ...], timed: bool, sharded: bool,
-) -> dict[str, Any]:
-    """The test phase on ``domain``'s test instances: the methods' first episodes and the
-    transfer gap (:func:`dpt_jax.transfer.evaluate.evaluate`). It reads the test-phase settings
-    (``config``), the test instances, the test set's key, every batch stage (the methods act with
-    their state) and the oracle (``oracle``, its identity); ``timed`` and ``sharded`` choose how
-    the episodes are called (one at a time or batched, one device or a mesh)."""
-    return _identity(
-        "test",
-        config={"eval": config, "methods": list(methods), "timed": timed, "sharded": sharded},
-        domain=_test_domain(domain),
-        key=key_data(key),
-        upstream={**batch.keys(), "oracle": config_key(oracle)},
-    )
-
-
-def checks_identity(
-    domain: Domain, config: EvalConfig, episodes: int, key: jax.Array, batch: BatchIdentities
-) -> dict[str, Any]:
-    """The experts' checks on the training instances (``pipeline.expert_checks``): pi at its own
-    and the mean latent, ``episodes`` each with ``config.epsilon``."""
-    return _identity(
-        "checks", config={"epsilon": config.epsilon, "episodes": episodes},
-        domain=_batch_domain(domain), key=key_data(key),
-        upstream={s: config_key(getattr(batch, s)) for s in ("experts", "bnn", "distill")},
-    )
+def oracle_view(domain: Domain) -> Domain:
+    """``domain`` as the oracle sees it: the family and both sides, no model reward."""
+    return dataclasses.replace(domain, model_reward=None, model_reward_id=None)

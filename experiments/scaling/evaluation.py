@@ -16,6 +16,7 @@ import numpy as np
 from dpt_jax.artifacts import (
     ArtifactError,
     MissingStage,
+    Stage,
     StageCache,
     atomic_write_json,
     config_key,
@@ -24,27 +25,26 @@ from dpt_jax.transfer import diagnostics
 from dpt_jax.transfer.batch import BatchArtifacts, train_batch
 from dpt_jax.transfer.config import TransferConfig
 from dpt_jax.transfer.domain import Domain
-from dpt_jax.transfer.evaluate import cached_oracle, test_phase
+from dpt_jax.transfer.evaluate import oracle_stage, test_phase
 from dpt_jax.transfer.keys import StageKeys, run_keys, stage_keys
 from dpt_jax.transfer.oracle import OracleStage
 from dpt_jax.transfer.progress import Progress
-from dpt_jax.transfer.stages import BatchIdentities, batch_identities
 from experiments.scaling.study import Study
 
 
 def load_batch(
     study: Study, n: int, seed: int
-) -> tuple[Domain, TransferConfig, StageKeys, BatchArtifacts, BatchIdentities]:
-    """The panel, budgets, keys and checkpointed batch phase of (n, seed) with its stages'
-    identities; ArtifactError where a stage is not checkpointed."""
+) -> tuple[Domain, TransferConfig, StageKeys, BatchArtifacts, dict[str, Stage]]:
+    """The panel, budgets, keys and checkpointed batch phase of (n, seed) with its stages;
+    ArtifactError where a stage is not checkpointed."""
     domain, config, keys = study.panel(n), study.config(n), stage_keys(seed)
     try:
-        art, ids = train_batch(
+        art, stages = train_batch(
             domain, config.batch, keys.batch, StageCache(study.artifacts, mode="load")
         )
     except MissingStage as err:
         raise ArtifactError(f"N={n} seed={seed}: {err}") from err
-    return domain, config, keys, art, ids
+    return domain, config, keys, art, stages
 
 
 def shared_oracle(
@@ -53,32 +53,36 @@ def shared_oracle(
     """The oracle on the panel, fine-tuned from one batch's experts (:attr:`Study.oracle_source`),
     trained or loaded from ``--artifacts``; and its stage key."""
     n, seed = study.oracle_source
-    domain, config, keys, art, ids = load_batch(study, n, seed)
+    domain, config, keys, _, stages = load_batch(study, n, seed)
     log(f"oracle: DDQN on each of {domain.num_test} panel instance(s), from the N={n} experts")
     cache = StageCache(study.artifacts, on_event=log)
-    oracle, identity = cached_oracle(
-        domain, art, config, keys.panel.oracle, ids.experts, cache, progress, study.mesh()
+    oracle = oracle_stage(
+        cache, domain, config, keys.panel.oracle, stages["experts"], progress, study.mesh()
     )
-    return oracle, config_key(identity)
+    return oracle.value, oracle.key
 
 
-def point_key(study: Study, n: int, seed: int, oracle_key: str) -> dict[str, Any]:
+def point_key(
+    study: Study, n: int, seed: int, oracle_key: str, stages: dict[str, Stage]
+) -> dict[str, Any]:
     """What a stored point depends on: the panel, the methods, the test-phase settings, the
     oracle's stage and the batch phase's stages (a retrained stage re-evaluates the point)."""
-    domain, config = study.panel(n), study.config(n)
+    config = study.config(n)
     return {
         "domain": study.domain, "n": n, "seed": seed, "num_test": study.num_test,
         "test_seed": study.test_seed, "methods": list(study.methods),
         "eval": config_key(config.eval), "oracle": oracle_key, "sharded": study.shard,
-        "stages": batch_identities(domain, config.batch, stage_keys(seed).batch).keys(),
+        "stages": {name: stage.key for name, stage in stages.items()},
     }
 
 
 def evaluate_point(
-    study: Study, n: int, seed: int, oracle: OracleStage, progress: Progress
+    study: Study, n: int, seed: int, oracle: OracleStage, progress: Progress,
+    loaded: tuple[Domain, TransferConfig, StageKeys, BatchArtifacts, dict[str, Stage]],
 ) -> dict[str, Any]:
-    """Test phase and diagnostics of (n, seed) on the panel: raw returns and faults."""
-    domain, config, keys, art, _ = load_batch(study, n, seed)
+    """Test phase and diagnostics of (n, seed) on the panel (``loaded``: its
+    :func:`load_batch`): raw returns and faults."""
+    domain, config, keys, art, _ = loaded
     episode_keys = run_keys(keys.panel.test, domain.num_test, config.eval.num_runs)
     start = time.perf_counter()
     results = test_phase(
@@ -117,11 +121,12 @@ def evaluated_points(
             if (n, seed) not in costs:
                 continue
             path = study.out / "points" / f"N{n}_seed{seed}.json"
-            key = point_key(study, n, seed, oracle_key)
+            loaded = load_batch(study, n, seed)
+            key = point_key(study, n, seed, oracle_key, loaded[-1])
             point = json.loads(path.read_text()) if path.exists() else None
             if point is None or point.get("key") != key:
                 log(f"panel: N={n}, seed {seed}")
-                point = {"key": key, **evaluate_point(study, n, seed, oracle, progress)}
+                point = {"key": key, **evaluate_point(study, n, seed, oracle, progress, loaded)}
                 atomic_write_json(path, point)
             points.append(point)
     return points
