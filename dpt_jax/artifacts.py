@@ -328,7 +328,9 @@ class StageCache:
 
     def reading(self, other: StageCache | None) -> StageCache:
         """This cache, reading ``other``'s folders too (after its own)."""
-        more = () if other is None else (other.directory, *other.read_also)
+        if other is None:
+            return self
+        more = (other.directory, *other.read_also)
         return StageCache(self.directory, self.mode, self.on_event, self.on_stage,
                           self.read_also + tuple(d for d in more if d is not None))
 

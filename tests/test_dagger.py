@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import types
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -143,10 +141,5 @@ def test_ensemble_member_zero_is_the_single_distillation_and_members_differ():
     w0 = members.params["params"]["Dense_0"]["kernel"]
     assert w0.shape[0] == 3 and not np.allclose(w0[0], w0[1]) and not np.allclose(w0[1], w0[2])
     assert 0.0 <= float(acc) <= 1.0
-    # The checkpoint template has the stacked shapes.
-    env = types.SimpleNamespace(obs_dim=1, num_actions=2)
-    template = training.policy_template(cfg, env, latent_dim=1, members=3)
-    shapes = lambda tree: jax.tree_util.tree_map(lambda x: tuple(x.shape), tree)  # noqa: E731
-    assert shapes(template) == shapes(members)
     with pytest.raises(ValueError, match="batch.distill_members"):
         BatchConfig(distill_members=0)

@@ -146,8 +146,8 @@ def test_pipeline_stops_before_the_bnn_with_the_experts_kept_and_force_goes_on(
     def past_the_check(*args):  # the pipeline's train_batch, stopped once its check returned
         *head, check = args
 
-        def then_stop(experts, ids):
-            check(experts, ids)
+        def then_stop(experts):
+            check(experts)
             raise PastTheCheck
 
         return real(*head, after_experts=then_stop)

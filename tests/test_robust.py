@@ -17,7 +17,7 @@ from dpt_jax.learn import ddqn
 from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.transfer.config import BatchConfig
 from dpt_jax.transfer.domain import Domain
-from dpt_jax.transfer.robust import robust_ddqn, robust_template, train_robust
+from dpt_jax.transfer.robust import robust_ddqn, train_robust
 
 ENV = pe.TabularProbe()
 # Two one-step instances that reward other actions; the mean is best at action 0.
@@ -88,11 +88,6 @@ def test_robust_learns_the_mean_q_over_the_batch_and_acts_on_it():
     domain = _domain()
     config = BatchConfig(ddqn=CONFIG)
     stage = train_robust(domain, jax.random.key(3), config)
-    template = robust_template(domain, config)
-    assert jax.tree_util.tree_structure(stage) == jax.tree_util.tree_structure(template)
-    for a, t in zip(jax.tree_util.tree_leaves(stage), jax.tree_util.tree_leaves(template),
-                    strict=True):
-        assert np.shape(a) == t.shape
     assert stage.episode_returns.shape == (600,)  # 2 instances x 300 episodes, one learner
     q = np.asarray(ddqn.q_values(CONFIG, stage.q_params, jnp.eye(3)[0]))
     # never told which instance: its Q at the start state is the mean reward over them

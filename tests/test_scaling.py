@@ -7,12 +7,13 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import jax
 import numpy as np
 import pytest
 
-from dpt_jax.artifacts import config_key
+from dpt_jax.artifacts import StageCache, config_key
 from dpt_jax.envs import acrobot, hiv
 from dpt_jax.transfer import batch
 from dpt_jax.transfer.config import TransferConfig
@@ -108,6 +109,14 @@ class _Recorder:
         raise self.Stop
 
 
+class _Stub(StageCache):
+    """Computes nothing (the experts fault-free): the stages' keys alone."""
+
+    def run(self, name, fn, *args, **aside):
+        stub = lambda view, *a: SimpleNamespace(faults=np.zeros(view.num_train))  # noqa: E731
+        return super().run(name, stub if name == "experts" else lambda *a: None, *args)
+
+
 def test_checkpoint_keys_differ_per_batch_size():
     config = runner.config_for(hiv_exp.SPEC, True, None).batch
     keys = []
@@ -158,15 +167,21 @@ def test_point_keys_follow_the_batch_stages_they_load(tmp_path):
     """A stored point is re-evaluated when a stage it loads would be another checkpoint."""
     from experiments.scaling.evaluation import point_key
 
+    def key_of(study, n=40, seed=0):
+        _, stages = batch.train_batch(  # the batch stages' keys, from train_batch's wiring
+            study.panel(n), study.config(n).batch, stage_keys(seed).batch, _Stub(None)
+        )
+        return point_key(study, n, seed, "oracle", stages)
+
     study = _study()
-    key = point_key(study, 40, 0, "oracle")
-    assert key == point_key(study, 40, 0, "oracle")
-    fixed = point_key(_study("--fixed-policy-steps"), 40, 0, "oracle")
+    key = key_of(study)
+    assert key == key_of(study)
+    fixed = key_of(_study("--fixed-policy-steps"))
     assert fixed["stages"]["experts"] == key["stages"]["experts"]
     assert fixed["stages"]["distill"] != key["stages"]["distill"]
-    assert point_key(study, 40, 1, "oracle")["stages"] != key["stages"]
-    assert point_key(_study("--runs", "2"), 40, 0, "oracle")["eval"] != key["eval"]
-    sharded = point_key(_study("--shard"), 40, 0, "oracle")
+    assert key_of(study, seed=1)["stages"] != key["stages"]
+    assert key_of(_study("--runs", "2"))["eval"] != key["eval"]
+    sharded = key_of(_study("--shard"))
     assert sharded["stages"] == key["stages"] and sharded != key  # batched sums: its own point
     assert json.loads(json.dumps(key)) == key  # stored as JSON, compared after reading it back
 

@@ -23,19 +23,6 @@ def summarize(key: jax.Array, traj: Trajectory, cap: int, num_actions: int):
     return finish_summary(add_chunk(empty, key, traj, jnp.int32(0), num_actions))
 
 
-def data_template(n: int, obs_dim: int, cap: int) -> bnn.TransitionData:
-    """The structure of the BNN's rows (:func:`finish_summary`) for ``n`` instances."""
-    rows = n * max(1, cap // n)
-    sds = jax.ShapeDtypeStruct
-    return bnn.TransitionData(
-        obs=sds((rows, obs_dim), jnp.float32),
-        action=sds((rows,), jnp.int32),
-        next_obs=sds((rows, obs_dim), jnp.float32),
-        instance=sds((rows,), jnp.int32),
-        valid=sds((rows,), jnp.bool_),
-    )
-
-
 @struct.dataclass
 class BatchSummary:
     """What the later stages need of D, accumulated chunk by chunk on the device: psi's running

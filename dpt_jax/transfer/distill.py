@@ -210,13 +210,3 @@ def distill_ensemble(
         states.append(state)
         accuracies.append(acc)
     return stack_trees(states), jnp.mean(jnp.stack(accuracies))
-
-
-def policy_template(
-    config: policy.PolicyConfig, env: Any, latent_dim: int, members: int = 1
-) -> policy.PolicyState:
-    """The structure of ``members`` stacked distilled policies on ``[obs, w]`` inputs."""
-    inputs = jnp.zeros((2, env.obs_dim + latent_dim), jnp.float32)
-    key = jax.random.key(0)
-    one = lambda: policy.init(key, config, inputs, env.num_actions, latent_dim=latent_dim)  # noqa: E731
-    return jax.eval_shape(lambda: stack_trees([one()] * members))

@@ -196,21 +196,3 @@ def _snapshot_keeper(env: Any, config: ddqn.DDQNConfig, episodes: int):
         return jax.tree_util.tree_map(pick, online, best), jnp.maximum(scores, best_score)
 
     return jax.jit(keep)
-
-
-def dqn_template(
-    domain: Domain, params: PyTree, config: ddqn.DDQNConfig
-) -> DQNResult:
-    """The structure and shapes of :func:`train_dqns`' result, computed without training."""
-    n = jax.tree_util.tree_leaves(params)[0].shape[0]
-    trainer = ddqn.make_train(config, domain.env)
-    keys = jax.random.split(jax.random.key(0), n)
-    q_params = jax.eval_shape(jax.vmap(trainer.init), keys, params).online_params
-    sds = jax.ShapeDtypeStruct
-    return DQNResult(
-        q_params=q_params,
-        episode_returns=sds((n, ddqn.num_units(config, domain.env)), jnp.float32),
-        reward_norm=sds((n, 2), jnp.float32),
-        faults=sds((n,), jnp.int32),
-        train_seconds=sds((), jnp.float32),
-    )

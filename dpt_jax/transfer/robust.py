@@ -15,7 +15,7 @@ from dpt_jax.envs.mixture import Mixture, MixtureParams
 from dpt_jax.learn import ddqn
 from dpt_jax.transfer.config import BatchConfig
 from dpt_jax.transfer.domain import Domain
-from dpt_jax.transfer.experts import dqn_template, train_dqns
+from dpt_jax.transfer.experts import train_dqns
 from dpt_jax.transfer.keys import expert_keys
 from dpt_jax.transfer.progress import Progress, null_progress
 
@@ -82,19 +82,4 @@ def train_robust(
         episode_returns=result.episode_returns[0],
         reward_norm=result.reward_norm[0],
         train_seconds=result.train_seconds,
-    )
-
-
-def robust_template(domain: Domain, config: BatchConfig) -> RobustStage:
-    """The structure and shapes of :func:`train_robust`'s output, computed without training."""
-    mixed, params = mixture_domain(domain)
-    t = dqn_template(mixed, params, robust_ddqn(config.ddqn, domain.num_train))
-    first = lambda tree: jax.tree_util.tree_map(  # noqa: E731
-        lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), tree
-    )
-    return RobustStage(
-        q_params=first(t.q_params),
-        episode_returns=first(t.episode_returns),
-        reward_norm=first(t.reward_norm),
-        train_seconds=t.train_seconds,
     )
