@@ -94,8 +94,8 @@ def evaluate(
     oracle = oracle_stage(cache, test_set, config, keys.oracle, batch["experts"], progress, mesh)
     art = bundle("batch", BatchArtifacts, **batch)
     stage = cache.run(
-        "test", _test_stage, test_set, config, keys.test, include, timed, art, oracle,
-        version=2, progress=progress, mesh=mesh, log=log,
+        "test", _test_stage, test_set, config, keys.test, include, timed, mesh is not None, art,
+        oracle, version=2, progress=progress, mesh=mesh, log=log,
     ).value
     episode_keys = run_keys(keys.test, test_set.num_test, config.eval.num_runs)
     return EvalResults(
@@ -108,10 +108,11 @@ def evaluate(
 
 def _test_stage(
     test_set: Domain, config: TransferConfig, key: jax.Array, include: tuple[str, ...],
-    timed: bool, art: BatchArtifacts, oracle: OracleStage, *, progress: Progress,
-    mesh: Mesh | None, log: Callable[[str], Any],
+    timed: bool, sharded: bool, art: BatchArtifacts, oracle: OracleStage, *,
+    progress: Progress, mesh: Mesh | None, log: Callable[[str], Any],
 ) -> dict[str, Any]:
-    """The test stage: every method's first episodes and the transfer gap on ``test_set``."""
+    """The test stage: every method's first episodes and the transfer gap on ``test_set``
+    (``sharded``: over ``mesh``; a vmapped call sharded sums in another order)."""
     if "HiP-MDP" in include:  # its cost is fixed by the schedule: say it before it is spent
         plans, steps = methods.hipmdp_cost(test_set.env, config.eval)
         episodes = test_set.num_test * config.eval.num_runs
