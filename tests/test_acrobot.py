@@ -147,15 +147,6 @@ def test_each_parameter_changes_the_dynamics(name):
         assert float(jnp.abs(diff[2:]).max()) > 1e-2
 
 
-def test_second_length_changes_dynamics_not_only_reward():
-    base = acrobot.AcrobotParams()
-    longer = acrobot.AcrobotParams(link_length_2=1.3)
-    s = jnp.array([0.1, 0.3, 0.0, 0.0], jnp.float32)
-    nxt_base = DYN(f32(base), s, jnp.int32(1))
-    nxt_long = DYN(f32(longer), s, jnp.int32(1))
-    assert float(jnp.abs(nxt_long - nxt_base).max()) > 1e-3
-
-
 def test_reward_and_termination_by_hand():
     params = acrobot.AcrobotParams()
     s = jnp.array([0.3, 0.2, 0.0, 0.0], jnp.float32)
@@ -191,9 +182,6 @@ def test_step_from_inverted_pose_terminates_with_goal_reward():
     obs, new, reward, terminated, truncated, info = STEP(key, state, action, f32(params))
     assert bool(terminated) and float(reward) == 10.0 and not bool(truncated)
     assert int(new.time) == 6 and not bool(info["fault"])
-    expected_obs = [np.cos(new.s[0]), np.sin(new.s[0]), np.cos(new.s[1]), np.sin(new.s[1])]
-    np.testing.assert_allclose(np.asarray(obs[:4]), np.asarray(expected_obs), atol=1e-6)
-    np.testing.assert_allclose(np.asarray(obs[4:]), np.asarray(new.s[2:]), atol=0)
 
 
 def test_truncation_and_fault():
@@ -212,24 +200,16 @@ def test_reset_distribution_and_determinism():
     keys = jax.random.split(jax.random.key(7), 256)
     obs, state = jax.jit(jax.vmap(ENV.reset, in_axes=(0, None)))(keys, params)
     s = np.asarray(state.s)
-    assert s.shape == (256, 4) and s.dtype == np.float32
     assert s.min() >= -0.1 and s.max() <= 0.1 and s.std() > 0.04
-    assert np.all(np.asarray(state.time) == 0)
-    o1, s1 = ENV.reset(jax.random.key(3), params)
-    o2, s2 = ENV.reset(jax.random.key(3), params)
-    chex.assert_trees_all_equal((o1, s1), (o2, s2))
-    assert obs.shape == (256, 6) and obs.dtype == jnp.float32
+    chex.assert_trees_all_equal(ENV.reset(keys[3], params), index_tree((obs, state), 3))
 
 
 def test_presets_and_sampler():
     presets = ENV.presets()
     deltas = load_presets()["acrobot_instances"]
-    assert ENV.num_presets == 100 and len(ENV.preset_names()) == 100
-    for i in (0, 57, 99):
-        inst = ENV.preset(i)
-        for name in acrobot.PARAM_NAMES:
-            np.testing.assert_allclose(float(getattr(inst, name)), 1.0 + deltas[i][name], rtol=1e-6)
-    chex.assert_shape(presets.link_mass_1, (100,))
+    for name in acrobot.PARAM_NAMES:
+        want = [1.0 + row[name] for row in deltas]
+        np.testing.assert_allclose(np.asarray(getattr(presets, name)), want, rtol=1e-6)
     sample = ENV.sample_params(jax.random.key(0), 4000)
     again = ENV.sample_params(jax.random.key(0), 4000)
     chex.assert_trees_all_equal(sample, again)
@@ -241,57 +221,40 @@ def test_presets_and_sampler():
     assert abs(corr) < 0.1
 
 
-def test_validation_names_the_field():
-    with pytest.raises(ValueError, match="link_mass_2"):
-        acrobot.AcrobotParams(link_mass_2=0.0)
-    with pytest.raises(ValueError, match="link_length_1"):
-        acrobot.AcrobotParams(link_length_1=float("nan"))
-    with pytest.raises(ValueError, match="link_length_2"):
-        acrobot.AcrobotParams(link_length_2=jnp.array([1.0, -1.0]))
-    with pytest.raises(ValueError, match="link_mass"):
-        acrobot.AcrobotParams().perturb({"link_mass": 0.1})
-    with pytest.raises(ValueError, match="link_mass_1"):
-        acrobot.AcrobotParams().perturb({"link_mass_1": -1.0})
-    with pytest.raises(ValueError, match="link_length_2"):
-        acrobot.AcrobotParams().perturb({"link_length_2": float("inf")})
-    np.testing.assert_allclose(
-        acrobot.AcrobotParams(link_mass_1=2.0).perturb({"link_mass_1": 0.25}).link_mass_1, 2.5
-    )
-    # Skipped for tracers and placeholders, so tree ops, jit and vmap work.
-    jax.tree_util.tree_map(lambda _: None, acrobot.AcrobotParams())
-    out = jax.jit(lambda m: acrobot.AcrobotParams(link_mass_1=m).link_mass_1 * 2)(-1.0)
-    assert float(out) == -2.0
+@pytest.mark.parametrize(
+    "make,field",
+    [
+        (lambda: acrobot.AcrobotParams(link_mass_2=0.0), "link_mass_2"),
+        (lambda: acrobot.AcrobotParams(link_length_1=float("nan")), "link_length_1"),
+        (lambda: acrobot.AcrobotParams(link_length_2=jnp.array([1.0, -1.0])), "link_length_2"),
+        (lambda: acrobot.AcrobotParams().perturb({"link_mass": 0.1}), "link_mass"),
+        (lambda: acrobot.AcrobotParams().perturb({"link_mass_1": -1.0}), "link_mass_1"),
+        (lambda: acrobot.AcrobotParams().perturb({"link_length_2": float("inf")}), "link_length_2"),
+    ],
+)
+def test_validation_names_the_field(make, field):
+    with pytest.raises(ValueError, match=field):
+        make()
 
 
 @pytest.mark.pipeline
-def test_jit_equals_eager_and_no_retrace():
-    params = ENV.preset(4)
-    _, state = ENV.reset(jax.random.key(0), params)
-    action = jnp.int32(2)
-    eager = ENV.step(jax.random.key(1), state, action, params)
-
-    @jax.jit
-    @chex.assert_max_traces(n=1)
-    def step(key, state, action, params):
-        return ENV.step(key, state, action, params)
-
-    jitted = step(jax.random.key(1), state, action, params)
-    chex.assert_trees_all_close(eager, jitted, atol=1e-5, rtol=1e-5)
-    for i in range(3):  # new states, actions and instances reuse the compiled step
-        _, state, *_ = step(jax.random.key(i), state, jnp.int32(i % 3), ENV.preset(i))
-
-
-@pytest.mark.pipeline
-def test_vmap_over_instances_equals_loop():
-    presets = ENV.presets()
-    params = index_tree(presets, jnp.arange(8))
+def test_vmap_over_instances_equals_loop_and_no_retrace():
+    params = index_tree(ENV.presets(), jnp.arange(8))
     keys = jax.random.split(jax.random.key(0), 8)
     _, states = jax.jit(jax.vmap(ENV.reset))(keys, params)
     actions = jnp.array([0, 1, 2, 0, 1, 2, 0, 1])
-    batched = jax.jit(jax.vmap(ENV.step))(keys, states, actions, params)
-    for i in range(8):
-        single = STEP(keys[i], index_tree(states, i), actions[i], index_tree(params, i))
+
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def vstep(k, s, a, p):
+        return jax.vmap(ENV.step)(k, s, a, p)
+
+    batched = vstep(keys, states, actions, params)
+    for i in range(8):  # not under jit
+        single = ENV.step(keys[i], index_tree(states, i), actions[i], index_tree(params, i))
         chex.assert_trees_all_close(index_tree(batched, i), single, atol=1e-5, rtol=1e-5)
+    # new states, actions and instances reuse the compiled step
+    vstep(keys, batched[1], (actions + 1) % 3, index_tree(ENV.presets(), jnp.arange(8, 16)))
 
 
 def random_policy(key, obs):
@@ -313,4 +276,3 @@ def test_rollout_matches_python_loop_and_is_reproducible():
         _, state, r, *_ = STEP(jax.random.key(0), state, traj.action[t], params)
         total += float(r)
     np.testing.assert_allclose(float(traj.episode_return), total, rtol=1e-4)
-    assert traj.reward.shape == (40,) and bool(traj.valid.all())

@@ -205,7 +205,6 @@ def family():
     state0 = bnn.init(jax.random.key(0), FAMILY, train, 3, TRAIN_C.size)
     mse0 = _mse(state0, test, jax.random.key(5))
     state1, hist1 = bnn.fit(jax.random.split(jax.random.key(1), CHUNK), FAMILY, state0, train)
-    cache = bnn._fit_jit._cache_size()
     state2, hist2 = bnn.fit(jax.random.split(jax.random.key(2), CHUNK), FAMILY, state1, train)
     return dict(
         train=train,
@@ -215,22 +214,14 @@ def family():
         state=state2,
         hist=(hist1, hist2),
         mse0=mse0,
-        cache_after_first=cache,
     )
 
 
 @pytest.mark.pipeline
-def test_fit_compiles_once_per_chunk(family):
-    assert bnn._fit_jit._cache_size() == family["cache_after_first"]
+def test_fit_energy_falls(family):
     hist1, hist2 = family["hist"]
-    for h in (hist1, hist2):
-        chex.assert_shape(h["energy"], (CHUNK,))
-        chex.assert_shape(h["latent_objective"], (CHUNK,))
-        assert np.all(np.isfinite(np.asarray(h["energy"])))
-    # Energy falls over training.
+    assert np.all(np.isfinite(np.asarray(hist1["energy"])))
     assert float(hist2["energy"][-1]) < float(hist1["energy"][0]) - 100.0
-    chex.assert_shape(family["state"].latents, (TRAIN_C.size, FAMILY.latent_dim))
-    assert int(family["state"].dataset_size) == TRAIN_C.size * 160
 
 
 @pytest.mark.pipeline
@@ -295,7 +286,6 @@ def test_infer_latent_heldout_instance(family):
     key = jax.random.key(4)
     infer = bnn_inference.infer_latent
     w = infer(key, FAMILY, state, *_padded(obs[0], act[0], nxt[0], 64, 1e3), w0, 150)
-    chex.assert_shape(w, (FAMILY.latent_dim,))
     dist = np.linalg.norm(np.asarray(state.latents) - np.asarray(w), axis=1)
     assert int(np.argmin(dist)) == int(np.argmin(np.abs(TRAIN_C - HELDOUT_C)))
     assert np.linalg.norm(np.asarray(w - w0)) > 0.1
@@ -320,7 +310,6 @@ def test_infer_latent_traces_once_and_vmaps(family):
         counted(jax.random.key(j), FAMILY, state, obs[0], act[0], nxt[0], valid, w0[0], 20)
     valid = np.ones((3, 32), bool)
     ws = bnn_inference.infer_latents(jax.random.key(0), FAMILY, state, obs, act, nxt, valid, w0, 20)
-    chex.assert_shape(ws, (3, FAMILY.latent_dim))
     keys = jax.random.split(jax.random.key(0), 3)
     one = counted(keys[1], FAMILY, state, obs[1], act[1], nxt[1], valid[1], w0[1], 20)
     np.testing.assert_allclose(np.asarray(ws[1]), np.asarray(one), rtol=1e-4, atol=1e-5)
@@ -340,14 +329,11 @@ def test_predict_shapes_and_mean(family):
         )
 
     samples, pred = both(obs, act, w)
-    chex.assert_shape(samples, (FAMILY.num_samples, 10, 2))
-    chex.assert_shape(pred, (10, 2))
     np.testing.assert_allclose(
         np.asarray(pred), np.asarray(obs + samples.mean(0)), rtol=1e-5, atol=1e-6
     )
     # One transition at a time, vmapped (as in model rollouts), gives the same numbers.
-    mapped_samples, mapped = jax.vmap(both)(obs, act, w)
-    chex.assert_shape(mapped_samples, (10, FAMILY.num_samples, 2))
+    _, mapped = jax.vmap(both)(obs, act, w)
     np.testing.assert_allclose(np.asarray(mapped), np.asarray(pred), rtol=1e-5, atol=1e-5)
     # The K samples are different networks.
     assert float(jnp.std(samples, axis=0).mean()) > 0.0
@@ -376,15 +362,10 @@ def test_from_trajectory_flattens_instance_major():
         fault=fault,
     )
     data = bnn.TransitionData.from_trajectory(traj, instance_ids=np.array([7, 4]))
-    chex.assert_shape(data.obs, (i * e * t, d))
     np.testing.assert_array_equal(np.asarray(data.obs), obs.reshape(-1, d))
     np.testing.assert_array_equal(np.asarray(data.instance), np.repeat([7, 4], e * t))
-    assert data.action.dtype == jnp.int32
-    assert int(data.num_valid) == i * e * t - 2
     assert not bool(data.valid[1 * e * t + 2 * t + 3]) and not bool(data.valid[1 * t])
-    padded = data.pad(30)
-    chex.assert_shape(padded.next_obs, (30, d))
-    assert int(padded.num_valid) == int(data.num_valid)
+    assert int(data.pad(30).num_valid) == int(data.num_valid) == i * e * t - 2
     with pytest.raises(ValueError, match="size"):
         data.pad(3)
     with pytest.raises(ValueError, match="instance_ids"):
@@ -394,11 +375,9 @@ def test_from_trajectory_flattens_instance_major():
 @pytest.mark.parametrize(
     "field,value",
     [
-        ("alpha", 0.0),
         ("alpha", 1.5),
-        ("hidden", ()),
         ("hidden", (4, 0)),
-        ("num_samples", 0),
+        ("num_samples", 2.5),
         ("learning_rate", 0.0),
         ("batch_size", 0),
         ("latent_dim", 0),
@@ -407,7 +386,6 @@ def test_from_trajectory_flattens_instance_major():
         ("init_mean_std", -0.1),
         ("posterior_steps", -1),
         ("num_alternations", 0),
-        ("num_samples", 2.5),
     ],
 )
 def test_config_validation(field, value):

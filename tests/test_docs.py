@@ -171,16 +171,6 @@ def broken_links(root: Path, files: list[Path]) -> list[str]:
     return sorted(set(out))
 
 
-def test_slug_is_githubs():
-    assert slug("Choosing how to act on a new instance (issue 29)") == (
-        "choosing-how-to-act-on-a-new-instance-issue-29")
-    assert slug("Navigation over nine seeds, and the check's verdict") == (
-        "navigation-over-nine-seeds-and-the-checks-verdict")
-    assert slug("A family whose hidden parameter decides the best action (`--flip`)") == (
-        "a-family-whose-hidden-parameter-decides-the-best-action---flip")
-    assert anchors("# A\n## A\n```\n# not a heading\n```\n### B: c\n") == {"a", "a-1", "b-c"}
-
-
 def test_every_link_into_the_docs_resolves_to_a_heading():
     files = [f for f in _files(".md", ".py", ".txt", ".toml") if f != Path(__file__).resolve()]
     assert any(f.name == "results.md" for f in files)

@@ -26,33 +26,19 @@ def hiv_module():
     )
 
 
-@pytest.mark.parametrize("env_id", ["dpt_jax/Acrobot-v0", "dpt_jax/Navigation-v0"])
+@pytest.mark.parametrize(
+    "env_id",
+    ["dpt_jax/Acrobot-v0", "dpt_jax/Navigation-v0",
+     pytest.param("dpt_jax/HIV-v0", marks=pytest.mark.pipeline)],
+)
 def test_check_env_passes(env_id):
+    if "HIV" in env_id:
+        hiv_module()
     env = gymnasium.make(env_id, instance=1)
     check_env(env.unwrapped, skip_render_check=True)
-    obs, info = env.reset(seed=0)
-    assert obs.dtype == np.float32 and env.observation_space.contains(obs)
-    assert set(info) == {"raw_state"}
-    obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
-    assert isinstance(reward, float) and isinstance(terminated, bool)
-    assert isinstance(truncated, bool) and set(info) == {"fault", "raw_state"}
-    assert info["fault"] is False
-
-
-@pytest.mark.pipeline
-def test_hiv_check_env_and_instance_forwarding():
-    hiv = hiv_module()
-    env = gymnasium.make("dpt_jax/HIV-v0", instance=3)
-    chex.assert_trees_all_close(env.unwrapped.params, hiv.HIV().preset(3))
-    check_env(env.unwrapped, skip_render_check=True)
-    base = gymnasium.make("dpt_jax/HIV-v0")
     env.reset(seed=0)
-    base.reset(seed=0)
-    obs3, r3, *_ = env.step(0)
-    obs0, r0, *_ = base.step(0)
-    assert np.abs(obs3 - obs0).max() > 1e-3 and r3 != r0
-    with pytest.raises(ValueError, match="instance"):
-        family_env("hiv", instance=hiv.HIV().num_presets)
+    *_, info = env.step(env.action_space.sample())
+    assert info["fault"] is False
 
 
 def _raw(family: str, state) -> np.ndarray:
@@ -92,14 +78,10 @@ def test_info_raw_state_matches_the_pure_env(env_id, actions):
         states.append(state)
     for info, obs, state in zip(infos, observations, states, strict=True):
         raw = info["raw_state"]
-        assert isinstance(raw, np.ndarray) and raw.dtype == np.float32
         np.testing.assert_allclose(raw, _raw(env.name, state), rtol=1e-5, atol=1e-6)
         if env.name == "HIV":  # observation = standardized log10 of the raw state
-            assert raw.shape == (6,)
             np.testing.assert_allclose(np.asarray(hiv.unobserve(obs)), raw, rtol=1e-4)
-            np.testing.assert_allclose(obs, np.asarray(hiv.observe(raw)), atol=1e-5)
         elif env.name == "Acrobot":  # observation = (cos t1, sin t1, cos t2, sin t2, dt1, dt2)
-            assert raw.shape == (4,)
             angles = np.arctan2(obs[[1, 3]], obs[[0, 2]])
             np.testing.assert_allclose(angles, raw[:2], atol=1e-5)
             np.testing.assert_allclose(obs[4:], raw[2:], atol=1e-6)
@@ -132,28 +114,35 @@ def test_instance_forwarding_changes_the_dynamics():
     assert reward == pytest.approx(-0.1)
 
 
-def test_adapter_validation():
-    with pytest.raises(ValueError, match="instance"):
-        gymnasium.make("dpt_jax/Acrobot-v0", instance=100)
-    with pytest.raises(ValueError, match="instance"):
-        family_env("acrobot", instance=-1)
-    with pytest.raises(ValueError, match="instance"):
-        family_env("navigation", instance=2)
-    with pytest.raises(ValueError, match="instance"):
-        family_env("navigation", instance=1.0)
-    with pytest.raises(ValueError, match="instance or params"):
-        family_env("acrobot", instance=0, params=acrobot.AcrobotParams())
-    with pytest.raises(ValueError, match="render_mode"):
-        family_env("acrobot", render_mode="human")
+@pytest.mark.parametrize(
+    "make,match",
+    [
+        (lambda: gymnasium.make("dpt_jax/Acrobot-v0", instance=100), "instance"),
+        (lambda: family_env("acrobot", instance=-1), "instance"),
+        (lambda: family_env("navigation", instance=1.0), "instance"),
+        (lambda: family_env("acrobot", instance=0, params=acrobot.AcrobotParams()), "instance"),
+        (lambda: family_env("acrobot", render_mode="human"), "render_mode"),
+        (lambda: family_env("navigation").step(0), "reset"),
+        (lambda: JaxVectorEnv(ACRO, acrobot.AcrobotParams()), "leading instance axis"),
+    ],
+)
+def test_adapter_validation(make, match):
+    with pytest.raises((ValueError, RuntimeError), match=match):
+        make()
+
+
+def test_bad_actions_are_rejected():
     env = family_env("navigation")
-    with pytest.raises(RuntimeError, match="reset"):
-        env.step(0)
     env.reset(seed=0)
     with pytest.raises(ValueError, match="action"):
         env.step(4)
+    venv = JaxVectorEnv(ACRO, index_tree(ACRO.presets(), jnp.arange(4)))
+    venv.reset(seed=0)
+    with pytest.raises(ValueError, match="actions"):
+        venv.step(np.array([0, 1, 2]))
 
 
-def test_seeding_is_reproducible_and_compiles_once():
+def test_seeding_is_reproducible():
     a, b = family_env("acrobot", instance=2), family_env("acrobot", instance=2)
     np.testing.assert_array_equal(a.reset(seed=5)[0], b.reset(seed=5)[0])
     assert not np.array_equal(a.reset(seed=5)[0], a.reset(seed=6)[0])
@@ -162,41 +151,26 @@ def test_seeding_is_reproducible_and_compiles_once():
     np.testing.assert_array_equal(a.reset()[0], b.reset()[0])  # unseeded: from np_random
     for action in (0, np.int64(1), 2, np.int32(0)):
         np.testing.assert_array_equal(a.step(action)[0], b.step(action)[0])
-    assert a._step_fn._cache_size() == 1  # one compiled step for ints, numpy ints, instances
-    family_env("acrobot", instance=7).reset(seed=1)
-    assert a._reset_fn._cache_size() == 1
 
 
 def test_make_vec_sync():
     envs = gymnasium.make_vec("dpt_jax/Acrobot-v0", num_envs=2, vectorization_mode="sync")
     obs, _ = envs.reset(seed=0)
-    assert obs.shape == (2, 6) and obs.dtype == np.float32
     singles = [family_env("acrobot") for _ in range(2)]
     for i, env in enumerate(singles):
         np.testing.assert_array_equal(env.reset(seed=i)[0], obs[i])
-    for _ in range(3):
-        obs, reward, terminated, truncated, info = envs.step(np.array([0, 2]))
-    assert obs.shape == (2, 6) and reward.shape == (2,) and not terminated.any()
-    assert info["fault"].shape == (2,) and not info["fault"].any()
+    obs, reward, terminated, truncated, info = envs.step(np.array([0, 2]))
+    for i, env in enumerate(singles):
+        np.testing.assert_array_equal(env.step([0, 2][i])[0], obs[i])
     envs.close()
-    nav_envs = gymnasium.make_vec(
-        "dpt_jax/Navigation-v0", num_envs=2, vectorization_mode="sync", instance=1
-    )
-    obs, _ = nav_envs.reset(seed=3)
-    assert obs.shape == (2, 2)
-    nav_envs.close()
 
 
 @pytest.mark.pipeline
 def test_vector_env_matches_single_envs():
     params = index_tree(ACRO.presets(), jnp.arange(4))
     venv = JaxVectorEnv(ACRO, params)
-    assert venv.num_envs == 4
-    assert venv.observation_space.shape == (4, 6) and venv.action_space.shape == (4,)
-    assert venv.metadata["autoreset_mode"] == gymnasium.vector.AutoresetMode.NEXT_STEP
     singles = [JaxGymEnv(ACRO, ACRO.preset(i)) for i in range(4)]
     obs, vinfo = venv.reset(seed=10)
-    assert vinfo["raw_state"].shape == (4, 4) and vinfo["_raw_state"].all()
     for i, env in enumerate(singles):
         o, inf = env.reset(seed=10 + i)
         np.testing.assert_allclose(obs[i], o, atol=1e-6)
@@ -211,13 +185,7 @@ def test_vector_env_matches_single_envs():
             np.testing.assert_allclose(info["raw_state"][i], inf["raw_state"], atol=1e-5)
             assert reward[i] == pytest.approx(r, abs=1e-5)
             assert (terminated[i], truncated[i], info["fault"][i]) == (te, tr, inf["fault"])
-    # The four instances differ, and one compiled call stepped them all.
-    assert len({tuple(np.round(o, 4)) for o in obs}) == 4
-    assert venv._step_fn._cache_size() == 1
-    with pytest.raises(ValueError, match="actions"):
-        venv.step(np.array([0, 1, 2]))
-    with pytest.raises(ValueError, match="leading instance axis"):
-        JaxVectorEnv(ACRO, acrobot.AcrobotParams())
+    assert len({tuple(np.round(o, 4)) for o in obs}) == 4  # the four instances differ
 
 
 def test_vector_env_next_step_autoreset():

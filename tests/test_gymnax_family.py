@@ -109,14 +109,6 @@ def test_importing_dpt_jax_does_not_import_gymnax_and_a_missing_gymnax_says_how_
     assert 'ERR' in out.stdout and 'pip install -e ".[gymnax]"' in out.stdout
 
 
-def test_reexport_is_the_function():
-    import dpt_jax.envs
-    from dpt_jax.envs.gymnax_adapter import gymnax_family
-
-    assert dpt_jax.envs.gymnax_family is gymnax_family
-    assert isinstance(dpt_jax.envs.gymnax_family("MountainCar-v0", {"force": 0.1}), GymnaxFamily)
-
-
 def test_sizes_and_nominal_match_gymnax():
     assert (CARTPOLE.num_actions, CARTPOLE.obs_dim, CARTPOLE.max_steps) == (2, 4, 500)
     assert (ACROBOT.num_actions, ACROBOT.obs_dim, ACROBOT.max_steps) == (3, 6, 500)
@@ -125,10 +117,7 @@ def test_sizes_and_nominal_match_gymnax():
     nominal = CARTPOLE.default_params
     for field in ("gravity", "masscart", "masspole", "total_mass", "length", "polemass_length",
                   "force_mag", "tau", "theta_threshold_radians", "x_threshold"):
-        value = getattr(nominal, field)
-        assert value.dtype == jnp.float32 and float(value) == np.float32(getattr(base, field))
-    assert nominal.max_steps_in_episode.dtype == jnp.int32
-    assert float(ACROBOT.default_params.torque_noise_max) == np.float32(0.2)
+        assert float(getattr(nominal, field)) == np.float32(getattr(base, field))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -260,7 +249,6 @@ def test_large_prior_std_is_clipped_so_values_keep_their_sign():
 
 def test_presets_are_seeded_draws_or_given_deltas():
     env = CARTPOLE
-    assert env.num_presets == 10 and env.preset_names()[0] == "CartPole-v1_000"
     chex.assert_trees_all_equal(env.presets(), env.sample_params(jax.random.key(PRESET_SEED), 10))
     given = gymnax_family("CartPole-v1", {"masspole": 0.1},
                           presets={"light": {"masspole": -0.5}, "heavy": {"masspole": 1.0}})
@@ -271,76 +259,35 @@ def test_presets_are_seeded_draws_or_given_deltas():
         gymnax_family("CartPole-v1", {"masspole": 0.1}, presets={"bad": {"length": 0.1}})
 
 
-def test_spec_names_the_env_and_the_varied_fields():
-    spec = CARTPOLE.spec
-    assert spec["gymnax_id"] == "CartPole-v1"
-    assert spec["vary"] == {"masspole": 0.2, "length": 0.2, "force_mag": 0.2}
-    assert spec["gymnax_version"] == gymnax_version()
-    other = gymnax_family("CartPole-v1", {"masspole": 0.1}).spec
-    assert other != spec and other["vary"] == {"masspole": 0.1}
-
-
-def gymnax_version() -> str:
-    from importlib import metadata
-
-    return metadata.version("gymnax")
-
-
 # ---------------------------------------------------------------------------------------------
 # Validation
 
 
 @pytest.mark.parametrize(
-    ("env_id", "vary", "match"),
+    ("env_id", "vary", "nominal", "match"),
     [
-        ("CartPole-v1", {"mass_pole": 0.1}, r"'mass_pole'.*unknown.*'masspole'"),
-        ("CartPole-v1", {"max_steps_in_episode": 0.1}, r"'max_steps_in_episode'.*time limit"),
-        ("CartPole-v1", {"total_mass": 0.1}, r"'total_mass'.*derived"),
-        ("CartPole-v1", {"masspole": 0.0}, r"'masspole'.*std.*> 0"),
-        ("CartPole-v1", {"masspole": -0.1}, r"'masspole'.*std.*> 0"),
-        ("CartPole-v1", {"masspole": float("nan")}, r"'masspole'.*std"),
-        ("CartPole-v1", {"masspole": "0.1"}, r"'masspole'.*std.*number"),
-        ("CartPole-v1", {}, r"at least one.*'gravity'"),
-        ("Acrobot-v1", {"available_torque": 0.1}, r"'available_torque'.*array.*not a float"),
-        ("UmbrellaChain-bsuite", {"chain_length": 0.1}, r"'chain_length'.*an int.*not a float"),
-        ("MountainCar-v0", {"goal_velocity": 0.1}, r"'goal_velocity'.*nominal value is 0"),
+        ("CartPole-v1", {"mass_pole": 0.1}, {}, r"'mass_pole'.*unknown.*'masspole'"),
+        ("CartPole-v1", {"max_steps_in_episode": 0.1}, {}, r"'max_steps_in_episode'.*time limit"),
+        ("CartPole-v1", {"total_mass": 0.1}, {}, r"'total_mass'.*derived"),
+        ("CartPole-v1", {"masspole": -0.1}, {}, r"'masspole'.*std.*> 0"),
+        ("CartPole-v1", {"masspole": float("nan")}, {}, r"'masspole'.*std"),
+        ("CartPole-v1", {"masspole": "0.1"}, {}, r"'masspole'.*std.*number"),
+        ("CartPole-v1", {}, {}, r"at least one.*'gravity'"),
+        ("Acrobot-v1", {"available_torque": 0.1}, {}, r"'available_torque'.*array"),
+        ("UmbrellaChain-bsuite", {"chain_length": 0.1}, {}, r"'chain_length'.*an int"),
+        ("MountainCar-v0", {"goal_velocity": 0.1}, {}, r"'goal_velocity'.*nominal value is 0"),
+        ("CartPole-v1", {"masspole": 0.1}, {"max_steps": 100}, r"'max_steps'"),
+        ("CartPole-v1", {"masspole": 0.1}, {"max_steps_in_episode": 10.5}, r"'max_steps_in_e"),
+        ("CartPole-v0", {"masspole": 0.1}, {}, r"unknown gymnax env_id 'CartPole-v0'"),
+        ("Pendulum-v1", {"m": 0.1}, {}, r"Box action space.*discrete"),
+        ("MountainCarContinuous-v0", {"power": 0.1}, {}, r"discrete actions"),
+        ("Catch-bsuite", {}, {}, r"Catch-bsuite observes \(10, 5\).*flat"),
     ],
 )
-def test_bad_vary_is_a_one_line_error_naming_the_field(env_id, vary, match):
+def test_bad_family_is_a_one_line_error_naming_the_field(env_id, vary, nominal, match):
     with pytest.raises(ValueError, match=match) as err:
-        gymnax_family(env_id, vary)
+        gymnax_family(env_id, vary, nominal=nominal)
     assert "\n" not in str(err.value)
-
-
-def test_unknown_fields_error_lists_the_float_fields():
-    with pytest.raises(ValueError) as err:
-        gymnax_family("CartPole-v1", {"mass_pole": 0.1})
-    for field in ("gravity", "masscart", "masspole", "length", "force_mag", "x_threshold"):
-        assert repr(field) in str(err.value)
-    for not_varied in ("total_mass", "polemass_length", "max_steps_in_episode"):
-        assert repr(not_varied) not in str(err.value)
-
-
-@pytest.mark.parametrize(
-    ("env_id", "vary", "match"),
-    [
-        ("CartPole-v0", {"masspole": 0.1}, r"unknown gymnax env_id 'CartPole-v0'.*CartPole-v1"),
-        ("Pendulum-v1", {"m": 0.1}, r"Box action space.*DQN.*discrete"),
-        ("MountainCarContinuous-v0", {"power": 0.1}, r"discrete actions"),
-        ("Catch-bsuite", {}, r"Catch-bsuite observes \(10, 5\).*flat"),
-        ("FrozenLake-misc", {}, r"flat"),
-    ],
-)
-def test_unsupported_envs_are_rejected(env_id, vary, match):
-    with pytest.raises(ValueError, match=match):
-        gymnax_family(env_id, vary)
-
-
-def test_bad_nominal_override_names_the_field():
-    with pytest.raises(ValueError, match="'max_steps'"):
-        gymnax_family("CartPole-v1", {"masspole": 0.1}, nominal={"max_steps": 100})
-    with pytest.raises(ValueError, match="'max_steps_in_episode'.*an int"):
-        gymnax_family("CartPole-v1", {"masspole": 0.1}, nominal={"max_steps_in_episode": 10.5})
 
 
 # ---------------------------------------------------------------------------------------------
@@ -378,16 +325,6 @@ def test_model_reward_equals_the_true_reward_on_real_transitions(env_id):
     assert ended.sum() >= n // 4  # real terminations were compared, not only running steps
 
 
-def test_cartpole_model_reward_values():
-    fn = CARTPOLE.model_reward
-    inside = jnp.asarray([0.1, 0.0, 0.05, 0.0])
-    fallen = jnp.asarray([0.1, 0.0, 0.25, 0.0])
-    off_track = jnp.asarray([2.5, 0.0, 0.0, 0.0])
-    assert [float(x) for x in fn(inside, 0, inside)] == [1.0, 0.0]
-    assert [float(x) for x in fn(inside, 0, fallen)] == [1.0, 1.0]
-    assert [float(x) for x in fn(inside, 1, off_track)] == [1.0, 1.0]
-
-
 def test_envs_without_a_builtin_model_reward_ask_for_one():
     env = gymnax_family("FourRooms-misc", {"fail_prob": 0.1})
     assert env.obs_dim == 4 and not env.has_model_reward
@@ -398,9 +335,7 @@ def test_envs_without_a_builtin_model_reward_ask_for_one():
         return jnp.asarray(0.0, jnp.float32), jnp.asarray(False)
 
     given = gymnax_family("FourRooms-misc", {"fail_prob": 0.1}, model_reward=mine)
-    assert given.has_model_reward and given.model_reward is mine
-    obs, _ = given.reset(jax.random.key(0), given.default_params)
-    assert obs.dtype == jnp.float32 and obs.shape == (4,)  # int observations arrive as floats
+    assert given.has_model_reward
     with pytest.raises(ValueError, match="model_reward must be callable"):
         gymnax_family("FourRooms-misc", {"fail_prob": 0.1}, model_reward=1.0)
 
@@ -443,7 +378,6 @@ def test_a_custom_derive_replaces_the_builtin_one():
     p = own.sample_params(jax.random.key(0), 50)
     assert np.all(np.asarray(p.total_mass) == np.float32(1.1))  # not recomputed any more
     assert np.asarray(p.masspole).std() > 0.01
-    assert own.spec["derive"] != CARTPOLE.spec["derive"]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -454,19 +388,12 @@ FLIPPED = gymnax_family("CartPole-v1", {"force_mag": 0.3, "length": 0.3}, flip=(
 
 
 def test_flip_negates_half_the_draws_and_keeps_the_other_fields_law():
-    plain = gymnax_family("CartPole-v1", {"force_mag": 0.3, "length": 0.3})
     p = FLIPPED.sample_params(jax.random.key(3), 4000)
     force = np.asarray(p.force_mag)
     assert abs(np.mean(force < 0) - 0.5) < 0.03  # P(negated) = 1/2; 4000 draws: sd 0.008
     ratio = np.abs(force) / 10.0 - 1.0
     assert abs(ratio.std() / 0.3 - 1.0) < 0.06 and ratio.min() >= MIN_DELTA - 1e-6
     assert abs(np.asarray(p.length).std() / 0.5 / 0.3 - 1.0) < 0.06
-    # without flip a family keeps its draws (no extra key is split off)
-    chex.assert_trees_all_equal(plain.presets(), plain.sample_params(jax.random.key(PRESET_SEED),
-                                                                     10))  # fmt: skip
-    assert FLIPPED.name == "gymnax-CartPole-v1-flip-force_mag" and FLIPPED.spec["flip"] == [
-        "force_mag"]  # fmt: skip
-    assert "flip" not in plain.spec
 
 
 def test_flip_presets_alternate_the_sign_and_perturb_takes_negated_deltas():

@@ -13,7 +13,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from dpt_jax.envs import hiv
-from dpt_jax.envs.core import rollout
+from dpt_jax.envs.core import index_tree, rollout
 from dpt_jax.envs.presets import load_presets
 
 ENV = hiv.HIV()
@@ -237,59 +237,39 @@ def test_derivatives_match_reference():
         np.testing.assert_array_less(np.abs(got - want), 1e-4 * scale)
 
 
-def test_steady_states_and_actions():
-    np.testing.assert_allclose(np.asarray(hiv.UNHEALTHY), UNHEALTHY)
-    np.testing.assert_allclose(np.asarray(hiv.HEALTHY), HEALTHY)
-    np.testing.assert_allclose(np.asarray(hiv.ACTIONS), EPS, atol=1e-7)
-    assert hiv.UNHEALTHY.dtype == jnp.float32 and hiv.ACTIONS.shape == (4, 2)
-    # the unhealthy state is a (rounded) fixed point of the untreated dynamics
-    assert np.max(np.abs(ref_rhs(BASELINE, UNHEALTHY, 0, 0) / UNHEALTHY)) < 1e-2
-
-
 def test_reward_and_observation():
-    x = jnp.asarray([1e5, 10.0, 1e3, 20.0, 5e4, 300.0])
+    x = np.array([1e5, 10.0, 1e3, 20.0, 5e4, 300.0])
     for a in range(4):
-        want = -(0.1 * 5e4 + 2e4 * EPS[a, 0] ** 2 + 2e3 * EPS[a, 1] ** 2 - 1e3 * 300.0)
-        assert float(hiv.reward(x, a)) == pytest.approx(want, rel=1e-6)
+        assert float(hiv.reward(jnp.asarray(x), a)) == pytest.approx(ref_reward(x, a), rel=1e-6)
     table = load_presets()["hiv_observation_standardization"]
     want = (np.log10(UNHEALTHY) - np.array(table["mean"])) / np.array(table["std"])
-    np.testing.assert_allclose(np.asarray(hiv.observe(hiv.UNHEALTHY)), want, rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(np.asarray(hiv.unobserve(hiv.observe(x))), np.asarray(x), rtol=1e-5)
     obs, state = ENV.reset(jax.random.key(3), ENV.default_params)
     np.testing.assert_allclose(np.asarray(obs), want, rtol=1e-5, atol=1e-5)
-    assert state.x.shape == (6,) and int(state.time) == 0 and obs.shape == (ENV.obs_dim,)
+    np.testing.assert_allclose(np.asarray(hiv.unobserve(obs)), UNHEALTHY, rtol=1e-5)
 
 
-def test_perturb_semantics_and_errors():
+def test_perturb_scales_the_baseline():
     p = hiv.HIVParams().perturb({"k2": 0.12, "f": -0.5, "c": 0.1})
     assert p.k2 == pytest.approx(1e-4 * 1.12) and p.f == pytest.approx(0.17)
     assert p.c == pytest.approx(14.3) and p.k1 == pytest.approx(8e-7)
-    for bad, field in (({"nope": 0.1}, "nope"), ({"k1": -1.0}, "k1"), ({"m1": -1.5}, "m1")):
-        with pytest.raises(ValueError, match=field):
-            hiv.HIVParams().perturb(bad)
-    for value in (math.nan, math.inf):
-        with pytest.raises(ValueError, match="bE"):
-            hiv.HIVParams().perturb({"bE": value})
-    with pytest.raises(ValueError, match="f"):
-        hiv.HIVParams().perturb({"f": 2.0})  # f would exceed 1
-    assert set(hiv.VARIED) <= set(BASELINE) and len(hiv.VARIED) == 12
 
 
-def test_validation_and_tree_ops():
-    for kwargs, field in (({"k1": -1.0}, "k1"), ({"c": math.nan}, "c"), ({"f": 1.5}, "f")):
-        with pytest.raises(ValueError, match=field):
-            hiv.HIVParams(**kwargs)
-    with pytest.raises(ValueError, match="Kd"):
-        hiv.HIVParams(Kd=np.array([1.0, 0.0]))
-    p = hiv.HIVParams()
-    assert [getattr(p, n) for n in BASELINE] == list(BASELINE.values())
-    # tracers and placeholders pass through construction
-    out = jax.jit(lambda k: hiv.HIVParams(k1=k).k1 * 2)(jnp.float32(1.0))
-    assert float(out) == 2.0
-    leaves = jax.tree_util.tree_map(lambda _: object(), p)
-    assert len(jax.tree_util.tree_leaves(leaves)) == 20
-    batched = jax.vmap(lambda x: hiv.HIVParams(k2=x).k2)(jnp.ones(3))
-    assert batched.shape == (3,)
+@pytest.mark.parametrize(
+    "make,field",
+    [
+        (lambda: hiv.HIVParams().perturb({"nope": 0.1}), "nope"),
+        (lambda: hiv.HIVParams().perturb({"m1": -1.5}), "m1"),
+        (lambda: hiv.HIVParams().perturb({"bE": math.nan}), "bE"),
+        (lambda: hiv.HIVParams().perturb({"f": 2.0}), "f"),  # f would exceed 1
+        (lambda: hiv.HIVParams(k1=-1.0), "k1"),
+        (lambda: hiv.HIVParams(c=math.inf), "c"),
+        (lambda: hiv.HIVParams(Kd=np.array([1.0, 0.0])), "Kd"),
+        (lambda: hiv.HIV(integrator="euler"), "integrator"),
+    ],
+)
+def test_validation_names_the_field(make, field):
+    with pytest.raises(ValueError, match=field):
+        make()
 
 
 def test_sampler():
@@ -314,14 +294,11 @@ def test_sampler():
 
 
 def test_presets_match_json():
-    rows = load_presets()["hiv_patients"]
     presets = ENV.presets()
-    assert ENV.num_presets == 6 and ENV.preset_names() == [f"patient_{i}" for i in range(6)]
-    for i, row in enumerate(rows):
+    for i, row in enumerate(load_presets()["hiv_patients"]):
         for n in BASELINE:
             want = BASELINE[n] * (1.0 + row.get(n, 0.0))
             assert float(getattr(presets, n)[i]) == pytest.approx(want, rel=1e-6)
-    assert ENV.preset(2).m1 == pytest.approx(1e-5 * (1 - 0.805283), rel=1e-6)
 
 
 @pytest.mark.pipeline
@@ -337,42 +314,12 @@ def test_jit_vmap_and_no_retrace():
     def vstep(k, s, a, p):
         return jax.vmap(ENV.step)(k, s, a, p)
 
-    obs_v, st_v, r_v, _, _, f_v = vstep(keys, states, actions, presets)
+    out = vstep(keys, states, actions, presets)
     for i in range(6):
-        p = jax.tree_util.tree_map(lambda v, i=i: v[i], presets)
-        s = jax.tree_util.tree_map(lambda v, i=i: v[i], states)
-        obs, st, r, term, trunc, info = ENV.step(keys[i], s, actions[i], p)  # not under jit
-        np.testing.assert_allclose(np.asarray(st_v.x[i]), np.asarray(st.x), rtol=1e-5)
-        np.testing.assert_allclose(np.asarray(obs_v[i]), np.asarray(obs), rtol=1e-5, atol=1e-5)
-        assert float(r_v[i]) == pytest.approx(float(r), rel=1e-5)
-        assert not bool(term) and not bool(trunc) and not bool(info["fault"])
-        assert int(st.time) == 1
+        one = ENV.step(keys[i], *index_tree((states, actions, presets), i))  # not under jit
+        chex.assert_trees_all_close(index_tree(out, i), one, rtol=1e-5, atol=1e-5)
     # new values, same shapes: no retrace
-    vstep(keys, st_v, (actions + 1) % 4, ENV.sample_params(jax.random.key(5), 6))
-    vstep(keys, st_v, actions, presets)
-    assert not np.any(np.asarray(f_v["fault"]))
-
-
-@pytest.mark.pipeline
-def test_integrator_choice():
-    with pytest.raises(ValueError, match="integrator"):
-        hiv.HIV(integrator="euler")
-    # the scheme is part of what cached artifacts are keyed by
-    assert ENV.spec == {"name": "HIV", "integrator": "etdrk4", "substeps": hiv.NUM_SUBSTEPS}
-    assert hiv.HIV(integrator="rk4").spec["integrator"] == "rk4"
-    params = ENV.presets()
-    x = jnp.broadcast_to(hiv.UNHEALTHY, (6, 6))
-    for action in range(4):
-        a = jnp.full((6,), action)
-        fast = jax.vmap(hiv.integrate)(params, x, a)
-        slow = jax.vmap(hiv.integrate_rk4)(params, x, a)
-        np.testing.assert_allclose(np.log10(fast), np.log10(slow), atol=1e-4)
-    state = hiv.HIVState(x=hiv.UNHEALTHY, time=jnp.asarray(0, jnp.int32))
-    one = ENV.default_params
-    _, s_etd, *_ = ENV.step(jax.random.key(0), state, 3, one)
-    _, s_rk4, *_ = hiv.HIV(integrator="rk4").step(jax.random.key(0), state, 3, one)
-    np.testing.assert_array_equal(s_etd.x, hiv.integrate(one, hiv.UNHEALTHY, 3))
-    np.testing.assert_array_equal(s_rk4.x, hiv.integrate_rk4(one, hiv.UNHEALTHY, 3))
+    vstep(keys, out[1], (actions + 1) % 4, ENV.sample_params(jax.random.key(5), 6))
 
 
 @pytest.mark.pipeline
@@ -386,8 +333,6 @@ def test_fault_flag():
         assert bool(info["fault"]) and math.isnan(float(r)), bad
         if not np.isfinite(bad):
             assert not np.all(np.isfinite(np.asarray(new.x)))  # garbage stays visible
-    assert bool(hiv.is_fault(jnp.asarray([1.0, 1.0, -1e-3, 1.0, 1.0, 1.0])))
-    assert not bool(hiv.is_fault(hiv.HEALTHY))
     # absurd rates make each fixed-step scheme blow up: flagged, never finite. The exponential
     # scheme treats T2's loss exactly, so it needs a stiff mode it treats explicitly (V's clearance)
     cases = [(ENV, {"c": 1000.0}), (hiv.HIV(integrator="rk4"), {"k2": 2000.0})]

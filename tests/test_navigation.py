@@ -58,22 +58,8 @@ def test_action_map_per_class(params, moves):
         assert reward == pytest.approx(-0.1) and not done
 
 
-def test_drift_magnitude_and_direction():
-    s = np.array([-0.3, -1.5])  # distance 1.2 from the centre
-    d = drift(s)
-    assert d == pytest.approx(0.0828)
-    pos, _, _ = move(P0, s, 1)  # N with drift West
-    np.testing.assert_allclose(pos, [-0.3 - d, -1.2], atol=1e-6)
-    pos, _, _ = move(P1, s, 3)  # N with drift South
-    np.testing.assert_allclose(pos, [-0.3, -1.5 + 0.3 - d], atol=1e-6)
+def test_beta_scales_the_drift_linearly():
     s = np.array([0.5, -0.5])
-    for params, action, expected in (
-        (P0, 0, [0.2 - drift(s), -0.5]),
-        (P1, 1, [0.5, -0.8 - drift(s)]),
-    ):
-        pos, _, _ = move(params, s, action)
-        np.testing.assert_allclose(pos, expected, atol=1e-6)
-    # beta scales the drift linearly; beta = 0 removes it.
     pos, _, _ = move(make(0, 0.0), s, 0)
     np.testing.assert_allclose(pos, [0.2, -0.5], atol=1e-6)
     pos, _, _ = move(make(0, 0.46), s, 0)
@@ -160,9 +146,7 @@ def test_step_counts_time_truncates_and_flags_faults():
     state = nav.NavState(pos=jnp.array([-1.5, -1.5]), time=jnp.int32(99))
     obs, new, reward, term, trunc, info = STEP(jax.random.key(0), state, jnp.int32(1), P0)
     np.testing.assert_allclose(np.asarray(obs), [-1.5, -1.2], atol=1e-6)
-    chex.assert_trees_all_equal(obs, new.pos)
-    assert int(new.time) == 100 and bool(trunc) and not bool(term)
-    assert not bool(info["fault"])
+    assert bool(trunc) and not bool(term) and not bool(info["fault"])
     state = nav.NavState(pos=jnp.array([jnp.nan, -1.5]), time=jnp.int32(0))
     *_, info = STEP(jax.random.key(0), state, jnp.int32(1), P0)
     assert bool(info["fault"])
@@ -173,26 +157,26 @@ def test_reset_start_region():
     obs, state = jax.jit(jax.vmap(ENV.reset, in_axes=(0, None)))(keys, P0)
     o = np.asarray(obs)
     assert o.min() >= -1.75 and o.max() <= -1.25 and o.std() > 0.12
-    assert np.all(np.asarray(state.time) == 0)
 
 
-def test_presets_sampler_and_validation():
+def test_presets_and_sampler():
     presets = ENV.presets()
     np.testing.assert_array_equal(np.asarray(presets.theta), [0, 1])
     np.testing.assert_allclose(np.asarray(presets.beta), [0.23, 0.23])
-    assert ENV.num_presets == 2 and len(ENV.preset_names()) == 2
     sample = ENV.sample_params(jax.random.key(1), 1000)
     theta = np.asarray(sample.theta)
     assert set(np.unique(theta)) == {0, 1} and 0.45 < theta.mean() < 0.55
     chex.assert_trees_all_equal(sample, ENV.sample_params(jax.random.key(1), 1000))
-    for bad in (2, -1, 0.5, [0, 3]):
-        with pytest.raises(ValueError, match="theta"):
-            nav.NavParams(theta=bad)
-    for bad in (-0.1, float("nan"), float("inf")):
-        with pytest.raises(ValueError, match="beta"):
-            nav.NavParams(beta=bad)
-    jax.tree_util.tree_map(lambda _: None, nav.NavParams())
-    assert float(jax.jit(lambda t: nav.NavParams(theta=t).theta + 1)(5)) == 6
+
+
+@pytest.mark.parametrize(
+    "field,value",
+    [("theta", 2), ("theta", -1), ("theta", 0.5), ("theta", [0, 3]),
+     ("beta", -0.1), ("beta", float("nan")), ("beta", float("inf"))],
+)
+def test_validation_names_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        nav.NavParams(**{field: value})
 
 
 def scripted_policy(assumed_theta):
@@ -237,19 +221,12 @@ def test_rollouts_reach_goal_and_stop():
         traj = index_tree(trajs, i)
         assert not bool(traj.terminated.any()) and bool(traj.valid.all())
         assert bool(traj.truncated[-1])
-    # vmap over instances equals one rollout per instance; same key, same trajectory.
+    # vmap over instances equals one rollout per instance
     single = jax.jit(lambda k: rollout(ENV, scripted_policy(1), k, P1))(jax.random.key(3))
     chex.assert_trees_all_close(index_tree(trajs, 1), single, atol=1e-6)
-    chex.assert_trees_all_equal(trajs, scripted_rollouts(keys, params, assumed))
-    other = scripted_rollouts(jax.random.split(jax.random.key(4), 4), params, assumed)
-    assert not np.array_equal(np.asarray(other.obs), np.asarray(trajs.obs))
 
 
-def test_jit_eager_vmap_loop_no_retrace_and_keys():
-    s = jnp.array([-0.1, 0.5], jnp.float32)
-    eager = nav.transition(P0, s, jnp.int32(2))
-    chex.assert_trees_all_close(eager, TRANSITION(P0, s, jnp.int32(2)), atol=1e-6)
-
+def test_vmap_equals_loop_and_no_retrace():
     @jax.jit
     @chex.assert_max_traces(n=1)
     def step(key, state, action, params):

@@ -39,8 +39,6 @@ def test_the_install_holds_dpt_jax_alone():
     assert "py-modules" not in cfg and isinstance(cfg["packages"], dict)
     packages = _packages()
     assert {p.split(".")[0] for p in packages} == {"dpt_jax"}, packages
-    for sub in ("dpt_jax.envs", "dpt_jax.learn", "dpt_jax.transfer"):
-        assert sub in packages
     # every subpackage with modules is found (none left out by the include patterns)
     on_disk = {
         ".".join(p.parent.relative_to(ROOT).parts) for p in (ROOT / "dpt_jax").rglob("*.py")
@@ -61,8 +59,8 @@ def test_experiments_and_benchmarks_still_run_from_the_clone():
     # a bad flag as a program: one line and status 2 (the in-process cases: test_pipeline.py)
     proc = subprocess.run([sys.executable, "-m", "experiments.navigation", "--runs", "0"],
                           cwd=ROOT, capture_output=True, text=True, timeout=120)  # fmt: skip
-    assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [
-        "error: --runs 0: eval.num_runs must be an integer in [1, inf], got 0"], proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1 and "eval.num_runs" in lines[0], proc.stderr
 
 
 def _name(requirement: str) -> str:

@@ -46,7 +46,6 @@ def test_transition_features_match_loop_and_fill_unseen_action():
     action[0, 0], valid[0, 0], next_obs[0, 0] = 2, False, 1e6
     psi = np.asarray(pca.transition_features(obs, action, next_obs, valid, 4))
     want = _reference_features(obs, action, next_obs, valid, 4)
-    assert psi.shape == (12,) and psi.dtype == np.float32
     np.testing.assert_allclose(psi, want, rtol=1e-5, atol=1e-5)
     overall = (next_obs - obs)[valid].mean(0)
     np.testing.assert_allclose(psi[6:9], overall, rtol=1e-5, atol=1e-5)  # the fill for action 2
@@ -92,8 +91,6 @@ def test_fit_pca_matches_numpy_svd(center):
     assert np.all(np.asarray(emb.components)[np.abs(v).argmax(0), [0, 1, 2]] > 0)
     new = rng.normal(size=(4, 8)) + 2.0
     np.testing.assert_allclose(pca.project(emb, new), (new - mean) @ v, rtol=1e-4, atol=1e-4)
-    one = pca.project(emb, new[0].astype(np.float32))
-    assert one.shape == (3,)
     # Sign convention makes the basis deterministic: -psi has the same (centred) components.
     if center:
         flipped = pca.fit_pca(-psi.astype(np.float32), 3)

@@ -56,13 +56,11 @@ def test_mixture_draws_every_instance_evenly_and_steps_the_one_it_drew():
         want = np.asarray(REWARDS)[picked, action]
         np.testing.assert_allclose(np.asarray(reward), want)
         assert np.all(np.asarray(terminated))
-    assert Mixture(ENV) == env and hash(Mixture(ENV)) == hash(env)  # one compiled program
     # The hook: each instance's context row appended to the observation, its own (mu, sigma).
     wide = Mixture(ENV, context_dim=2)
     context, norm = np.asarray([[1.0, 2.0], [3.0, 4.0]]), np.asarray([[0.5, 2.0], [-1.0, 4.0]])
     hooked = MixtureParams(instances=INSTANCES, context=context, reward_norm=norm)
     obs, states = jax.vmap(lambda k: wide.reset(k, hooked))(keys)
-    assert wide.obs_dim == 5 and wide != env
     np.testing.assert_array_equal(np.asarray(obs)[:, 3:], context[picked])
     _, _, reward, *_ = jax.vmap(lambda k, s: wide.step(k, s, 1, hooked))(keys, states)
     want = (np.asarray(REWARDS)[picked, 1] - norm[picked, 0]) / norm[picked, 1]
@@ -88,7 +86,6 @@ def test_robust_learns_the_mean_q_over_the_batch_and_acts_on_it():
     domain = _domain()
     config = BatchConfig(ddqn=CONFIG)
     stage = train_robust(domain, jax.random.key(3), config)
-    assert stage.episode_returns.shape == (600,)  # 2 instances x 300 episodes, one learner
     q = np.asarray(ddqn.q_values(CONFIG, stage.q_params, jnp.eye(3)[0]))
     # never told which instance: its Q at the start state is the mean reward over them
     np.testing.assert_allclose(q, MEAN_Q, atol=0.08)

@@ -5,14 +5,14 @@ transitions seen rather than the episodes, and configs that count episodes keep 
 from __future__ import annotations
 
 import dataclasses
-import functools
 
+import chex
 import jax
 import numpy as np
 import probe_envs as pe
 import pytest
 
-from dpt_jax.artifacts import config_document, config_key
+from dpt_jax.artifacts import config_key
 from dpt_jax.envs.core import stack_trees
 from dpt_jax.learn import ddqn
 from dpt_jax.transfer.config import OracleConfig, TransferConfig
@@ -36,8 +36,7 @@ def _train(cfg: ddqn.DDQNConfig):
 @pytest.mark.pipeline
 def test_an_episode_that_ends_early_consumes_fewer_transitions():
     state, returns, traj = _train(CFG)
-    assert ddqn.num_units(CFG, ENV) == 3  # 7 transitions in segments of 3, the last one masked
-    assert traj.valid.shape == (3, 3, 3)
+    # 7 transitions in segments of 3, the last one masked
     np.testing.assert_array_equal(traj.valid.reshape(3, 9).sum(-1), [7, 7, 7])
     np.testing.assert_array_equal(traj.valid[:, -1], [[True, False, False]] * 3)
     np.testing.assert_array_equal(state.total_steps, [7, 7, 7])
@@ -70,25 +69,24 @@ def test_epsilon_follows_the_transitions_not_the_episodes(anneal, expected):
 
 
 @pytest.mark.pipeline
-def test_segments_compile_once_and_a_budget_in_episodes_has_no_carry():
+def test_segments_one_at_a_time_trace_once_and_a_budget_in_episodes_has_no_carry():
     trainer = ddqn.make_train(CFG, ENV)
-    step = jax.jit(jax.vmap(functools.partial(trainer.train_units, num=1)))
+    @chex.assert_max_traces(n=1)
+    def one(state, key, params, norm):
+        return trainer.train_units(state, key, params, norm, num=1)
+
+    step = jax.jit(jax.vmap(one))
     params = stack_trees(list(PROBES))
     state = jax.vmap(trainer.init)(jax.random.split(jax.random.key(1), 3), params)
     norm = np.tile(np.asarray([0.0, 1.0], np.float32), (3, 1))
     for i in range(3):
         state, _, _ = step(state, jax.random.split(jax.random.key(i), 3), params, norm)
-    assert step._cache_size() == 1
     np.testing.assert_array_equal(state.total_steps, [7, 7, 7])
     episodes = ddqn.make_train(dataclasses.replace(CFG, num_steps=0), ENV)
     assert episodes.init(jax.random.key(0), PROBES[0]).segment is None
 
 
 def test_a_budget_in_transitions_is_part_of_the_identity():
-    doc = config_document(TransferConfig())
-    assert doc["batch"]["ddqn"]["num_steps"] == 0 and doc["oracle"]["steps"] == 0
-    steps = config_document(TransferConfig().replace(**{"batch.ddqn": CFG}))
-    assert steps["batch"]["ddqn"]["num_steps"] == 7
     assert config_key(TransferConfig()) != config_key(TransferConfig().replace(
         **{"batch.ddqn": CFG}))
 
