@@ -225,25 +225,18 @@ def test_fit_energy_falls(family):
 
 
 @pytest.mark.pipeline
-def test_same_key_same_fit(family):
+def test_same_key_same_fit_and_one_alternation_at_a_time_equals_one_call(family):
+    """The per-alternation loop the batch phase runs for its progress bar: the same numbers."""
     state0, train = family["state0"], family["train"]
-    a, ha = bnn.fit(jax.random.split(jax.random.key(1), CHUNK), FAMILY, state0, train)
-    chex.assert_trees_all_equal(a, family["state1"])
-    chex.assert_trees_all_equal(ha, family["hist"][0])
+    keys = jax.random.split(jax.random.key(1), CHUNK)
+    a, ha = bnn.fit(keys, FAMILY, state0, train)
+    chex.assert_trees_all_equal((a, ha), (family["state1"], family["hist"][0]))
+    state = state0
+    for k in keys:
+        state, _ = bnn.fit(k[None], FAMILY, state, train)
+    chex.assert_trees_all_close(state, a, rtol=1e-5, atol=1e-6)
     b, _ = bnn.fit(jax.random.split(jax.random.key(9), CHUNK), FAMILY, state0, train)
     assert not np.allclose(np.asarray(b.latents), np.asarray(a.latents))
-
-
-@pytest.mark.pipeline
-def test_fit_one_alternation_at_a_time_equals_one_call(family):
-    """What the batch phase does for a per-alternation progress bar: the same numbers."""
-    keys = jax.random.split(jax.random.key(1), CHUNK)
-    state = family["state0"]
-    for k in keys:
-        state, _ = bnn.fit(k[None], FAMILY, state, family["train"])
-    chex.assert_trees_all_close(state, family["state1"], rtol=1e-5, atol=1e-6)
-    with pytest.raises(ValueError, match="alt_keys"):
-        bnn.fit(keys[:0], FAMILY, state, family["train"])
 
 
 @pytest.mark.pipeline
@@ -402,6 +395,8 @@ def test_init_and_fit_validation(family):
         bnn.init(jax.random.key(0), FAMILY, data, 3, 1)
     with pytest.raises(ValueError, match="valid"):
         bnn.init(jax.random.key(0), FAMILY, data.replace(valid=jnp.zeros(8, bool)), 3, 2)
+    with pytest.raises(ValueError, match="alt_keys"):
+        bnn.fit(jax.random.split(jax.random.key(1), 0), FAMILY, family["state"], family["train"])
 
 
 @pytest.mark.slow

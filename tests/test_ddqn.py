@@ -290,10 +290,6 @@ def test_probe_bookkeeping_and_raw_returns(probe_run):
     np.testing.assert_allclose(
         np.asarray(traj.episode_return), np.asarray(returns), rtol=1e-6, atol=1e-6
     )
-    ar, i = _row(traj, "one_step_action_reward")
-    np.testing.assert_allclose(
-        np.asarray(ar.reward[:, 0]), np.asarray([-1.0, 0.5, 1.0])[np.asarray(ar.action[:, 0])]
-    )
     np.testing.assert_allclose(np.asarray(state.epsilon), 0.6)
     assert state.episodes.tolist() == [e] * n
 

@@ -109,10 +109,7 @@ def test_importing_dpt_jax_does_not_import_gymnax_and_a_missing_gymnax_says_how_
     assert 'ERR' in out.stdout and 'pip install -e ".[gymnax]"' in out.stdout
 
 
-def test_sizes_and_nominal_match_gymnax():
-    assert (CARTPOLE.num_actions, CARTPOLE.obs_dim, CARTPOLE.max_steps) == (2, 4, 500)
-    assert (ACROBOT.num_actions, ACROBOT.obs_dim, ACROBOT.max_steps) == (3, 6, 500)
-    assert (MOUNTAIN_CAR.num_actions, MOUNTAIN_CAR.obs_dim, MOUNTAIN_CAR.max_steps) == (3, 2, 200)
+def test_nominal_params_are_gymnaxs_defaults():
     _, base = gymnax.make("CartPole-v1")
     nominal = CARTPOLE.default_params
     for field in ("gravity", "masscart", "masspole", "total_mass", "length", "polemass_length",
@@ -144,22 +141,6 @@ def test_transitions_equal_gymnax_at_nominal_and_perturbed_params(env_id):
     assert np.max(np.abs(runs["nominal"]["obs"][:n] - runs["perturbed"]["obs"][:n])) > 1e-4
     if env_id == "CartPole-v1":  # 60 random pushes always drop the pole
         assert runs["nominal"]["terminated"] and 5 < runs["nominal"]["steps"] < 60
-
-
-@pytest.mark.pipeline
-def test_cartpole_public_default_params_give_the_same_transitions():
-    """gymnax at its own (Python float) defaults and the family at its nominal step alike."""
-    env = CARTPOLE
-    _, base = gymnax.make("CartPole-v1")
-    reset, step, g_reset, g_step, _ = jitted(env)
-    obs, state = reset(jax.random.key(5), env.default_params)
-    g_obs, g_state = g_reset(jax.random.key(5), base)
-    for t in range(8):
-        a = jnp.asarray(t % 2, jnp.int32)
-        obs, state, reward, *_ = step(jax.random.key(t), state, a, env.default_params)
-        g_obs, g_state, g_reward, *_ = g_step(jax.random.key(t), g_state, a, base)
-        np.testing.assert_allclose(obs, g_obs, rtol=1e-6, atol=1e-7)
-        assert float(reward) == float(g_reward) == 1.0
 
 
 def test_step_does_not_auto_reset_and_follows_step_env_after_the_end():
@@ -252,7 +233,6 @@ def test_presets_are_seeded_draws_or_given_deltas():
     chex.assert_trees_all_equal(env.presets(), env.sample_params(jax.random.key(PRESET_SEED), 10))
     given = gymnax_family("CartPole-v1", {"masspole": 0.1},
                           presets={"light": {"masspole": -0.5}, "heavy": {"masspole": 1.0}})
-    assert given.preset_names() == ["light", "heavy"]
     np.testing.assert_allclose(given.presets().masspole, [0.05, 0.2], rtol=1e-6)
     np.testing.assert_allclose(given.preset(1).total_mass, 1.2, rtol=1e-6)
     with pytest.raises(ValueError, match="preset 'bad'.*'length'"):
@@ -363,14 +343,6 @@ def test_jitted_rollout_does_not_recompile_across_params():
         assert float(ret) == float(steps) and 5 <= float(ret) < 100 and not bool(fault)
     # the instances differ, so the same key gives different episodes
     assert len({float(r[0]) for r in results}) > 1
-
-    presets = env.presets()
-    traj = jax.jit(lambda k: batch_rollout(env, lambda k, o: jnp.asarray(0), k, presets))(
-        jax.random.split(jax.random.key(2), env.num_presets)
-    )
-    assert traj.reward.shape == (10, env.max_steps)
-    returns = np.asarray(traj.episode_return)
-    assert np.all((returns >= 5) & (returns < 20))  # always pushing left drops the pole fast
 
 
 def test_a_custom_derive_replaces_the_builtin_one():

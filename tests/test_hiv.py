@@ -135,31 +135,35 @@ def preset_dicts() -> list[dict]:
     return [as_dict(ENV.presets(), i) for i in range(6)]
 
 
-@pytest.mark.pipeline
-@pytest.mark.parametrize(  # rk4 is the default integrator; etdrk4 in -m slow
-    "integrate", [pytest.param(hiv.integrate, marks=pytest.mark.slow), hiv.integrate_rk4],
-    ids=["etdrk4", "rk4"],
-)
-def test_integrate_matches_lsoda_representative(integrate):
+def lsoda_cases(exhaustive: bool) -> list[tuple[dict, list[int]]]:
+    """Representative: baseline, presets and 2 sampled patients under a few policies.
+    Exhaustive: baseline, the 6 presets and 6 sampled patients under every policy."""
     pols = policies()
+    if exhaustive:
+        sampled = ENV.sample_params(jax.random.key(11), 6)
+        patients = [BASELINE, *preset_dicts(), *(as_dict(sampled, i) for i in range(6))]
+        return [(p, a) for p in patients for a in pols.values()]
     cases = [(BASELINE, pols[k]) for k in ("always_0", "always_3", "random", "treat3_76_stop")]
     for i, p in enumerate(preset_dicts()):
         cases.append((p, pols["treat3_60_stop"] if i % 2 else pols["treat3_40_stop"]))
     sampled = ENV.sample_params(jax.random.key(7), 2)
-    cases += [(as_dict(sampled, 0), pols["random"]), (as_dict(sampled, 1), pols["treat3_20_stop"])]
-    log_err, ret_err = compare(cases, integrate=integrate)
-    assert np.all(log_err <= LOG10_TOL), log_err
-    assert np.all(ret_err <= RETURN_TOL), ret_err
+    return cases + [(as_dict(sampled, 0), pols["random"]),
+                    (as_dict(sampled, 1), pols["treat3_20_stop"])]  # fmt: skip
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("integrate", [hiv.integrate, hiv.integrate_rk4], ids=["etdrk4", "rk4"])
-def test_integrate_matches_lsoda_exhaustive(integrate):
-    """Baseline, the 6 presets and 6 sampled patients under every policy of :func:`policies`."""
-    sampled = ENV.sample_params(jax.random.key(11), 6)
-    patients = [BASELINE, *preset_dicts(), *(as_dict(sampled, i) for i in range(6))]
-    cases = [(p, a) for p in patients for a in policies().values()]
-    log_err, ret_err = compare(cases, integrate=integrate)
+@pytest.mark.pipeline
+@pytest.mark.parametrize(  # the default tier: rk4 on the representative cases; the rest -m slow
+    "integrate,exhaustive",
+    [
+        (hiv.integrate_rk4, False),
+        pytest.param(hiv.integrate, False, marks=pytest.mark.slow),
+        pytest.param(hiv.integrate, True, marks=pytest.mark.slow),
+        pytest.param(hiv.integrate_rk4, True, marks=pytest.mark.slow),
+    ],
+    ids=["rk4", "etdrk4", "etdrk4-exhaustive", "rk4-exhaustive"],
+)
+def test_integrate_matches_lsoda(integrate, exhaustive):
+    log_err, ret_err = compare(lsoda_cases(exhaustive), integrate=integrate)
     print(f"worst log10 error {log_err.max():.3g}, worst return error {ret_err.max():.3g}")
     assert np.all(log_err <= LOG10_TOL), log_err
     assert np.all(ret_err <= RETURN_TOL), ret_err
