@@ -42,22 +42,6 @@ def assert_blocked(params, s, action, in_goal=False):
     assert reward == -5.0 and done == in_goal
 
 
-# Without drift (at the drift centre) each action moves exactly 0.3 in its compass direction.
-@pytest.mark.parametrize(
-    "params, moves",
-    [
-        (P0, [(-0.3, 0.0), (0.0, 0.3), (0.3, 0.0), (0.0, -0.3)]),  # W, N, E, S
-        (P1, [(0.3, 0.0), (0.0, -0.3), (-0.3, 0.0), (0.0, 0.3)]),  # E, S, W, N
-    ],
-)
-def test_action_map_per_class(params, moves):
-    s = np.array([-1.5, -1.5])
-    for action, (dx, dy) in enumerate(moves):
-        pos, reward, done = move(params, s, action)
-        np.testing.assert_allclose(pos, s + [dx, dy], atol=1e-6)
-        assert reward == pytest.approx(-0.1) and not done
-
-
 def test_beta_scales_the_drift_linearly():
     s = np.array([0.5, -0.5])
     pos, _, _ = move(make(0, 0.0), s, 0)
@@ -125,7 +109,7 @@ def test_wall_decided_by_the_segment_near_the_corner():
     assert_blocked(P0, [0.3, 0.2], 3, in_goal=True)
 
 
-def test_valid_steps_outside_the_goal_pay_minus_point_one():
+def test_valid_steps_outside_the_goal_follow_the_action_map_and_drift():
     compass = {"W": (-1, 0), "N": (0, 1), "E": (1, 0), "S": (0, -1)}
     maps = {0: "WNES", 1: "ESWN"}
     drift_dir = {0: (-1, 0), 1: (0, -1)}
