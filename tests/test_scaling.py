@@ -7,13 +7,12 @@ import json
 import subprocess
 import sys
 from pathlib import Path
-from types import SimpleNamespace
 
 import jax
 import numpy as np
 import pytest
 
-from dpt_jax.artifacts import StageCache, config_key
+from dpt_jax.artifacts import config_key
 from dpt_jax.envs import acrobot, hiv
 from dpt_jax.transfer import batch
 from dpt_jax.transfer.config import TransferConfig
@@ -109,14 +108,6 @@ class _Recorder:
         raise self.Stop
 
 
-class _Stub(StageCache):
-    """Computes nothing (the experts fault-free): the stages' keys alone."""
-
-    def run(self, name, fn, *args, **aside):
-        stub = lambda view, *a: SimpleNamespace(faults=np.zeros(view.num_train))  # noqa: E731
-        return super().run(name, stub if name == "experts" else lambda *a: None, *args)
-
-
 def test_checkpoint_keys_differ_per_batch_size():
     config = runner.config_for(hiv_exp.SPEC, True, None).batch
     keys = []
@@ -160,30 +151,6 @@ def _study(*flags: str):
     from experiments.scaling.study import parse_args
 
     return parse_args(["--num-train", "10,40", "--out", "unused", *flags])
-
-
-@pytest.mark.pipeline
-def test_point_keys_follow_the_batch_stages_they_load(tmp_path):
-    """A stored point is re-evaluated when a stage it loads would be another checkpoint."""
-    from experiments.scaling.evaluation import point_key
-
-    def key_of(study, n=40, seed=0):
-        _, stages = batch.train_batch(  # the batch stages' keys, from train_batch's wiring
-            study.panel(n), study.config(n).batch, stage_keys(seed).batch, _Stub(None)
-        )
-        return point_key(study, n, seed, "oracle", stages)
-
-    study = _study()
-    key = key_of(study)
-    assert key == key_of(study)
-    fixed = key_of(_study("--fixed-policy-steps"))
-    assert fixed["stages"]["experts"] == key["stages"]["experts"]
-    assert fixed["stages"]["distill"] != key["stages"]["distill"]
-    assert key_of(study, seed=1)["stages"] != key["stages"]
-    assert key_of(_study("--runs", "2"))["eval"] != key["eval"]
-    sharded = key_of(_study("--shard"))
-    assert sharded["stages"] == key["stages"] and sharded != key  # batched sums: its own point
-    assert json.loads(json.dumps(key)) == key  # stored as JSON, compared after reading it back
 
 
 def _cli(module: str, *args: str) -> subprocess.CompletedProcess:
@@ -260,7 +227,7 @@ def test_quick_scaling_study_end_to_end(tmp_path):
     # a second run reuses every stage and point: the same document
     again = _cli("experiments.scaling", *argv)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert "reused checkpoint" in again.stdout and "panel: N=" not in again.stdout
+    assert "test: reused checkpoint" in again.stdout and "diagnostics:" not in again.stdout
     redo = json.loads((out / "scaling.json").read_text())
     assert redo["rows"] == json.loads(json.dumps(doc["rows"]))
 
@@ -281,7 +248,6 @@ def test_quick_scaling_study_sharded_over_two_cpu_devices(tmp_path):
     )
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
     point = json.loads((out / "points" / "N3_seed0.json").read_text())
-    assert point["key"]["sharded"] is True
     for name, m in point["methods"].items():  # 3 instances padded to 4 on 2 devices, cut back
         assert np.asarray(m["returns"]).shape == (3, 1), name
         assert np.all(np.isfinite(m["returns"])), name

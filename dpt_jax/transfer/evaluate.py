@@ -79,19 +79,24 @@ def evaluate(
     mesh: Mesh | None = None,
     include: tuple[str, ...] | None = None,
     log: Callable[[str], Any] = lambda msg: None,
+    oracle: Stage | None = None,
 ) -> EvalResults:
     """The oracle, every method of ``include`` (default: the registry's default ones) and the
     diagnostics on ``test_set``'s instances.
 
     ``keys``: the test set's (:func:`dpt_jax.transfer.keys.stage_keys`); ``batch``: the batch
     stages from :func:`~dpt_jax.transfer.batch.train_batch`; ``timed`` and ``mesh``: see
-    :func:`test_phase`. ``cache`` keeps the oracle and the test phase as stages.
+    :func:`test_phase`. ``cache`` keeps the oracle and the test phase as stages; ``oracle``: an
+    oracle stage to play instead of training one (e.g. one shared by several batch phases).
     """
     del artifacts  # the test stage reads them through ``batch``
     cache = StageCache(None) if cache is None else cache
     include = methods.names(include)
-    log(f"oracle: DDQN on each of {test_set.num_test} test instance(s)")
-    oracle = oracle_stage(cache, test_set, config, keys.oracle, batch["experts"], progress, mesh)
+    if oracle is None:
+        log(f"oracle: DDQN on each of {test_set.num_test} test instance(s)")
+        oracle = oracle_stage(
+            cache, test_set, config, keys.oracle, batch["experts"], progress, mesh
+        )
     art = bundle("batch", BatchArtifacts, **batch)
     stage = cache.run(
         "test", _test_stage, test_set, config, keys.test, include, timed, mesh is not None, art,

@@ -1,33 +1,23 @@
 """Each point (N, seed) on the shared panel, from its checkpointed batch phase: the study's methods,
-the random policy, the oracle and the diagnostics, in ``OUT/points/N{n}_seed{s}.json``.
+the random policy, the oracle and the diagnostics (the pipeline's own test stage, with one oracle
+shared across N), in ``OUT/points/N{n}_seed{s}.json``.
 
 Design notes: docs/design_notes/experiments.md#experimentsscalingevaluationpy
 """
 
 from __future__ import annotations
 
-import json
-import time
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
-from dpt_jax.artifacts import (
-    ArtifactError,
-    MissingStage,
-    Stage,
-    StageCache,
-    atomic_write_json,
-    config_key,
-)
-from dpt_jax.transfer import diagnostics
+from dpt_jax.artifacts import ArtifactError, MissingStage, Stage, StageCache, atomic_write_json
 from dpt_jax.transfer.batch import BatchArtifacts, train_batch
 from dpt_jax.transfer.config import TransferConfig
 from dpt_jax.transfer.domain import Domain
-from dpt_jax.transfer.evaluate import oracle_stage, test_phase
-from dpt_jax.transfer.keys import StageKeys, run_keys, stage_keys
-from dpt_jax.transfer.oracle import OracleStage
+from dpt_jax.transfer.evaluate import evaluate, oracle_stage
+from dpt_jax.transfer.keys import StageKeys, stage_keys
 from dpt_jax.transfer.progress import Progress
 from experiments.scaling.study import Study
 
@@ -47,65 +37,42 @@ def load_batch(
     return domain, config, keys, art, stages
 
 
-def shared_oracle(
-    study: Study, progress: Progress, log: Callable[[str], Any]
-) -> tuple[OracleStage, str]:
+def shared_oracle(study: Study, progress: Progress, log: Callable[[str], Any]) -> Stage:
     """The oracle on the panel, fine-tuned from one batch's experts (:attr:`Study.oracle_source`),
-    trained or loaded from ``--artifacts``; and its stage key."""
+    trained or loaded from ``--artifacts``."""
     n, seed = study.oracle_source
     domain, config, keys, _, stages = load_batch(study, n, seed)
     log(f"oracle: DDQN on each of {domain.num_test} panel instance(s), from the N={n} experts")
     cache = StageCache(study.artifacts, on_event=log)
-    oracle = oracle_stage(
+    return oracle_stage(
         cache, domain, config, keys.panel.oracle, stages["experts"], progress, study.mesh()
     )
-    return oracle.value, oracle.key
-
-
-def point_key(
-    study: Study, n: int, seed: int, oracle_key: str, stages: dict[str, Stage]
-) -> dict[str, Any]:
-    """What a stored point depends on: the panel, the methods, the test-phase settings, the
-    oracle's stage and the batch phase's stages (a retrained stage re-evaluates the point)."""
-    config = study.config(n)
-    return {
-        "domain": study.domain, "n": n, "seed": seed, "num_test": study.num_test,
-        "test_seed": study.test_seed, "methods": list(study.methods),
-        "eval": config_key(config.eval), "oracle": oracle_key, "sharded": study.shard,
-        "stages": {name: stage.key for name, stage in stages.items()},
-    }
 
 
 def evaluate_point(
-    study: Study, n: int, seed: int, oracle: OracleStage, progress: Progress,
-    loaded: tuple[Domain, TransferConfig, StageKeys, BatchArtifacts, dict[str, Stage]],
+    study: Study, n: int, seed: int, oracle: Stage, progress: Progress,
+    log: Callable[[str], Any],
 ) -> dict[str, Any]:
-    """Test phase and diagnostics of (n, seed) on the panel (``loaded``: its
-    :func:`load_batch`): raw returns and faults."""
-    domain, config, keys, art, _ = loaded
-    episode_keys = run_keys(keys.panel.test, domain.num_test, config.eval.num_runs)
-    start = time.perf_counter()
-    results = test_phase(
-        domain, art, config, oracle, episode_keys, timed=False, progress=progress,
-        mesh=study.mesh(), include=(*study.methods, "random", "oracle"),
+    """The test phase and diagnostics of (n, seed) on the panel (a stage of ``--artifacts``:
+    evaluated once per batch phase, oracle and settings): raw returns and faults."""
+    domain, config, keys, art, stages = load_batch(study, n, seed)
+    res = evaluate(
+        domain, art, config, keys.panel, batch=stages, oracle=oracle,
+        cache=StageCache(study.artifacts, on_event=log), timed=False, progress=progress,
+        mesh=study.mesh(), include=(*study.methods, "random", "oracle"), log=log,
     )
-    test_s = time.perf_counter() - start
-    start = time.perf_counter()
-    gap = diagnostics.transfer_gap(
-        domain, art, config.eval.epsilon, config.batch.ddqn, episode_keys
-    )
-    gap = {field: np.asarray(x).tolist() for field, x in gap._asdict().items()}
     return {
         "num_train": n,
         "seed": seed,
         "train_instances": list(domain.train_names),
         "methods": {
             m: {"returns": r.returns.tolist(), "faults": r.faults.tolist()}
-            for m, r in results.items()
+            for m, r in res.methods.items()
         },
-        **gap,  # held_*: (instances, N + 1, runs); expert_*: (instances, N, runs)
-        "test_phase_s": test_s,
-        "diagnostics_s": time.perf_counter() - start,
+        # held_*: (instances, N + 1, runs); expert_*: (instances, N, runs)
+        **{field: np.asarray(x).tolist() for field, x in res.gap._asdict().items()},
+        "test_phase_s": float(sum(r.compute_s.sum() for m, r in res.methods.items()
+                                  if m != "oracle")),
     }
 
 
@@ -113,20 +80,14 @@ def evaluated_points(
     study: Study, costs: dict[tuple[int, int], Any], progress: Progress,
     log: Callable[[str], Any],
 ) -> list[dict[str, Any]]:
-    """Every point with a batch phase (``costs``' keys), stored or evaluated now."""
-    oracle, oracle_key = shared_oracle(study, progress, log)
+    """Every point with a batch phase (``costs``' keys), evaluated or loaded, and written."""
+    oracle = shared_oracle(study, progress, log)
     points = []
     for seed in study.seeds:
         for n in study.num_train:
-            if (n, seed) not in costs:
-                continue
-            path = study.out / "points" / f"N{n}_seed{seed}.json"
-            loaded = load_batch(study, n, seed)
-            key = point_key(study, n, seed, oracle_key, loaded[-1])
-            point = json.loads(path.read_text()) if path.exists() else None
-            if point is None or point.get("key") != key:
+            if (n, seed) in costs:
                 log(f"panel: N={n}, seed {seed}")
-                point = {"key": key, **evaluate_point(study, n, seed, oracle, progress, loaded)}
-                atomic_write_json(path, point)
-            points.append(point)
+                point = evaluate_point(study, n, seed, oracle, progress, log)
+                atomic_write_json(study.out / "points" / f"N{n}_seed{seed}.json", point)
+                points.append(point)
     return points
