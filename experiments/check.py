@@ -1,6 +1,6 @@
 """Does this machine reproduce the README? Reruns cheap headlines and compares, figure by figure.
 
-    python -m experiments.check [--out runs/check] [--only navigation,hiv]
+    python -m experiments.check [--out runs/check] [--only navigation,hiv] [--headlines FILE]
 
 Design notes: docs/design_notes/experiments.md#experimentscheckpy
 """
@@ -17,36 +17,40 @@ from dpt_jax.artifacts import atomic_write_bytes, atomic_write_json
 from experiments import aggregate, cli, headlines, machine, shutdown
 from experiments.cli import CLIError
 
-# domain -> the seeds it reruns (the README's first ones): cheap and still the headline.
-PLAN: dict[str, tuple[int, ...]] = {"navigation": (0, 1, 2), "hiv": (0,)}
+# domain -> how many of the headline's first seeds it reruns: cheap and still the headline.
+PLAN: dict[str, int] = {"navigation": 3, "hiv": 1}
 
 
-def rerun(domain: str, seeds: tuple[int, ...], out: Path, progress: bool) -> list[dict[str, Any]]:
-    """The domain's default experiment for ``seeds`` into ``out``: each seed's results.json."""
+def rerun(
+    domain: str, seeds: list[int], quick: bool, out: Path, progress: bool
+) -> list[dict[str, Any]]:
+    """The domain's experiment on its defaults (``quick``: ``--quick``'s) for ``seeds`` into
+    ``out``: each seed's results.json."""
     from experiments import runner
 
     spec = importlib.import_module(f"experiments.{domain}").SPEC
-    docs = []
-    for seed in seeds:
-        argv = ["--seed", str(seed), "--out", str(out / f"seed_{seed}")]
-        docs.append(runner.run_experiment(spec, argv + ([] if progress else ["--no-progress"])))
-    return docs
+    flags = (["--quick"] if quick else []) + ([] if progress else ["--no-progress"])
+    return [runner.run_experiment(spec, ["--seed", str(seed), "--out", str(out / f"seed_{seed}"),
+                                         *flags]) for seed in seeds]  # fmt: skip
 
 
 def markdown(doc: dict[str, Any]) -> str:
     lines = [f"# Does this machine reproduce the README? ({doc['machine']['model']})", "",
              "| domain | figure | this machine (seeds) | README: mean [CI] over its seeds | "
-             "where this many seeds should land | lands there | inside the README's CI | "
-             "the README machine's numbers |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+             "where this many seeds should land | a shift it detects | lands there | "
+             "inside the README's CI | the README machine's numbers |",
+             "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for domain, rows in doc["domains"].items():
         for r in rows:
             seeds = ",".join(map(str, r["seeds"]))
             value = "-" if r["value"] is None else f"{r['value']:.3f}"
             pred = r.get("predicted")
             where = "-" if pred is None else f"[{pred['lo']:.3f}, {pred['hi']:.3f}]"
+            shift = "-" if pred is None else f"> {(pred['hi'] - pred['lo']) / 2:.3f}"
             lines.append(
                 f"| {domain} | {r['figure']} | {value} ({seeds}) | "
-                f"{headlines.ci_text(r['readme'])} | {where} | {'yes' if r['inside'] else 'NO'} | "
+                f"{headlines.ci_text(r['readme'])} | {where} | {shift} | "
+                f"{'yes' if r['inside'] else 'NO'} | "
                 f"{'yes' if r.get('inside_ci') else 'no'} | "
                 f"{'identical' if r['same_numbers'] else 'other numbers'} |"
             )
@@ -56,25 +60,30 @@ def markdown(doc: dict[str, Any]) -> str:
               "Where they should land: the 95% prediction interval of a mean of this many seeds"
               " from the README's per-seed means"
               " (docs/results.md#navigation-over-nine-seeds-and-the-checks-verdict)."
-              ]  # fmt: skip
+              " A shift it detects: the interval's half-width; a machine whose figure moved by"
+              " less lands inside and passes."]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
 def run_check(args: argparse.Namespace) -> dict[str, Any]:
-    head = headlines.load()
+    head = headlines.load(args.headlines)
     if head is None:
-        raise CLIError(f"{headlines.PATH} is missing or unreadable (a clone ships it)")
+        raise CLIError(f"{args.headlines} is missing or unreadable (a clone ships it)")
     domains = {}
     for domain in args.only:
         entry = head["domains"].get(domain)
         if entry is None:
             raise CLIError(f"--only: {domain} has no headline (have: {sorted(head['domains'])})")
-        if entry["setting"] != default_setting(domain):
+        quick = next((q for q in (False, True) if entry["setting"] == default_setting(domain, q)),
+                     None)  # fmt: skip
+        if quick is None:
             raise CLIError(
-                f"{headlines.PATH.name}: {domain}'s headline was measured on other settings than"
-                " this clone's defaults; refresh it (python -m experiments.headlines)"
+                f"{args.headlines.name}: {domain}'s headline was measured on other settings than"
+                " this clone's defaults (or --quick's); refresh it"
+                " (python -m experiments.headlines)"
             )
-        docs = rerun(domain, PLAN[domain], args.out / domain, not args.no_progress)
+        seeds = entry["seeds"][: PLAN[domain]]
+        docs = rerun(domain, seeds, quick, args.out / domain, not args.no_progress)
         domains[domain] = headlines.compare(
             entry, docs, {p: e.scores for p, e in aggregate.aggregate(docs).parts.items()})
     doc = {
@@ -106,6 +115,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="output directory (default runs/check)")
     p.add_argument("--only", type=_domains, default=list(PLAN),
                    help=f"comma-separated domains to check (default {','.join(PLAN)})")  # fmt: skip
+    p.add_argument("--headlines", type=Path, default=headlines.PATH,
+                   help="the headlines to check against (default the README's, "
+                   "experiments/headlines.json; python -m experiments.headlines writes one)")
     cli.add_progress(p)
     outcome: dict[str, Any] = {}
 
@@ -117,27 +129,24 @@ def main(argv: list[str] | None = None) -> int:
 
 
 
-def default_setting(domain: str) -> str:
+def default_setting(domain: str, quick: bool = False) -> str:
     """:func:`experiments.headlines.setting_key` of ``python -m experiments.<domain>`` on its
-    defaults, without running it."""
-
+    defaults (``quick``: with ``--quick``), without running it."""
     from dpt_jax.artifacts import config_document
     from experiments import runner
 
     spec = importlib.import_module(f"experiments.{domain}").SPEC
-    args = runner.build_parser(spec).parse_args([])
+    args, _ = runner.parse_args(spec, ["--quick"] if quick else [])
     built = runner.build_domain(spec, args, None, None)
     panel = runner.panel_domain(spec, args)
-    config = runner.config_for(spec, False, runner.num_train(spec, args))
     return headlines.setting_key_of({
         "domain": spec.name,
-        "config": json.loads(json.dumps(config_document(config))),
+        "config": json.loads(json.dumps(config_document(args.config))),
         "train": list(built.train_names),
         "test": list(built.test_names),
         "panel": None if panel is None else list(panel.test_names),
-        "quick": False,
+        "quick": quick,
     })
-
 
 if __name__ == "__main__":
     shutdown.run_cli(main)

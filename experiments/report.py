@@ -149,6 +149,25 @@ def provenance_text(git: dict[str, Any] | None) -> str:
     return f"Code: git revision {git['revision']}{dirty}."
 
 
+def copies(doc: dict[str, Any]) -> dict[str, int]:
+    """Each scored method's number of instances on which every run returned the same: on a
+    deterministic family a greedy method replays one episode, so those runs are copies."""
+    out = {m: sum(len(set(r)) == 1 for r in doc["methods"][m]["returns"]) for m in _rows(doc)
+           if m in scores_of(doc).methods}  # fmt: skip
+    return {m: n for m, n in out.items() if n}
+
+
+def copies_text(doc: dict[str, Any]) -> str:
+    """``; every run the same return for PCA on 2 of 2 instances, ...`` where runs are copies."""
+    runs, n = len(doc["methods"]["DPT"]["returns"][0]), len(doc["test_instances"])
+    found = copies(doc) if runs > 1 else {}
+    if not found:
+        return ""
+    per = ", ".join(f"{m} on {k} of {n}" for m, k in found.items())
+    return (f"; all {runs} runs the same return (copies: one episode replayed) for {per} "
+            "instances")
+
+
 def write_table(
     path: Path, doc: dict[str, Any], paper: dict[str, Any], headlines: dict[str, Any] | None = None
 ) -> None:
@@ -162,7 +181,8 @@ def write_table(
         f"# {doc['domain']}: first episode on a new instance"
         + (" (--quick budgets)" if doc.get("quick") else ""),
         "",
-        f"Seed {doc['seed']}, {len(doc['methods']['DPT']['returns'][0])} run(s) per instance. "
+        f"Seed {doc['seed']}, {len(doc['methods']['DPT']['returns'][0])} run(s) per instance"
+        f"{copies_text(doc)}. "
         "Returns are raw environment returns (sum of the per-step rewards of the first episode). "
         "Computation time is wall-clock seconds of the test phase per episode after compilation "
         "(compile time listed apart); for the oracle it is its DDQN training time on the instance.",
@@ -340,6 +360,9 @@ def summary(doc: dict[str, Any]) -> str:
         rows.append(f"{m:<{col}} {t:>9.3g} {rets}  {score}".rstrip())
     for name, d in sc.paired.items():
         rows.append(f"{name}: {score_text(d, sc)}")
+    if copies_text(doc):
+        rows.append(f"{len(doc['methods']['DPT']['returns'][0])} runs per instance"
+                    + copies_text(doc))  # fmt: skip
     panel = doc.get("panel")
     if panel:
         psc = scores_of(panel)

@@ -209,3 +209,9 @@ def test_the_robust_comparisons_commands_parse_as_written():
     for c in commands:
         s = study.parse_args(shlex.split(c)[3:])
         assert s.domain == "hiv" and s.seeds == (0, 1, 2)
+
+
+def test_new_family_shows_the_experiment_module_as_it_is():
+    doc = (ROOT / "docs" / "new_family.md").read_text()
+    code = (ROOT / "examples" / "own_experiment.py").read_text().rstrip("\n")
+    assert code in doc, "docs/new_family.md lacks examples/own_experiment.py as it is"
