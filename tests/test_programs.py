@@ -155,8 +155,9 @@ def _check_results(doc: dict, domain: str, num_test: int, runs: int) -> None:
     sc = scores_of(doc)
     assert gap["summary"]["DPT"] == sc.methods["DPT"].mean
     # R_best is the best candidate's mean: the instance's best-scoring policy scores exactly 1
+    names = [t["name"] for t in doc["test_instances"]]
     for i, best in enumerate(sc.best_policy):
-        if best in sc.methods:
+        if best in sc.methods and names[i] not in sc.undefined:  # undefined: nothing beat random
             assert sc.methods[best].per_instance[i] == pytest.approx(1.0), i
     for m, e in sc.methods.items():
         assert e.mean is None or e.lo <= e.mean <= e.hi, m
@@ -190,7 +191,7 @@ def test_a_rerun_replays_nothing_and_a_corrupted_checkpoint_is_retrained(nav, tm
     log = ok(run("experiments.navigation", *QUICK, "--out", str(out)))
     for stage in ("experts", "bnn", "preflight", "oracle", "test", "checks"):
         assert f"{stage}: reused checkpoint" in log, stage
-    timing = {"batch_phase_s", "total_s"}
+    timing = {"batch_phase_s", "total_s", "command"}  # the command: this one, not --seeds
     again = _results(out)
     assert {k: v for k, v in again.items() if k not in timing} == {
         k: v for k, v in first.items() if k not in timing}
@@ -337,13 +338,38 @@ def test_headlines_and_the_check_against_them(nav, tmp_path):
 
 @pytest.mark.pipeline
 def test_variants_replay_a_finished_run(nav, tmp_path):
+    """The run's experiment, settings and test set come from its results.json."""
     out = tmp_path / "variants.json"
     ok(run("experiments.variants", str(nav), "--variant", "DPT", "--variant", "again=DPT",
-           "--only-seeds", "0", "--json", str(out), "--", "--experiment", "navigation",
-           "--quick"))  # fmt: skip
+           "--only-seeds", "0", "--json", str(out)))  # fmt: skip
     table = json.loads(out.read_text())["table"]
     ran = _results(nav / "seed_0")["methods"]["DPT"]["returns"]
     np.testing.assert_allclose(table["DPT"]["returns"][0], ran, rtol=1e-5, atol=1e-4)
     assert table["again"]["returns"] == table["DPT"]["returns"]
     d = table["again"]["minus_first"]
     assert (d["mean"], d["wins"], d["losses"]) == (0.0, 0, 0)
+
+
+@pytest.mark.pipeline
+def test_an_experiment_module_of_ones_own(tmp_path):
+    """examples/own_experiment.py (docs/new_family.md's main way) as a program, with --set, then
+    the figures and variants on its run."""
+    out = tmp_path / "pointmass"
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "own_experiment.py"), *QUICK, *SMALL,
+         "--panel", "0", "--set", "eval.infer_steps=0", "--out", str(out)],
+        cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    ok(proc)
+    doc = _results(out)
+    _check_results(doc, "pointmass", 1, 1)
+    assert doc["config"]["eval"]["infer_steps"] == 0
+    ok(run("experiments.figures", str(out), "--out", str(tmp_path / "figs")))
+    assert (tmp_path / "figs" / "figure2_cumulative_reward.png").stat().st_size > 10_000
+    table = tmp_path / "variants.json"
+    ok(run("experiments.variants", str(out), "--variant", "DPT", "--variant", "refit=DPT",
+           "--set", "eval.infer_steps=20", "--json", str(table)))  # fmt: skip
+    rows = json.loads(table.read_text())["table"]
+    np.testing.assert_allclose(rows["DPT"]["returns"][0], doc["methods"]["DPT"]["returns"],
+                               rtol=1e-5, atol=1e-4)  # fmt: skip
+    assert "minus_first" in rows["refit"]
