@@ -353,16 +353,17 @@ def test_variants_replay_a_finished_run(nav, tmp_path):
 @pytest.mark.pipeline
 def test_an_experiment_module_of_ones_own(tmp_path):
     """examples/own_experiment.py (docs/new_family.md's main way) as a program, with --set, then
-    the figures and variants on its run."""
+    the figures and variants on its run (two instances: on one alone nothing may beat random,
+    and variants does not take an undefined score)."""
     out = tmp_path / "pointmass"
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "examples" / "own_experiment.py"), *QUICK, *SMALL,
-         "--panel", "0", "--set", "eval.infer_steps=0", "--out", str(out)],
+        [sys.executable, str(ROOT / "examples" / "own_experiment.py"), *QUICK, "--runs", "1",
+         "--num-test", "2", "--panel", "0", "--set", "eval.infer_steps=0", "--out", str(out)],
         cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     ok(proc)
     doc = _results(out)
-    _check_results(doc, "pointmass", 1, 1)
+    _check_results(doc, "pointmass", 2, 1)
     assert doc["config"]["eval"]["infer_steps"] == 0
     ok(run("experiments.figures", str(out), "--out", str(tmp_path / "figs")))
     assert (tmp_path / "figs" / "figure2_cumulative_reward.png").stat().st_size > 10_000
