@@ -152,8 +152,9 @@ def provenance_text(git: dict[str, Any] | None) -> str:
 def copies(doc: dict[str, Any]) -> dict[str, int]:
     """Each scored method's number of instances on which every run returned the same: on a
     deterministic family a greedy method replays one episode, so those runs are copies."""
-    out = {m: sum(len(set(r)) == 1 for r in doc["methods"][m]["returns"]) for m in _rows(doc)
-           if m in scores_of(doc).methods}  # fmt: skip
+    sc = scores_of(doc)
+    out = {m: sum(len(set(r)) == 1 for r in doc["methods"][m]["returns"])
+           for m in _rows(doc, sc) if m in sc.methods}  # fmt: skip
     return {m: n for m, n in out.items() if n}
 
 

@@ -19,8 +19,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dpt_jax.transfer.methods import METHODS
+from dpt_jax.transfer.methods import names
 from dpt_jax.transfer.score_types import scores_of
+from experiments import aggregate
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
@@ -133,9 +134,9 @@ def _results(run_dir: Path) -> dict:
 def _check_results(doc: dict, domain: str, num_test: int, runs: int) -> None:
     """What every results.json holds, against the returns it was scored from."""
     assert doc["domain"] == domain and doc["results_format"] == 2
-    assert set(doc["methods"]) == set(METHODS)
+    assert set(doc["methods"]) == set(names())
     assert len(doc["test_instances"]) == num_test
-    for m in METHODS:
+    for m in names():
         e = doc["methods"][m]
         assert np.asarray(e["returns"]).shape == (num_test, runs), m
         assert np.asarray(e["compute_s"]).shape == (num_test, runs), m
@@ -155,9 +156,9 @@ def _check_results(doc: dict, domain: str, num_test: int, runs: int) -> None:
     sc = scores_of(doc)
     assert gap["summary"]["DPT"] == sc.methods["DPT"].mean
     # R_best is the best candidate's mean: the instance's best-scoring policy scores exactly 1
-    names = [t["name"] for t in doc["test_instances"]]
+    instances = [t["name"] for t in doc["test_instances"]]
     for i, best in enumerate(sc.best_policy):
-        if best in sc.methods and names[i] not in sc.undefined:  # undefined: nothing beat random
+        if best in sc.methods and instances[i] not in sc.undefined:  # else nothing beat random
             assert sc.methods[best].per_instance[i] == pytest.approx(1.0), i
     for m, e in sc.methods.items():
         assert e.mean is None or e.lo <= e.mean <= e.hi, m
@@ -176,11 +177,11 @@ def test_navigation_over_two_seeds_writes_each_report_and_their_aggregate(nav):
     assert [d["seed"] for d in docs] == [0, 1] and docs[0]["experts"] != docs[1]["experts"]
     for name in ("table.md", "figure2_cumulative_reward.png", "figure1_paths.png"):
         assert (nav / "seed_0" / name).stat().st_size > 0
-    part = json.loads((nav / "aggregate.json").read_text())["parts"]["default"]
+    part = aggregate.read(nav / "aggregate.json").parts["default"].scores
     per_seed = [scores_of(d).methods["DPT"].mean for d in docs]
-    assert part["per_seed"]["DPT"] == per_seed
-    assert part["methods"]["DPT"]["mean"] == pytest.approx(np.mean(per_seed))
-    assert part["ci_over"] == "seeds, runs (instances fixed)"  # navigation's two fixed classes
+    assert part.methods["DPT"].per_seed == tuple(per_seed)
+    assert part.methods["DPT"].mean == pytest.approx(np.mean(per_seed))
+    assert part.ci.over == "seeds, runs (instances fixed)"  # navigation's two fixed classes
     assert (nav / "aggregate.md").read_text().startswith("# navigation: scores over seeds 0, 1")
 
 
@@ -237,7 +238,7 @@ def test_hiv_quick_with_a_panel(hiv):
     _check_results(doc, "hiv", 1, 1)
     panel = doc["panel"]
     assert len(panel["test_instances"]) == 2 and panel["role"] == "reported"
-    for m in METHODS:
+    for m in names():
         assert np.asarray(panel["methods"][m]["returns"]).shape == (2, 1), m
     assert panel["transfer_gap"]["summary"]["DPT"] == scores_of(panel).methods["DPT"].mean
     # the panel's instances are the domain's fixed panel draw, not the --num-test ones

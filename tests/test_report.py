@@ -103,8 +103,8 @@ def test_runs_that_repeat_one_return_are_counted_as_copies(tmp_path):
     doc = _cartpole()  # two runs per instance, every method's the same return twice
     doc["methods"]["DPT"]["returns"][1] = [60.0, 61.0]
     assert report.copies(doc) == {"PCA": 3, "HiP-MDP": 3, "DPT": 2, "oracle": 3}
-    line = ("all 2 runs the same return (copies: one episode replayed) for PCA on 3 of 3, "
-            "HiP-MDP on 3 of 3, DPT on 2 of 3, oracle on 3 of 3 instances")
+    line = ("all 2 runs the same return (copies: one episode replayed) for HiP-MDP on 3 of 3, "
+            "PCA on 3 of 3, DPT on 2 of 3, oracle on 3 of 3 instances")  # the table's order
     assert line in report.summary(doc) and line in "\n".join(_table(tmp_path, doc, {}))
     doc["methods"] = {m: {**e, "returns": [[1.0, 2.0]] * 3} for m, e in doc["methods"].items()}
     assert report.copies_text(doc) == ""
