@@ -237,7 +237,7 @@ def run(argv: list[str]) -> dict[str, Any]:
         r_random.append(np.asarray(rand.returns, float).mean(axis=1))
         this = scores.score({k: v[None] for k, v in returns.items()}, r_random[-1], r_best[-1])
         print(f"seed {seed}: " + ", ".join(
-            f"{label} {this.methods[label].mean:.3f}" for label in labels), flush=True)
+            f"{label} {_num(this.methods[label].mean)}" for label in labels), flush=True)
     sc = scores.score({label: np.stack(raw[label]) for label in labels}, np.stack(r_random),
                       np.stack(r_best), pairs=[(label, labels[0]) for label in labels[1:]])
     print(f"\n{test_set.num_test} instances x {base.eval.num_runs} runs, seeds {seeds}; "
@@ -245,14 +245,15 @@ def run(argv: list[str]) -> dict[str, Any]:
     table = {}
     for label in labels:
         e = sc.methods[label]
-        per = " · ".join(f"{x:.3f}" for x in e.per_seed)
-        line = f"  {label:12} {e.mean:.3f} [{e.lo:.3f}, {e.hi:.3f}]  seeds {per}"
+        per = " · ".join(_num(x) for x in e.per_seed)
+        line = f"  {label:12} {_num(e.mean)} [{_num(e.lo)}, {_num(e.hi)}]  seeds {per}"
         table[label] = {"mean": e.mean, "lo": e.lo, "hi": e.hi, "per_seed": list(e.per_seed),
                         "returns": np.stack(raw[label]).tolist(), "scores": to_json(e.per_run)}
         d = sc.paired.get(f"{label} - {labels[0]}")
         if d is not None:
             table[label]["minus_first"] = to_json(d)
-            line += (f"  - {labels[0]}: {d.mean:+.3f} [{d.lo:+.3f}, {d.hi:+.3f}] "
+            line += (f"  - {labels[0]}: {_num(d.mean, '+.3f')} [{_num(d.lo, '+.3f')}, "
+                     f"{_num(d.hi, '+.3f')}] "
                      f"({d.wins} / {d.losses})")
         print(line)
     doc = {"run_dir": str(opts.run_dir), "seeds": seeds, "changes": changes,
@@ -263,6 +264,11 @@ def run(argv: list[str]) -> dict[str, Any]:
     if opts.json is not None:
         atomic_write_bytes(opts.json, (json.dumps(doc, indent=2) + "\n").encode())
     return doc
+
+
+def _num(x: float | None, spec: str = ".3f") -> str:
+    """A score as printed; ``undefined`` where no policy beat random on an instance."""
+    return "undefined" if x is None else format(x, spec)
 
 
 def main(argv: list[str] | None = None) -> int:
