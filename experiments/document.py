@@ -106,9 +106,9 @@ def gap_entry(domain: Domain, gap: TransferGap, panel_scores: PanelScores) -> di
 
 
 def expert_entries(domain: Domain, checks: ExpertChecks) -> list[dict[str, Any]]:
-    """results.json's ``experts``: each training expert's greedy return and pi held at the
-    instance's own latent and at the mean latent (``null`` where an episode faulted), each a mean
-    over the checks' episodes; the best constant action is in ``preflight``."""
+    """results.json's ``experts``: pi held at each training instance's own latent and at the
+    mean latent (``null`` where an episode faulted), each a mean over the checks' episodes; the
+    expert's greedy return and the best constant action are in ``preflight``."""
     fid = checks.fidelity
 
     def mean_or_null(returns, faults) -> list[float | None]:
@@ -121,7 +121,6 @@ def expert_entries(domain: Domain, checks: ExpertChecks) -> list[dict[str, Any]]
     for i, name in enumerate(domain.train_names):
         entries.append({
             "name": name,
-            "greedy_return": float(checks.greedy_returns[i]),
             "distilled_return": own[i],
             "distilled_at_mean_return": at_mean[i],
         })

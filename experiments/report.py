@@ -227,7 +227,7 @@ def write_table(
         "",
         "## Experts (batch phase)",
         "",
-        "Each expert's greedy return, the best constant-action policy's (the pre-flight "
+        "Each expert's greedy return and the best constant-action policy's (the pre-flight "
         "check's), and the distilled "
         "pi(s, w) on the same instance, held at that instance's own latent and at the mean "
         "latent, acting as DPT acts (how well distillation kept each expert; - where an "
@@ -250,7 +250,7 @@ def write_table(
         if c.get("constant_faulted_actions"):
             const += f"; faulted: {c['constant_faulted_actions']}"
         lines.append(
-            f"| {e['name']} | {_fmt(e['greedy_return'])} | {const} "
+            f"| {e['name']} | {opt(c.get('greedy_return'))} | {const} "
             f"| {opt(e.get('distilled_return'))} | {opt(e.get('distilled_at_mean_return'))} |"
         )
     if pf:

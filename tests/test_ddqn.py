@@ -168,7 +168,7 @@ def test_one_update_matches_numpy_forward_pass(transform):
         state = state.replace(buffer=buf, target_params=target)
         new_state, loss = trainer.update(state, k_upd, norm)
         batch = replay_sample(buf, k_upd, cfg.batch_size)
-        return state, new_state, loss, batch, q_values(cfg, state.online_params, batch.obs)
+        return state, new_state, loss, batch, q_values(cfg.hidden, state.online_params, batch.obs)
 
     out = setup_and_update(jax.random.PRNGKey(3), jnp.asarray([1.0, 4.0]))
     state, new_state, loss, batch, q_jax = jax.tree_util.tree_map(np.asarray, out)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -42,7 +44,7 @@ def _greedy_return(q_params, params) -> float:
 
 @pytest.mark.pipeline
 def test_keeper_keeps_the_best_scoring_network_per_instance():
-    keep = training._snapshot_keeper(ENV, CONFIG, 2)
+    keep = functools.partial(training.keep_best, ENV, CONFIG.hidden, 2)
     rewards = stack_trees([pe.one_step_action_reward((1.0, 0.0, -1.0))] * 2)
     good, bad = _preferring((1.0, 0.0, 0.0)), _preferring((0.0, 0.0, 1.0))
     keys = jax.random.split(jax.random.key(1), 2)
@@ -58,7 +60,7 @@ def test_keeper_keeps_the_best_scoring_network_per_instance():
 
 
 def test_faulted_snapshot_never_replaces_a_finite_one():
-    keep = training._snapshot_keeper(ENV, CONFIG, 1)
+    keep = functools.partial(training.keep_best, ENV, CONFIG.hidden, 1)
     params = stack_trees([pe.faulty(), pe.one_step_action_reward((1.0, 0.0, -1.0))])
     keys = jax.random.split(jax.random.key(1), 2)
     net = stack_trees([_preferring((1.0, 0.0, 0.0))] * 2)

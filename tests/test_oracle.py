@@ -10,6 +10,7 @@ import pytest
 from dpt_jax.envs.core import index_tree, stack_trees
 from dpt_jax.learn import ddqn
 from dpt_jax.transfer import oracle as oracle_mod
+from dpt_jax.transfer import play
 from dpt_jax.transfer.config import BatchConfig, OracleConfig, TransferConfig
 from dpt_jax.transfer.families import navigation_domain
 from dpt_jax.transfer.keys import oracle_keys
@@ -43,7 +44,9 @@ def test_expert_start_is_the_best_expert_and_never_lost():
     assert np.asarray(stage.seed_index).shape == (n,)
     # The warm start was the best expert on each instance, scored on the instance itself.
     warm = jax.random.split(keys.warm, n).reshape(n, 1)
-    ret, flt = oracle_mod.greedy_returns(domain, DDQN, experts, domain.test_params, warm)
+    act = ddqn.GreedyAct(DDQN.hidden, domain.env.num_actions)
+    every_expert = play.player(domain.env, act, grid=True)
+    ret, flt = every_expert(experts, warm, domain.test_params)
     best = np.argmax(np.where(np.asarray(flt).any(-1), -np.inf, np.asarray(ret).mean(-1)), 1)
     for i in range(n):
         best_expert_return = float(np.asarray(ret)[i, best[i]].mean())

@@ -86,7 +86,7 @@ def test_robust_learns_the_mean_q_over_the_batch_and_acts_on_it():
     domain = _domain()
     config = BatchConfig(ddqn=CONFIG)
     stage = train_robust(domain, jax.random.key(3), config)
-    q = np.asarray(ddqn.q_values(CONFIG, stage.q_params, jnp.eye(3)[0]))
+    q = np.asarray(ddqn.q_values(CONFIG.hidden, stage.q_params, jnp.eye(3)[0]))
     # never told which instance: its Q at the start state is the mean reward over them
     np.testing.assert_allclose(q, MEAN_Q, atol=0.08)
     assert int(np.argmax(q)) == 0

@@ -1,5 +1,5 @@
-"""Double DQN's settings and pure pieces: the Q-network, the Double-Q loss, ε-greedy and the greedy
-episode; ``ddqn.make_train`` composes them into a trainer.
+"""Double DQN's settings and pure pieces: the Q-network, the Double-Q loss, ε-greedy and the
+network's acting (:class:`GreedyAct`); ``ddqn.make_train`` composes them into a trainer.
 
 Design notes: docs/design_notes/learn.md#dpt_jaxlearndouble_qpy
 """
@@ -7,7 +7,6 @@ Design notes: docs/design_notes/learn.md#dpt_jaxlearndouble_qpy
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
 from typing import Any
 
 import chex
@@ -15,7 +14,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from dpt_jax.envs.core import Environment, Trajectory, rollout
+from dpt_jax.envs.core import Environment
 from dpt_jax.validation import check_choice, check_int, check_range, check_widths
 
 PyTree = Any
@@ -112,10 +111,11 @@ class QNetwork(nn.Module):
         return nn.Dense(self.num_actions, name="q_head")(x)
 
 
-def q_values(config: DDQNConfig, net_params: PyTree, obs: jax.Array) -> jax.Array:
-    """Q-values ``(..., num_actions)`` for observations ``(..., obs_dim)``."""
+def q_values(hidden: tuple[int, ...], net_params: PyTree, obs: jax.Array) -> jax.Array:
+    """Q-values ``(..., num_actions)`` for observations ``(..., obs_dim)`` of a network of
+    ``hidden`` widths."""
     num_actions = net_params["params"]["q_head"]["bias"].shape[-1]
-    return QNetwork(config.hidden, num_actions).apply(net_params, obs)
+    return QNetwork(tuple(hidden), num_actions).apply(net_params, obs)
 
 
 def double_q_target(
@@ -169,19 +169,16 @@ def epsilon_greedy(key: jax.Array, greedy_action: jax.Array, epsilon: Any, num_a
     return jnp.where(explore, random_action, greedy_action).astype(jnp.int32)
 
 
-def greedy_episode(
-    config: DDQNConfig, env: Environment
-) -> Callable[[PyTree, jax.Array, PyTree], Trajectory]:
-    """``(q_params, key, params) -> Trajectory``: one greedy episode of a Q-network on one
-    instance. The only one: the oracle and robust methods, the oracle's scoring and the experts'
-    snapshot scores all play it."""
-    num_actions = int(env.num_actions)
+@dataclasses.dataclass(frozen=True)
+class GreedyAct:
+    """``act(q_params, key, obs)``: a Q-network's (``hidden`` widths) greedy action,
+    ``epsilon``-greedy; a value, so equal acts share one compiled player
+    (:func:`dpt_jax.transfer.play.player`)."""
 
-    def episode(q_params: PyTree, key: jax.Array, params: PyTree) -> Trajectory:
-        def policy(k: jax.Array, obs: jax.Array) -> jax.Array:
-            greedy = jnp.argmax(q_values(config, q_params, obs), axis=-1)
-            return epsilon_greedy(k, greedy, jnp.asarray(0.0), num_actions)
+    hidden: tuple[int, ...]
+    num_actions: int
+    epsilon: float = 0.0
 
-        return rollout(env, policy, key, params)
-
-    return episode
+    def __call__(self, q_params: PyTree, key: jax.Array, obs: jax.Array) -> jax.Array:
+        greedy = jnp.argmax(q_values(self.hidden, q_params, obs), axis=-1)
+        return epsilon_greedy(key, greedy, self.epsilon, self.num_actions)

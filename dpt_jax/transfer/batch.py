@@ -28,8 +28,6 @@ from dpt_jax.transfer.stages import batch_view, stage_slices
 
 PyTree = Any
 BNN_CHUNK_ALTERNATIONS = 5
-GREEDY_EVAL_EPISODES = 10
-"""Episodes of each expert's greedy return when the distillation rollouts explore."""
 
 
 class NumericalFault(RuntimeError):
@@ -138,7 +136,7 @@ def train_batch(
     bnn_state = cache.run("bnn", _bnn, view, keys.bnn, cut["bnn"], experts, progress=progress)
     distilled = cache.run(
         "distill", _distill, view, keys.rollouts, keys.distill, cut["distill"], experts,
-        bnn_state, progress=progress, memo=memo,
+        bnn_state, version=2, progress=progress, memo=memo,
     )
     pca_stage = cache.run(
         "pca", _pca, view, keys.rollouts, keys.pca, cut["pca"], experts, progress=progress,
@@ -191,15 +189,7 @@ def _distill(
         key, cfg.policy, r, bnn_state.latents, view.env.num_actions, cfg.distill_members,
         progress, relabelling=_relabelling(view, cfg, experts, bnn_state.latents),
     )
-    greedy = r
-    if cfg.expert_rollout_epsilon > 0:
-        greedy = distill.expert_rollouts(
-            view, rollouts_key, experts.q_params, cfg.ddqn,
-            min(cfg.expert_rollout_episodes, GREEDY_EVAL_EPISODES),
-        )
-    return DistillStage(
-        policy_state=state, greedy_returns=jnp.mean(greedy.episode_return, axis=1), accuracy=acc
-    )
+    return DistillStage(policy_state=state, accuracy=acc)
 
 
 def _pca(

@@ -34,7 +34,6 @@ class DistillStage:
 
     policy_state: policy.PolicyState
     """The distilled members, stacked (leading axis ``distill_members``; ``stack_trees``)."""
-    greedy_returns: jax.Array
     accuracy: jax.Array
 
 

@@ -10,13 +10,10 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from dpt_jax import compile_cache
-from dpt_jax.envs.core import Environment, rollout
-from dpt_jax.learn import bnn, ddqn, policy
-from dpt_jax.transfer import methods
+from dpt_jax.learn import bnn, ddqn
+from dpt_jax.transfer import methods, play
 from dpt_jax.transfer.batch_artifacts import BatchArtifacts
 from dpt_jax.transfer.domain import Domain
-from dpt_jax.transfer.methods import distilled_act, greedy
 
 
 class TransferGap(NamedTuple):
@@ -55,31 +52,17 @@ def transfer_gap(
     keys: jax.Array,
 ) -> TransferGap:
     """Both references on every test instance; ``keys`` (num_test, runs), e.g. the test phase's.
-    pi acts ``epsilon``-greedily, as the methods act; the experts (``ddqn_cfg``) greedily."""
+    pi acts ``epsilon``-greedily, as the methods act; the experts (``ddqn_cfg``'s networks)
+    greedily."""
     keys = _check_keys(keys, domain.num_test, "runs")
-    (hr, hf), (er, ef) = _gap_fn(domain.env, epsilon, ddqn_cfg)(
-        art.distill.policy_state, held_latents(art), art.experts.q_params, keys,
-        domain.test_params,
+    env, params = domain.env, domain.test_params
+    held = (art.distill.policy_state, held_latents(art))
+    hr, hf = play.player(env, play.Distilled(float(epsilon), env.num_actions), True, (None, 0))(
+        held, keys, params
     )
+    greedy = ddqn.GreedyAct(ddqn_cfg.hidden, env.num_actions)
+    er, ef = play.player(env, greedy, True)(art.experts.q_params, keys, params)
     return TransferGap(held_returns=hr, held_faults=hf, expert_returns=er, expert_faults=ef)
-
-
-@compile_cache.builder
-def _gap_fn(env: Environment, epsilon: float, ddqn_cfg: ddqn.DDQNConfig):
-    held = _held_episode(env, epsilon)
-    expert_episode = greedy(env, ddqn_cfg)
-
-    def expert(key, params, q_params):  # acting as the oracle acts
-        res = expert_episode(q_params, key, params)
-        return res.episode_return, jnp.any(res.fault)
-
-    def per_instance(members, ws, q_params, run_keys, params):
-        over_runs = lambda f, x: jax.vmap(lambda k: f(k, params, x))(run_keys)  # noqa: E731
-        h = jax.vmap(lambda w: over_runs(lambda k, p, x: held(members, k, p, x), w))(ws)
-        e = jax.vmap(lambda qp: over_runs(expert, qp))(q_params)
-        return h, e
-
-    return jax.jit(jax.vmap(per_instance, in_axes=(None, None, None, 0, 0)))
 
 
 def distillation_fidelity(
@@ -88,35 +71,17 @@ def distillation_fidelity(
     """pi at each training instance's own latent, and at the mean latent, acting in that instance
     as DPT acts; ``keys`` (num_train, episodes). Compare with the experts' greedy returns."""
     keys = _check_keys(keys, domain.num_train, "episodes")
-    (own_r, own_f), (mean_r, mean_f) = _fidelity_fn(domain.env, epsilon)(
-        art.distill.policy_state, bnn.latent_mean(art.bnn_state), keys, domain.train_params,
-        art.bnn_state.latents,
+    env, members = domain.env, art.distill.policy_state
+    act = play.Distilled(float(epsilon), env.num_actions)
+    own_r, own_f = play.player(env, act, policy_axes=(None, 0))(
+        (members, art.bnn_state.latents), keys, domain.train_params
+    )
+    mean_r, mean_f = play.player(env, act, policy_axes=None)(
+        (members, bnn.latent_mean(art.bnn_state)), keys, domain.train_params
     )
     return DistillFidelity(
         own_returns=own_r, own_faults=own_f, mean_returns=mean_r, mean_faults=mean_f
     )
-
-
-@compile_cache.builder
-def _fidelity_fn(env: Environment, epsilon: float):
-    held = _held_episode(env, epsilon)
-
-    def per_instance(members, w_mean, episode_keys, params, w_own):
-        over = lambda w: jax.vmap(lambda k: held(members, k, params, w))(episode_keys)  # noqa: E731
-        return over(w_own), over(w_mean)
-
-    return jax.jit(jax.vmap(per_instance, in_axes=(None, None, 0, 0, 0)))
-
-
-def _held_episode(env: Environment, epsilon: float):
-    """``(members, key, params, w) -> (return, any_fault)``: pi held at latent ``w``."""
-
-    def held(members: policy.PolicyState, key, params, w):
-        act = distilled_act(env, epsilon, members)
-        traj = rollout(env, lambda k, obs: act(w, k, obs), key, params)
-        return traj.episode_return, traj.any_fault
-
-    return held
 
 
 def _check_keys(keys: jax.Array, rows: int, per: str) -> jax.Array:

@@ -12,17 +12,18 @@ import jax
 import jax.numpy as jnp
 
 from dpt_jax import compile_cache
-from dpt_jax.envs.core import Trajectory, batch_rollout, rollout, stack_trees
+from dpt_jax.envs.core import Trajectory, rollout, stack_trees
 from dpt_jax.learn import ddqn, policy
+from dpt_jax.transfer import play
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.progress import Progress, null_progress
 
 PyTree = Any
 
 
-def _with_expert_labels(trainer: ddqn.DDQNTrainer, q_params: PyTree, traj: Any):
+def _with_expert_labels(hidden: tuple[int, ...], q_params: PyTree, traj: Any):
     """``traj`` with ``action`` replaced by the expert's greedy action in every visited state."""
-    greedy = jnp.argmax(trainer.q_values(q_params, traj.obs), axis=-1).astype(jnp.int32)
+    greedy = jnp.argmax(ddqn.q_values(hidden, q_params, traj.obs), axis=-1).astype(jnp.int32)
     return traj.replace(action=greedy)
 
 
@@ -39,27 +40,10 @@ def expert_rollouts(
     Actions are epsilon-greedy (greedy at the default ``epsilon=0``); the returned ``action`` field
     always holds the expert's greedy action in the visited state.
     """
-    run = _expert_rollouts_fn(domain.env, config, episodes, float(epsilon))
-    return run(jax.random.split(key, domain.num_train), q_params, domain.train_params)
-
-
-@compile_cache.builder
-def _expert_rollouts_fn(env: Any, config: ddqn.DDQNConfig, episodes: int, epsilon: float):
-    trainer = ddqn.make_train(config, env)
-    eps = jnp.asarray(epsilon, jnp.float32)
-
-    def per_instance(k, qp, p):
-        pol = lambda pk, obs: trainer.act(qp, pk, obs, eps)  # noqa: E731
-        keys = jax.random.split(k, episodes)
-        traj = batch_rollout(
-            env,
-            pol,
-            keys,
-            jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (episodes,) + jnp.shape(x)), p),
-        )
-        return _with_expert_labels(trainer, qp, traj)
-
-    return jax.jit(jax.vmap(per_instance))
+    act = ddqn.GreedyAct(config.hidden, domain.env.num_actions, float(epsilon))
+    keys = play.episode_keys(jax.random.split(key, domain.num_train), episodes)
+    traj = play.player(domain.env, act, trajectories=True)(q_params, keys, domain.train_params)
+    return jax.vmap(lambda qp, t: _with_expert_labels(config.hidden, qp, t))(q_params, traj)
 
 
 def make_student_rollouts(
@@ -88,8 +72,6 @@ def make_student_rollouts(
 
 @compile_cache.builder
 def _student_rollouts_fn(env: Any, config: ddqn.DDQNConfig, episodes: int, epsilon: float):
-    trainer = ddqn.make_train(config, env)
-
     def per_episode(k, policy_state, starts, qp, p):
         pick_key, run_key = jax.random.split(k)
         w = starts[jax.random.randint(pick_key, (), 0, starts.shape[0])]
@@ -99,7 +81,7 @@ def _student_rollouts_fn(env: Any, config: ddqn.DDQNConfig, episodes: int, epsil
             return ddqn.epsilon_greedy(pk, greedy, epsilon, env.num_actions)
 
         traj = rollout(env, pol, run_key, p)
-        return _with_expert_labels(trainer, qp, traj)
+        return _with_expert_labels(config.hidden, qp, traj)
 
     def per_instance(k, policy_state, starts, qp, p):
         keys = jax.random.split(k, episodes)

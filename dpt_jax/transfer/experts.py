@@ -20,6 +20,7 @@ from dpt_jax import compile_cache, distributed
 from dpt_jax.envs.core import Trajectory
 from dpt_jax.learn import ddqn
 from dpt_jax.learn.reward_stats import random_policy_reward_stats
+from dpt_jax.transfer import play
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.keys import ExpertKeys
 from dpt_jax.transfer.progress import Progress, null_progress
@@ -125,15 +126,18 @@ def train_dqns(
     chunk = min(CHUNK_EPISODES, units)
     num_chunks = -(-units // chunk)
     if snapshot_episodes:
-        keep_best = _snapshot_keeper(env, config, snapshot_episodes)
+        def keep(best, best_score, online, instance_keys):
+            return keep_best(env, config.hidden, snapshot_episodes, best, best_score, online,
+                             instance_keys, run_params)
+
         eval_key = snapshot_key(keys)[1]
         eval_keys = jax.random.split(eval_key, num_chunks)
         best_params = state.online_params
         best_score = place(jnp.full((n,), -jnp.inf, jnp.float32))
         if init_q_params is not None:  # a fresh branch of the key: the chunks' keys are unchanged
-            best_params, best_score = keep_best(
+            best_params, best_score = keep(
                 best_params, best_score, state.online_params,
-                place(jax.random.split(jax.random.fold_in(eval_key, num_chunks), n)), run_params,
+                place(jax.random.split(jax.random.fold_in(eval_key, num_chunks), n)),
             )
     what = f" ({env.max_steps}-step segments)" if config.num_steps else ""
     bar = progress(units, f"{desc}: DDQN x{n}{what}")
@@ -146,9 +150,9 @@ def train_dqns(
             state, place(jax.random.split(chunk_key, n)), run_params, run_norm
         )
         if snapshot_episodes:
-            best_params, best_score = keep_best(
+            best_params, best_score = keep(
                 best_params, best_score, state.online_params,
-                place(jax.random.split(eval_keys[i], n)), run_params,
+                place(jax.random.split(eval_keys[i], n)),
             )
         returns.append(np.asarray(fetch(chunk_returns)))
         faults = faults + jnp.sum(chunk_traj.fault & chunk_traj.valid, axis=(1, 2))
@@ -178,21 +182,17 @@ def _train_chunk(config: ddqn.DDQNConfig, env: Any, episodes: int) -> Callable:
     return jax.jit(jax.vmap(lambda s, k, p, r: trainer.train_units(s, k, p, r, episodes)))
 
 
-@compile_cache.builder
-def _snapshot_keeper(env: Any, config: ddqn.DDQNConfig, episodes: int):
-    """Jitted ``(best, best_score, online, keys, params) -> (best, best_score)``, per instance."""
-    play = ddqn.greedy_episode(config, env)
-
-    def score(q_params, key, p):
-        traj = jax.vmap(lambda k: play(q_params, k, p))(jax.random.split(key, episodes))
-        ret = jnp.mean(traj.episode_return)
-        ok = jnp.isfinite(ret) & ~jnp.any(traj.any_fault)
-        return jnp.where(ok, ret, -jnp.inf)
-
-    def keep(best, best_score, online, keys, params):
-        scores = jax.vmap(score)(online, keys, params)
-        better = scores >= best_score
-        pick = lambda o, b: jnp.where(better.reshape((-1,) + (1,) * (o.ndim - 1)), o, b)  # noqa: E731
-        return jax.tree_util.tree_map(pick, online, best), jnp.maximum(scores, best_score)
-
-    return jax.jit(keep)
+def keep_best(
+    env: Any, hidden: tuple[int, ...], episodes: int, best: PyTree, best_score: jax.Array,
+    online: PyTree, keys: jax.Array, params: PyTree,
+) -> tuple[PyTree, jax.Array]:
+    """``(best, best_score)`` after scoring ``online`` (leading axis n): each network's mean
+    greedy return on its instance over ``episodes`` episodes from its key (``keys`` (n,)), -inf
+    where one faulted or is not finite; it replaces the best where it scores at least as well."""
+    greedy = play.player(env, ddqn.GreedyAct(hidden, env.num_actions))
+    ret, flt = greedy(online, play.episode_keys(keys, episodes), params)
+    mean = jnp.mean(ret, axis=-1)
+    scores = jnp.where(jnp.isfinite(mean) & ~jnp.any(flt, axis=-1), mean, -jnp.inf)
+    better = scores >= best_score
+    pick = lambda o, b: jnp.where(better.reshape((-1,) + (1,) * (o.ndim - 1)), o, b)  # noqa: E731
+    return jax.tree_util.tree_map(pick, online, best), jnp.maximum(scores, best_score)

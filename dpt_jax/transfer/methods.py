@@ -13,8 +13,9 @@ import jax
 import jax.numpy as jnp
 
 from dpt_jax import compile_cache
-from dpt_jax.envs.core import Environment, Trajectory, rollout
+from dpt_jax.envs.core import Environment, Trajectory
 from dpt_jax.learn import bnn, ddqn, pca, policy
+from dpt_jax.transfer import play
 from dpt_jax.transfer.batch_artifacts import BatchArtifacts
 from dpt_jax.transfer.config import EvalConfig
 from dpt_jax.transfer.episode import adaptive_episode, refit_latent, schedule_blocks
@@ -80,13 +81,10 @@ def held_latents(bnn_state: bnn.BNNState) -> jax.Array:
 
 
 def distilled_act(env: Environment, epsilon: float, members: policy.PolicyState):
-    """``act(w, key, obs)``: the distilled members' greedy action at ``w``, epsilon-greedy."""
-
-    def act(w, key, obs):
-        greedy = policy.ensemble_act(members, obs, w)
-        return ddqn.epsilon_greedy(key, greedy, epsilon, env.num_actions)
-
-    return act
+    """``act(w, key, obs)``: the distilled members' greedy action at ``w``, epsilon-greedy
+    (:class:`~dpt_jax.transfer.play.Distilled` with the members fixed)."""
+    held = play.Distilled(epsilon, env.num_actions)
+    return lambda w, key, obs: held((members, w), key, obs)
 
 
 def dpt(env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig) -> EpisodeFn:
@@ -109,10 +107,10 @@ def dpt(env: Environment, cfg: EvalConfig, bnn_cfg: bnn.BNNConfig) -> EpisodeFn:
 
 def robust_method(env: Environment, ddqn_cfg: ddqn.DDQNConfig) -> EpisodeFn:
     """The robust baseline: its one latent-free DDQN (``art.robust``), greedy throughout."""
-    play = ddqn.greedy_episode(ddqn_cfg, env)
+    greedy_play = play.episode(env, ddqn.GreedyAct(ddqn_cfg.hidden, env.num_actions))
 
     def robust_episode(art: BatchArtifacts, key, params):
-        return _from_trajectory(play(art.robust.q_params, key, params))
+        return _from_trajectory(greedy_play(art.robust.q_params, key, params))
 
     return robust_episode
 
@@ -167,7 +165,7 @@ def hipmdp(
 
         def act(astate, k, obs):
             _, q_state = astate
-            greedy = trainer.act(q_state.online_params, k, obs, jnp.asarray(0.0))
+            greedy = jnp.argmax(trainer.q_values(q_state.online_params, obs), axis=-1)
             return ddqn.epsilon_greedy(k, greedy, cfg.epsilon, env.num_actions)
 
         def adapt(astate, k, seen):
@@ -190,10 +188,10 @@ def hipmdp(
 
 def greedy(env: Environment, config: ddqn.DDQNConfig) -> EpisodeFn:
     """A fixed greedy DDQN whose artifacts are its Q-network (the oracle, the experts)."""
-    play = ddqn.greedy_episode(config, env)
+    greedy_play = play.episode(env, ddqn.GreedyAct(config.hidden, env.num_actions))
 
     def greedy_episode(q_params, key, params):
-        return _from_trajectory(play(q_params, key, params))
+        return _from_trajectory(greedy_play(q_params, key, params))
 
     return greedy_episode
 
@@ -201,23 +199,12 @@ def greedy(env: Environment, config: ddqn.DDQNConfig) -> EpisodeFn:
 def random_method(env: Environment) -> EpisodeFn:
     """Uniformly random actions (its artifacts are ignored)."""
 
+    random_play = play.episode(env, play.Uniform(env.num_actions))
+
     def random_episode(art, key, params):
-        del art
-        pol = lambda k, obs: jax.random.randint(k, (), 0, env.num_actions)  # noqa: E731
-        return _from_trajectory(rollout(env, pol, key, params))
+        return _from_trajectory(random_play(art, key, params))
 
     return random_episode
-
-
-def constant(env: Environment) -> EpisodeFn:
-    """Always the same action, its artifacts (an int, which may be traced: one compiled call
-    can vmap over every action), for the best-constant-policy reference."""
-
-    def constant_episode(action, key, params):
-        pol = lambda k, obs: jnp.asarray(action, jnp.int32)  # noqa: E731
-        return _from_trajectory(rollout(env, pol, key, params))
-
-    return constant_episode
 
 
 def episode_fn(

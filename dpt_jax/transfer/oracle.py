@@ -14,8 +14,8 @@ import numpy as np
 from flax import struct
 from jax.sharding import Mesh
 
-from dpt_jax import compile_cache
 from dpt_jax.learn import ddqn
+from dpt_jax.transfer import play
 from dpt_jax.transfer.config import OracleConfig
 from dpt_jax.transfer.domain import Domain
 from dpt_jax.transfer.experts import init_networks, train_dqns
@@ -39,50 +39,6 @@ class OracleStage:
     """(num_test,) int32: index of the training expert the kept DDQN started from (-1: fresh)."""
     train_seconds: jax.Array
     """() wall seconds of all the oracle's DDQN training (warm-start scoring included)."""
-
-
-def _greedy_episode(env: Any, config: ddqn.DDQNConfig):
-    """``(key, params, q_params) -> (return, any_fault)`` of :func:`ddqn.greedy_episode`."""
-    play = ddqn.greedy_episode(config, env)
-
-    def episode(key, p, qp):
-        traj = play(qp, key, p)
-        return traj.episode_return, traj.any_fault
-
-    return episode
-
-
-@compile_cache.builder
-def _all_pairs_fn(env: Any, config: ddqn.DDQNConfig):
-    episode = _greedy_episode(env, config)
-    per_net = lambda ks, p, qp: jax.vmap(lambda k: episode(k, p, qp))(ks)  # noqa: E731
-    per_instance = lambda q, ks, p: jax.vmap(lambda qp: per_net(ks, p, qp))(q)  # noqa: E731
-    return jax.jit(jax.vmap(per_instance, in_axes=(None, 0, 0)))
-
-
-@compile_cache.builder
-def _paired_fn(env: Any, config: ddqn.DDQNConfig):
-    episode = _greedy_episode(env, config)
-    per_pair = lambda ks, p, qp: jax.vmap(lambda k: episode(k, p, qp))(ks)  # noqa: E731
-    return jax.jit(jax.vmap(per_pair))
-
-
-def greedy_returns(
-    domain: Domain, config: ddqn.DDQNConfig, q_params: PyTree, params: PyTree, keys: jax.Array
-) -> tuple[jax.Array, jax.Array]:
-    """Greedy returns and fault flags of every network on every instance.
-
-    ``q_params`` leading axis m (networks), ``params`` leading axis n (instances), ``keys``
-    ``(n, episodes)``; returns ``(n, m, episodes)`` arrays.
-    """
-    return _all_pairs_fn(domain.env, config)(q_params, keys, params)
-
-
-def paired_greedy_returns(
-    domain: Domain, config: ddqn.DDQNConfig, q_params: PyTree, params: PyTree, keys: jax.Array
-) -> tuple[jax.Array, jax.Array]:
-    """Network ``i`` on instance ``i``: greedy returns and faults, ``(n, episodes)`` each."""
-    return _paired_fn(domain.env, config)(keys, params, q_params)
 
 
 def _scores(returns: jax.Array, faults: jax.Array) -> np.ndarray:
@@ -110,6 +66,7 @@ def train_oracle(
     starts = oracle.starts
     n, seeds = domain.num_test, len(starts)
     cfg = oracle.ddqn(experts_ddqn)
+    greedy = ddqn.GreedyAct(cfg.hidden, domain.env.num_actions)  # the experts' widths too
     select_episodes = max(1, oracle.snapshot_episodes)
     okeys = oracle_keys(key)
     train_key, warm_key, select_key = okeys.train, okeys.warm, okeys.select
@@ -121,8 +78,8 @@ def train_oracle(
         if expert_q_params is None:
             raise ValueError("oracle_starts 'expert' needs the training experts' q_params")
         keys = jax.random.split(warm_key, n * select_episodes).reshape(n, select_episodes)
-        ret, flt = greedy_returns(
-            domain, experts_ddqn, expert_q_params, domain.test_params, keys
+        ret, flt = play.player(domain.env, greedy, grid=True)(  # every expert everywhere
+            expert_q_params, keys, domain.test_params
         )
         best = np.argmax(_scores(ret, flt), axis=1).astype(np.int32)
         start_expert[:, [i for i, s in enumerate(starts) if s == "expert"]] = best[:, None]
@@ -143,7 +100,7 @@ def train_oracle(
     # choose among seeds on fresh greedy episodes of the true instance (every seed the same keys)
     keys = jax.random.split(select_key, n * select_episodes).reshape(n, select_episodes)
     keys = jnp.repeat(keys, seeds, axis=0)
-    ret, flt = paired_greedy_returns(domain, cfg, stage.q_params, params, keys)
+    ret, flt = play.player(domain.env, greedy)(stage.q_params, keys, params)
     scores = _scores(ret, flt).reshape(n, seeds)
     pick = np.argmax(scores, axis=1).astype(np.int32)
     warm_index = start_expert[np.arange(n), pick]

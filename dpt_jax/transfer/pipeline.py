@@ -33,13 +33,11 @@ CHECK_EPISODES = 5
 
 @struct.dataclass
 class ExpertChecks:
-    """On each training instance: pi's fidelity to the expert (the best constant action is the
-    pre-flight check's, :class:`~.preflight.ExpertPreflight`)."""
+    """On each training instance: pi's fidelity to the expert (the expert's greedy return and the
+    best constant action are the pre-flight check's, :class:`~.preflight.ExpertPreflight`)."""
 
     fidelity: diagnostics.DistillFidelity
     """pi at the instance's own latent and at the mean latent (numpy arrays)."""
-    greedy_returns: np.ndarray
-    """(n_train,) each expert's greedy return in its instance."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,7 +121,7 @@ def run(
     log("diagnostics: experts against the best constant action; pi on the training instances")
     checks = checks_cache.run(
         "checks", expert_checks, batch_view(domain), config.eval.epsilon, keys.default.test,
-        stages["experts"], stages["bnn_state"], stages["distill"],
+        stages["experts"], stages["bnn_state"], stages["distill"], version=2,
     ).value
     panel_results = None
     if panel is not None:
@@ -158,7 +156,4 @@ def expert_checks(
     fid = diagnostics.distillation_fidelity(
         domain, art, epsilon, fidelity_keys(key, env.num_actions, n, CHECK_EPISODES)
     )
-    return ExpertChecks(
-        fidelity=diagnostics.DistillFidelity(*(np.asarray(x) for x in fid)),
-        greedy_returns=np.asarray(distilled.greedy_returns),
-    )
+    return ExpertChecks(fidelity=diagnostics.DistillFidelity(*(np.asarray(x) for x in fid)))

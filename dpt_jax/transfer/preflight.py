@@ -6,16 +6,14 @@ Design notes: docs/design_notes/transfer.md#dpt_jaxtransferpreflightpy
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dpt_jax import compile_cache
 from dpt_jax.learn import ddqn
-from dpt_jax.transfer import methods
+from dpt_jax.transfer import play
 from dpt_jax.transfer.domain import Domain
 
 PyTree = Any
@@ -123,20 +121,23 @@ def check_experts(
     episodes: int = EPISODES,
 ) -> ExpertPreflight:
     """Each training expert (``q_params``, leading axis n, networks of ``config``) greedy on its
-    own instance, random actions and every constant action there: ``episodes`` episodes each,
-    two compiled calls. ``key`` is the check's own (the pipeline's: ``keys.preflight_key``);
-    ``episodes`` at least 2 (a standard error needs two)."""
+    own instance, random actions and every constant action there: ``episodes`` episodes each
+    (:func:`~dpt_jax.transfer.play.player`). ``key`` is the check's own (the pipeline's:
+    ``keys.preflight_key``); ``episodes`` at least 2 (a standard error needs two)."""
     if episodes < 2:
         raise ValueError(f"episodes must be >= 2 (a standard error needs two), got {episodes}")
     env, n = domain.env, domain.num_train
     k_greedy, k_random, k_const = jax.random.split(key, 3)
     split = lambda k: jax.random.split(k, n * episodes).reshape(n, episodes)  # noqa: E731
-    const_keys = jax.vmap(split)(jax.random.split(k_const, env.num_actions))
-    out = _check_fn(env, config)(q_params, split(k_greedy), split(k_random), domain.train_params)
-    (g, gf), (r, rf) = jax.tree_util.tree_map(np.asarray, out)
-    actions = jnp.arange(env.num_actions, dtype=jnp.int32)
-    c, cf = (np.asarray(x) for x in constant_returns_fn(env)(const_keys, actions,
-                                                              domain.train_params))
+    params = domain.train_params
+    greedy = play.player(env, ddqn.GreedyAct(config.hidden, env.num_actions))
+    g, gf = (np.asarray(x) for x in greedy(q_params, split(k_greedy), params))
+    rand = play.player(env, play.Uniform(env.num_actions), policy_axes=None)
+    r, rf = (np.asarray(x) for x in rand(None, split(k_random), params))
+    const = play.player(env, play.constant, policy_axes=None)  # one action on every instance
+    out = [const(jnp.int32(a), split(k), params)
+           for a, k in enumerate(jax.random.split(k_const, env.num_actions))]
+    c, cf = (np.stack([np.asarray(o[i]) for o in out]) for i in (0, 1))  # (A, n, E)
     best = [best_constant(c[:, i], cf[:, i]) for i in range(n)]  # (A, E) per instance
     mean_or_nan = lambda x, f: np.where(f.any(-1), np.nan, x.mean(-1))  # noqa: E731
     se_or_nan = lambda x, f: np.where(f.any(-1), np.nan, standard_error(x))  # noqa: E731
@@ -171,36 +172,6 @@ def require_learned(report: ExpertPreflight, what_to_change: str = "the experts'
             f"no expert learned: {report.summary()}; raise {what_to_change}, or force the run "
             "on"
         )
-
-
-@compile_cache.builder
-def _check_fn(env: Any, config: ddqn.DDQNConfig) -> Callable:
-    """Jitted ``(q_params, greedy keys, random keys, params)`` -> the expert's and random
-    actions' ``(returns, faults)``, keys ``(n, E)``."""
-    greedy, rand = methods.greedy(env, config), methods.random_method(env)
-
-    def over(fn, art, keys, params):
-        res = jax.vmap(lambda k: fn(art, k, params))(keys)
-        return res.episode_return, jnp.any(res.fault, axis=-1)
-
-    def run(q_params, kg, kr, params):
-        return jax.vmap(lambda q, g, r, p: (over(greedy, q, g, p), over(rand, None, r, p)))(
-            q_params, kg, kr, params
-        )
-
-    return jax.jit(run)
-
-
-@compile_cache.builder
-def constant_returns_fn(env: Any) -> Callable:
-    """Jitted ``(keys (A, n, E), actions, params) -> (returns, faults)`` of always-``a``."""
-    episode = methods.constant(env)
-
-    def per_action(keys, a, params):
-        res = jax.vmap(jax.vmap(lambda k, p: episode(a, k, p), in_axes=(0, None)))(keys, params)
-        return res.episode_return, jnp.any(res.fault, axis=-1)
-
-    return jax.jit(jax.vmap(per_action, in_axes=(0, 0, None)))
 
 
 def best_constant(
