@@ -193,22 +193,19 @@ def _shard_map() -> tuple[Callable, dict[str, bool]]:
 
 
 def map_sharded(
-    fn: Callable[..., PyTree], mesh: Mesh | None, num_shared: int = 0
+    fn: Callable[..., PyTree], mesh: Mesh, num_shared: int = 0
 ) -> Callable[..., PyTree]:
-    """Jitted ``fn`` over the leading axis of its arguments, item after item (``lax.map``).
+    """Jitted ``fn`` over the leading axis of its arguments, each device looping over its shard.
 
-    The first ``num_shared`` arguments are not mapped: every item gets them whole. With ``mesh``
-    the mapped axis is split over it (a multiple of its device count: :func:`pad_and_shard`),
-    each device looping over its shard; the results are those of ``jax.jit(fn)(*item)`` item by
-    item, bit for bit.
+    The first ``num_shared`` arguments are not mapped: every item gets them whole. The mapped axis
+    is split over ``mesh`` (a multiple of its device count: :func:`pad_and_shard`); the results are
+    those of ``jax.jit(fn)(*item)`` item by item, bit for bit.
     """
 
     def local(*args: PyTree) -> PyTree:
         shared, mapped = args[:num_shared], args[num_shared:]
         return jax.lax.map(lambda item: fn(*shared, *item), mapped)
 
-    if mesh is None:
-        return jax.jit(local)
     smap, no_check = _shard_map()
     spec = PartitionSpec(AXIS)
 

@@ -187,7 +187,7 @@ import sys
 import jax, jax.numpy as jnp, numpy as np
 from flax import struct
 from dpt_jax import distributed as dist
-from dpt_jax.envs.core import batch_rollout
+from dpt_jax.envs.core import batch_rollout, stack_trees
 from dpt_jax.learn import bnn, ddqn, policy
 from dpt_jax.learn.bnn import BNNConfig
 from dpt_jax.learn.ddqn import DDQNConfig
@@ -273,9 +273,6 @@ for name, fn in fns.items():
     got = dist.to_host(dist.map_sharded(fn, mesh, num_shared=len(shared))(*shared, *xs), n)
     for (path, x), (_, y) in zip(leaves(ref), leaves(got), strict=True):
         out[name + jax.tree_util.keystr(path)] = (np.asarray(x), np.asarray(y))
-    local = dist.to_host(dist.map_sharded(fn, None, num_shared=len(shared))(*shared, *args[name]))
-    for (path, x), (_, y) in zip(leaves(ref), leaves(local), strict=True):
-        out["unsharded_" + name + jax.tree_util.keystr(path)] = (np.asarray(x), np.asarray(y))
     if name == "plan":
         vm = dist.to_host(jax.jit(jax.vmap(fn))(*xs), n)
         for (path, x), (_, y) in zip(leaves(ref), leaves(vm), strict=True):
@@ -290,16 +287,14 @@ def test_map_sharded_is_bitwise_the_unsharded_run_and_vmap_only_close(tmp_path):
     """What holds on two CPU devices, for the README's sharding sentence.
 
     :func:`map_sharded`: DPT and HiP-MDP episodes (3, padded to 4) and the DDQN weights after
-    a HiP-MDP plan are bitwise those of ``jax.jit(fn)`` item by item, sharded or not (the test
-    phase's one path). ``jax.jit(jax.vmap(plan))``
+    a HiP-MDP plan are bitwise those of ``jax.jit(fn)`` item by item. ``jax.jit(jax.vmap(plan))``
     on the same sharded inputs gives those weights only up to float reassociation (the ulps that
     HiP-MDP's DDQN planning amplifies into other actions).
     """
     _run(_TEST_PHASE_TWO_DEVICES, tmp_path, timeout=240)
     data = np.load(tmp_path / "worker.py.npz")
     names = sorted({k.split("|")[0] for k in data.files})
-    groups = {g: [n for n in names if n.startswith(g)]
-              for g in ("DPT", "HiP-MDP", "plan", "unsharded_")}
+    groups = {g: [n for n in names if n.startswith(g)] for g in ("DPT", "HiP-MDP", "plan")}
     assert all(groups.values()), groups
     for name in [n for g in groups.values() for n in g]:
         np.testing.assert_array_equal(data[name + "|got"], data[name + "|ref"], err_msg=name)
