@@ -162,3 +162,28 @@ def test_written_files_get_umask_permissions(tmp_path, umask, want):
         "figure.png",
         "results.json",
     ]  # no temporary file left behind
+
+
+def test_a_crash_keeps_the_stages_before_it_and_the_rerun_resumes_there(tmp_path):
+    calls = []
+
+    def first(k):
+        calls.append("first")
+        return {"w": np.arange(3.0) * k}
+
+    def second(up, *, crash):
+        calls.append("second")
+        if crash:
+            raise RuntimeError("killed")
+        return {"sum": np.sum(up["w"])}
+
+    def pipeline(crash):
+        cache = StageCache(tmp_path)
+        up = cache.run("first", first, 2.0)
+        return cache.run("second", second, up, crash=crash).value  # crash: aside, in no key
+
+    with pytest.raises(RuntimeError, match="killed"):
+        pipeline(crash=True)
+    assert calls == ["first", "second"] and len(list(tmp_path.glob("first-*.json"))) == 1
+    assert float(pipeline(crash=False)["sum"]) == 6.0
+    assert calls == ["first", "second", "second"]  # the first stage was loaded, not recomputed
