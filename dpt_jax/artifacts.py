@@ -100,8 +100,6 @@ def atomic_write_json(path: Path, obj: Any) -> None:
     atomic_write_bytes(Path(path), (json.dumps(_jsonable(obj), indent=1) + "\n").encode())
 
 
-# -- a pytree that describes itself --------------------------------------------------------------
-
 _TYPE_PACKAGES = ("dpt_jax", "optax", "flax")
 """Packages whose classes a checkpoint may name (any module already imported is allowed too)."""
 
@@ -246,8 +244,6 @@ def load(path: Path, identity: Any) -> PyTree:
     return from_bytes(read_verified(path, identity))
 
 
-# -- the stage runner ----------------------------------------------------------------------------
-
 MODES = ("compute", "load")
 """A stage without a valid checkpoint is computed and saved, or (``load``) :class:`MissingStage`."""
 
@@ -294,7 +290,6 @@ class StageRecord:
     status: str
     """``loaded`` or ``computed``."""
     seconds: float
-    """Wall seconds of the load, or of the computation and its save."""
 
 
 class StageCache:
@@ -328,11 +323,10 @@ class StageCache:
 
     def reading(self, other: StageCache | None) -> StageCache:
         """This cache, reading ``other``'s folders too (after its own)."""
-        if other is None:
-            return self
-        more = (other.directory, *other.read_also)
-        return StageCache(self.directory, self.mode, self.on_event, self.on_stage,
-                          self.read_also + tuple(d for d in more if d is not None))
+        more = () if other is None else (other.directory, *other.read_also)
+        return self if other is None else StageCache(
+            self.directory, self.mode, self.on_event, self.on_stage,
+            self.read_also + tuple(d for d in more if d is not None))
 
     def run(self, name: str, fn: Callable[..., PyTree], *args: Any, version: int = 1,
             **aside: Any) -> Stage:
