@@ -209,7 +209,7 @@ def spec_from_argv(argv: list[str]) -> ExperimentSpec:
     if {"-h", "--help"} & set(rest):  # --help needs no family: the runner prints it and exits
         return ExperimentSpec(
             name=f"gymnax-{args.env or 'ENV'}", build_domain=_help_only, config=CONFIG,
-            paper={}, parse_instances=_help_only, **_cli_fields(),
+            paper={}, **_cli_fields(),
         )
     if args.env is None or args.vary is None:
         raise CLIError("--env and --vary are required, e.g. --env CartPole-v1 "
@@ -223,12 +223,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     # the compilation cache before building the family compiles anything (JAX looks once)
     machine.use_compile_cache(machine.compile_cache_dir(os.environ, "--no-compile-cache" in argv))
-    try:
-        spec = spec_from_argv(argv)
-    except CLIError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    return runner.main(spec, argv)
+    return cli.exit_status(lambda: runner.run_experiment(spec_from_argv(argv), argv))
 
 
 if __name__ == "__main__":

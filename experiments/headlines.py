@@ -11,14 +11,13 @@ import argparse
 import hashlib
 import json
 import re
-import subprocess
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 from dpt_jax.artifacts import atomic_write_json
 from dpt_jax.transfer.score_types import PanelScores, ScoreSet, scores_of
-from experiments import aggregate, shutdown
+from experiments import aggregate, machine, shutdown
 from experiments.cli import CLIError
 
 PATH = Path(__file__).with_name("headlines.json")
@@ -62,15 +61,6 @@ def _figures(part: aggregate.AggregatePart, seed_parts: list[dict[str, Any]]) ->
     return out
 
 
-def _revision() -> str | None:
-    try:
-        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                             text=True, check=True, cwd=Path(__file__).parent)  # fmt: skip
-    except (OSError, subprocess.CalledProcessError):
-        return None
-    return rev.stdout.strip()
-
-
 def domain_entry(run_dir: Path) -> dict[str, Any]:
     """One ``--seeds`` directory's headline entry (with its ``domain``)."""
     agg = aggregate.read(run_dir / "aggregate.json")
@@ -94,7 +84,7 @@ def domain_entry(run_dir: Path) -> dict[str, Any]:
         "setting": keys.pop(),
         "command": f"python -m experiments.{agg.domain} --seeds "
         + ",".join(map(str, agg.seeds)),
-        "revision": _revision(),
+        "revision": machine.git_state()["revision"],
         "versions": first.get("versions"),
         "machine": first.get("machine"),
         "parts": parts,
@@ -106,7 +96,7 @@ def build(dirs: list[Path], keep: dict[str, Any] | None = None) -> dict[str, Any
     ``keep`` (an earlier document) that ``dirs`` do not cover stay as they were."""
     entries = {e.pop("domain"): e for e in (domain_entry(Path(d)) for d in dirs)}
     kept = {d: e for d, e in (keep or {}).get("domains", {}).items() if d not in entries}
-    return {"revision": _revision(), "domains": {**kept, **entries}}
+    return {"revision": machine.git_state()["revision"], "domains": {**kept, **entries}}
 
 
 def load(path: Path = PATH) -> dict[str, Any] | None:
@@ -166,42 +156,45 @@ def _seed_head(doc: dict[str, Any]) -> str:
     return f"One pipeline seed ({doc['seed']}): the training's own variance is not in these CIs."
 
 
-def _against(entry_seeds: list[int]) -> str:
-    return (f"Against the README's seeds {', '.join(map(str, entry_seeds))}: where one new seed's "
-            "mean should land 95% of the time (the prediction interval of python -m "
-            "experiments.check)")  # fmt: skip
+def _comparison(doc: dict[str, Any], headlines: dict[str, Any] | None, end: str) -> Any:
+    """The comparison's head lines and :func:`seed_rows` with their :func:`_verdict` (None
+    without rows)."""
+    rows = seed_rows(doc, headlines)
+    if rows is None:
+        return None
+    seeds = ", ".join(map(str, headlines["domains"][doc["domain"]]["seeds"]))
+    against = (f"Against the README's seeds {seeds}: where one new seed's mean should land 95% of "
+               f"the time (the prediction interval of python -m experiments.check){end}")
+    return [_seed_head(doc), against], [(r, *_verdict(r)) for r in rows]
 
 
 def seed_note(doc: dict[str, Any], headlines: dict[str, Any] | None) -> str:
     """The console's lines under a single-seed run: one seed, and each of its figures inside or
     outside the README's 95% prediction interval for one new seed (:func:`seed_rows`)."""
-    rows = seed_rows(doc, headlines)
-    if rows is None:
+    found = _comparison(doc, headlines, ":")
+    if found is None:
         return _seed_head(doc) + " Run --seeds 0,1,2 for intervals over seeds."
-    seeds = headlines["domains"][doc["domain"]]["seeds"]
-    width = max(len(r["figure"]) for r in rows)
-    lines = [_seed_head(doc), _against(seeds) + ":"]
-    for r in rows:
-        value, where, verdict = _verdict(r)
+    lines, rows = found
+    width = max(len(r["figure"]) for r, *_ in rows)
+    for r, value, where, verdict in rows:
         lines.append(f"  {r['figure']:<{width}}  {value:>6}  {verdict:<7} {where}")
     return "\n".join(lines)
 
 
 def seed_lines(doc: dict[str, Any], headlines: dict[str, Any] | None) -> list[str]:
     """table.md's section of the same comparison (:func:`seed_note`)."""
-    rows = seed_rows(doc, headlines)
-    lines = ["## This seed against the README's seeds", ""]
-    if rows is None:
-        return [*lines, _seed_head(doc) + " The README's headlines are of another setting; run "
-                "--seeds 0,1,2 for intervals over seeds."]  # fmt: skip
-    seeds = headlines["domains"][doc["domain"]]["seeds"]
-    lines += [
-        _seed_head(doc), _against(seeds) + ".", "",
+    found = _comparison(doc, headlines, ".")
+    title = ["## This seed against the README's seeds", ""]
+    if found is None:
+        return [*title, _seed_head(doc) + " The README's headlines are of another "
+                "setting; run --seeds 0,1,2 for intervals over seeds."]  # fmt: skip
+    head, rows = found
+    lines = [
+        *title, *head, "",
         "| figure | this seed | README: mean over its seeds | one new seed's 95% prediction "
         "interval | |", "|---|---|---|---|---|",
     ]  # fmt: skip
-    for r in rows:
-        value, where, verdict = _verdict(r)
+    for r, value, where, verdict in rows:
         lines.append(f"| {r['figure']} | {value} | {r['readme']['mean']:.3f} | {where} | "
                      f"{verdict} |")  # fmt: skip
     return lines

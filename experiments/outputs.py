@@ -64,17 +64,15 @@ def source_cache(artifacts: Path | None, seed: int, log: Callable) -> Any:
 
 
 def write_report(
-    spec: Any, out: Path, doc: dict[str, Any], log: Callable, one_seed: bool = True
+    paper: dict[str, Any], out: Path, doc: dict[str, Any], log: Callable, one_seed: bool = True
 ) -> None:
-    """results.json, table.md, the figures and the console summary of one run (``spec``: its
-    ``experiments.runner.ExperimentSpec``; ``one_seed``: with the spread over seeds that the
-    README's headlines measured)."""
+    """results.json, table.md (with the domain's ``paper`` figures), the figures and the console
+    summary of one run (``one_seed``: with the spread over seeds that the README's headlines
+    measured)."""
     atomic_write_json(out / "results.json", doc)
     head = headlines.load() if one_seed else None
-    report.write_table(out / "table.md", doc, spec.paper, head)
+    report.write_table(out / "table.md", doc, paper, head)
     figures = figs.write_figures(out, doc)
-    if spec.extra_figures is not None:
-        figures += spec.extra_figures(out, doc)
     written = [out / "results.json", out / "table.md", *(out / f for f in figures)]
     log("wrote " + ", ".join(str(p) for p in written))
     print(report.summary(doc), flush=True)

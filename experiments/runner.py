@@ -50,8 +50,6 @@ class ExperimentSpec:
     parse_instances: Callable[[Any], list[dict]] | None = None
     """Validate a --test-instances JSON document; raises ValueError naming the bad entry
     (default: ``experiments.instances.parse_instances(doc, name)``)."""
-    extra_figures: Callable[..., list[str]] | None = None
-    """Optional ``(out_dir, results document) -> [png names]`` for domain figures."""
     panel_size: int = 20
     """Test instances of the panel drawn from the prior beside the default ones (with a
     ``panel_seed``; 0: none)."""
@@ -373,7 +371,7 @@ def _run_one(
         doc["panel"] = {"test_seed": spec.panel_seed, "role": "reported", **doc["panel"]}
     if not primary:
         return doc
-    outputs.write_report(spec, out, doc, log, one_seed=args.seeds is None)
+    outputs.write_report(spec.paper, out, doc, log, one_seed=args.seeds is None)
     return doc
 
 
