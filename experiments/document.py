@@ -24,12 +24,14 @@ from dpt_jax.transfer.score_types import PanelScores, to_json
 from experiments import machine
 from experiments.cli import CLIError
 
-RESULTS_FORMAT = 2
+RESULTS_FORMAT = 3
 """results.json's format version (its ``results_format``); bump it when its layout changes (2:
-the best constant action only in ``preflight``, no longer in ``experts``)."""
-READABLE_FORMATS = (0, 1, RESULTS_FORMAT)
-"""The formats this revision reads: 0 (no ``results_format``: written before the key existed),
-1 and 2; their scores and methods share one layout, which is all the readers use."""
+the best constant action only in ``preflight``, no longer in ``experts``; 3: so is each expert's
+greedy return)."""
+READABLE_FORMATS = (0, 1, 2, RESULTS_FORMAT)
+"""The formats this revision reads: 0 (no ``results_format``: written before the key existed)
+to 3; their scores and methods share one layout, which is all the readers use (table.md reads
+an expert's greedy return from ``experts`` up to format 2)."""
 
 UNITS = "raw environment returns (sum of per-step rewards of the first episode)"
 ORACLE_NOTE = "compute_s is the oracle's DDQN training time per test instance (amortized)"

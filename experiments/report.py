@@ -249,8 +249,9 @@ def write_table(
         )
         if c.get("constant_faulted_actions"):
             const += f"; faulted: {c['constant_faulted_actions']}"
+        # up to results format 2, an expert's greedy return is in ``experts``
         lines.append(
-            f"| {e['name']} | {opt(c.get('greedy_return'))} | {const} "
+            f"| {e['name']} | {opt(c.get('greedy_return', e.get('greedy_return')))} | {const} "
             f"| {opt(e.get('distilled_return'))} | {opt(e.get('distilled_at_mean_return'))} |"
         )
     if pf:

@@ -133,7 +133,7 @@ def _results(run_dir: Path) -> dict:
 
 def _check_results(doc: dict, domain: str, num_test: int, runs: int) -> None:
     """What every results.json holds, against the returns it was scored from."""
-    assert doc["domain"] == domain and doc["results_format"] == 2
+    assert doc["domain"] == domain and doc["results_format"] == 3
     assert set(doc["methods"]) == set(names())
     assert len(doc["test_instances"]) == num_test
     for m in names():

@@ -198,6 +198,20 @@ def test_table_places_a_seed_against_the_readme_seeds(tmp_path, monkeypatch):
     assert not any("README's seeds" in line for line in _table(tmp_path, doc, {}))
 
 
+def test_the_experts_greedy_return_is_read_from_either_format(tmp_path):
+    """Format 3 keeps an expert's greedy return in ``preflight``; up to format 2 it is in
+    ``experts``: table.md shows it either way."""
+    old, new = _cartpole(), _cartpole()
+    old["experts"] = [{"name": "p0", "greedy_return": 123.0}]
+    new["experts"] = [{"name": "p0"}]
+    new["preflight"] = {"episodes": 1, "learned": 1, "instances": [
+        {"name": "p0", "greedy_return": 123.0, "best_constant_return": 1.0,
+         "best_constant_action": 0}]}
+    for doc in (old, new):
+        row = next(line for line in _table(tmp_path, doc, {}) if line.startswith("| p0 |"))
+        assert row.split(" | ")[1] == "123.0"
+
+
 def test_aggregate_refuses_results_of_another_format_in_one_line(tmp_path, capsys):
     import json
 
