@@ -48,7 +48,14 @@ def parse_instances(
         if not isinstance(pert, dict):
             raise ValueError(f"{where}: 'perturbation' must be an object of field: delta")
         if perturb is None:
-            perturb = (hiv.HIVParams() if kind == "hiv" else acrobot.AcrobotParams()).perturb
+            defaults = {"hiv": hiv.HIVParams, "acrobot": acrobot.AcrobotParams}
+            if kind not in defaults:  # a family of one's own: its fields are its own
+                raise ValueError(
+                    f"the {kind!r} family has no perturb to build its instances with: give its "
+                    "ExperimentSpec parse_instances=lambda doc: parse_instances(doc, NAME, "
+                    "perturb=...)"
+                )
+            perturb = defaults[kind]().perturb
         try:
             for field, value in pert.items():
                 if isinstance(value, bool) or not isinstance(value, (int, float)):

@@ -105,6 +105,8 @@ def test_parse_instances_validation():
         ([{"name": "a"}], "navigation", "missing field 'theta'"),
         ([{"name": "a", "theta": 0}, {"name": "a", "theta": 1}], "navigation", "unique"),
         ([{"name": "a", "perturbation": {}, "extra": 1}], "hiv", "extra"),
+        # a family of one's own without its perturb: not read as Acrobot's fields
+        ([{"name": "a", "perturbation": {"gain": 0.1}}], "pointmass", "'pointmass' family"),
     ]
     for doc, kind, needle in bad_docs:
         with pytest.raises(ValueError, match=needle):
