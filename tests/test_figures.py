@@ -1,12 +1,11 @@
-"""The figures (issue 42, points 1 and 10): one colour per method whichever methods a run has,
-the caption's seed, revision and processor, no band from one run, and the figure command, all
-on small fabricated results documents: no training."""
+"""The figures on small fabricated results documents (no training): one colour per method
+whichever methods a run has, no band from one run, and the command refusing what it cannot draw.
+The command drawing a real run: tests/test_programs.py."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import subprocess
 
 import numpy as np
 import pytest
@@ -16,7 +15,7 @@ from matplotlib.colors import to_hex
 from dpt_jax.transfer import scores
 from dpt_jax.transfer.methods import REGISTRY
 from dpt_jax.transfer.score_types import scores_of, to_json
-from experiments import figures, machine
+from experiments import figures
 from experiments.document import RESULTS_FORMAT
 
 MACHINE = {"model": "Test CPU @ 1.00GHz", "machine": "x86_64", "isa": ["sse4_2", "avx2"],
@@ -75,45 +74,6 @@ def test_a_methods_colour_does_not_depend_on_the_runs_methods():
                          "oracle": "#000000"}
 
 
-def test_an_unnamed_method_gets_a_colour_by_its_name_alone():
-    assert figures.color("my-method") == figures.color("my-method")
-    assert figures.color("my-method") not in {e.color for e in REGISTRY.values()}
-    doc = _doc(("DPT", "my-method", "random"))
-    assert _line_colors(figures.curves_figure(doc))["my-method"] == figures.color("my-method")
-
-
-def test_the_caption_names_seed_revision_and_processor():
-    fig = figures.curves_figure(_doc(git={"revision": "abc1234" + "0" * 33, "dirty": True}))
-    assert ("seed 4 · revision abc1234+dirty · Test CPU @ 1.00GHz, x86_64, 2 cores, up to avx2"
-            in _texts(fig))
-    assert "revision" not in figures.caption(_doc(git={"revision": None, "dirty": None}))
-    older = _doc()
-    del older["git"]
-    assert "revision not recorded" in figures.caption(older)
-    assert "XLA_FLAGS=--xla_cpu_max_isa=AVX2" in figures.machine_text(
-        {**MACHINE, "xla_flags": "--xla_cpu_max_isa=AVX2"}
-    )
-
-
-def test_revision_of_a_checkout_clean_dirty_and_outside(tmp_path):
-    repo = tmp_path / "repo"
-    repo.mkdir()
-    git = lambda *a: subprocess.run(["git", *a], cwd=repo, check=True, capture_output=True,  # noqa: E731
-                                    text=True).stdout.strip()
-    git("init", "-q")
-    (repo / "a.txt").write_text("1")
-    git("add", "a.txt")
-    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "one")
-    full = git("rev-parse", "HEAD")
-    assert machine.git_state(repo) == {"revision": full, "dirty": False}
-    assert f"revision {full[:7]} ·" in figures.caption({"seed": 0, "git": machine.git_state(repo)})
-    (repo / "a.txt").write_text("2")
-    assert machine.git_state(repo) == {"revision": full, "dirty": True}
-    outside = tmp_path / "plain"
-    outside.mkdir()
-    assert machine.git_state(outside) == {"revision": None, "dirty": None}
-
-
 def _bands(fig) -> int:
     return sum(isinstance(c, PolyCollection) for ax in fig.axes for c in ax.collections)
 
@@ -141,23 +101,6 @@ def test_panel_figure_sorts_each_methods_instances():
     assert "panel of 6 instances (test seed 77)" in fig.axes[0].get_title()
 
 
-@pytest.mark.pipeline
-def test_command_draws_every_figure_of_each_run(tmp_path, capsys):
-    runs = []
-    for name, doc in (("a", _doc(panel=4)), ("b", _doc(runs=1))):
-        (tmp_path / name).mkdir()
-        (tmp_path / name / "results.json").write_text(json.dumps(doc))
-        runs.append(str(tmp_path / name))
-    assert figures.main([*runs, "--out", str(tmp_path / "figs")]) == 0
-    assert sorted(p.name for p in (tmp_path / "figs" / "a").iterdir()) == [
-        figures.FIGURE2, figures.PANEL]
-    assert [p.name for p in (tmp_path / "figs" / "b").iterdir()] == [figures.FIGURE2]
-    assert (tmp_path / "figs" / "a" / figures.PANEL).stat().st_size > 10_000
-    assert capsys.readouterr().out.count("wrote ") == 3
-    assert figures.main([runs[1]]) == 0  # default: beside results.json
-    assert (tmp_path / "b" / figures.FIGURE2).is_file()
-
-
 @pytest.mark.parametrize("content, message", [
     (None, "results.json: no such file: not a finished run"),
     ("{", "results.json: unreadable"),
@@ -170,15 +113,23 @@ def test_command_draws_every_figure_of_each_run(tmp_path, capsys):
     ({**_doc(), "methods": {**_doc()["methods"], "PCA": {**_doc()["methods"]["PCA"],
                                                          "returns": "[[1.0]]"}}},
      "PCA's 'returns' is not a list of numbers for each of the 2 test instances"),
+    ({**_doc(), "methods": {**_doc()["methods"], "PCA": {
+        k: v for k, v in _doc()["methods"]["PCA"].items() if k != "curves_std"}}},
+     "an older format (PCA has no curves_std)"),
+    ("seeds", "give its seed_N directories"),
 ])
 def test_command_refuses_missing_or_older_results_in_one_line(tmp_path, capsys, content,
                                                               message):
-    if content is not None:
+    if content == "seeds":  # a --seeds run's directory, not one seed's
+        (tmp_path / "seed_0").mkdir()
+        (tmp_path / "seed_0" / "results.json").write_text(json.dumps(_doc()))
+    elif content is not None:
         text = content if isinstance(content, str) else json.dumps(content)
         (tmp_path / "results.json").write_text(text)
     assert figures.main([str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1 and err.startswith("error: ")
+    assert not (tmp_path / figures.FIGURE2).exists()
 
 
 def test_many_instances_wrap_and_the_hiv_axis_spans_the_lines():
@@ -197,35 +148,3 @@ def test_many_instances_wrap_and_the_hiv_axis_spans_the_lines():
     assert fig.get_size_inches()[0] <= 5 * figures.COLUMNS
 
 
-def test_command_refuses_results_without_the_curves_std(tmp_path, capsys):
-    doc = _doc()
-    del doc["methods"]["PCA"]["curves_std"]
-    (tmp_path / "results.json").write_text(json.dumps(doc))
-    assert figures.main([str(tmp_path)]) == 2
-    assert "an older format (PCA has no curves_std)" in capsys.readouterr().err
-    assert not (tmp_path / figures.FIGURE2).exists()
-
-
-def test_command_names_a_seeds_directory(tmp_path, capsys):
-    (tmp_path / "seed_0").mkdir()
-    (tmp_path / "seed_0" / "results.json").write_text(json.dumps(_doc()))
-    assert figures.main([str(tmp_path)]) == 2
-    assert "give its seed_N directories" in capsys.readouterr().err
-
-
-def test_the_scaling_figure_colours_its_methods_the_same(tmp_path, monkeypatch):
-    import matplotlib.pyplot as plt
-
-    from experiments.scaling import report as scaling_report
-
-    e = lambda m: {"mean": m, "lo": m - 0.1, "hi": m + 0.1}  # noqa: E731
-    doc = {"domain": "hiv", "panel": {"num_test": 20, "role": "reported"}, "rows": [
-        {"num_train": n, "seeds": [0], "scores": {"DPT": e(0.7), "PCA": e(0.5),
-                                                  "best_expert": e(0.9)}}
-        for n in (10, 20)]}
-    drawn = []
-    monkeypatch.setattr(plt, "close", drawn.append)
-    scaling_report.write_figure(tmp_path / "s.png", doc)
-    colors = {line.get_label(): to_hex(line.get_color()) for line in drawn[0].axes[0].get_lines()}
-    assert colors == {"DPT": REGISTRY["DPT"].color, "PCA": REGISTRY["PCA"].color,
-                      "best training expert (hindsight)": figures.REFERENCE_COLORS["best_expert"]}

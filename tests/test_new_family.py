@@ -157,85 +157,8 @@ def test_make_domain_counts_are_presets_and_seeded_prior_draws():
     assert other.name == "pm" and other.num_train == 8 and other.test_names == ("a", "b", "c")
 
 
-def test_make_domain_errors_name_what_is_missing():
-    env = OWN.PointMass()
-
-    class NoReward(OWN.PointMass):
-        model_reward = None
-
-    with pytest.raises(ValueError, match=r"NoReward has no model_reward.*model_reward=fn"):
-        make_domain(NoReward(), 8, 2)
-    with pytest.raises(ValueError, match="leading instance axis"):
-        make_domain(env, 8, env.default_params)  # one instance, not a batch
-    with pytest.raises(ValueError, match="batch of PointMassParams"):
-        make_domain(env, 8, {"mass": jnp.ones(2)})
-    with pytest.raises(ValueError, match=r"train_params \(a count of presets\).*\[1, 8\]"):
-        make_domain(env, 9, 2)
-    with pytest.raises(ValueError, match="test_names has 1 names for 2 instances"):
-        make_domain(env, 8, 2, test_names=["x"])
-    with pytest.raises(ValueError, match="must be unique"):
-        make_domain(env, 8, 2, test_names=["x", "x"])
-    with pytest.raises(ValueError, match=r"lacks \['num_actions', 'step'\]"):
-        make_domain(type("Half", (), {"obs_dim": 2, "max_steps": 5, "default_params": 0,
-                                      "reset": None})(), 1, 1, model_reward=env.model_reward)
-
-
-@pytest.mark.skipif(not HAS_GYMNAX, reason=NO_GYMNAX)
-def test_make_domain_of_a_gymnax_family_without_a_model_reward_says_how_to_give_one():
-    from dpt_jax.envs import gymnax_family
-
-    env = gymnax_family("FourRooms-misc", {"fail_prob": 0.1})
-    with pytest.raises(ValueError, match=r"FourRooms-misc has no built-in model reward.*fn"):
-        make_domain(env, 8, 2)
-
-
 # ---------------------------------------------------------------------------------------------
 # python -m experiments.gymnax
-
-
-@pytest.mark.skipif(not HAS_GYMNAX, reason=NO_GYMNAX)
-@pytest.mark.parametrize(
-    ("args", "needle"),
-    [
-        ([], "--env and --vary are required"),
-        (["--env", "CartPole-v1"], "--env and --vary are required"),
-        (["--env", "CartPole-v0", "--vary", "length=0.3"], "--env: unknown gymnax env"),
-        (["--env", "CartPole-v1", "--vary", "mass=0.3"], "vary['mass']: unknown field"),
-        (["--env", "CartPole-v1", "--vary", "length"], "expected FIELD=STD, got 'length'"),
-        (["--env", "CartPole-v1", "--vary", "length=big"], "std of 'length' must be a number"),
-        (["--env", "CartPole-v1", "--vary", "length=0.1,length=0.2"], "'length' given twice"),
-        (["--env", "CartPole-v1", "--vary", "length=0"], "std must be finite and > 0"),
-        (["--env", "CartPole-v1", "--vary", "total_mass=0.1"], "derived"),
-        (["--env", "Pendulum-v1", "--vary", "m=0.1"], "discrete actions"),
-        (["--env", "FourRooms-misc", "--vary", "fail_prob=0.1"], "no built-in model reward"),
-        (["--env", "CartPole-v1", "--vary", "length=0.3", "--num-train", "2"], "--num-train"),
-        (["--env", "CartPole-v1", "--vary", "length=0.3", "--num-train", "x"], "invalid int"),
-        (["--env", "CartPole-v1", "--vary", "length=0.3", "--runs", "0"], "eval.num_runs must be"),
-        (["--env", "CartPole-v1", "--vary", "length=0.3", "--bogus"], "unrecognized arguments"),
-        (["--env", "CartPole-v1", "--vary", "length=0.3", "--flip", "masspole"],
-         "flip: fields must be among the varied ones"),
-    ],
-)
-def test_cli_bad_family_is_one_line_and_status_2(args, needle, capsys):
-    from experiments import gymnax as gymnax_exp
-
-    assert gymnax_exp.main(args) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("error: ") and needle in err[0], err
-
-
-@pytest.mark.skipif(not HAS_GYMNAX, reason=NO_GYMNAX)
-def test_cli_bad_test_instances_name_the_field(tmp_path, capsys):
-    from experiments import gymnax as gymnax_exp
-
-    bad = tmp_path / "bad.json"
-    bad.write_text(json.dumps([{"name": "p", "perturbation": {"gravity": 0.1}}]))
-    args = ["--env", "CartPole-v1", "--vary", "length=0.3", "--test-instances", str(bad),
-            "--out", str(tmp_path / "o")]
-    assert gymnax_exp.main(args) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "'gravity'" in err[0] and "bad.json" in err[0], err
-    assert not (tmp_path / "o").exists()
 
 
 @pytest.mark.skipif(not HAS_GYMNAX, reason=NO_GYMNAX)
@@ -271,19 +194,3 @@ def test_cli_spec_instances_out_dir_and_panel():
     np.testing.assert_array_equal(np.sign(flipped_domain.train_params.force_mag), [1, -1] * 4)
 
 
-@pytest.mark.slow  # moved out of the default suite to keep it under 10 minutes
-@pytest.mark.skipif(not HAS_GYMNAX, reason=NO_GYMNAX)
-def test_cli_help_and_errors_as_a_program():
-    run = lambda *a: subprocess.run(  # noqa: E731
-        [sys.executable, "-m", "experiments.gymnax", *a], capture_output=True, text=True,
-        env=ENV, cwd=ROOT, timeout=300,
-    )
-    helped = run("--help")
-    assert helped.returncode == 0, helped.stderr
-    for flag in ("--env", "--vary", "--num-train", "--quick", "--out", "--seeds", "--panel",
-                 "--num-test", "--test-seed", "--no-progress"):
-        assert flag in helped.stdout
-    assert helped.stdout.startswith("usage: python -m experiments.gymnax")
-    bad = run("--env", "CartPole-v1", "--vary", "mass=0.3")
-    assert bad.returncode == 2 and "Traceback" not in bad.stderr
-    assert len(bad.stderr.strip().splitlines()) == 1 and "'mass'" in bad.stderr

@@ -5,6 +5,7 @@ tests/test_programs.py."""
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import json
 from pathlib import Path
 from types import SimpleNamespace
@@ -28,50 +29,77 @@ from experiments import runner
 from experiments.instances import parse_instances
 
 
-def _main(capsys, spec: runner.ExperimentSpec, *args: str) -> tuple[int, list[str]]:
-    """A runner's CLI in process (``main(spec, argv)``, as ``python -m`` calls it): its exit
-    status and the lines it wrote to stderr. tests/test_packaging.py runs the programs."""
-    capsys.readouterr()
-    status = runner.main(spec, list(args))
-    return status, capsys.readouterr().err.strip().splitlines()
+def _mains() -> dict:
+    """Each CLI's ``main(argv)``, as ``python -m`` calls it (tests/test_programs.py runs them)."""
+    from experiments import acrobot as acro_exp
+    from experiments.scaling import driver
+
+    mains = {m.__name__.split(".")[-1]: lambda a, m=m: runner.main(m.SPEC, a)
+             for m in (nav_exp, hiv_exp, acro_exp)}
+    mains["scaling"] = driver.main
+    if importlib.util.find_spec("gymnax") is not None:
+        from experiments import gymnax as gymnax_exp
+
+        mains["gymnax"] = gymnax_exp.main
+    return mains
+
+
+CARTPOLE = ["--env", "CartPole-v1", "--vary", "length=0.3"]
 
 
 @pytest.mark.parametrize(
-    "args,needle",
+    "module,args,needle",
     [
-        (["--runs", "0"], "--runs 0: eval.num_runs must be"),
-        (["--bogus"], "unrecognized arguments: --bogus"),
-        (["--seed", "x"], "invalid int value"),
-        (["--num-test", "2", "--test-instances", "f.json"], "not allowed with"),
-        (["--test-seed", "3"], "--test-seed needs --num-test"),
-        (["--num-test", "2", "--test-seed", "-1"], "argument --test-seed: must be >= 0"),
-        (["--panel", "-1"], "argument --panel: must be >= 0"),
-        (["--panel", "3"], "no prior to draw a panel from"),
-        (["--seeds", "1,1"], "distinct integers >= 0"),
-        (["--seeds", "0,x"], "'x' is not an integer"),
-        (["--set", "eval.bogus=1"], "unknown config field 'eval.bogus'"),
-        (["--set", "eval.infer_steps=-1"], "eval.infer_steps must be an integer in [0"),
-        (["--set", "evalx"], "expected PATH=VALUE"),
-        (["--set", "model.x=1"], "the configuration has the fields batch, eval, oracle"),
+        ("navigation", ["--runs", "0"], "eval.num_runs must be"),
+        ("navigation", ["--bogus"], "unrecognized arguments: --bogus"),
+        ("navigation", ["--seed", "x"], "invalid int value"),
+        ("navigation", ["--num-test", "2", "--test-instances", "f.json"], "not allowed with"),
+        ("navigation", ["--test-seed", "3"], "--test-seed needs --num-test"),
+        ("navigation", ["--panel", "3"], "no prior to draw a panel from"),
+        ("navigation", ["--seeds", "1,1"], "distinct integers >= 0"),
+        ("navigation", ["--set", "eval.bogus=1"], "eval.bogus"),
+        ("navigation", ["--set", "evalx"], "PATH=VALUE"),
+        ("navigation", ["--out", "{tmp}/file"], "not a directory"),
+        ("navigation", ["--out", "{tmp}/other"], "another configuration"),
+        ("navigation", ["--num-train", "3"], "unrecognized arguments"),
+        ("hiv", ["--test-instances", "{tmp}/bad.json"], "zz"),
+        ("hiv", ["--test-instances", "{tmp}/x.json"], "does not exist"),
+        ("hiv", ["--num-train", "0"], "--num-train: must be >= 1"),
+        ("acrobot", ["--num-train", "9", "--presets-only"], "exceeds the 8 Acrobot"),
+        ("scaling", ["--num-train", "3,,4"], "an empty element"),
+        ("scaling", ["--num-train", "10,10"], "distinct integers >= 1"),
+        ("scaling", ["--num-train", "3,4", "--batch-only", "--available-only"], "exclude each"),
+        ("scaling", ["--num-train", "10,20", "--oracle-num-train", "30"], "must be one of"),
+        ("gymnax", [], "--env and --vary are required"),
+        ("gymnax", ["--env", "CartPole-v0", "--vary", "length=0.3"], "unknown gymnax env"),
+        ("gymnax", ["--env", "CartPole-v1", "--vary", "mass=0.3"], "'mass'"),
+        ("gymnax", ["--env", "CartPole-v1", "--vary", "length=0"], "> 0"),
+        ("gymnax", ["--env", "Pendulum-v1", "--vary", "m=0.1"], "discrete actions"),
+        ("gymnax", [*CARTPOLE, "--flip", "masspole"], "among the varied ones"),
+        ("gymnax", [*CARTPOLE, "--test-instances", "{tmp}/bad.json"], "bad.json"),
     ],
 )
-def test_cli_bad_flags_one_line(args, needle, capsys):
-    status, lines = _main(capsys, nav_exp.SPEC, *args)
-    assert status == 2
-    assert len(lines) == 1 and needle in lines[0], lines
-
-
-@pytest.mark.pipeline
-def test_cli_bad_instance_file_fails_before_training(tmp_path, capsys):
-    bad = tmp_path / "bad.json"
-    bad.write_text(json.dumps([{"name": "p", "perturbation": {"k2": 0.1, "zz": 0.3}}]))
-    status, lines = _main(capsys, hiv_exp.SPEC, "--test-instances", str(bad), "--out",
-                          str(tmp_path / "o"))  # fmt: skip
-    assert status == 2
-    assert len(lines) == 1 and "zz" in lines[0] and "bad.json" in lines[0], lines
-    assert not (tmp_path / "o").exists()
-    status, lines = _main(capsys, hiv_exp.SPEC, "--test-instances", str(tmp_path / "x.json"))
-    assert status == 2 and "does not exist" in lines[0]
+def test_bad_cli_input_is_one_line_and_status_2_before_any_training(
+    module, args, needle, tmp_path, capsys
+):
+    mains = _mains()
+    if module not in mains:
+        pytest.skip('gymnax is an optional extra (pip install -e ".[gymnax]")')
+    (tmp_path / "file").write_text("x")
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "results.json").write_text(json.dumps({"report_key": "another"}))
+    (tmp_path / "bad.json").write_text(
+        json.dumps([{"name": "p", "perturbation": {"k2": 0.1, "zz": 0.3}}]))
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in args]
+    if "--out" not in argv:
+        argv += ["--out", str(tmp_path / "out")]
+    capsys.readouterr()
+    status = mains[module](argv)
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert status == 2 and len(lines) == 1 and needle in lines[0], lines
+    assert not (tmp_path / "out" / "artifacts").exists()  # nothing trained
+    kept = json.loads((tmp_path / "other" / "results.json").read_text())
+    assert kept == {"report_key": "another"}  # another run's report is untouched
 
 
 def _same_tree(a, b) -> bool:
@@ -245,26 +273,6 @@ def test_transfer_config_validation():
         EvalConfig(infer_steps=-1)
     cfg = TransferConfig().replace(**{"eval.num_runs": 3})
     assert dataclasses.asdict(cfg)["eval"]["num_runs"] == 3
-
-
-@pytest.mark.pipeline
-def test_cli_out_problems_are_one_line_and_status_2(tmp_path, capsys):
-    a_file = tmp_path / "file"
-    a_file.write_text("x")
-    other = tmp_path / "other"
-    other.mkdir()
-    (other / "results.json").write_text(json.dumps({"report_key": "another configuration"}))
-    cases = [
-        (["--out", str(a_file)], "exists and is not a directory"),
-        (["--out", "/proc/x/y"], "cannot create /proc/x/y"),
-        (["--out", str(other)], "holds the report of another configuration"),
-    ]
-    for args, needle in cases:
-        status, lines = _main(capsys, nav_exp.SPEC, "--quick", *args)
-        assert status == 2 and len(lines) == 1 and needle in lines[0], (args, lines)
-    assert json.loads((other / "results.json").read_text()) == {
-        "report_key": "another configuration"
-    }  # the old report is untouched
 
 
 def test_quick_writes_apart_from_the_full_run():

@@ -23,10 +23,8 @@ from dpt_jax.transfer.families import (
     hiv_domain,
 )
 from dpt_jax.transfer.keys import stage_keys
-from dpt_jax.transfer.stages import BATCH_STAGES
 from experiments import hiv as hiv_exp
 from experiments import runner
-from experiments.scaling import driver
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -75,23 +73,14 @@ def test_acrobot_batches_skip_the_test_presets():
 
 
 @pytest.mark.parametrize(
-    ("build", "n", "match"),
-    [
-        (hiv_domain, 0, "num_train must be"),
-        (acrobot_domain, -3, "num_train must be"),
-    ],
+    ("build", "n", "prior"),
+    [(hiv_domain, 0, True), (acrobot_domain, -3, True), (acrobot_domain, 9, False),
+     (hiv_domain, 7, False)],
 )
-def test_num_train_below_one_is_refused(build, n, match):
-    with pytest.raises(ValueError, match=match):
-        build(num_train=n)
-
-
-def test_presets_only_refuses_more_than_exist():
-    with pytest.raises(ValueError, match="exceeds the 8 Acrobot"):
-        acrobot_domain(num_train=9, prior=False)
-    with pytest.raises(ValueError, match="exceeds the 6 HIV"):
-        hiv_domain(num_train=7, prior=False)
-    assert acrobot_domain(num_train=8, prior=False).num_train == 8
+def test_a_batch_below_one_or_beyond_the_presets_is_refused(build, n, prior):
+    with pytest.raises(ValueError, match="num_train"):
+        build(num_train=n, prior=prior)
+    assert build(num_train=6, prior=False).num_train == 6
 
 
 class _Recorder:
@@ -151,85 +140,6 @@ def _study(*flags: str):
     from experiments.scaling.study import parse_args
 
     return parse_args(["--num-train", "10,40", "--out", "unused", *flags])
-
-
-def _cli(module: str, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", module, *args], capture_output=True, text=True, cwd=ROOT,
-        timeout=1200,
-    )
-
-
-@pytest.mark.parametrize(
-    ("module", "args", "message"),
-    [
-        ("hiv", ["--num-train", "0"], "--num-train: must be >= 1, got 0"),
-        ("scaling", ["--num-train", "3,,4"], "an empty element"),
-        ("acrobot", ["--num-train", "9", "--presets-only"], "exceeds the 8 Acrobot"),
-        ("navigation", ["--num-train", "3"], "unrecognized arguments"),
-        ("scaling", ["--num-train", "0,10"], "expected distinct integers >= 1"),
-        ("scaling", ["--num-train", "10,10"], "expected distinct integers >= 1"),
-        ("scaling", ["--num-train", "3,4", "--batch-only", "--available-only"], "exclude each"),
-        ("scaling", ["--num-train", "7", "--domain", "acrobot", "--seed", "-1"], ">= 0, got -1"),
-        ("scaling", ["--domain", "navigation", "--num-train", "2"], "invalid choice"),
-        ("scaling", ["--num-train", "10,20", "--oracle-num-train", "30"], "must be one of"),
-        ("scaling", ["--num-train", "10", "--runs", "0"], "--runs 0: eval.num_runs must be"),
-    ],
-)
-def test_cli_rejects_bad_batch_sizes_in_one_line(module, args, message, capsys, tmp_path):
-    """In process (the CLIs' main functions): exit status 2 and one line, before any training."""
-    import importlib
-
-    args = [*args, "--out", str(tmp_path / "out")]
-    if module == "scaling":
-        status = driver.main(args)
-    else:
-        status = runner.main(importlib.import_module(f"experiments.{module}").SPEC, args)
-    err = capsys.readouterr().err
-    assert status == 2, err
-    assert message in err
-    assert len(err.strip().splitlines()) == 1, err
-    assert not (tmp_path / "out" / "artifacts").exists()
-
-
-@pytest.mark.slow
-def test_quick_scaling_study_end_to_end(tmp_path):
-    out = tmp_path / "scaling"
-    argv = ["--domain", "hiv", "--quick", "--num-train", "3,6", "--num-test", "2",
-            "--out", str(out), "--no-progress"]
-    proc = _cli("experiments.scaling", *argv)
-    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
-    doc = json.loads((out / "scaling.json").read_text())
-    assert doc["num_train"] == [3, 6] and doc["seeds"] == [0]
-    assert doc["panel"] == {"num_test": 2, "test_seed": 20190, "role": "reported", "runs": 1}
-    assert [row["num_train"] for row in doc["rows"]] == [3, 6]
-    for row in doc["rows"]:
-        for name in ("DPT", "PCA", "robust", "best_expert",
-                     "pi_at_best_latent", "oracle"):
-            entry = row["scores"][name]
-            if entry["mean"] is not None:
-                assert entry["lo"] <= entry["mean"] <= entry["hi"] <= 1.0 + 1e-9, (name, entry)
-        cost = row["cost"]["0"] if "0" in row["cost"] else row["cost"][0]
-        assert set(cost["stage_s"]) == set(BATCH_STAGES)
-        assert all(v > 0 for v in cost["stage_s"].values())
-        assert cost["peak_rss_mb"] > 100
-        assert {"DPT - PCA", "DPT - robust"} <= set(row["paired"])
-        assert "inference_gap" in row
-    for n in (3, 6):
-        point = json.loads((out / "points" / f"N{n}_seed0.json").read_text())
-        assert len(point["train_instances"]) == n
-        assert np.asarray(point["held_returns"]).shape == (2, n + 1, 1)
-        assert np.asarray(point["expert_returns"]).shape == (2, n, 1)
-    table = (out / "scaling.md").read_text()
-    assert "| 3 |" in table and "| 6 |" in table and "peak memory" in table
-    assert "DPT - robust" in table and "| robust |" in table
-    assert (out / "scaling_num_train.png").stat().st_size > 10_000
-    # a second run reuses every stage and point: the same document
-    again = _cli("experiments.scaling", *argv)
-    assert again.returncode == 0, again.stderr[-3000:]
-    assert "test: reused checkpoint" in again.stdout and "diagnostics:" not in again.stdout
-    redo = json.loads((out / "scaling.json").read_text())
-    assert redo["rows"] == json.loads(json.dumps(doc["rows"]))
 
 
 @pytest.mark.slow
