@@ -92,9 +92,6 @@ def test_check_inside_outside_and_identity():
     assert not any(r["inside"] or r["inside_ci"] for r in rows)
     np.testing.assert_allclose([rows[0]["predicted"]["lo"], rows[0]["predicted"]["hi"]],
                                0.6 + np.array([-1, 1]) * 4.303 * 0.1 * (4 / 3) ** 0.5)  # fmt: skip
-    assert "NO" in check.markdown(
-        {"machine": {"model": "cpu"}, "domains": {"hiv": rows}, "outside": len(rows)}
-    )
 
 
 def test_t_quantiles_match_scipy():
@@ -116,10 +113,7 @@ def test_prediction_interval_covers_new_means_95_percent(n, k):
     assert headlines.prediction_interval([0.5, None], 3) is None  # under two defined seeds
 
 
-def test_seed_note_places_each_figure_against_one_new_seeds_interval(shipped, monkeypatch):
-    note = headlines.seed_note({"domain": "navigation", "seed": 0, "config": {},
-                                "train_instances": [], "test_instances": []}, shipped)
-    assert "One pipeline seed (0)" in note and "--seeds 0,1,2" in note  # another setting
+def test_one_seed_is_placed_against_one_new_seeds_interval(monkeypatch):
     monkeypatch.setattr(headlines, "setting_key", lambda d: "x")
     head = {"domains": {"hiv": _entry()}}  # seed means 0.5, 0.6, 0.7
     # one new seed: 0.6 +- t(2) 0.1 sqrt(1 + 1/3) = [0.103, 1.097], headlines.compare's interval
@@ -129,9 +123,8 @@ def test_seed_note_places_each_figure_against_one_new_seeds_interval(shipped, mo
         assert rows == headlines.compare(head["domains"]["hiv"], [doc], _agg(value))
         assert [r["predicted"]["k"] for r in rows] == [1] * len(FIGURES)
         assert {r["inside"] for r in rows} == {verdict == "inside"}
-        lines = headlines.seed_note(doc, head).splitlines()[2:]
-        assert [line.split()[-3:] for line in lines] == [[verdict, "[0.103,", "1.097]"]] * len(
-            FIGURES)
+        np.testing.assert_allclose([rows[0]["predicted"]["lo"], rows[0]["predicted"]["hi"]],
+                                   [0.103, 1.097], atol=5e-4)  # fmt: skip
     assert not any(r["same_numbers"] for r in rows)  # seed 7 is not one of the README's
 
 

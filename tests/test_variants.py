@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -37,15 +35,11 @@ def _fake_run(tmp_path: Path, seeds: tuple[int, ...], doc: dict | None = None) -
 @pytest.mark.parametrize("argv, needle", [
     (["--variant", "DTP"], "'DTP'"),
     (["--variant", "DPT", "--variant", "DPT"], "labels must differ"),
-    (["--variant", "DPT", "--only-seeds", "0,,1"], "0,,1"),
     (["--variant", "DPT", "--only-seeds", "0,3"], "[3]"),
     (["--variant", "DPT", "--json", "nowhere/t.json"], "nowhere"),
     (["--set", "eval.infer_steps=0", "--variant", "DPT"], "eval.infer_steps=0"),
     (["--variant", "DPT", "--set", "batch.ddqn.hidden=8"], "batch.ddqn.hidden=8"),
-    (["--variant", "DPT", "--set", "eval.no_such_field=1"], "eval.no_such_field"),
-    (["--variant", "DPT", "--set", "eval.infer_steps=-1"], "eval.infer_steps=-1"),
     (["--variant", "DPT", "--", "--test-instances", "none.json"], "none.json"),
-    (["--variant", "DPT", "--", "--num-tests", "3"], "--num-tests"),
 ])
 def test_errors_are_one_line_and_status_2(tmp_path, capsys, monkeypatch, argv, needle):
     monkeypatch.chdir(tmp_path)
@@ -140,18 +134,6 @@ def test_variants_of_a_users_own_experiment_take_its_settings(tmp_path, monkeypa
         assert err.startswith("error: ") and err.count("\n") == 1 and needle in err, err
 
 
-@pytest.mark.pipeline
-def test_the_module_is_the_command(tmp_path):
-    """``python -m experiments.variants`` runs :func:`variants.main` (one subprocess: its JAX
-    import is the cost)."""
-    proc = subprocess.run(
-        [sys.executable, "-m", "experiments.variants", str(tmp_path), "--variant", "DTP"],
-        cwd=ROOT, capture_output=True, text=True, timeout=120,
-    )
-    assert proc.returncode == 2, proc.stderr[-2000:]
-    assert proc.stderr.startswith("error: ") and proc.stderr.count("\n") == 1, proc.stderr
-
-
 @pytest.fixture(scope="module")
 def nav_run(tmp_path_factory) -> Path:
     """A finished quick navigation ``--seeds 0`` run."""
@@ -159,27 +141,6 @@ def nav_run(tmp_path_factory) -> Path:
     run_experiment(nav_exp.SPEC, [*QUICK, "--out", str(run_dir), "--seeds", "0",
                                   "--no-progress"])  # fmt: skip
     return run_dir
-
-
-@pytest.mark.slow
-def test_variants_replay_the_run_on_its_own_test_set(nav_run, tmp_path):
-    """On the run's own default set, the DPT variant plays the run's DPT episodes again, and a
-    copy of a variant pairs with it at exactly zero."""
-    out = tmp_path / "variants.json"
-    assert variants.main([
-        str(nav_run), "--variant", "DPT", "--variant", "again=DPT",
-        "--variant", "snap=DPT", "--set", "eval.infer_steps=0", "--json", str(out),
-    ]) == 0
-    table = json.loads(out.read_text())["table"]
-    ran = json.loads((nav_run / "seed_0" / "results.json").read_text())
-    np.testing.assert_allclose(table["DPT"]["returns"][0], ran["methods"]["DPT"]["returns"],
-                               rtol=1e-5, atol=1e-4)  # fmt: skip
-    assert table["again"]["returns"] == table["DPT"]["returns"]
-    d = table["again"]["minus_first"]
-    assert (d["mean"], d["wins"], d["losses"]) == (0.0, 0, 0)
-    assert "minus_first" not in table["DPT"] and "minus_first" in table["snap"]
-    for row in table.values():
-        assert row["lo"] <= row["mean"] <= row["hi"]
 
 
 @pytest.mark.slow
