@@ -70,32 +70,32 @@ def test_config_key_is_canonical_and_a_function_has_none():
         config_key({"f": lambda x: x})
 
 
-def test_corrupted_bytes_are_refused(tmp_path):
-    save(tmp_path / "s", _state(), {})
-    data = bytearray((tmp_path / "s.msgpack").read_bytes())
+def _flip_a_byte(path) -> None:
+    data = bytearray(path.with_suffix(".msgpack").read_bytes())
     data[len(data) // 2] ^= 0xFF
-    (tmp_path / "s.msgpack").write_bytes(bytes(data))
-    with pytest.raises(ArtifactError, match="checksum"):
-        load(tmp_path / "s", {})
+    path.with_suffix(".msgpack").write_bytes(bytes(data))
 
 
-def test_missing_metadata_means_incomplete(tmp_path):
-    save(tmp_path / "s", _state(), {})
-    (tmp_path / "s.json").unlink()  # as if killed between the data and the metadata write
-    with pytest.raises(ArtifactError, match="incomplete"):
-        load(tmp_path / "s", {})
-
-
-def test_arrays_that_do_not_fit_the_recorded_structure_are_refused(tmp_path):
-    save(tmp_path / "s", _state(), {})
-    doc = serialization.msgpack_restore((tmp_path / "s.msgpack").read_bytes())
+def _wrong_shape(path) -> None:
+    """Arrays that do not fit the recorded structure, under a consistent checksum."""
+    doc = serialization.msgpack_restore(path.with_suffix(".msgpack").read_bytes())
     doc["leaves"]["0"] = np.zeros(5, np.float32)  # the description says (4,)
     data = serialization.msgpack_serialize(doc)
-    (tmp_path / "s.msgpack").write_bytes(data)
-    meta = json.loads((tmp_path / "s.json").read_text())
-    meta["sha256"] = hashlib.sha256(data).hexdigest()  # a consistent checksum, a wrong shape
-    (tmp_path / "s.json").write_text(json.dumps(meta))
-    with pytest.raises(ArtifactError, match="shape"):
+    path.with_suffix(".msgpack").write_bytes(data)
+    meta = json.loads(path.with_suffix(".json").read_text())
+    meta["sha256"] = hashlib.sha256(data).hexdigest()
+    path.with_suffix(".json").write_text(json.dumps(meta))
+
+
+@pytest.mark.parametrize("damage, match", [
+    (_flip_a_byte, "checksum"),
+    (lambda p: p.with_suffix(".json").unlink(), "incomplete"),  # killed between the two writes
+    (_wrong_shape, "shape"),
+])
+def test_a_damaged_checkpoint_is_refused(tmp_path, damage, match):
+    save(tmp_path / "s", _state(), {})
+    damage(tmp_path / "s")
+    with pytest.raises(ArtifactError, match=match):
         load(tmp_path / "s", {})
 
 

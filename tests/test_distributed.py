@@ -38,7 +38,7 @@ def _run(code: str, tmp_path: Path, devices: int = 2, timeout: float = 240) -> N
     assert proc.returncode == 0, proc.stderr[-4000:]
 
 
-def test_padded_size_and_pad_repeat_last_instance():
+def test_padded_size_rounds_up_to_the_devices_and_pad_repeats_the_last_instance():
     mesh = dist.make_mesh(jax.devices()[:1])
     assert dist.padded_size(5, mesh) == 5
     tree = {
@@ -55,8 +55,6 @@ def test_padded_size_and_pad_repeat_last_instance():
     with pytest.raises(ValueError, match="cannot pad"):
         dist.pad(tree, 3)
 
-
-def test_round_up_to_device_multiple():
     class _Mesh:  # padded_size only reads the device count
         devices = np.empty(4, object)
 

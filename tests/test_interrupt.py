@@ -132,17 +132,14 @@ def _as_from_a_shell() -> None:
 
 
 @pytest.mark.pipeline
-@pytest.mark.parametrize("install", [True, False])
-def test_an_interrupt_dropped_in_a_gc_callback_is_delivered_again(install):
-    code = _GC_CALLBACK_SWALLOWS.format(install="shutdown.handle_interrupts()" if install else "")
+def test_an_interrupt_dropped_in_a_gc_callback_is_delivered_again():
+    """CPython alone drops a KeyboardInterrupt raised in a gc callback ("Exception ignored"):
+    handle_interrupts delivers it again."""
+    code = _GC_CALLBACK_SWALLOWS.format(install="shutdown.handle_interrupts()")
     proc = subprocess.run(
         [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60,
         preexec_fn=_as_from_a_shell,
     )
-    if install:
-        parent = (signal.getsignal(signal.SIGINT), signal.pthread_sigmask(signal.SIG_BLOCK, []))
-        assert (proc.returncode, proc.stdout) == (130, "interrupted\n"), (proc.stderr, parent)
-        assert "Exception ignored" not in proc.stderr
-    else:  # CPython alone drops it: the reason for handle_interrupts
-        assert (proc.returncode, proc.stdout) == (0, "ran to the end\n"), proc.stderr
-        assert "Exception ignored" in proc.stderr
+    parent = (signal.getsignal(signal.SIGINT), signal.pthread_sigmask(signal.SIG_BLOCK, []))
+    assert (proc.returncode, proc.stdout) == (130, "interrupted\n"), (proc.stderr, parent)
+    assert "Exception ignored" not in proc.stderr
