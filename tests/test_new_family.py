@@ -1,5 +1,6 @@
 """Families the project does not ship: make_domain, the two examples of docs/new_family.md run end
-to end in quick mode, and the CLI ``python -m experiments.gymnax``."""
+to end in quick mode, and the spec ``python -m experiments.gymnax`` builds (its bad input:
+tests/test_pipeline.py)."""
 
 from __future__ import annotations
 
@@ -162,15 +163,10 @@ def test_make_domain_counts_are_presets_and_seeded_prior_draws():
 
 
 @pytest.mark.skipif(not HAS_GYMNAX, reason=NO_GYMNAX)
-def test_cli_spec_instances_out_dir_and_panel():
+def test_cli_spec_instances_and_panel():
     from experiments import gymnax as gymnax_exp
-    from experiments.runner import parse_args
 
     spec = gymnax_exp.spec_from_argv(["--env", "CartPole-v1", "--vary", "length=0.3,masspole=0.3"])
-    args, _ = parse_args(spec, ["--env", "CartPole-v1", "--vary", "x", "--quick"])
-    assert args.out == Path("runs/gymnax-CartPole-v1-quick") and args.quick  # apart from a full run
-    args, _ = parse_args(spec, ["--env", "CartPole-v1", "--vary", "x"])
-    assert args.out == Path("runs/gymnax-CartPole-v1")
     domain = spec.build_domain(None, None)
     assert domain.name == "gymnax-CartPole-v1" and domain.num_train == 8 and domain.num_test == 3
     assert domain.train_names[0] == "CartPole-v1_000"

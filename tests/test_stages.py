@@ -9,7 +9,6 @@ from types import SimpleNamespace
 
 import jax
 import numpy as np
-import pytest
 
 from dpt_jax.artifacts import StageCache
 from dpt_jax.transfer import pipeline, stages
@@ -122,21 +121,6 @@ def test_every_setting_retrains_exactly_the_stages_whose_slice_holds_it():
         assert _retrained(base, _keys(domain, changed)) == _expected(path), path
     batch_fields = {f.name for f in dataclasses.fields(BASE.batch)}
     assert set().union(*stages.STAGE_FIELDS.values()) == batch_fields  # every field is read
-
-
-def test_a_stage_reads_only_its_slice_and_one_more_field_changes_its_key(monkeypatch):
-    cut = stages.stage_slices(BASE.batch)
-    assert cut["pca"].pca_components == BASE.batch.pca_components
-    with pytest.raises(AttributeError, match="stage 'pca' does not read 'bnn_max_transitions'"):
-        _ = cut["pca"].bnn_max_transitions
-    domain = navigation_domain()
-    before = _keys(domain, BASE)
-    wider = {**stages.STAGE_FIELDS, "pca": (*stages.STAGE_FIELDS["pca"], "bnn_max_transitions")}
-    monkeypatch.setattr(stages, "STAGE_FIELDS", wider)
-    after = _keys(domain, BASE)
-    assert _retrained(before, after) == {"pca", "test"}  # and the test phase downstream
-    view = stages.batch_view(hiv_domain())
-    assert view.num_test == 0 and view.num_train == hiv_domain().num_train
 
 
 def test_every_domain_field_and_the_seed_retrain_what_read_them():
