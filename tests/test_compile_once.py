@@ -7,7 +7,6 @@ import functools
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import pytest
 from flax import struct
 
@@ -81,14 +80,6 @@ def test_one_compiled_dpt_episode_serves_every_seed():
     assert len(set(returns)) > 1  # the weights really are inputs: other weights, other episodes
 
 
-def test_compiled_keys_on_shapes():
-    f = jax.jit(lambda x: x * 2)
-    a, s_a = compile_cache.executable(f, np.ones(3, np.float32))
-    b, s_b = compile_cache.executable(f, np.zeros(3, np.float32))
-    c, s_c = compile_cache.executable(f, np.ones(4, np.float32))
-    assert a is b and s_b == 0.0 and s_a > 0 and c is not a and s_c > 0
-
-
 def test_equal_environments_built_apart_share_every_compile():
     """Environments hash by value: two built apart are one key of every compile cache, so two
     separately built equal domains compile each function once; other settings stay apart."""
@@ -156,6 +147,8 @@ def static(x, n):
     return x * n
 
 first = build(navigation.Navigation())
+assert compile_cache.executable(f0 := jax.jit(lambda x: x * 2), np.ones(4, np.float32))[1] > 0
+assert compile_cache.executable(f0, np.ones(3, np.float32))[1] > 0  # another shape: compiled
 assert build(navigation.Navigation()) is first and len(built) == 1
 f = jax.jit(lambda x: x - 1)
 _, compile_s = compile_cache.executable(f, np.ones(5, np.float32))

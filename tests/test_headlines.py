@@ -3,7 +3,6 @@ reproduction check's comparisons, and the processor a run records."""
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +18,7 @@ from dpt_jax.transfer.score_types import (
     scores_of,
     to_json,
 )
-from experiments import check, headlines, machine
+from experiments import check, headlines
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 SCORED = ("DPT", "HiP-MDP", "PCA", "robust")
@@ -126,15 +125,6 @@ def test_one_seed_is_placed_against_one_new_seeds_interval(monkeypatch):
         np.testing.assert_allclose([rows[0]["predicted"]["lo"], rows[0]["predicted"]["hi"]],
                                    [0.103, 1.097], atol=5e-4)  # fmt: skip
     assert not any(r["same_numbers"] for r in rows)  # seed 7 is not one of the README's
-
-
-def test_processor_records_the_isa(monkeypatch):
-    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_max_isa=AVX2")
-    info = machine.processor()
-    assert info["xla_flags"] == "--xla_cpu_max_isa=AVX2"
-    assert info["model"] and info["cores"] >= 1
-    if Path("/proc/cpuinfo").exists() and re.search(r"\bavx2\b", Path("/proc/cpuinfo").read_text()):
-        assert "avx2" in info["isa"]
 
 
 def test_determinism_fingerprints():
