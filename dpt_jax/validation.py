@@ -6,6 +6,7 @@ skipped for JAX tracers, so validated constructors stay usable inside ``jit`` an
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -75,6 +76,24 @@ def check_int(name: str, value: Any, low: int = 0, high: float = math.inf) -> No
         raise ValueError(f"{name} must be an integer in [{low}, {high}], got {value!r}")
     if value < low or value > high:
         raise ValueError(f"{name} must be an integer in [{low}, {high}], got {value!r}")
+
+
+def check_fields(obj: Any, prefix: str, ranges: dict[str, tuple]) -> None:
+    """Check the fields of a config against its table ``{field: (kind, *bounds)}``: ``int``
+    with ``(low[, high])`` (:func:`check_int`), ``float`` with ``(low, high[, low_inclusive])``
+    (:func:`check_range`), ``bool``. Errors name ``prefix.field``; a field whose default is
+    None may be None."""
+    defaults = {f.name: f.default for f in dataclasses.fields(obj)}
+    for field, (kind, *bounds) in ranges.items():
+        value, name = getattr(obj, field), f"{prefix}.{field}"
+        if value is None and defaults[field] is None:
+            continue
+        if kind is int:
+            check_int(name, value, *bounds)
+        elif kind is float:
+            check_range(name, value, *bounds[:2], low_inclusive=bounds[2] if bounds[2:] else True)
+        elif not isinstance(value, bool):
+            raise ValueError(f"{name} must be a bool, got {value!r}")
 
 
 def check_widths(name: str, value: Any) -> tuple[int, ...]:

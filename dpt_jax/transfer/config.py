@@ -5,18 +5,42 @@ a test-phase setting never retrains the batch phase."""
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from typing import Any
 
 from dpt_jax.learn.bnn import BNNConfig
 from dpt_jax.learn.ddqn import DDQNConfig
 from dpt_jax.learn.policy import PolicyConfig
-from dpt_jax.validation import check_int, check_range
+from dpt_jax.validation import check_fields, check_int
 
-
-def _check_bool(name: str, value: Any) -> None:
-    if not isinstance(value, bool):
-        raise ValueError(f"{name} must be a bool, got {value!r}")
+# Each config's fields and their allowed ranges, checked by its __post_init__ (check_fields).
+BATCH_RANGES = {
+    "expert_snapshot_episodes": (int, 0),
+    "expert_rollout_episodes": (int, 1),
+    "expert_rollout_epsilon": (float, 0.0, 1.0),
+    "distill_members": (int, 1),
+    "dagger_rounds": (int, 0),
+    "dagger_episodes": (int, 1),
+    "dagger_steps": (int, 1),
+    "dagger_epsilon": (float, 0.0, 1.0),
+    "bnn_max_transitions": (int, 1),
+    "pca_components": (int, 1),
+}
+EVAL_RANGES = {
+    "update_every": (int, 1),
+    "max_updates": (int, 0),
+    "pca_update_every": (int, 1),
+    "pca_max_updates": (int, 0),
+    "epsilon": (float, 0.0, 1.0),
+    "infer_steps": (int, 0),
+    "infer_multistart": (bool,),
+    "infer_num_samples": (int, 1),
+    "infer_learning_rate": (float, 0.0, math.inf, False),
+    "hipmdp_model_samples": (int, 1),
+    "num_runs": (int, 1),
+}
+ORACLE_RANGES = {"episodes": (int, 0), "steps": (int, 0), "snapshot_episodes": (int, 0)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,16 +78,7 @@ class BatchConfig:
     """Dimension of the PCA embedding."""
 
     def __post_init__(self) -> None:
-        check_int("batch.expert_snapshot_episodes", self.expert_snapshot_episodes, 0)
-        check_int("batch.expert_rollout_episodes", self.expert_rollout_episodes, 1)
-        check_range("batch.expert_rollout_epsilon", self.expert_rollout_epsilon, 0.0, 1.0)
-        check_int("batch.distill_members", self.distill_members, 1)
-        check_int("batch.dagger_rounds", self.dagger_rounds, 0)
-        check_int("batch.dagger_episodes", self.dagger_episodes, 1)
-        check_int("batch.dagger_steps", self.dagger_steps, 1)
-        check_range("batch.dagger_epsilon", self.dagger_epsilon, 0.0, 1.0)
-        check_int("batch.bnn_max_transitions", self.bnn_max_transitions, 1)
-        check_int("batch.pca_components", self.pca_components, 1)
+        check_fields(self, "batch", BATCH_RANGES)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,31 +119,15 @@ class EvalConfig:
         return every, updates
 
     def __post_init__(self) -> None:
-        check_int("eval.update_every", self.update_every, 1)
-        check_int("eval.max_updates", self.max_updates, 0)
-        if self.pca_update_every is not None:
-            check_int("eval.pca_update_every", self.pca_update_every, 1)
-        if self.pca_max_updates is not None:
-            check_int("eval.pca_max_updates", self.pca_max_updates, 0)
-        check_range("eval.epsilon", self.epsilon, 0.0, 1.0)
-        check_int("eval.infer_steps", self.infer_steps, 0)
-        _check_bool("eval.infer_multistart", self.infer_multistart)
+        check_fields(self, "eval", EVAL_RANGES)
         if self.infer_steps == 0 and not self.infer_multistart:
             raise ValueError("eval.infer_steps = 0 needs eval.infer_multistart = True "
                              "(otherwise w_b never leaves the mean training latent)")
-        if self.infer_num_samples is not None:
-            check_int("eval.infer_num_samples", self.infer_num_samples, 1)
-        if self.infer_learning_rate is not None:
-            check_range(
-                "eval.infer_learning_rate", self.infer_learning_rate, 0.0, low_inclusive=False
-            )
-        check_int("eval.hipmdp_model_samples", self.hipmdp_model_samples, 1)
         if self.hipmdp_ddqn.num_steps:
             raise ValueError(
                 "eval.hipmdp_ddqn.num_steps must be 0: HiP-MDP's plans count simulated episodes "
                 f"(hipmdp_ddqn.num_episodes), got {self.hipmdp_ddqn.num_steps}"
             )
-        check_int("eval.num_runs", self.num_runs, 1)
 
 
 ORACLE_STARTS = ("fresh", "expert")
@@ -150,8 +149,7 @@ class OracleConfig:
     """Greedy episodes scoring its network after every chunk; the best kept (0: the last)."""
 
     def __post_init__(self) -> None:
-        check_int("oracle.episodes", self.episodes, 0)
-        check_int("oracle.steps", self.steps, 0)
+        check_fields(self, "oracle", ORACLE_RANGES)
         if self.episodes and self.steps:
             raise ValueError(
                 f"oracle.episodes ({self.episodes}) and oracle.steps ({self.steps}): set one "
@@ -167,7 +165,6 @@ class OracleConfig:
                 f"oracle.starts must be a non-empty tuple of {ORACLE_STARTS}, got {starts!r}"
             )
         object.__setattr__(self, "starts", tuple(starts))
-        check_int("oracle.snapshot_episodes", self.snapshot_episodes, 0)
 
     def ddqn(self, experts: DDQNConfig) -> DDQNConfig:
         """The oracle's DDQN: the experts' ``experts`` with this budget, if one is set."""

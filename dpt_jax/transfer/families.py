@@ -169,12 +169,15 @@ def hiv_domain(
     )
     if instances is not None:
         test = _stack([hiv.HIVParams().perturb(e["perturbation"]) for e in instances])
-        test_names = tuple(e["name"] for e in instances)
+        test_names = [e["name"] for e in instances]
     else:
-        n = 2 if num_test is None else num_test
-        test = env.sample_params(jax.random.key(_seed(test_seed, HIV_TEST_SEED)), n)
-        test_names = tuple(f"new_patient_{i}" for i in range(n))
-    return Domain("hiv", env, train, train_names, test, test_names, hiv_model_reward, True, "hiv")
+        test = 2 if num_test is None else num_test
+        test_names = [f"new_patient_{i}" for i in range(test)]
+    return make_domain(
+        env, train, test, name="hiv", model_reward=hiv_model_reward, train_names=train_names,
+        test_names=test_names, test_seed=_seed(test_seed, HIV_TEST_SEED), normalize_rewards=True,
+        model_reward_id="hiv",
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -211,15 +214,16 @@ def acrobot_domain(
     )
     if instances is not None:
         test = _stack([acrobot.AcrobotParams().perturb(e["perturbation"]) for e in instances])
-        test_names = tuple(e["name"] for e in instances)
+        test_names = [e["name"] for e in instances]
     elif num_test is not None:
-        test = env.sample_params(jax.random.key(_seed(test_seed, ACROBOT_TEST_SEED)), num_test)
-        test_names = tuple(f"new_acrobot_{i}" for i in range(num_test))
+        test, test_names = num_test, [f"new_acrobot_{i}" for i in range(num_test)]
     else:
         test = jax.tree_util.tree_map(lambda x: x[8:10], presets)
-        test_names = tuple(names[8:10])
-    return Domain(
-        "acrobot", env, train, train_names, test, test_names, acrobot_model_reward, False, "acrobot"
+        test_names = names[8:10]
+    return make_domain(
+        env, train, test, name="acrobot", model_reward=acrobot_model_reward,
+        train_names=train_names, test_names=test_names,
+        test_seed=_seed(test_seed, ACROBOT_TEST_SEED), model_reward_id="acrobot",
     )
 
 
@@ -249,21 +253,21 @@ def navigation_domain(
     """Both classes for training and, by default, for testing."""
     env = _env(navigation.Navigation)
     train = env.presets()
-    names = tuple(env.preset_names())
+    names = env.preset_names()
     if instances is not None:
         test = navigation.NavParams(
             theta=jnp.asarray([e["theta"] for e in instances], jnp.int32),
             beta=jnp.full((len(instances),), navigation.DEFAULT_BETA, jnp.float32),
         )
-        test_names = tuple(e["name"] for e in instances)
+        test_names = [e["name"] for e in instances]
     elif num_test is not None:
         test = env.sample_params(jax.random.key(_seed(test_seed, NAV_TEST_SEED)), num_test)
-        test_names = tuple(f"new_theta{int(t)}_{i}" for i, t in enumerate(np.asarray(test.theta)))
+        test_names = [f"new_theta{int(t)}_{i}" for i, t in enumerate(np.asarray(test.theta))]
     else:
         test, test_names = train, names
-    return Domain(
-        "navigation", env, train, names, test, test_names, navigation_model_reward, False,
-        "navigation",
+    return make_domain(
+        env, train, test, name="navigation", model_reward=navigation_model_reward,
+        train_names=names, test_names=test_names, model_reward_id="navigation",
     )
 
 
