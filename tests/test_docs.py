@@ -84,7 +84,8 @@ def test_readme_pipeline_snippet_runs_and_returns_typed_results():
         [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=900
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "Interval(mean=" in proc.stdout and "policy leaves" in proc.stdout, proc.stdout
+    for expected in ("DPT score", "95% CI", "policy leaves"):
+        assert expected in proc.stdout, proc.stdout
 
 
 # --- links into the measured record -------------------------------------------------------------
